@@ -1,0 +1,44 @@
+# The two commands of the README: `make run` (station on the simulator) and `make test`.
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+STATION := $(VENV)/bin/srt-station
+
+.PHONY: setup run demo test lint chromium bench clean
+
+setup: $(VENV)/.installed
+
+$(VENV)/.installed: pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -e '.[test]'
+	touch $@
+
+# Starts the station on the simulated fixture and IMU with an embedded SQLite database.
+run: setup
+	@mkdir -p var
+	$(STATION) serve --sim --db var/station.db
+
+# Offline demo: simulate one unit, process the recording, compare with the truth.
+demo: setup
+	@mkdir -p var
+	$(STATION) simulate --out var/demo.npz --grade tactical --noise off --seed 1 --truth-out var/demo-truth.json
+	$(STATION) process var/demo.npz --truth var/demo-truth.json
+
+# Debian's Chromium for the browser tests (a test tool's own browser download does not work here).
+chromium:
+	@if [ -x /usr/bin/chromium ]; then :; \
+	elif [ "$$(id -u)" = 0 ]; then apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium; \
+	else echo "browser tests need Debian's chromium: sudo apt-get install chromium" >&2; exit 1; fi
+
+lint: setup
+	$(VENV)/bin/ruff check .
+
+test: setup chromium lint
+	$(PY) -m pytest -q -p no:cacheprovider
+
+bench: setup
+	$(PY) -m tests.bench
+
+clean:
+	rm -rf $(VENV) var .pytest_cache .ruff_cache

@@ -1,0 +1,1 @@
+"""`srt-station` subcommands, one module each; every module exposes `register(subparsers)`."""
