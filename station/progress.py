@@ -53,7 +53,7 @@ class Progress:
         self._last = now
         frac = self.done / self.total
         width = 30
-        filled = int(round(frac * width))
+        filled = round(frac * width)
         bar = "#" * filled + "-" * (width - filled)
         self.stream.write(f"\r{self.label} [{bar}] {frac * 100:5.1f}% {self._note[:40]:<40}")
         self.stream.flush()

@@ -8,7 +8,8 @@ fixture axis motions and `Sequence.from_dict` rejects a sequence that breaks the
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence as SeqType
+from collections.abc import Mapping
+from collections.abc import Sequence as SeqType
 from dataclasses import dataclass
 from typing import Any, Literal
 
