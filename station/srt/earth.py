@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from station.srt.rotation import rot_z
@@ -26,3 +28,28 @@ def earth_rate_ned(latitude_deg: float) -> np.ndarray:
 def c_f_ned(fixture_heading_deg: float) -> np.ndarray:
     """C_F^NED = Rz(heading): fixture base frame to NED (SRT-MATH.md section 2)."""
     return rot_z(np.deg2rad(fixture_heading_deg))
+
+
+@dataclass(frozen=True)
+class Site:
+    """The test site: where the fixture stands and how it is turned (INTERFACES.md section 1).
+
+    `gravity_mps2` is a surveyed plumb-bob gravity; without it `g` is WGS-84 normal gravity.
+    """
+
+    latitude_deg: float
+    height_m: float = 0.0
+    fixture_heading_deg: float = 0.0
+    gravity_mps2: float | None = None
+
+    @property
+    def g(self) -> float:
+        if self.gravity_mps2 is not None:
+            return float(self.gravity_mps2)
+        return normal_gravity(self.latitude_deg, self.height_m)
+
+    def earth_rate_ned(self) -> np.ndarray:
+        return earth_rate_ned(self.latitude_deg)
+
+    def c_f_ned(self) -> np.ndarray:
+        return c_f_ned(self.fixture_heading_deg)
