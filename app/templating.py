@@ -1,0 +1,90 @@
+"""Jinja2 rendering: pages and their `_partial.html` swap targets.
+
+A page template includes its partials; a request made by htmx (`HX-Request`) gets only the
+partial, so the same fragment serves the first page load and every later swap.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+from fastapi import Request
+from fastapi.responses import HTMLResponse
+from jinja2 import Environment, FileSystemLoader, StrictUndefined, select_autoescape
+from markupsafe import Markup
+
+
+def fmt_num(value: Any, digits: int = 4) -> str:
+    """A number for tables: `digits` significant figures, "-" for none, "NaN" shown as is."""
+    if value is None:
+        return "-"
+    x = float(value)
+    if math.isnan(x) or math.isinf(x):
+        return str(x)
+    if x == 0:
+        return "0"
+    return f"{x:.{digits}g}"
+
+
+def fmt_time(value: str | None) -> str:
+    """`2026-12-13T19:03:15.123Z` -> `2026-12-13 19:03:15` (UTC, as stored)."""
+    if not value:
+        return "-"
+    return value.replace("T", " ")[:19]
+
+
+def to_json(value: Any) -> Markup:
+    """JSON safe to embed in a <script type="application/json"> element."""
+    text = json.dumps(value, separators=(",", ":"), allow_nan=False)
+    return Markup(text.replace("<", "\\u003c").replace(">", "\\u003e").replace("&", "\\u0026"))
+
+
+class Templates:
+    def __init__(self, directory: Path, globals_: dict[str, Any] | None = None) -> None:
+        self.env = Environment(
+            loader=FileSystemLoader(str(directory)),
+            autoescape=select_autoescape(["html"]),
+            undefined=StrictUndefined,
+            trim_blocks=True,
+            lstrip_blocks=True,
+        )
+        self.env.filters["num"] = fmt_num
+        self.env.filters["time"] = fmt_time
+        self.env.filters["tojson_script"] = to_json
+        self.env.globals.update(globals_ or {})
+
+    def render(
+        self,
+        request: Request,
+        name: str,
+        context: dict[str, Any] | None = None,
+        *,
+        status_code: int = 200,
+        headers: dict[str, str] | None = None,
+    ) -> HTMLResponse:
+        ctx: dict[str, Any] = {
+            "request": request,
+            "user": getattr(request.state, "user", None),
+            "csrf_token": getattr(request.state, "csrf_token", ""),
+        }
+        ctx.update(context or {})
+        html = self.env.get_template(name).render(ctx)
+        return HTMLResponse(html, status_code=status_code, headers=headers)
+
+    def page(
+        self,
+        request: Request,
+        page: str,
+        partial: str,
+        context: dict[str, Any] | None = None,
+        **kw: Any,
+    ) -> HTMLResponse:
+        """The full `page`, or only `partial` when htmx asks (HX-Request header)."""
+        is_htmx = request.headers.get("HX-Request") == "true"
+        # Boosted navigations want the whole page even though they come from htmx.
+        if is_htmx and request.headers.get("HX-Boosted") != "true":
+            return self.render(request, partial, context, **kw)
+        return self.render(request, page, context, **kw)
