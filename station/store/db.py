@@ -1,0 +1,219 @@
+"""The station database: one serialised writer connection, separate reader connections.
+
+    db = open_database("var/station.db")          # creates the file, applies migrations
+    with db.write() as conn:                       # BEGIN IMMEDIATE ... COMMIT
+        conn.execute("INSERT INTO units (serial, model) VALUES (?, ?)", ("SN-1", "X"))
+    with db.read() as conn:                        # a read-only connection of its own
+        rows = conn.execute("SELECT * FROM units").fetchall()
+
+Every call blocks the calling thread. Writes are small (one run row, one second of raw
+IMU data, one event) and take well under a millisecond to a few milliseconds on WAL with
+`synchronous=NORMAL`, so asyncio code calls them directly; long reads (exports, history
+pages) belong in `await asyncio.to_thread(...)`. The writer connection is shared by all
+threads and guarded by a lock, so writes from the event loop and from worker threads are
+serialised in this process; `BEGIN IMMEDIATE` plus `busy_timeout` serialise them against
+other processes (a second station process, `srt-station db upgrade`, a test).
+
+Timestamps are ISO-8601 UTC text, millisecond precision, `Z` suffix (see `utcnow`).
+"""
+
+from __future__ import annotations
+
+import sqlite3
+import threading
+from collections.abc import Iterator
+from contextlib import contextmanager
+from datetime import UTC, datetime
+from pathlib import Path
+
+from station.store import migrate
+
+# Long enough for a writer in another process to finish a one-second raw chunk or a
+# migration; short enough that a stuck process is reported instead of hanging the station.
+BUSY_TIMEOUT_MS = 10_000
+
+
+class SchemaError(Exception):
+    """The database cannot be used by this software (too new, edited migration, bad file)."""
+
+
+def utcnow() -> str:
+    """Now as ISO-8601 UTC text with milliseconds, e.g. `2026-12-13T19:03:15.123Z`.
+
+    The same form as SQLite's `strftime('%Y-%m-%dT%H:%M:%fZ', 'now')`, which the schema
+    uses for column defaults, so values written by Python and by SQL sort together.
+    """
+    return datetime.now(UTC).isoformat(timespec="milliseconds").replace("+00:00", "Z")
+
+
+def _connect(path: str, *, readonly: bool) -> sqlite3.Connection:
+    if readonly:
+        conn = sqlite3.connect(
+            f"file:{path}?mode=ro", uri=True, isolation_level=None, check_same_thread=False
+        )
+    else:
+        conn = sqlite3.connect(path, isolation_level=None, check_same_thread=False)
+    conn.row_factory = sqlite3.Row
+    conn.execute(f"PRAGMA busy_timeout = {BUSY_TIMEOUT_MS}")
+    conn.execute("PRAGMA foreign_keys = ON")
+    if not readonly:
+        # WAL: readers never block the writer and see the last committed state.
+        mode = conn.execute("PRAGMA journal_mode = WAL").fetchone()[0]
+        if mode.lower() != "wal" and path != ":memory:":
+            conn.close()
+            raise SchemaError(f"database {path}: cannot switch to WAL mode (got {mode!r})")
+        # NORMAL in WAL mode: a committed transaction survives a process crash (SIGKILL);
+        # only an OS crash or power loss may lose the last transactions, never corrupt.
+        conn.execute("PRAGMA synchronous = NORMAL")
+    return conn
+
+
+class Database:
+    """One SQLite file: a locked writer connection and per-call reader connections.
+
+    Use `open_database()` to get one with the schema up to date. Thread-safe.
+    """
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = str(path)
+        if self.path != ":memory:":
+            parent = Path(self.path).parent
+            if not parent.is_dir():
+                raise SchemaError(
+                    f"database {self.path}: directory {parent} does not exist; create it first"
+                )
+        try:
+            self._writer = _connect(self.path, readonly=False)
+        except sqlite3.DatabaseError as e:
+            raise SchemaError(f"database {self.path}: {e}") from e
+        self._lock = threading.RLock()
+        self._depth = 0
+        self._closed = False
+
+    # -- writes ---------------------------------------------------------------------
+
+    @contextmanager
+    def write(self) -> Iterator[sqlite3.Connection]:
+        """A write transaction (`BEGIN IMMEDIATE`), committed on exit, rolled back on error.
+
+        Nested use in the same thread joins the outer transaction (only the outermost
+        commits). Blocks while another thread or process holds the write lock.
+        """
+        with self._lock:
+            if self._closed:
+                raise SchemaError(f"database {self.path} is closed")
+            conn = self._writer
+            if self._depth:
+                self._depth += 1
+                try:
+                    yield conn
+                finally:
+                    self._depth -= 1
+                return
+            conn.execute("BEGIN IMMEDIATE")
+            self._depth = 1
+            try:
+                yield conn
+            except BaseException:
+                self._depth = 0
+                if conn.in_transaction:
+                    conn.execute("ROLLBACK")
+                raise
+            self._depth = 0
+            conn.execute("COMMIT")
+
+    transaction = write
+
+    def execute(self, sql: str, params: tuple | dict = ()) -> int:
+        """One write statement in its own transaction; returns `lastrowid`."""
+        with self.write() as conn:
+            cur = conn.execute(sql, params)
+            return int(cur.lastrowid or 0)
+
+    # -- reads ----------------------------------------------------------------------
+
+    @contextmanager
+    def read(self) -> Iterator[sqlite3.Connection]:
+        """A fresh read-only connection (rows are `sqlite3.Row`), closed on exit.
+
+        Statements run in autocommit; wrap several in `BEGIN` ... `COMMIT` for one
+        consistent snapshot. Never blocked by the writer (WAL).
+        """
+        if self.path == ":memory:":
+            # A private in-memory database exists only on the writer connection.
+            with self._lock:
+                yield self._writer
+            return
+        conn = _connect(self.path, readonly=True)
+        try:
+            yield conn
+        finally:
+            conn.close()
+
+    def query(self, sql: str, params: tuple | dict = ()) -> list[sqlite3.Row]:
+        with self.read() as conn:
+            return conn.execute(sql, params).fetchall()
+
+    def query_one(self, sql: str, params: tuple | dict = ()) -> sqlite3.Row | None:
+        with self.read() as conn:
+            return conn.execute(sql, params).fetchone()
+
+    # -- schema ---------------------------------------------------------------------
+
+    def migrate(self, migrations_dir: Path | None = None) -> list[int]:
+        """Apply pending migrations (see `station.store.migrate`); returns versions applied."""
+        with self._lock:
+            try:
+                return migrate.apply(self._writer, migrations_dir)
+            except migrate.MigrationError as e:
+                raise SchemaError(f"database {self.path}: {e}") from e
+
+    def schema_version(self) -> int:
+        with self._lock:
+            return int(self._writer.execute("PRAGMA user_version").fetchone()[0])
+
+    def integrity_check(self) -> str:
+        """`PRAGMA integrity_check`: "ok" or the first problem found."""
+        with self._lock:
+            return str(self._writer.execute("PRAGMA integrity_check").fetchone()[0])
+
+    def close(self) -> None:
+        with self._lock:
+            if not self._closed:
+                self._closed = True
+                self._writer.close()
+
+    def __enter__(self) -> Database:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def open_database(
+    path: str | Path, *, upgrade: bool = True, migrations_dir: Path | None = None
+) -> Database:
+    """Open (creating if needed) the database at `path` and bring its schema up to date.
+
+    With `upgrade=False` the schema is only checked: a database behind the code raises
+    `SchemaError` naming `srt-station db upgrade`. A database newer than the code always
+    raises `SchemaError` (never touched), as does a migration edited after it was applied.
+    """
+    db = Database(path)
+    try:
+        if upgrade:
+            db.migrate(migrations_dir)
+        else:
+            with db._lock:
+                state = migrate.status(db._writer, migrations_dir)
+            if state.newer_than_code:
+                raise SchemaError(f"database {db.path}: {state.describe()}")
+            if state.pending:
+                raise SchemaError(
+                    f"database {db.path} is at schema version {state.current}, the software "
+                    f"needs {state.latest}: run `srt-station db upgrade --db {db.path}`"
+                )
+    except BaseException:
+        db.close()
+        raise
+    return db
