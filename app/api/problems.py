@@ -1,0 +1,118 @@
+"""Errors of /api/v1 as RFC 9457 problem details (`application/problem+json`).
+
+The API router is mounted into the web app, whose exception handlers render HTML for
+people; machine clients need JSON for every error of the API alone. So the API's routes use
+`ProblemRoute`, which turns `ApiProblem` and request validation errors into problem
+responses inside the route itself, independent of the application's handlers.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Coroutine
+from typing import Any
+
+from fastapi import Request, Response
+from fastapi.exceptions import RequestValidationError
+from fastapi.routing import APIRoute
+from pydantic import BaseModel, Field
+from starlette.responses import JSONResponse
+
+PROBLEM_MEDIA_TYPE = "application/problem+json"
+PROBLEM_BASE = "https://srt-station.invalid/problems/"
+
+
+class Problem(BaseModel):
+    """An error: `type` names the kind, `detail` says what is wrong and what to do."""
+
+    type: str = Field(description="URI naming the kind of problem.")
+    title: str = Field(description="Short summary of the kind of problem.")
+    status: int = Field(description="HTTP status code.")
+    detail: str = Field(description="What is wrong in this request, and what to do about it.")
+
+
+class ApiProblem(Exception):
+    """Raised by API code to answer with a problem response."""
+
+    def __init__(
+        self,
+        status: int,
+        kind: str,
+        title: str,
+        detail: str,
+        headers: dict[str, str] | None = None,
+    ) -> None:
+        super().__init__(detail)
+        self.status = status
+        self.kind = kind
+        self.title = title
+        self.detail = detail
+        self.headers = headers or {}
+
+
+def problem_response(problem: ApiProblem) -> JSONResponse:
+    body = Problem(
+        type=PROBLEM_BASE + problem.kind,
+        title=problem.title,
+        status=problem.status,
+        detail=problem.detail,
+    )
+    return JSONResponse(
+        body.model_dump(),
+        status_code=problem.status,
+        media_type=PROBLEM_MEDIA_TYPE,
+        headers=problem.headers,
+    )
+
+
+def not_found(what: str) -> ApiProblem:
+    return ApiProblem(404, "not-found", "Not found", what)
+
+
+def _validation_detail(exc: RequestValidationError) -> str:
+    parts = []
+    for err in exc.errors():
+        where = ".".join(str(p) for p in err.get("loc", ()))
+        parts.append(f"{where}: {err.get('msg', 'invalid')}")
+    return "; ".join(parts) or "the request is not valid"
+
+
+class ProblemRoute(APIRoute):
+    """An APIRoute whose errors are problem+json responses."""
+
+    def get_route_handler(self) -> Callable[[Request], Coroutine[Any, Any, Response]]:
+        handler = super().get_route_handler()
+
+        async def route_handler(request: Request) -> Response:
+            try:
+                return await handler(request)
+            except ApiProblem as e:
+                return problem_response(e)
+            except RequestValidationError as e:
+                return problem_response(
+                    ApiProblem(422, "invalid-request", "Invalid request", _validation_detail(e))
+                )
+
+        return route_handler
+
+
+def problem_responses(*statuses: int) -> dict[int | str, dict[str, Any]]:
+    """OpenAPI `responses=` entries documenting problem bodies for the given statuses."""
+    descriptions = {
+        304: "Not modified (the ETag in If-None-Match is current).",
+        400: "Bad request, e.g. a malformed cursor.",
+        401: "Missing, wrong or revoked API token.",
+        404: "No such resource.",
+        406: "The Accept header asks for a media type this resource does not have.",
+        422: "A parameter is not valid.",
+    }
+    schema = Problem.model_json_schema()
+    out: dict[int | str, dict[str, Any]] = {}
+    for status in statuses:
+        if status == 304:
+            out[status] = {"description": descriptions[status]}
+            continue
+        out[status] = {
+            "description": descriptions[status],
+            "content": {PROBLEM_MEDIA_TYPE: {"schema": schema}},
+        }
+    return out
