@@ -1,0 +1,1 @@
+"""Simulators that speak the station's real protocols, and the physics they share."""

@@ -1,0 +1,106 @@
+"""One simulated unit on one fixture at one site, generating IMU samples online.
+
+The fixture simulator commands `model.fixture.inner` / `.outer` at `model.command_time()`
+while the IMU simulator calls `model.generate(n)`; samples already generated never change
+because a command never takes effect before `model.time`.
+"""
+
+from __future__ import annotations
+
+from typing import Protocol
+
+import numpy as np
+
+from station.sim.physics.fixture_model import FixtureTruth
+from station.sim.physics.imu_model import ImuErrors, NoiseModel, NoiseStream, apply_errors
+from station.sim.physics.kinematics import c_b_i, true_increments
+from station.srt.earth import Site
+
+
+class Clock(Protocol):
+    def now(self) -> float: ...
+
+
+class PhysicsModel:
+    """Truth kinematics + sensor model; stateful, continues exactly across `generate` calls.
+
+    Sample k (k = 1, 2, ...) is the increment over (t0 + (k-1)/rate, t0 + k/rate].
+    """
+
+    def __init__(
+        self,
+        site: Site,
+        unit: ImuErrors,
+        noise: NoiseModel | None,
+        fixture: FixtureTruth,
+        sample_rate_hz: float,
+        seed: int,
+        t0: float = 0.0,
+    ) -> None:
+        rate = float(sample_rate_hz)
+        if not (np.isfinite(rate) and rate > 0):
+            raise ValueError(f"sample rate must be positive, got {sample_rate_hz!r}")
+        if abs(fixture.heading_deg - site.fixture_heading_deg) > 1e-12:
+            raise ValueError(
+                f"fixture heading {fixture.heading_deg} deg differs from the site's "
+                f"{site.fixture_heading_deg} deg: build it with FixtureTruth.for_site(site, ...)"
+            )
+        self.site = site
+        self.unit = unit
+        self.noise = noise
+        self.fixture = fixture
+        self.sample_rate_hz = rate
+        self.seed = int(seed)
+        self.t0 = float(t0)
+        self.count = 0  # samples generated so far
+        #: Optional pacing clock (SimClock); command_time() never precedes its now().
+        self.clock: Clock | None = None
+        self._matrices = unit.matrices()
+        self._noise = NoiseStream(noise, rate, seed) if noise is not None else None
+
+    @property
+    def dt(self) -> float:
+        return 1.0 / self.sample_rate_hz
+
+    @property
+    def time(self) -> float:
+        """End time of the last generated sample, s."""
+        return self.time_of(self.count)
+
+    def time_of(self, k: int) -> float:
+        """End time of sample k (k = 0 is the start time t0), s."""
+        return self.t0 + k / self.sample_rate_hz
+
+    def command_time(self) -> float:
+        """When a command received now takes effect: never before the last sample's end."""
+        if self.clock is None:
+            return self.time
+        return max(self.time, float(self.clock.now()))
+
+    def samples_until(self, t: float) -> int:
+        """Number of further samples needed for `time` to reach at least t."""
+        k = int(np.ceil((float(t) - self.t0) * self.sample_rate_hz - 1e-9))
+        return max(0, k - self.count)
+
+    def generate(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Next n samples: t (n,) s, dtheta (n, 3) rad, dv (n, 3) m/s, as the IMU outputs them."""
+        n = int(n)
+        if n < 0:
+            raise ValueError(f"cannot generate a negative number of samples ({n})")
+        k = self.count + np.arange(n + 1)
+        times = self.t0 + k / self.sample_rate_hz
+        dtheta_true, dv_true = true_increments(self.site, self.fixture, times)
+        bias: np.ndarray = self.unit.gyro_bias_radps
+        if self._noise is not None:
+            gyro_noise, accel_noise, gm = self._noise.take(n)
+            bias = bias + gm
+        dtheta, dv = apply_errors(self._matrices, bias, dtheta_true, dv_true, self.dt)
+        if self._noise is not None:
+            dtheta += gyro_noise
+            dv += accel_noise
+        self.count += n
+        return times[1:], dtheta, dv
+
+    def c_b_i(self, t: np.ndarray) -> np.ndarray:
+        """True attitude C_B^I(t), shape (N, 3, 3) (I = E at t = 0)."""
+        return c_b_i(self.site, self.fixture, t)
