@@ -1,0 +1,442 @@
+"""Station configuration and product profiles (TOML), validated at start-up.
+
+Two files:
+
+- the **station config** (`station.toml`, see station.example.toml): who and where the
+  station is, its database, the IMU and fixture links, the MES push URL and the web server;
+- a **product profile** (`profiles/*.toml`, see profiles/default.toml): how one product
+  is calibrated (sequences and their order, windows, rates, settling, stillness, retries,
+  PASS/FAIL limits, verification pass).
+
+Every problem raises `ConfigError` naming the file and the key, Starlette style:
+`profiles/x.toml: Config 'motion.rate_dps' is missing, and has no default.`
+Unknown keys are errors too (a typo must not silently fall back to a default).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import tomllib
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from station.srt.earth import Site
+from station.srt.params import GROUP_OF, GROUPS, PARAM_NAMES
+from station.srt.sequences import SEQUENCES, Sequence, SequenceError
+
+_MISSING = object()
+REPO_ROOT = Path(__file__).resolve().parents[1]
+DEFAULT_PROFILE = REPO_ROOT / "profiles" / "default.toml"
+AVERAGING_METHODS = ("mean",)
+
+
+class ConfigError(ValueError):
+    """A configuration file is missing, unreadable or holds a wrong value."""
+
+
+class _Table:
+    """Typed access to one TOML table that remembers which keys were read."""
+
+    def __init__(self, data: Mapping[str, Any], source: str, prefix: str = "") -> None:
+        if not isinstance(data, Mapping):
+            raise ConfigError(f"{source}: Config '{prefix.rstrip('.')}' must be a table.")
+        self.data = data
+        self.source = source
+        self.prefix = prefix
+        self.used: set[str] = set()
+
+    def _name(self, key: str) -> str:
+        return f"{self.prefix}{key}"
+
+    def error(self, key: str, expected: str, value: Any = _MISSING) -> ConfigError:
+        got = "" if value is _MISSING else f", got {value!r}"
+        return ConfigError(f"{self.source}: Config '{self._name(key)}' must be {expected}{got}.")
+
+    def get(self, key: str, default: Any = _MISSING) -> Any:
+        self.used.add(key)
+        if key in self.data:
+            return self.data[key]
+        if default is _MISSING:
+            raise ConfigError(
+                f"{self.source}: Config '{self._name(key)}' is missing, and has no default."
+            )
+        return default
+
+    def table(self, key: str, required: bool = False) -> _Table:
+        value = self.get(key, _MISSING if required else {})
+        if not isinstance(value, Mapping):
+            raise self.error(key, "a table", value)
+        return _Table(value, self.source, f"{self._name(key)}.")
+
+    def string(self, key: str, default: Any = _MISSING) -> str:
+        v = self.get(key, default)
+        if not isinstance(v, str) or not v.strip():
+            raise self.error(key, "a non-empty string", v)
+        return v
+
+    def opt_string(self, key: str) -> str | None:
+        v = self.get(key, None)
+        if v is None:
+            return None
+        if not isinstance(v, str):
+            raise self.error(key, "a string", v)
+        return v or None
+
+    def number(
+        self, key: str, default: Any = _MISSING, *, min: float | None = None,
+        positive: bool = False, max: float | None = None,
+    ) -> float:
+        v = self.get(key, default)
+        if isinstance(v, bool) or not isinstance(v, int | float):
+            raise self.error(key, "a number", v)
+        v = float(v)
+        if positive and not v > 0:
+            raise self.error(key, "a number > 0", v)
+        if min is not None and v < min:
+            raise self.error(key, f"a number >= {min:g}", v)
+        if max is not None and v > max:
+            raise self.error(key, f"a number <= {max:g}", v)
+        return v
+
+    def integer(self, key: str, default: Any = _MISSING, *, min: int | None = None) -> int:
+        v = self.get(key, default)
+        if isinstance(v, bool) or not isinstance(v, int):
+            raise self.error(key, "an integer", v)
+        if min is not None and v < min:
+            raise self.error(key, f"an integer >= {min}", v)
+        return v
+
+    def boolean(self, key: str, default: Any = _MISSING) -> bool:
+        v = self.get(key, default)
+        if not isinstance(v, bool):
+            raise self.error(key, "true or false", v)
+        return v
+
+    def choice(self, key: str, options: tuple[str, ...], default: Any = _MISSING) -> str:
+        v = self.get(key, default)
+        if v not in options:
+            raise self.error(key, "one of " + ", ".join(repr(o) for o in options), v)
+        return v
+
+    def finish(self) -> None:
+        """Raise for any key that was never read: a typo or a misplaced setting."""
+        unknown = sorted(set(self.data) - self.used)
+        if unknown:
+            raise ConfigError(
+                f"{self.source}: unknown Config '{self._name(unknown[0])}'"
+                + (f" (and {', '.join(self._name(k) for k in unknown[1:])})" if unknown[1:]
+                   else "")
+                + ": check the spelling and the table it is in."
+            )
+
+
+def _read_toml(path: str | Path, what: str) -> dict[str, Any]:
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(f"{what} {p} not found: give an existing TOML file.")
+    try:
+        return tomllib.loads(p.read_text(encoding="utf-8"))
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{p}: not valid TOML: {e}") from None
+
+
+# -- product profile ------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Limit:
+    """PASS/FAIL limit of one parameter, SI units; None: not checked."""
+
+    max_abs: float | None
+    max_sigma: float | None
+
+
+@dataclass(frozen=True)
+class Profile:
+    """How one product is calibrated. Angles deg, rates deg/s, times s (IMU clock)."""
+
+    name: str
+    version: int
+    model: str | None
+    sequences: tuple[Sequence, ...]  # in the profile's (naive) order
+    optimise_schedule: bool
+    rate_dps: float  # rotation rate during a sequence
+    acc_dps2: float
+    travel_rate_dps: float  # moves between sequences
+    travel_acc_dps2: float
+    window_s: float  # each stationary averaging window
+    averaging: str
+    settle_s: float  # after in-position, before stillness check
+    still_window_s: float  # stillness is judged over this much data
+    still_gyro_dps: float  # max |mean angular rate| to count as still
+    still_accel_mps2: float  # max std of specific force per axis to count as still
+    still_timeout_s: float  # give up waiting for stillness after this (IMU clock)
+    max_attempts: int  # per sequence, including the first
+    iterations: int  # solver iterations (SRT-MATH.md section 8)
+    limits: dict[str, Limit]  # by parameter name
+    residual_rms_max_mps2: float | None
+    verification: bool
+    verification_max_abs: dict[str, float]  # by parameter name, SI
+    body: dict[str, Any] = field(default_factory=dict, compare=False)  # as loaded
+
+    def as_dict(self) -> dict[str, Any]:
+        """The profile as loaded (a JSON-able dict that `profile_from_dict` accepts)."""
+        return json.loads(json.dumps(self.body))
+
+    def sha256(self) -> str:
+        return hashlib.sha256(json.dumps(self.body, sort_keys=True).encode()).hexdigest()
+
+    def sequence_keys(self) -> list[str]:
+        return [f"s{i}" for i in range(len(self.sequences))]
+
+
+def _group_limits(t: _Table, what: str) -> dict[str, dict[str, float]]:
+    """{param: {"max_abs": SI, "max_sigma": SI}} from [X.groups.G] and [X.params.P] tables,
+    both in display units (ppm, urad, ug), the parameter tables overriding their group's."""
+    out: dict[str, dict[str, float]] = {n: {} for n in PARAM_NAMES}
+    groups = t.table("groups")
+    known_groups = {g.key: g for g in GROUPS}
+    for gkey in groups.data:
+        if gkey not in known_groups:
+            raise groups.error(gkey, "a parameter group: " + ", ".join(known_groups))
+        g = known_groups[gkey]
+        gt = groups.table(gkey)
+        vals = {k: gt.number(k, None, positive=True) if k in gt.data else None
+                for k in ("max_abs", "max_sigma")}
+        gt.finish()
+        for n in g.names:
+            for k, v in vals.items():
+                if v is not None:
+                    out[n][k] = v * g.display_scale
+    groups.finish()
+    params = t.table("params")
+    for pname in params.data:
+        if pname not in GROUP_OF:
+            raise params.error(pname, "an SRT parameter name: " + " ".join(PARAM_NAMES))
+        pt = params.table(pname)
+        for k in ("max_abs", "max_sigma"):
+            if k in pt.data:
+                out[pname][k] = pt.number(k, positive=True) * GROUP_OF[pname].display_scale
+        pt.finish()
+    params.finish()
+    del what
+    return out
+
+
+def profile_from_dict(data: Mapping[str, Any], source: str = "profile") -> Profile:
+    """Validate a profile (the parsed TOML); raises ConfigError naming the key."""
+    root = _Table(data, source)
+    prof = root.table("profile", required=True)
+    name = prof.string("name")
+    version = prof.integer("version", min=1)
+    model = prof.opt_string("model")
+    prof.finish()
+
+    st = root.table("sequences", required=True)
+    custom: dict[str, Sequence] = {}
+    custom_list = st.get("custom", [])
+    if not isinstance(custom_list, list):
+        raise st.error("custom", "an array of tables [[sequences.custom]]", custom_list)
+    for i, c in enumerate(custom_list):
+        ct = _Table(c, source, f"sequences.custom[{i}].")
+        sid = ct.string("id")
+        spec = {"id": sid, "inner_deg": ct.number("inner_deg"),
+                "outer_deg": ct.number("outer_deg"), "rotations": ct.get("rotations")}
+        ct.finish()
+        try:
+            custom[sid] = Sequence.from_dict(spec)
+        except SequenceError as e:
+            raise ConfigError(f"{source}: Config 'sequences.custom[{i}]': {e}") from None
+    order = st.get("order")
+    if not isinstance(order, list) or not order or not all(isinstance(o, str) for o in order):
+        raise st.error("order", "a non-empty array of sequence ids (strings)", order)
+    seqs = []
+    for sid in order:
+        if sid in custom:
+            seqs.append(custom[sid])
+        elif sid in SEQUENCES:
+            seqs.append(SEQUENCES[sid])
+        else:
+            raise st.error(
+                "order", f"Table 1 ids or ids of [[sequences.custom]]; unknown id {sid!r} in",
+                order,
+            )
+    optimise = st.boolean("optimise_schedule", True)
+    st.finish()
+
+    mo = root.table("motion")
+    rate = mo.number("rate_dps", 30.0, positive=True)
+    acc = mo.number("acc_dps2", 60.0, positive=True)
+    travel_rate = mo.number("travel_rate_dps", 60.0, positive=True)
+    travel_acc = mo.number("travel_acc_dps2", 120.0, positive=True)
+    settle = mo.number("settle_s", 1.0, min=0.0)
+    mo.finish()
+
+    wi = root.table("windows")
+    window_s = wi.number("length_s", 10.0, positive=True)
+    averaging = wi.choice("averaging", AVERAGING_METHODS, "mean")
+    wi.finish()
+
+    sl = root.table("stillness")
+    still_window = sl.number("window_s", 0.5, positive=True)
+    still_gyro = sl.number("max_rate_dps", 0.05, positive=True)
+    still_accel = sl.number("max_accel_std_mps2", 0.02, positive=True)
+    still_timeout = sl.number("timeout_s", 30.0, positive=True)
+    sl.finish()
+
+    rt = root.table("retries")
+    max_attempts = rt.integer("max_attempts", 3, min=1)
+    rt.finish()
+
+    pr = root.table("processing")
+    iterations = pr.integer("iterations", 3, min=1)
+    pr.finish()
+
+    li = root.table("limits")
+    residual = li.number("residual_rms_max_mps2", None, positive=True) \
+        if "residual_rms_max_mps2" in li.data else None
+    lim = _group_limits(li, "limits")
+    li.finish()
+    limits = {n: Limit(v.get("max_abs"), v.get("max_sigma")) for n, v in lim.items()}
+
+    ve = root.table("verification")
+    verification = ve.boolean("enabled", False)
+    vlim = _group_limits(ve, "verification")
+    ve.finish()
+    for n, v in vlim.items():
+        if "max_sigma" in v:
+            raise ConfigError(
+                f"{source}: Config 'verification' limits take only max_abs (residual error "
+                f"after compensation), not max_sigma (for {n})."
+            )
+    root.finish()
+    return Profile(
+        name=name, version=version, model=model, sequences=tuple(seqs),
+        optimise_schedule=optimise, rate_dps=rate, acc_dps2=acc,
+        travel_rate_dps=travel_rate, travel_acc_dps2=travel_acc, window_s=window_s,
+        averaging=averaging, settle_s=settle, still_window_s=still_window,
+        still_gyro_dps=still_gyro, still_accel_mps2=still_accel,
+        still_timeout_s=still_timeout, max_attempts=max_attempts, iterations=iterations,
+        limits=limits, residual_rms_max_mps2=residual, verification=verification,
+        verification_max_abs={n: v["max_abs"] for n, v in vlim.items() if "max_abs" in v},
+        body=json.loads(json.dumps(dict(data))),
+    )
+
+
+def load_profile(path: str | Path | None = None) -> Profile:
+    """Load and validate a product profile (default: profiles/default.toml)."""
+    p = Path(path) if path is not None else DEFAULT_PROFILE
+    return profile_from_dict(_read_toml(p, "product profile"), str(p))
+
+
+def profile_with(profile: Profile, **changes: Any) -> Profile:
+    """A copy of `profile` with some top-level settings replaced in its body, re-validated.
+
+    `changes` are dotted TOML keys: `profile_with(p, **{"windows.length_s": 2.0})`.
+    """
+    body = json.loads(json.dumps(profile.body))
+    for dotted, value in changes.items():
+        node = body
+        *parents, last = dotted.split(".")
+        for k in parents:
+            node = node.setdefault(k, {})
+        node[last] = value
+    return profile_from_dict(body, f"{profile.name} (modified)")
+
+
+# -- station config -------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class StationConfig:
+    station_name: str
+    site: Site
+    database: Path
+    imu: Any  # station.imu.settings.ImuSettings
+    fixture: Any  # station.fixture.settings.FixtureSettings
+    profile: Path
+    mes_url: str | None
+    web_host: str
+    web_port: int
+    source: str = ""
+    body: dict[str, Any] = field(default_factory=dict, compare=False)
+
+    def site_dict(self) -> dict[str, Any]:
+        return asdict(self.site)
+
+
+def station_config_from_dict(data: Mapping[str, Any], source: str = "station config",
+                             base_dir: Path | None = None) -> StationConfig:
+    """Validate a station config; relative paths are relative to `base_dir`."""
+    base = base_dir or Path.cwd()
+    root = _Table(data, source)
+    stt = root.table("station", required=True)
+    name = stt.string("name")
+    db = Path(stt.string("database", "var/station.db"))
+    profile = Path(stt.string("profile", str(DEFAULT_PROFILE)))
+    stt.finish()
+    si = root.table("site", required=True)
+    site = Site(
+        latitude_deg=si.number("latitude_deg", min=-90.0, max=90.0),
+        height_m=si.number("height_m", 0.0),
+        fixture_heading_deg=si.number("fixture_heading_deg", 0.0),
+        gravity_mps2=si.number("gravity_mps2", None, positive=True)
+        if "gravity_mps2" in si.data else None,
+    )
+    si.finish()
+    imu_t = root.table("imu", required=True)
+    fix_t = root.table("fixture", required=True)
+    imu = _imu_settings(dict(imu_t.data), source)
+    fixture = _fixture_settings(dict(fix_t.data), source)
+    mes = root.table("mes")
+    mes_url = mes.opt_string("url")
+    if mes_url is not None and not mes_url.startswith(("http://", "https://")):
+        raise mes.error("url", "an http:// or https:// URL", mes_url)
+    mes.finish()
+    web = root.table("web")
+    host = web.string("host", "127.0.0.1")
+    port = web.integer("port", 8000, min=1)
+    web.finish()
+    root.finish()
+    return StationConfig(
+        station_name=name, site=site,
+        database=db if db.is_absolute() else base / db,
+        imu=imu, fixture=fixture,
+        profile=profile if profile.is_absolute() else base / profile,
+        mes_url=mes_url, web_host=host, web_port=port, source=source,
+        body=json.loads(json.dumps(dict(data))),
+    )
+
+
+def _imu_settings(data: dict[str, Any], source: str) -> Any:
+    from station.imu.settings import ImuSettings  # written by the imu part
+
+    try:
+        return ImuSettings.from_dict(data)
+    except (ValueError, TypeError) as e:
+        raise ConfigError(f"{source}: Config 'imu': {e}") from None
+
+
+def _fixture_settings(data: dict[str, Any], source: str) -> Any:
+    from station.fixture.settings import FixtureSettings, FixtureSettingsError
+
+    try:
+        return FixtureSettings.from_dict(data)
+    except FixtureSettingsError as e:
+        raise ConfigError(f"{source}: Config 'fixture': {e}") from None
+
+
+def load_station_config(path: str | Path) -> StationConfig:
+    p = Path(path)
+    return station_config_from_dict(_read_toml(p, "station config"), str(p), p.parent)
+
+
+def config_hash(*bodies: Mapping[str, Any]) -> str:
+    """sha256 of the canonical JSON of the given configuration bodies (recorded per run)."""
+    h = hashlib.sha256()
+    for b in bodies:
+        h.update(json.dumps(b, sort_keys=True, default=str).encode())
+    return h.hexdigest()

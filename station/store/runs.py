@@ -1,0 +1,343 @@
+"""Queries for stations, units, runs, sequence results, coefficient sets and limits versions.
+
+Write functions take the writer connection from `db.write()` (so a caller can group
+several in one transaction, e.g. finishing a run together with its outbox row); read
+functions take a `Database`. JSON columns are decoded into Python objects on read.
+"""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+from dataclasses import dataclass
+from typing import Any
+
+from station.store.db import Database, utcnow
+
+RUN_STATUSES = ("running", "interrupted", "finished", "aborted")
+OUTCOMES = ("PASS", "FAIL", "ABORTED")
+
+
+def _j(value: Any) -> str:
+    return json.dumps(value, allow_nan=False)
+
+
+def _load(text: str | None) -> Any:
+    return None if text is None else json.loads(text)
+
+
+# -- stations, units, limits ----------------------------------------------------------
+
+
+def ensure_station(conn: sqlite3.Connection, name: str, site: dict[str, Any]) -> int:
+    row = conn.execute("SELECT id FROM stations WHERE name = ?", (name,)).fetchone()
+    if row:
+        conn.execute("UPDATE stations SET site = ? WHERE id = ?", (_j(site), row[0]))
+        return int(row[0])
+    return int(conn.execute(
+        "INSERT INTO stations (name, site) VALUES (?, ?)", (name, _j(site))
+    ).lastrowid)
+
+
+def ensure_unit(conn: sqlite3.Connection, serial: str, model: str | None = None) -> int:
+    row = conn.execute("SELECT id, model FROM units WHERE serial = ?", (serial,)).fetchone()
+    if row:
+        if model and not row["model"]:
+            conn.execute("UPDATE units SET model = ? WHERE id = ?", (model, row["id"]))
+        return int(row["id"])
+    return int(conn.execute(
+        "INSERT INTO units (serial, model) VALUES (?, ?)", (serial, model)
+    ).lastrowid)
+
+
+def ensure_limits_version(
+    conn: sqlite3.Connection, profile_name: str, version: int, body: dict[str, Any],
+    sha256: str, created_by: str | None = None,
+) -> int:
+    """The limits_versions row of this profile version; a changed body under an existing
+    version number is refused (bump `profile.version` when limits change)."""
+    row = conn.execute(
+        "SELECT id, sha256 FROM limits_versions WHERE profile_name = ? AND version = ?",
+        (profile_name, version),
+    ).fetchone()
+    if row:
+        if row["sha256"] != sha256:
+            raise ValueError(
+                f"profile {profile_name!r} version {version} differs from the one already "
+                "used for runs: increase [profile] version when changing a profile"
+            )
+        return int(row["id"])
+    return int(conn.execute(
+        "INSERT INTO limits_versions (profile_name, version, body, sha256, created_by) "
+        "VALUES (?, ?, ?, ?, ?)",
+        (profile_name, version, _j(body), sha256, created_by),
+    ).lastrowid)
+
+
+def unit_by_serial(db: Database, serial: str) -> sqlite3.Row | None:
+    return db.query_one("SELECT * FROM units WHERE serial = ?", (serial,))
+
+
+# -- runs -----------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class NewRun:
+    serial: str
+    model: str | None
+    station_name: str
+    site: dict[str, Any]
+    operator: str
+    profile_name: str
+    profile_version: int
+    profile: dict[str, Any]
+    profile_sha256: str
+    sample_rate_hz: float
+    software_version: str
+    config_hash: str
+    coefficients_in: dict[str, Any] | None = None
+    sim_truth: dict[str, Any] | None = None
+
+
+def create_run(conn: sqlite3.Connection, r: NewRun) -> int:
+    unit_id = ensure_unit(conn, r.serial, r.model)
+    station_id = ensure_station(conn, r.station_name, r.site)
+    limits_id = ensure_limits_version(
+        conn, r.profile_name, r.profile_version, r.profile, r.profile_sha256, r.operator
+    )
+    return int(conn.execute(
+        "INSERT INTO runs (unit_id, station_id, operator, profile_name, profile_version, "
+        "profile, site, sample_rate_hz, status, started_at, software_version, config_hash, "
+        "limits_version_id, coefficients_in, sim_truth) "
+        "VALUES (?, ?, ?, ?, ?, ?, ?, ?, 'running', ?, ?, ?, ?, ?, ?)",
+        (unit_id, station_id, r.operator, r.profile_name, r.profile_version, _j(r.profile),
+         _j(r.site), r.sample_rate_hz, utcnow(), r.software_version, r.config_hash, limits_id,
+         None if r.coefficients_in is None else _j(r.coefficients_in),
+         None if r.sim_truth is None else _j(r.sim_truth)),
+    ).lastrowid)
+
+
+def set_run_status(conn: sqlite3.Connection, run_id: int, status: str) -> None:
+    if status not in ("running", "interrupted"):
+        raise ValueError(f"use finish_run for status {status!r}")
+    conn.execute("UPDATE runs SET status = ? WHERE id = ?", (status, run_id))
+
+
+def mark_resumed(conn: sqlite3.Connection, run_id: int, sequences_reused: int) -> None:
+    conn.execute(
+        "UPDATE runs SET status = 'running', resumed_count = resumed_count + 1, "
+        "sequences_reused = ? WHERE id = ?",
+        (sequences_reused, run_id),
+    )
+
+
+def finish_run(
+    conn: sqlite3.Connection, run_id: int, *, outcome: str, reasons: list[str],
+    duration_s: float | None, result: dict[str, Any] | None = None,
+    aborted_by: str | None = None,
+) -> None:
+    if outcome not in OUTCOMES:
+        raise ValueError(f"outcome must be one of {OUTCOMES}, got {outcome!r}")
+    status = "aborted" if outcome == "ABORTED" else "finished"
+    conn.execute(
+        "UPDATE runs SET status = ?, outcome = ?, reasons = ?, ended_at = ?, duration_s = ?, "
+        "result = COALESCE(?, result), aborted_by = ? WHERE id = ?",
+        (status, outcome, _j(reasons), utcnow(), duration_s,
+         None if result is None else _j(result), aborted_by, run_id),
+    )
+
+
+def update_duration(conn: sqlite3.Connection, run_id: int, duration_s: float) -> None:
+    conn.execute("UPDATE runs SET duration_s = ? WHERE id = ?", (duration_s, run_id))
+
+
+def mark_running_as_interrupted(conn: sqlite3.Connection) -> list[int]:
+    """At start-up: every run still 'running' was cut short by a crash or power loss."""
+    ids = [int(r[0]) for r in conn.execute("SELECT id FROM runs WHERE status = 'running'")]
+    conn.execute("UPDATE runs SET status = 'interrupted' WHERE status = 'running'")
+    return ids
+
+
+def _run_dict(row: sqlite3.Row) -> dict[str, Any]:
+    d = dict(row)
+    for k in ("profile", "site", "reasons", "coefficients_in", "result", "sim_truth"):
+        if k in d:
+            d[k] = _load(d[k])
+    return d
+
+
+_RUN_SELECT = (
+    "SELECT runs.*, units.serial AS serial, units.model AS model, stations.name AS station "
+    "FROM runs JOIN units ON units.id = runs.unit_id "
+    "LEFT JOIN stations ON stations.id = runs.station_id "
+)
+
+
+def get_run(db: Database, run_id: int) -> dict[str, Any] | None:
+    row = db.query_one(_RUN_SELECT + "WHERE runs.id = ?", (run_id,))
+    return None if row is None else _run_dict(row)
+
+
+def list_runs(
+    db: Database, *, limit: int = 50, before: tuple[str, int] | None = None,
+    serial: str | None = None, outcome: str | None = None, status: str | None = None,
+    since: str | None = None,
+) -> list[dict[str, Any]]:
+    """Runs newest first; `before=(started_at, id)` continues after that run (keyset)."""
+    where, params = [], []
+    if before is not None:
+        where.append("(runs.started_at, runs.id) < (?, ?)")
+        params += [before[0], before[1]]
+    if serial is not None:
+        where.append("units.serial = ?")
+        params.append(serial)
+    if outcome is not None:
+        where.append("runs.outcome = ?")
+        params.append(outcome)
+    if status is not None:
+        where.append("runs.status = ?")
+        params.append(status)
+    if since is not None:
+        where.append("runs.started_at >= ?")
+        params.append(since)
+    sql = _RUN_SELECT + (f"WHERE {' AND '.join(where)} " if where else "")
+    sql += "ORDER BY runs.started_at DESC, runs.id DESC LIMIT ?"
+    params.append(limit)
+    return [_run_dict(r) for r in db.query(sql, tuple(params))]
+
+
+def interrupted_runs(db: Database) -> list[dict[str, Any]]:
+    return list_runs(db, status="interrupted", limit=1000)
+
+
+# -- sequence results -----------------------------------------------------------------
+
+
+def start_sequence(
+    conn: sqlite3.Connection, run_id: int, *, phase: str, seq_key: str, seq_id: str,
+    position: int, attempt: int, spec: dict[str, Any],
+) -> int:
+    return int(conn.execute(
+        "INSERT INTO sequence_results (run_id, phase, seq_key, seq_id, position, attempt, "
+        "status, spec, started_at) VALUES (?, ?, ?, ?, ?, ?, 'running', ?, ?)",
+        (run_id, phase, seq_key, seq_id, position, attempt, _j(spec), utcnow()),
+    ).lastrowid)
+
+
+def end_sequence(
+    conn: sqlite3.Connection, result_id: int, *, status: str,
+    windows: tuple[float, float, float, float] | None = None,
+    measurements: dict[str, Any] | None = None, quality: dict[str, Any] | None = None,
+    failure_reason: str | None = None,
+) -> None:
+    if status not in ("ok", "failed"):
+        raise ValueError(f"sequence status must be 'ok' or 'failed', got {status!r}")
+    w = windows or (None, None, None, None)
+    conn.execute(
+        "UPDATE sequence_results SET status = ?, start_t0 = ?, start_t1 = ?, end_t0 = ?, "
+        "end_t1 = ?, measurements = ?, quality = ?, failure_reason = ?, ended_at = ? "
+        "WHERE id = ?",
+        (status, *w, None if measurements is None else _j(measurements),
+         None if quality is None else _j(quality), failure_reason, utcnow(), result_id),
+    )
+
+
+def _seq_dict(row: sqlite3.Row) -> dict[str, Any]:
+    d = dict(row)
+    for k in ("spec", "measurements", "quality"):
+        d[k] = _load(d[k])
+    return d
+
+
+def sequence_results(db: Database, run_id: int, phase: str | None = None) -> list[dict]:
+    sql = "SELECT * FROM sequence_results WHERE run_id = ?"
+    params: list[Any] = [run_id]
+    if phase is not None:
+        sql += " AND phase = ?"
+        params.append(phase)
+    sql += " ORDER BY phase, position, attempt"
+    return [_seq_dict(r) for r in db.query(sql, tuple(params))]
+
+
+def completed_sequences(db: Database, run_id: int, phase: str = "calibration") -> dict[str, dict]:
+    """{seq_key: the ok attempt} of a run: what a resume reuses."""
+    out: dict[str, dict] = {}
+    for r in sequence_results(db, run_id, phase):
+        if r["status"] == "ok":
+            out[r["seq_key"]] = r
+    return out
+
+
+def abandon_running_sequences(conn: sqlite3.Connection, run_id: int, reason: str) -> None:
+    conn.execute(
+        "UPDATE sequence_results SET status = 'failed', failure_reason = ?, ended_at = ? "
+        "WHERE run_id = ? AND status = 'running'",
+        (reason, utcnow(), run_id),
+    )
+
+
+def attempts_so_far(db: Database, run_id: int, phase: str, seq_key: str) -> int:
+    row = db.query_one(
+        "SELECT COALESCE(MAX(attempt), 0) FROM sequence_results "
+        "WHERE run_id = ? AND phase = ? AND seq_key = ?",
+        (run_id, phase, seq_key),
+    )
+    return int(row[0]) if row else 0
+
+
+# -- coefficient sets -----------------------------------------------------------------
+
+
+def add_coefficient_set(
+    conn: sqlite3.Connection, *, unit_id: int, run_id: int | None, kind: str,
+    values: dict[str, Any], errors: dict[str, float] | None, sigma: dict[str, float] | None,
+    passed: bool | None,
+) -> int:
+    return int(conn.execute(
+        'INSERT INTO coefficient_sets (unit_id, run_id, kind, "values", errors, sigma, passed) '
+        "VALUES (?, ?, ?, ?, ?, ?, ?)",
+        (unit_id, run_id, kind, _j(values), None if errors is None else _j(errors),
+         None if sigma is None else _j(sigma), None if passed is None else int(passed)),
+    ).lastrowid)
+
+
+def approve_coefficient_set(conn: sqlite3.Connection, set_id: int, by: str) -> None:
+    conn.execute(
+        "UPDATE coefficient_sets SET approved_by = ?, approved_at = ? WHERE id = ?",
+        (by, utcnow(), set_id),
+    )
+
+
+def _coef_dict(row: sqlite3.Row) -> dict[str, Any]:
+    d = dict(row)
+    for k in ("values", "errors", "sigma"):
+        d[k] = _load(d[k])
+    return d
+
+
+def coefficient_sets(db: Database, *, unit_id: int | None = None,
+                     run_id: int | None = None) -> list[dict[str, Any]]:
+    where, params = [], []
+    if unit_id is not None:
+        where.append("unit_id = ?")
+        params.append(unit_id)
+    if run_id is not None:
+        where.append("run_id = ?")
+        params.append(run_id)
+    sql = "SELECT * FROM coefficient_sets"
+    if where:
+        sql += " WHERE " + " AND ".join(where)
+    sql += " ORDER BY created_at DESC, id DESC"
+    return [_coef_dict(r) for r in db.query(sql, tuple(params))]
+
+
+def current_coefficients(db: Database, serial: str) -> dict[str, Any] | None:
+    """The newest passed (or approved) solved set of a unit; None: the unit is new."""
+    row = db.query_one(
+        "SELECT cs.* FROM coefficient_sets cs JOIN units u ON u.id = cs.unit_id "
+        "WHERE u.serial = ? AND cs.kind = 'solved' "
+        "AND (cs.passed = 1 OR cs.approved_by IS NOT NULL) "
+        "ORDER BY cs.created_at DESC, cs.id DESC LIMIT 1",
+        (serial,),
+    )
+    return None if row is None else _coef_dict(row)
