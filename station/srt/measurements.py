@@ -1,0 +1,308 @@
+"""Measurements of one sequence from its IMU data, equation [1] (SRT-MATH.md section 4).
+
+From the (compensated) increments of one sequence this module finds the start and end
+windows, levels the earth-rate frame with the start window's own accelerometer average,
+estimates the sequence's gyro bias from the start window, integrates the attitude (eq. [2]),
+averages the specific force over both windows in the start frame (the analytic platform),
+and forms dA_H and the two down measurements with their noise covariance.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+
+from station.srt.attitude import (
+    attitude_quaternions,
+    half_step,
+    quat_to_matrix,
+)
+from station.srt.earth import Site
+from station.srt.model import horizontal_axes
+from station.srt.rotation import skew
+from station.srt.sequences import Sequence
+
+Averaging = Literal["mean", "average_of_averages"]
+DownForm = Literal["norm", "projection"]
+GyroBiasMode = Literal["start_window", "none"]
+
+#: Fewest samples a window may hold.
+MIN_WINDOW_SAMPLES = 10
+
+
+class MeasurementError(ValueError):
+    """The data of a sequence cannot be measured (window outside the data, gap, ...)."""
+
+
+@dataclass(frozen=True)
+class MeasureOptions:
+    """How a sequence is measured.
+
+    averaging : plain mean, or average of averages (two cascaded half-window means).
+    down_form : "norm" (g - |a|, insensitive to tilt) or "projection" (u_Dwn . a + g).
+    gyro_bias : "start_window" estimates the gyro bias of each sequence from its start
+        window (gyro average minus earth rate in the levelled frame); "none" trusts the
+        compensation coefficients.
+    level : level the earth-rate frame C_NED^BStrt with the start window's specific force.
+    coning : add the two-sample coning correction to the angle increments.
+    """
+
+    averaging: Averaging = "mean"
+    down_form: DownForm = "norm"
+    gyro_bias: GyroBiasMode = "start_window"
+    level: bool = True
+    coning: bool = False
+
+
+@dataclass(frozen=True)
+class SequenceMeasurement:
+    """Measurements of one sequence (eq. [1]) with their quality and noise.
+
+    dA_H : (3,) m/s^2 along B_Strt x, y, z.  down_start, down_end : m/s^2.
+    vector : (4,) the solver's measurement vector (dA_H along the two horizontal axes,
+        down_start, down_end).  cov : (4, 4) its noise covariance, (m/s^2)^2.
+    u_down : (3,) nominal down in B_Strt.  gyro_bias : (3,) rad/s, estimated from the start
+        window (in the compensated frame; zero when not estimated).
+    c_end : (3, 3) C_BEnd^BStrt from the gyros.
+    quality : window noise, stillness and counts (JSON-ready).
+    """
+
+    key: str
+    sequence_id: str
+    dA_H: np.ndarray
+    down_start: float
+    down_end: float
+    vector: np.ndarray
+    cov: np.ndarray
+    u_down: np.ndarray
+    gyro_bias: np.ndarray
+    c_end: np.ndarray
+    quality: dict[str, Any] = field(default_factory=dict)
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "key": self.key,
+            "id": self.sequence_id,
+            "dA_H_mps2": [float(v) for v in self.dA_H],
+            "down_start_mps2": float(self.down_start),
+            "down_end_mps2": float(self.down_end),
+            "sigma_mps2": [float(v) for v in np.sqrt(np.diag(self.cov))],
+            "gyro_bias_radps": [float(v) for v in self.gyro_bias],
+            "quality": self.quality,
+        }
+
+
+def window_indices(t: np.ndarray, window: tuple[float, float], what: str) -> np.ndarray:
+    """Indices of the increments lying inside `window` = (t0, t1), s.
+
+    Increment k covers (t[k-1], t[k]]; it belongs to the window when it starts at or after
+    t0 and ends at or before t1 (to a tenth of a sample interval).
+    """
+    t0, t1 = window
+    if not t1 > t0:
+        raise MeasurementError(f"{what} window [{t0}, {t1}] is inverted or empty")
+    dt = float(np.median(np.diff(t))) if t.size > 1 else 0.0
+    tol = 0.1 * dt
+    starts = np.concatenate([[t[0] - dt], t[:-1]]) if t.size else t
+    idx = np.nonzero((starts >= t0 - tol) & (t <= t1 + tol))[0]
+    if idx.size < MIN_WINDOW_SAMPLES:
+        raise MeasurementError(
+            f"{what} window [{t0:g}, {t1:g}] s holds {idx.size} samples of the data "
+            f"[{t[0] - dt:g}, {t[-1]:g}] s; at least {MIN_WINDOW_SAMPLES} are needed"
+        )
+    expected = (t1 - t0) / dt if dt > 0 else idx.size
+    if idx.size < 0.95 * expected - 1:
+        raise MeasurementError(
+            f"{what} window [{t0:g}, {t1:g}] s holds {idx.size} samples, expected "
+            f"{expected:.0f}: the data have a gap or do not cover the window"
+        )
+    return idx
+
+
+def window_weights(n: int, averaging: Averaging) -> np.ndarray:
+    """Averaging weights (n,), summing to 1. "average_of_averages": the mean of the running
+    means of half the window (a triangular filter); both have F_Meas = 1/2 (eq. [14])."""
+    if averaging == "mean" or n < 4:
+        return np.full(n, 1.0 / n)
+    half = n // 2
+    box = np.full(half, 1.0 / half)
+    w = np.convolve(box, np.full(n - half + 1, 1.0 / (n - half + 1)))
+    return w / w.sum()
+
+
+def _align(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The smallest rotation R with R a = b for unit vectors a, b (shape (3, 3))."""
+    v = np.cross(a, b)
+    c = float(a @ b)
+    vx = skew(v)
+    return np.eye(3) + vx + vx @ vx / (1.0 + c)
+
+
+def _noise_std(x: np.ndarray) -> np.ndarray:
+    """Per-axis white-noise std of stationary samples (n, 3), robust to a slow drift:
+    from first differences, std(diff) / sqrt(2)."""
+    if x.shape[0] < 3:
+        return np.zeros(3)
+    return np.std(np.diff(x, axis=0), axis=0, ddof=1) / np.sqrt(2.0)
+
+
+def measure(
+    key: str,
+    seq: Sequence,
+    t: np.ndarray,
+    dtheta: np.ndarray,
+    dv: np.ndarray,
+    start_window: tuple[float, float],
+    end_window: tuple[float, float],
+    site: Site,
+    options: MeasureOptions = MeasureOptions(),
+    model_floor_mps2: float = 0.0,
+) -> SequenceMeasurement:
+    """Measure one sequence (eq. [1]) from compensated increments.
+
+    t : (N,) s, end time of each increment.  dtheta : (N, 3) rad.  dv : (N, 3) m/s.
+    start_window, end_window : (t0, t1) s on the same clock as t.
+    model_floor_mps2 : a floor added to every measurement's standard deviation for what the
+        linear model leaves out; it keeps noise-free data from getting infinite weight.
+    """
+    g = site.g
+    s_idx = window_indices(t, start_window, f"sequence {key}: start")
+    e_idx = window_indices(t, end_window, f"sequence {key}: end")
+    if e_idx[0] <= s_idx[-1]:
+        raise MeasurementError(f"sequence {key}: the end window must begin after the start window")
+    k0, k1 = int(s_idx[0]), int(e_idx[-1]) + 1
+    tt, dth, dvv = t[k0:k1], dtheta[k0:k1], dv[k0:k1]
+    s_loc, e_loc = s_idx - k0, e_idx - k0
+    dt_all = np.diff(np.concatenate([[t[k0 - 1] if k0 > 0 else t[k0] - (t[k0 + 1] - t[k0])], tt]))
+    t_start = float(tt[0] - dt_all[0])
+    gaps = int(np.sum(dt_all > 1.5 * np.median(dt_all)))
+    if gaps:
+        raise MeasurementError(f"sequence {key}: {gaps} gap(s) in the sample times")
+
+    # Start window: levelled down direction and gyro bias.
+    t_s = float(np.sum(dt_all[s_loc]))
+    a_s_body = dvv[s_loc].sum(axis=0) / t_s
+    c_ned_b_nom = (site.c_f_ned() @ seq.c_b_f_start()).T  # C_NED^BStrt from the fixture
+    u_nom = c_ned_b_nom @ np.array([0.0, 0.0, 1.0])
+    u_meas = -a_s_body / np.linalg.norm(a_s_body)
+    c_ned_b = _align(u_nom, u_meas) @ c_ned_b_nom if options.level else c_ned_b_nom
+    w_ie = c_ned_b @ site.earth_rate_ned()  # w_IE^BStrt, eq. [2]
+    if options.gyro_bias == "start_window":
+        bias = dth[s_loc].sum(axis=0) / t_s - w_ie
+    else:
+        bias = np.zeros(3)
+    dth_c = dth - np.outer(dt_all, bias)
+
+    # Attitude, eq. [2], and the specific force of both windows in the start frame.
+    q = attitude_quaternions(dth_c, tt, t_start, w_ie, coning=options.coning)
+    q_mid = half_step(q, dth_c, tt, dt_all, w_ie)
+    c_mid = quat_to_matrix(q_mid)
+    c_end_att = quat_to_matrix(q[e_loc[0]])  # C_BEnd^BStrt at the end window start
+    w_s = window_weights(s_loc.size, options.averaging)
+    w_e = window_weights(e_loc.size, options.averaging)
+    f_s = np.einsum("kij,kj->ki", c_mid[s_loc], dvv[s_loc] / dt_all[s_loc, None])
+    f_e = np.einsum("kij,kj->ki", c_mid[e_loc], dvv[e_loc] / dt_all[e_loc, None])
+    a_s = w_s @ f_s
+    a_e = w_e @ f_e
+
+    u = -a_s / np.linalg.norm(a_s) if options.level else u_nom
+    diff = a_e - a_s
+    dA_H = diff - (u @ diff) * u  # eq. [1]
+    if options.down_form == "norm":
+        down_s = g - float(np.linalg.norm(a_s))
+        down_e = g - float(np.linalg.norm(a_e))
+    else:
+        down_s = float(u_nom @ a_s) + g
+        down_e = float(u_nom @ a_e) + g
+    u_model = seq.u_down_start()
+    h = horizontal_axes(u_model)
+    vector = np.array([h[0] @ dA_H, h[1] @ dA_H, down_s, down_e])
+
+    # Noise, from the windows' own scatter.
+    sig_g = np.sqrt(0.5 * (_noise_std(dth_c[s_loc]) ** 2 + _noise_std(dth_c[e_loc]) ** 2))
+    sig_a = np.sqrt(0.5 * (_noise_std(dvv[s_loc]) ** 2 + _noise_std(dvv[e_loc]) ** 2))
+    dt_mean = float(np.mean(dt_all))
+    c_all = quat_to_matrix(q)
+    cov = noise_covariance(
+        c_all, s_loc, e_loc, w_s, w_e, dt_all, sig_g, sig_a / dt_mean, u, h, g,
+        options.gyro_bias == "start_window",
+    )
+    cov = cov + np.eye(4) * model_floor_mps2**2
+
+    # Quality figures.
+    rate_s = dth_c[s_loc] / dt_all[s_loc, None]
+    rate_e = dth_c[e_loc] / dt_all[e_loc, None]
+    c_end_last = quat_to_matrix(q[-1])
+    drift = np.linalg.norm(np.array([c_end_last[2, 1] - c_end_att[2, 1],
+                                     c_end_att[2, 0] - c_end_last[2, 0],
+                                     c_end_last[1, 0] - c_end_att[1, 0]])) / 2.0
+    quality = {
+        "samples": int(k1 - k0),
+        "start_window_samples": int(s_loc.size),
+        "end_window_samples": int(e_loc.size),
+        "sample_interval_s": dt_mean,
+        "gyro_noise_radps": (sig_g / dt_mean).tolist(),
+        "accel_noise_mps2": (sig_a / dt_mean).tolist(),
+        "start_max_rate_radps": float(np.max(np.linalg.norm(rate_s - rate_s.mean(0), axis=1))),
+        "end_max_rate_radps": float(np.max(np.linalg.norm(rate_e - rate_e.mean(0), axis=1))),
+        "end_window_rotation_rad": float(drift),
+        "tilt_from_nominal_rad": float(np.arccos(np.clip(u_nom @ u_meas, -1.0, 1.0))),
+        "gravity_residual_mps2": float(np.linalg.norm(a_s) - g),
+    }
+    return SequenceMeasurement(
+        key=key, sequence_id=seq.id, dA_H=dA_H, down_start=down_s, down_end=down_e,
+        vector=vector, cov=cov, u_down=u_model, gyro_bias=bias, c_end=c_end_att,
+        quality=quality,
+    )
+
+
+def noise_covariance(
+    c: np.ndarray,
+    s_loc: np.ndarray,
+    e_loc: np.ndarray,
+    w_s: np.ndarray,
+    w_e: np.ndarray,
+    dt: np.ndarray,
+    sig_gyro: np.ndarray,
+    sig_accel: np.ndarray,
+    u: np.ndarray,
+    h: np.ndarray,
+    g: float,
+    bias_from_start: bool,
+) -> np.ndarray:
+    """Covariance (4, 4) of the measurement vector from white sensor noise.
+
+    c : (N, 3, 3) C_B^BStrt at each increment's end.  s_loc, e_loc : window indices.
+    w_s, w_e : window weights.  dt : (N,) s.  sig_gyro : (3,) rad per increment (angle
+    random walk); sig_accel : (3,) m/s^2 per sample (velocity random walk / sqrt(dt)).
+    The attitude error of the end-minus-start window averages is sum_k M_k n_k with
+    M_k = W_k C_k - [k in start] P / T_S, W_k the weight of increment k in (end average -
+    start average), P = sum_j W_j C_j dt_j (the gyro-bias estimate's leverage).
+    """
+    n = c.shape[0]
+    fw_s = np.zeros(n)
+    fw_s[s_loc] = w_s
+    fw_e = np.zeros(n)
+    fw_e[e_loc] = w_e
+    # W_k = (end weights at or after k) - (start weights at or after k)
+    big_w = np.cumsum(fw_e[::-1])[::-1] - np.cumsum(fw_s[::-1])[::-1]
+    sg2 = sig_gyro**2
+    # sum_k W_k^2 C_k diag(sg2) C_k^T
+    cs = c * np.sqrt(sg2)[None, None, :]
+    cov_phi = np.einsum("k,kia,kja->ij", big_w**2, cs, cs)
+    if bias_from_start:
+        t_s = float(np.sum(dt[s_loc]))
+        p = np.einsum("k,kij->ij", big_w * dt, c)
+        cross = np.einsum("k,kia->ia", big_w[s_loc] / t_s, c[s_loc] * sg2[None, None, :])
+        cross = cross @ p.T
+        cov_phi = cov_phi - cross - cross.T + (s_loc.size / t_s**2) * (p * sg2) @ p.T
+    sa2 = sig_accel**2
+    cov_as = np.einsum("k,kia,kja->ij", w_s**2, c[s_loc] * sa2[None, None, :], c[s_loc])
+    cov_ae = np.einsum("k,kia,kja->ij", w_e**2, c[e_loc] * sa2[None, None, :], c[e_loc])
+    proj = np.eye(3) - np.outer(u, u)
+    j_s = np.vstack([-(h @ proj), u[None, :], np.zeros((1, 3))])
+    j_e = np.vstack([h @ proj, np.zeros((1, 3)), u[None, :]])
+    j_phi = np.vstack([g * (h @ skew(u)), np.zeros((2, 3))])
+    return j_s @ cov_as @ j_s.T + j_e @ cov_ae @ j_e.T + j_phi @ cov_phi @ j_phi.T

@@ -1,0 +1,121 @@
+"""Weighted least squares over all sequences (SRT-MATH.md section 6) with a residual check.
+
+The stacked measurements y (4 per sequence) and the sensitivity H (eq. [5] column by
+column) give x = (H^T R^-1 H)^-1 H^T R^-1 y with covariance (H^T R^-1 H)^-1, R being the
+block-diagonal measurement noise. The residual r = y - H x gives chi^2 = r^T R^-1 r with
+m - n degrees of freedom; a p-value below `alpha` flags data the model does not explain.
+Parameters the chosen sequences cannot see are held at zero and reported as such.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence as SeqType
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import stats
+
+from station.srt.params import INDEX, N_PARAMS, PARAM_NAMES
+
+#: Order in which parameters are held fixed when the sequences cannot separate them:
+#: asymmetries first (they need sequences 1a-3a), then the rest from the end of the list.
+_FIX_PREFERENCE = ("kxxx", "kyyy", "kzzz", "lxxx", "lyyy", "lzzz", *reversed(PARAM_NAMES))
+
+
+class SolveError(ValueError):
+    """The measurements cannot be solved (too few, or a singular system)."""
+
+
+@dataclass(frozen=True)
+class Solution:
+    """x : (24,) estimated parameters (zero where fixed).  cov : (24, 24), zero rows for
+    fixed parameters.  fixed : names held at zero (unobservable from these sequences).
+    residuals : (m,) m/s^2.  chi2, dof, p_value : the residual check."""
+
+    x: np.ndarray
+    cov: np.ndarray
+    fixed: tuple[str, ...]
+    residuals: np.ndarray
+    chi2: float
+    dof: int
+    p_value: float
+    consistent: bool
+
+    @property
+    def sigma(self) -> np.ndarray:
+        return np.sqrt(np.clip(np.diag(self.cov), 0.0, None))
+
+    @property
+    def residual_rms(self) -> float:
+        return float(np.sqrt(np.mean(self.residuals**2))) if self.residuals.size else 0.0
+
+
+def free_parameters(h: np.ndarray, tol: float = 1e-9) -> list[int]:
+    """Indices of parameters to estimate: all, less a minimal set whose removal makes the
+    columns of h independent (chosen in _FIX_PREFERENCE order)."""
+    free = list(range(N_PARAMS))
+    hn = h / np.where(np.linalg.norm(h, axis=0) > 0, np.linalg.norm(h, axis=0), 1.0)
+
+    def rank(cols: list[int]) -> int:
+        if not cols:
+            return 0
+        s = np.linalg.svd(hn[:, cols], compute_uv=False)
+        return int(np.sum(s > tol * s[0])) if s[0] > 0 else 0
+
+    r = rank(free)
+    for name in _FIX_PREFERENCE:
+        if r == len(free):
+            break
+        j = INDEX[name]
+        trial = [c for c in free if c != j]
+        if rank(trial) == r:
+            free = trial
+    return free
+
+
+def solve(
+    h: np.ndarray, y: np.ndarray, r_blocks: SeqType[np.ndarray], alpha: float = 1e-3
+) -> Solution:
+    """Weighted least squares of y (m,) = h (m, 24) x with block-diagonal noise r_blocks.
+
+    Each block is the (k, k) covariance of consecutive measurements (4 per sequence).
+    """
+    h = np.asarray(h, dtype=float)
+    y = np.asarray(y, dtype=float)
+    m = y.size
+    sizes = [b.shape[0] for b in r_blocks]
+    if sum(sizes) != m or h.shape != (m, N_PARAMS):
+        raise SolveError(f"shape mismatch: {m} measurements, H {h.shape}, noise {sum(sizes)}")
+    # Whiten with the Cholesky factor of each block: L^-1 y, L^-1 H.
+    wy = np.empty(m)
+    wh = np.empty_like(h)
+    i = 0
+    for b in r_blocks:
+        k = b.shape[0]
+        try:
+            ll = np.linalg.cholesky(b)
+        except np.linalg.LinAlgError:
+            raise SolveError("a measurement noise covariance is not positive definite; "
+                             "the window data are constant or corrupt") from None
+        wy[i : i + k] = np.linalg.solve(ll, y[i : i + k])
+        wh[i : i + k] = np.linalg.solve(ll, h[i : i + k])
+        i += k
+    free = free_parameters(h)
+    if m < len(free):
+        raise SolveError(f"{m} measurements cannot determine {len(free)} parameters")
+    a = wh[:, free]
+    q, rr = np.linalg.qr(a)
+    xf = np.linalg.solve(rr, q.T @ wy)
+    rinv = np.linalg.inv(rr)
+    covf = rinv @ rinv.T
+    x = np.zeros(N_PARAMS)
+    x[free] = xf
+    cov = np.zeros((N_PARAMS, N_PARAMS))
+    cov[np.ix_(free, free)] = covf
+    resid = y - h @ x
+    wres = wy - a @ xf
+    chi2 = float(wres @ wres)
+    dof = m - len(free)
+    p = float(stats.chi2.sf(chi2, dof)) if dof > 0 else 1.0
+    fixed = tuple(PARAM_NAMES[j] for j in range(N_PARAMS) if j not in free)
+    return Solution(x, cov, fixed, resid, chi2, dof, p, p >= alpha)
