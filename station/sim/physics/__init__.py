@@ -9,6 +9,7 @@ from station.sim.physics.grades import GRADES, Grade, grade, random_unit
 from station.sim.physics.imu_model import ImuErrors, NoiseModel, NoiseStream, apply_errors
 from station.sim.physics.kinematics import c_b_i, log_rotation, true_increments
 from station.sim.physics.model import PhysicsModel
+from station.sim.physics.scenario import ScenarioConfig, simulate_run
 
 __all__ = [
     "GRADES",
@@ -21,10 +22,12 @@ __all__ = [
     "NoiseModel",
     "NoiseStream",
     "PhysicsModel",
+    "ScenarioConfig",
     "apply_errors",
     "c_b_i",
     "grade",
     "log_rotation",
     "random_unit",
+    "simulate_run",
     "true_increments",
 ]
