@@ -1,0 +1,472 @@
+"""Simulated two-axis fixture: a real pymodbus TCP server implementing register map v1.
+
+The device is a pymodbus `SimDevice` whose async `action=` callback runs on every request
+(pymodbus 3.16 calls it before a write lands in the registers, with the values to be
+written): reads get the status registers rendered from the axis model at that moment,
+writes are interpreted as the fixture firmware would (CONTROL rising edges, CMD_SEQ echo,
+HEARTBEAT changes, SW_STOP). A background tick does what a fixture does unasked: the
+heartbeat watchdog, soft limits, the end of homing.
+
+Motion comes from the physics model (station.sim.physics): each axis is an object with
+`move_absolute(t, target, vel, acc, dec) -> end`, `run_at_rate(t, rate, acc)`,
+`stop(t, dec) -> end` and `state(t)`, and the fixture's time is `time_source()` (seconds of
+simulated time, e.g. the physics model's command time, or scaled wall time). ACT_POS is the
+commanded-frame (encoder) angle; the axis imperfections are truth the encoder cannot see.
+
+Fault injection for tests and demos: `inject_fault`, `set_estop`, `response_delay_s`,
+`drop_connections`, `stop()` (the controller dies).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Protocol
+
+from pymodbus.constants import ExcCodes
+from pymodbus.server import ModbusTcpServer
+from pymodbus.simulator import DataType, SimData, SimDevice
+
+from station.fixture import registers as R
+from station.fixture.registers import AxisReg, ControlBit, GlobalReg, Mode, StatusBit
+
+
+class AxisModel(Protocol):
+    """What the fixture needs of an axis of the physics model (station.sim.physics.Axis)."""
+
+    def move_absolute(
+        self, t: float, target_deg: float, vel_dps: float, acc_dps2: float,
+        dec_dps2: float | None = None,
+    ) -> float: ...  # fmt: skip
+
+    def run_at_rate(self, t: float, rate_dps: float, acc_dps2: float) -> None: ...
+
+    def stop(self, t: float, dec_dps2: float) -> float: ...
+
+    def state(self, t: float): ...  # AxisState(pos_deg, vel_dps, moving, target_deg)
+
+
+class FixtureModel(Protocol):
+    inner: AxisModel
+    outer: AxisModel
+
+
+@dataclass
+class SimFixtureConfig:
+    """Behaviour of the simulated fixture controller (times are simulated seconds)."""
+
+    unit_id: int = 1
+    axis_bases: dict[str, int] = field(default_factory=lambda: dict(R.DEFAULT_AXIS_BASES))
+    in_position_tol_deg: float = 0.001
+    settle_s: float = 0.2
+    at_rate_tol_dps: float = 1e-3
+    home_vel_dps: float = 20.0
+    home_acc_dps2: float = 40.0
+    stop_decel_dps2: float = 90.0  # STOP when the DECEL register holds 0
+    quick_stop_decel_dps2: float = 360.0  # e-stop, faults, watchdog, software stop
+    heartbeat_timeout_ms: int = 1000  # power-up value; the station usually writes its own
+    # (low, high) degrees per axis; None: the axis turns without limit (slip rings).
+    soft_limits: dict[str, tuple[float, float] | None] = field(
+        default_factory=lambda: {"inner": None, "outer": None}
+    )
+    firmware_version: tuple[int, int] = (1, 0)
+    tick_s: float = 0.005  # wall seconds between watchdog/limit checks
+
+
+class _AxisController:
+    """Firmware state of one axis around its motion model."""
+
+    def __init__(self, name: str, model: AxisModel, cfg: SimFixtureConfig) -> None:
+        self.name = name
+        self.model = model
+        self.cfg = cfg
+        self.enabled = False
+        self.homed = False
+        self.fault_code = 0
+        self.rate_mode = False
+        self.rate_dps = 0.0
+        self.settled_at = -math.inf  # time IN_POSITION may show (motion end + settling)
+        self.homing_until: float | None = None
+        self.cmd_seq_ack = 0
+        self.reject_seq = 0
+        self.reject_code = 0
+
+    def limits(self) -> tuple[float, float] | None:
+        return self.cfg.soft_limits.get(self.name)
+
+    def limit_bits(self, pos: float) -> StatusBit:
+        lim = self.limits()
+        bits = StatusBit(0)
+        if lim is not None:
+            if pos >= lim[1]:
+                bits |= StatusBit.LIMIT_POS
+            if pos <= lim[0]:
+                bits |= StatusBit.LIMIT_NEG
+        return bits
+
+    def halt(self, t: float, decel: float) -> None:
+        """Stop moving (any mode); the axis then stands where it stops."""
+        end = self.model.stop(t, decel)
+        self.rate_mode = False
+        self.homing_until = None
+        self.settled_at = end + self.cfg.settle_s
+
+    def trip(self, t: float, code: int) -> None:
+        """A fault: quick stop, drive disabled, code latched until FAULT_RESET."""
+        if self.model.state(t).moving:
+            self.halt(t, self.cfg.quick_stop_decel_dps2)
+        self.fault_code = code
+        self.enabled = False
+
+    def status(self, t: float, estop: bool) -> tuple[int, float, float, float]:
+        """(STATUS word, ACT_POS, ACT_VEL, POS_ERR) at time t."""
+        st = self.model.state(t)
+        bits = self.limit_bits(st.pos_deg)
+        if not self.fault_code and not estop:
+            bits |= StatusBit.READY
+        if self.enabled:
+            bits |= StatusBit.ENABLED
+        if st.moving:
+            bits |= StatusBit.MOVING
+        err = 0.0 if st.target_deg is None or self.rate_mode else st.target_deg - st.pos_deg
+        if (
+            not st.moving
+            and not self.rate_mode
+            and st.target_deg is not None
+            and abs(err) < self.cfg.in_position_tol_deg
+            and t >= self.settled_at
+        ):
+            bits |= StatusBit.IN_POSITION
+        if self.homed:
+            bits |= StatusBit.HOMED
+        if self.rate_mode and abs(st.vel_dps - self.rate_dps) <= self.cfg.at_rate_tol_dps:
+            bits |= StatusBit.AT_RATE
+        if self.fault_code:
+            bits |= StatusBit.FAULT
+        if estop:
+            bits |= StatusBit.ESTOP
+        return int(bits), st.pos_deg, st.vel_dps, err
+
+
+class SimulatedFixture:
+    """The fixture controller on a Modbus TCP socket. `async with SimulatedFixture(...)`."""
+
+    def __init__(
+        self,
+        fixture: FixtureModel,
+        time_source: Callable[[], float],
+        config: SimFixtureConfig | None = None,
+        host: str = "127.0.0.1",
+        port: int = 0,
+    ) -> None:
+        self.cfg = config or SimFixtureConfig()
+        self.now = time_source
+        self.host = host
+        self._port = port
+        self.axes = {
+            "inner": _AxisController("inner", fixture.inner, self.cfg),
+            "outer": _AxisController("outer", fixture.outer, self.cfg),
+        }
+        self.estop_pressed = False
+        self.door_open = False
+        self.sw_stop = False
+        self.heartbeat_timeout_ms = self.cfg.heartbeat_timeout_ms
+        self._heartbeat_changed_at = time_source()
+        #: Fault injection: every request is answered this many wall seconds late.
+        self.response_delay_s = 0.0
+        self.requests = 0
+        self._server: ModbusTcpServer | None = None
+        self._tick_task: asyncio.Task | None = None
+
+    # -- life cycle ------------------------------------------------------------------------
+
+    async def start(self) -> SimulatedFixture:
+        self._server = ModbusTcpServer(self._device(), address=(self.host, self._port))
+        await self._server.serve_forever(background=True)
+        self._tick_task = asyncio.get_running_loop().create_task(
+            self._tick_loop(), name="sim-fixture-tick"
+        )
+        return self
+
+    async def stop(self) -> None:
+        """Shut the server down (to a client: the controller died)."""
+        if self._tick_task is not None:
+            self._tick_task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._tick_task
+            self._tick_task = None
+        if self._server is not None:
+            await self._server.shutdown()
+            self._server = None
+
+    async def __aenter__(self) -> SimulatedFixture:
+        return await self.start()
+
+    async def __aexit__(self, *exc: object) -> None:
+        await self.stop()
+
+    @property
+    def port(self) -> int:
+        """The TCP port listened on (the ephemeral one when constructed with port=0)."""
+        if self._server is None or self._server.transport is None:
+            raise RuntimeError("the simulated fixture is not running")
+        return self._server.transport.sockets[0].getsockname()[1]
+
+    def drop_connections(self) -> None:
+        """Close every client connection (the server keeps listening)."""
+        if self._server is not None:
+            for conn in list(self._server.active_connections.values()):
+                conn.close()
+
+    # -- fault injection -------------------------------------------------------------------
+
+    def inject_fault(self, axis: str, code: int) -> None:
+        self.axes[axis].trip(self.now(), code)
+
+    def set_estop(self, pressed: bool, door_open: bool = False) -> None:
+        """The hard-wired e-stop input: quick stop and disable; moving axes latch fault 31."""
+        self.estop_pressed, self.door_open = pressed, door_open
+        if pressed or door_open:
+            t = self.now()
+            for ax in self.axes.values():
+                if ax.model.state(t).moving:
+                    ax.trip(t, R.FAULT_ESTOP)
+                ax.enabled = False
+
+    @property
+    def estop_active(self) -> bool:
+        return self.estop_pressed or self.door_open
+
+    # -- device ----------------------------------------------------------------------------
+
+    def _device(self) -> SimDevice:
+        blocks = []
+        for base in self.cfg.axis_bases.values():
+            blocks.append(SimData(base, count=AxisReg.STATUS, datatype=DataType.REGISTERS))
+            blocks.append(
+                SimData(
+                    base + AxisReg.STATUS,
+                    count=AxisReg.CMD_REJECT_CODE + 1 - AxisReg.STATUS,
+                    datatype=DataType.REGISTERS,
+                    readonly=True,
+                )
+            )
+        g = R.GLOBAL_BASE
+        blocks.append(SimData(g, count=1, datatype=DataType.REGISTERS, readonly=True))
+        blocks.append(SimData(g + 1, count=3, datatype=DataType.REGISTERS))
+        blocks.append(SimData(g + 4, count=3, datatype=DataType.REGISTERS, readonly=True))
+        return SimDevice(id=self.cfg.unit_id, simdata=blocks, action=self._action)
+
+    async def _action(
+        self,
+        function_code: int,
+        start_address: int,
+        address: int,
+        count: int,
+        registers: list[int],
+        set_values: list[int] | list[bool] | None,
+    ) -> ExcCodes | None:
+        self.requests += 1
+        if self.response_delay_s > 0:
+            await asyncio.sleep(self.response_delay_s)
+        t = self.now()
+        self._update(t)
+        if set_values is not None:
+            self._on_write(t, start_address, address, [int(v) for v in set_values], registers)
+        self._render(t, start_address, registers)
+        return None
+
+    # -- firmware --------------------------------------------------------------------------
+
+    def _on_write(
+        self, t: float, start: int, address: int, values: list[int], regs: list[int]
+    ) -> None:
+        # The registers as they will be once this write lands.
+        new = list(regs)
+        new[address - start : address - start + len(values)] = values
+        written = range(address, address + len(values))
+
+        def changed(a: int) -> bool:
+            return a in written and new[a - start] != regs[a - start]
+
+        hb = R.global_address(GlobalReg.HEARTBEAT)
+        if changed(hb):
+            self._heartbeat_changed_at = t
+        to = R.global_address(GlobalReg.HEARTBEAT_TIMEOUT_MS)
+        if to in written:
+            self.heartbeat_timeout_ms = new[to - start]
+        sw = R.global_address(GlobalReg.SW_STOP)
+        if sw in written:
+            self.sw_stop = bool(new[sw - start])
+            if self.sw_stop:
+                for ax in self.axes.values():
+                    if ax.model.state(t).moving:
+                        ax.halt(t, self.cfg.quick_stop_decel_dps2)
+        for name, base in self.cfg.axis_bases.items():
+            control = base + AxisReg.CONTROL
+            if control in written:
+                edges = new[control - start] & ~regs[control - start]
+                if edges:
+                    self._on_control(t, self.axes[name], ControlBit(edges), base - start, new)
+
+    def _on_control(
+        self, t: float, ax: _AxisController, edges: ControlBit, off: int, new: list[int]
+    ) -> None:
+        seq = new[off + AxisReg.CMD_SEQ]
+        # Several bits in one edge are handled in a safe order; STOP always wins over START.
+        reject = 0
+        for bit in (
+            ControlBit.FAULT_RESET, ControlBit.ENABLE, ControlBit.STOP, ControlBit.HOME,
+            ControlBit.START,
+        ):  # fmt: skip
+            if not edges & bit:
+                continue
+            if bit == ControlBit.START and edges & ControlBit.STOP:
+                continue
+            reject = self._execute(t, ax, bit, off, new) or reject
+        if reject:
+            ax.reject_seq, ax.reject_code = seq, reject
+        else:
+            ax.cmd_seq_ack = seq
+
+    def _refusal(self, ax: _AxisController) -> int:
+        """Why this axis may not start a motion now (0: it may)."""
+        if self.estop_active:
+            return R.REJECT_ESTOP
+        if ax.fault_code:
+            return R.REJECT_FAULTED
+        if self.sw_stop:
+            return R.REJECT_SW_STOP
+        if not ax.enabled:
+            return R.REJECT_NOT_ENABLED
+        return 0
+
+    def _execute(
+        self, t: float, ax: _AxisController, bit: ControlBit, off: int, new: list[int]
+    ) -> int:
+        """Carry out one command bit; returns a reject code or 0."""
+        if bit == ControlBit.STOP:
+            decel = _f32(new, off + AxisReg.DECEL)
+            ax.halt(t, decel if math.isfinite(decel) and decel > 0 else self.cfg.stop_decel_dps2)
+            return 0
+        if bit == ControlBit.FAULT_RESET:
+            if self.estop_active:
+                return R.REJECT_ESTOP
+            ax.fault_code = 0
+            return 0
+        if bit == ControlBit.ENABLE:
+            if self.estop_active:
+                return R.REJECT_ESTOP
+            if ax.fault_code:
+                return R.REJECT_FAULTED
+            ax.enabled = True
+            return 0
+        if refusal := self._refusal(ax):
+            return refusal
+        if bit == ControlBit.HOME:
+            ax.homed = False
+            ax.rate_mode = False
+            end = ax.model.move_absolute(t, 0.0, self.cfg.home_vel_dps, self.cfg.home_acc_dps2)
+            ax.homing_until = end
+            ax.settled_at = end + self.cfg.settle_s
+            return 0
+        return self._start(t, ax, off, new)
+
+    def _start(self, t: float, ax: _AxisController, off: int, new: list[int]) -> int:
+        mode = new[off + AxisReg.MODE]
+        pos = _f32(new, off + AxisReg.TARGET_POS)
+        vel = _f32(new, off + AxisReg.TARGET_VEL)
+        acc = _f32(new, off + AxisReg.ACCEL)
+        dec = _f32(new, off + AxisReg.DECEL)
+        if mode not in (Mode.ABSOLUTE, Mode.RELATIVE, Mode.RATE):
+            return R.REJECT_BAD_MODE
+        if not all(math.isfinite(x) for x in (pos, vel, acc, dec)) or not acc > 0:
+            return R.REJECT_BAD_MOTION
+        st = ax.model.state(t)
+        lim = ax.limits()
+        if mode == Mode.RATE:
+            limit = ax.limit_bits(st.pos_deg)
+            into_pos = vel > 0 and limit & StatusBit.LIMIT_POS
+            into_neg = vel < 0 and limit & StatusBit.LIMIT_NEG
+            if into_pos or into_neg:
+                return R.REJECT_OUTSIDE_LIMITS
+            ax.model.run_at_rate(t, vel, acc)
+            ax.rate_mode, ax.rate_dps = True, vel
+            ax.settled_at = math.inf
+            ax.homing_until = None
+            return 0
+        if not vel > 0:
+            return R.REJECT_BAD_MOTION
+        if mode == Mode.ABSOLUTE:
+            if not ax.homed:
+                return R.REJECT_NOT_HOMED
+            target = pos
+        else:  # relative to the commanded position, so repeated moves do not drift
+            base = st.pos_deg if st.target_deg is None or ax.rate_mode else st.target_deg
+            target = base + pos
+        if lim is not None and not lim[0] <= target <= lim[1]:
+            return R.REJECT_OUTSIDE_LIMITS
+        end = ax.model.move_absolute(t, target, vel, acc, dec if dec > 0 else None)
+        ax.rate_mode = False
+        ax.homing_until = None
+        ax.settled_at = end + self.cfg.settle_s
+        return 0
+
+    def _update(self, t: float) -> None:
+        """What the controller does by itself: homing done, soft limits, watchdog."""
+        for ax in self.axes.values():
+            if ax.homing_until is not None and t >= ax.homing_until:
+                ax.homing_until = None
+                ax.homed = True
+            lim = ax.limits()
+            if lim is not None and not ax.fault_code:
+                st = ax.model.state(t)
+                if st.moving and st.vel_dps > 0 and st.pos_deg >= lim[1]:
+                    ax.trip(t, R.FAULT_SOFT_LIMIT_POS)
+                elif st.moving and st.vel_dps < 0 and st.pos_deg <= lim[0]:
+                    ax.trip(t, R.FAULT_SOFT_LIMIT_NEG)
+        timeout_s = self.heartbeat_timeout_ms / 1000.0
+        if timeout_s > 0 and t - self._heartbeat_changed_at > timeout_s:
+            moving = [ax for ax in self.axes.values() if ax.model.state(t).moving]
+            if moving:
+                # The station is gone: stop both axes and say why.
+                for ax in self.axes.values():
+                    if ax.fault_code != R.FAULT_HEARTBEAT_LOST:
+                        ax.trip(t, R.FAULT_HEARTBEAT_LOST)
+
+    async def _tick_loop(self) -> None:
+        while True:
+            self._update(self.now())
+            await asyncio.sleep(self.cfg.tick_s)
+
+    def _render(self, t: float, start: int, regs: list[int]) -> None:
+        for name, base in self.cfg.axis_bases.items():
+            ax = self.axes[name]
+            word, pos, vel, err = ax.status(t, self.estop_active)
+            o = base - start
+            regs[o + AxisReg.STATUS] = word
+            regs[o + AxisReg.FAULT_CODE] = ax.fault_code
+            regs[o + AxisReg.ACT_POS : o + AxisReg.ACT_POS + 2] = R.f32_to_regs(pos)
+            regs[o + AxisReg.ACT_VEL : o + AxisReg.ACT_VEL + 2] = R.f32_to_regs(vel)
+            regs[o + AxisReg.POS_ERR : o + AxisReg.POS_ERR + 2] = R.f32_to_regs(err)
+            regs[o + AxisReg.CMD_SEQ_ACK] = ax.cmd_seq_ack
+            regs[o + AxisReg.CMD_REJECT_SEQ] = ax.reject_seq
+            regs[o + AxisReg.CMD_REJECT_CODE] = ax.reject_code
+        g = R.GLOBAL_BASE - start
+        estop = (R.EstopBit.ESTOP_PRESSED if self.estop_pressed else 0) | (
+            R.EstopBit.DOOR_OPEN if self.door_open else 0
+        )
+        regs[g + GlobalReg.ESTOP_STATUS] = int(estop)
+        regs[g + GlobalReg.SW_STOP] = int(self.sw_stop)
+        regs[g + GlobalReg.HEARTBEAT_TIMEOUT_MS] = self.heartbeat_timeout_ms
+        regs[g + GlobalReg.DEVICE_ID] = R.DEVICE_ID
+        major, minor = self.cfg.firmware_version
+        regs[g + GlobalReg.FIRMWARE_VERSION] = (major << 8) | minor
+        regs[g + GlobalReg.MAP_VERSION] = R.MAP_VERSION
+
+
+def _f32(regs: list[int], i: int) -> float:
+    return R.regs_to_f32(regs[i], regs[i + 1])
