@@ -1,0 +1,258 @@
+"""`SerialImuReader`: the asyncio IMU reader over pyserial-asyncio-fast.
+
+Opens the port (device path, pty, or `socket://host:port`) in the background, frames and
+checks packets as they arrive (station.imu.framer), decodes them in batches, puts them
+on the IMU sample clock from the sequence counter, converts them to SI increments and
+publishes contiguous `ImuBlock`s (station.imu.stream). A lost port is reported in
+`stats.last_error` and re-opened with exponential back-off; every reconnect is counted.
+All work per read is vectorised numpy over the packets of that read, so the event loop
+is never held for long.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import itertools
+import time
+from collections import deque
+
+import numpy as np
+import serial
+import serial_asyncio_fast
+
+from station.imu.framer import Framer
+from station.imu.settings import ImuSettings
+from station.imu.stream import ImuBlock, ImuStats, ImuStream
+
+
+class _Link(asyncio.Protocol):
+    """One open connection; hands bytes to the reader and reports the loss."""
+
+    def __init__(self, reader: SerialImuReader) -> None:
+        self.reader = reader
+        self.lost: asyncio.Future[BaseException | None] = (
+            asyncio.get_running_loop().create_future()
+        )
+
+    def data_received(self, data: bytes) -> None:
+        self.reader._on_data(data)
+
+    def eof_received(self) -> bool:
+        return False  # close the transport: a device that hangs up is a lost link
+
+    def connection_lost(self, exc: BaseException | None) -> None:
+        if not self.lost.done():
+            self.lost.set_result(exc)
+
+
+class SerialImuReader(ImuStream):
+    """An `ImuStream` reading a serial IMU described by `settings`.
+
+    reconnect_initial_s / reconnect_max_s: back-off between attempts to (re)open the port,
+    doubled after each failure. rate_window_s: window of `stats.rate_hz`.
+    """
+
+    def __init__(
+        self,
+        settings: ImuSettings,
+        *,
+        reconnect_initial_s: float = 0.1,
+        reconnect_max_s: float = 2.0,
+        rate_window_s: float = 1.0,
+    ) -> None:
+        super().__init__()
+        self.settings = settings
+        self.codec = settings.make_codec()
+        self.sample_rate_hz = settings.sample_rate_hz
+        self.reconnect_initial_s = reconnect_initial_s
+        self.reconnect_max_s = reconnect_max_s
+        self.rate_window_s = rate_window_s
+        self._framer = Framer(self.codec)
+        self._task: asyncio.Task[None] | None = None
+        self._transport: asyncio.BaseTransport | None = None
+        self._link: _Link | None = None
+        self._stopping = False
+        # sample clock
+        self._last_index = -1
+        self._last_counter: int | None = None
+        self._reconnect_pending = False
+        # statistics
+        self._packets = 0
+        self._missing = 0
+        self._bytes = 0
+        self._reconnects = 0
+        self._disconnects = 0
+        self._connected = False
+        self._ever_connected = False
+        self._last_error: str | None = None
+        self._last_packet_at: float | None = None
+        self._rate_before_loss: float | None = None
+        self._window: deque[tuple[float, int]] = deque()
+        self._connected_at = 0.0
+
+    # -- ImuStream --------------------------------------------------------------------
+
+    async def start(self) -> None:
+        if self._task is not None:
+            raise RuntimeError("SerialImuReader.start() called twice")
+        self._stopping = False
+        self._task = asyncio.create_task(self._run(), name=f"imu-reader {self.settings.port}")
+
+    async def stop(self) -> None:
+        self._stopping = True
+        if self._transport is not None and not self._transport.is_closing():
+            self._transport.close()
+        if self._link is not None:
+            with contextlib.suppress(asyncio.TimeoutError):
+                await asyncio.wait_for(asyncio.shield(self._link.lost), 2.0)
+        if self._task is not None:
+            self._task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._task
+            self._task = None
+        self._connected = False
+        self._finish()
+
+    @property
+    def stats(self) -> ImuStats:
+        now = time.monotonic()
+        c = self._framer.counts
+        return ImuStats(
+            packets=self._packets,
+            crc_errors=c.crc_errors,
+            missing=self._missing,
+            resyncs=c.resyncs,
+            garbage_bytes=c.garbage_bytes,
+            false_headers=c.false_headers,
+            bytes_received=self._bytes,
+            rate_hz=self._rate(now),
+            window_s=self.rate_window_s,
+            reconnects=self._reconnects,
+            disconnects=self._disconnects,
+            connected=self._connected,
+            last_error=self._last_error,
+            last_index=self._last_index,
+            seconds_since_data=(
+                None if self._last_packet_at is None else now - self._last_packet_at
+            ),
+        )
+
+    # -- connection ---------------------------------------------------------------------
+
+    async def _run(self) -> None:
+        loop = asyncio.get_running_loop()
+        port = self.settings.port
+        delay = self.reconnect_initial_s
+        while not self._stopping:
+            try:
+                transport, link = await serial_asyncio_fast.create_serial_connection(
+                    loop, lambda: _Link(self), port, baudrate=self.settings.baud
+                )
+            except (serial.SerialException, OSError, ValueError) as e:
+                self._last_error = (
+                    f"cannot open IMU port {port}: {e}; check the cable and the port "
+                    f"setting; retrying in {delay:.1f} s"
+                )
+                await asyncio.sleep(delay)
+                delay = min(delay * 2, self.reconnect_max_s)
+                continue
+            assert isinstance(link, _Link)
+            self._transport, self._link = transport, link
+            self._framer.reset()
+            self._connected = True
+            self._connected_at = time.monotonic()
+            if self._ever_connected:
+                self._reconnects += 1
+                self._reconnect_pending = self._last_counter is not None
+                self._last_error = (
+                    f"IMU link {port} re-opened after a loss (reconnect {self._reconnects})"
+                )
+            self._ever_connected = True
+            delay = self.reconnect_initial_s
+            exc = await link.lost
+            self._connected = False
+            self._transport = None
+            if self._stopping:
+                break
+            self._disconnects += 1
+            self._rate_before_loss = self._rate(time.monotonic()) or None
+            why = exc if exc is not None else "closed by the other end"
+            self._last_error = f"IMU link {port} lost ({why}); reconnecting"
+
+    # -- data -----------------------------------------------------------------------------
+
+    def _rate(self, now: float) -> float:
+        w = self.rate_window_s
+        while self._window and self._window[0][0] < now - w:
+            self._window.popleft()
+        count = sum(n for _, n in self._window)
+        span = min(w, now - self._connected_at) if self._connected else w
+        return count / span if span > 0.05 else 0.0
+
+    def _on_data(self, data: bytes) -> None:
+        self._bytes += len(data)
+        rows, crc_before = self._framer.feed(data)
+        if len(rows):
+            self._on_packets(rows, crc_before, time.monotonic())
+
+    def _on_packets(self, rows: np.ndarray, crc_before: np.ndarray, now: float) -> None:
+        codec = self.codec
+        batch = codec.decode_batch(rows)
+        counter = batch.counter
+        n = len(counter)
+        modulus = codec.counter_modulus
+        gaps = np.zeros(n, dtype=np.int64)
+        gaps[1:] = (np.diff(counter) - 1) % modulus
+        reconnected = False
+        if self._last_counter is not None:
+            step = int((counter[0] - self._last_counter) % modulus)
+            if self._reconnect_pending:
+                step = self._estimate_step(step, now)
+                reconnected = True
+                self._reconnect_pending = False
+            else:
+                step = step or modulus  # same counter again: a whole wrap was lost
+            gaps[0] = step - 1
+        index = self._last_index + np.arange(1, n + 1) + np.cumsum(gaps)
+        dtheta, dv = self.settings.to_increments(batch.gyro, batch.accel)
+        t = (index + 1) / self.sample_rate_hz
+        status_ok = codec.status_ok(batch.status)
+        starts = np.flatnonzero((gaps > 0) | (crc_before > 0))
+        if len(starts) == 0 or starts[0] != 0:
+            starts = np.concatenate(([0], starts))
+        bounds = [*starts.tolist(), n]
+        for a, b in itertools.pairwise(bounds):
+            self._publish(
+                ImuBlock(
+                    first_index=int(index[a]),
+                    t=t[a:b],
+                    dtheta=dtheta[a:b],
+                    dv=dv[a:b],
+                    counter=counter[a:b],
+                    status=batch.status[a:b],
+                    status_ok=status_ok[a:b],
+                    temperature=batch.temperature[a:b],
+                    raw=rows[a:b].tobytes(),
+                    missing_before=int(gaps[a]),
+                    crc_errors_before=int(crc_before[a]),
+                    reconnected_before=reconnected and a == 0,
+                )
+            )
+        self._packets += n
+        self._missing += int(gaps.sum())
+        self._last_index = int(index[-1])
+        self._last_counter = int(counter[-1])
+        self._last_packet_at = now
+        self._window.append((now, n))
+
+    def _estimate_step(self, step_mod: int, now: float) -> int:
+        """Index step across an outage: congruent to the counter step, nearest to the
+        samples the device sent meanwhile at the rate seen before the loss."""
+        modulus = self.codec.counter_modulus
+        rate = self._rate_before_loss or self.sample_rate_hz
+        elapsed = now - (self._last_packet_at or now)
+        expected = elapsed * rate
+        step = step_mod or modulus
+        k = max(0, round((expected - step) / modulus))
+        return step + k * modulus

@@ -1,0 +1,153 @@
+"""Sensonor STIM300 normal-mode datagram 0x93: rate, acceleration, inclination (38 bytes).
+
+Layout (big-endian; each sensor field is 24-bit two's complement):
+
+| offset | bytes | field |
+|---|---|---|
+| 0 | 1 | identifier 0x93 |
+| 1, 4, 7 | 3 each | gyro x, y, z |
+| 10 | 1 | gyro status |
+| 11, 14, 17 | 3 each | accelerometer x, y, z |
+| 20 | 1 | accelerometer status |
+| 21, 24, 27 | 3 each | inclinometer x, y, z |
+| 30 | 1 | inclinometer status |
+| 31 | 1 | counter 0-255 |
+| 32 | 2 | latency, microseconds (u16) |
+| 34 | 4 | CRC-32/MPEG-2 of bytes 0-33 followed by 2 zero "dummy" bytes |
+
+Scale factors (STIM300 datasheet, TS1524; the output type and the accelerometer range
+are device settings, chosen when the unit is configured, so they are settings here too):
+
+- gyro: angular rate 2^-14 deg/s per LSB; angle increment 2^-21 deg per LSB.
+- accelerometer, by range: 5 g: 2^-20 g or 2^-23 m/s; 10 g: 2^-19 g or 2^-22 m/s;
+  30 g: 2^-18 g or 2^-21 m/s; 80 g: 2^-16 g or 2^-19 m/s (acceleration or velocity
+  increment).
+- inclinometer: 2^-22 g or 2^-25 m/s (not used by the station; the simulator sends 0).
+
+So the accelerometer unit follows the output type: acceleration in g, velocity
+increments in m/s (`native_accel_unit`). Gyro values are converted to rad or rad/s.
+The status word is gyro status | accel status << 8 | incl status << 16; 0 is healthy.
+The datagram carries no temperature (0x97 and later do): `temperature` is NaN.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from station.imu.codec import ImuSample, SampleBatch, batch_of, decode_one, header_match
+from station.imu.crc import FixedLengthCrc
+
+IDENTIFIER = 0x93
+HEADER = bytes([IDENTIFIER])
+GYRO_LSB_DEG = {"rate": 2.0**-14, "increment": 2.0**-21}
+ACCEL_LSB = {  # range g -> (acceleration g/LSB, velocity increment (m/s)/LSB)
+    5: (2.0**-20, 2.0**-23),
+    10: (2.0**-19, 2.0**-22),
+    30: (2.0**-18, 2.0**-21),
+    80: (2.0**-16, 2.0**-19),
+}
+_GYRO_COLS = (1, 4, 7)
+_ACCEL_COLS = (11, 14, 17)
+
+
+def _int24(packets: np.ndarray, starts: tuple[int, ...]) -> np.ndarray:
+    """(n, len(starts)) int64 from big-endian 24-bit two's-complement fields."""
+    cols = [
+        (packets[:, s].astype(np.int64) << 16)
+        | (packets[:, s + 1].astype(np.int64) << 8)
+        | packets[:, s + 2].astype(np.int64)
+        for s in starts
+    ]
+    v = np.stack(cols, axis=1)
+    return v - ((v & 0x800000) << 1)
+
+
+def _put_int24(out: np.ndarray, starts: tuple[int, ...], values: np.ndarray) -> None:
+    v = values.astype(np.int64) & 0xFFFFFF
+    for k, s in enumerate(starts):
+        out[:, s] = (v[:, k] >> 16) & 0xFF
+        out[:, s + 1] = (v[:, k] >> 8) & 0xFF
+        out[:, s + 2] = v[:, k] & 0xFF
+
+
+class Stim300Codec:
+    """STIM300 datagram 0x93 with the given output types and accelerometer range."""
+
+    name = "stim300"
+    packet_size = 38
+    header = HEADER
+    counter_modulus = 256
+    all_ok_status = 0
+
+    def __init__(
+        self, gyro_output: str = "increment", accel_output: str = "increment",
+        accel_range_g: int = 10,
+    ) -> None:
+        if gyro_output not in GYRO_LSB_DEG:
+            raise ValueError(
+                f"stim300 gyro_output must be 'increment' or 'rate', got {gyro_output!r}"
+            )
+        if accel_output not in ("increment", "rate"):
+            raise ValueError(
+                f"stim300 accel_output must be 'increment' or 'rate', got {accel_output!r}"
+            )
+        if accel_range_g not in ACCEL_LSB:
+            raise ValueError(
+                f"stim300 accel_range_g must be one of {sorted(ACCEL_LSB)}, got {accel_range_g!r}"
+            )
+        self.gyro_lsb = math.radians(GYRO_LSB_DEG[gyro_output])  # rad or rad/s per LSB
+        acc_g, inc_mps = ACCEL_LSB[accel_range_g]
+        self.accel_lsb = inc_mps if accel_output == "increment" else acc_g
+        self.native_accel_unit = "mps2" if accel_output == "increment" else "g"
+        self._crc = FixedLengthCrc(36)
+
+    def encode_batch(self, batch: SampleBatch) -> bytes:
+        n = len(batch)
+        out = np.zeros((n, 38), dtype=np.uint8)
+        out[:, 0] = IDENTIFIER
+        lim = 2**23 - 1
+        gyro = np.clip(np.round(np.asarray(batch.gyro) / self.gyro_lsb), -lim - 1, lim)
+        accel = np.clip(np.round(np.asarray(batch.accel) / self.accel_lsb), -lim - 1, lim)
+        _put_int24(out, _GYRO_COLS, gyro)
+        _put_int24(out, _ACCEL_COLS, accel)
+        status = np.asarray(batch.status, dtype=np.int64)
+        out[:, 10] = status & 0xFF
+        out[:, 20] = (status >> 8) & 0xFF
+        out[:, 30] = (status >> 16) & 0xFF
+        out[:, 31] = np.asarray(batch.counter, dtype=np.int64) % 256
+        crc = self._crc.of_rows(out[:, :34])
+        out[:, 34:38] = crc.astype(">u4").view(np.uint8).reshape(n, 4)
+        return out.tobytes()
+
+    def encode(self, sample: ImuSample) -> bytes:
+        return self.encode_batch(batch_of(sample))
+
+    def header_rows(self, packets: np.ndarray) -> np.ndarray:
+        return header_match(packets, HEADER)
+
+    def valid_rows(self, packets: np.ndarray) -> np.ndarray:
+        crc = packets[:, 34:38].copy().view(">u4")[:, 0]
+        return self.header_rows(packets) & (self._crc.of_rows(packets[:, :34]) == crc)
+
+    def decode_batch(self, packets: np.ndarray) -> SampleBatch:
+        status = (
+            packets[:, 10].astype(np.int64)
+            | (packets[:, 20].astype(np.int64) << 8)
+            | (packets[:, 30].astype(np.int64) << 16)
+        )
+        return SampleBatch(
+            counter=packets[:, 31].astype(np.int64),
+            status=status,
+            gyro=_int24(packets, _GYRO_COLS) * self.gyro_lsb,
+            accel=_int24(packets, _ACCEL_COLS) * self.accel_lsb,
+            temperature=np.full(len(packets), np.nan),
+        )
+
+    def decode(self, packet: bytes) -> ImuSample:
+        return decode_one(self, packet)
+
+    def status_ok(self, status: np.ndarray) -> np.ndarray:
+        # Gyro and accelerometer status must be clean; the inclinometers are not used.
+        return (np.asarray(status) & 0xFFFF) == 0
