@@ -7,9 +7,15 @@ Nominally C_B^F = Ry(outer) Rz(inner). The truth here is
 with a_o the outer axis in F (nominally y_F; `outer_tilt_rad` = its small components along
 x_F (azimuth) and z_F (not horizontal)), a_i the inner axis in the outer-rotating frame
 (nominally z; `inner_tilt_rad` = its components along x and y, y making it not
-perpendicular to the outer axis), the true axis angles outer' = (1 + outer_angle_scale)
-outer + outer_angle_offset_rad (likewise inner), and C_mount = Exp(mounting_rad x) the IMU
-mounting misalignment from B to the inner-axis frame.
+perpendicular to the outer axis), the true axis angles
+
+    outer' = outer + outer_angle_scale * sin(outer) + outer_angle_offset_rad   (rad)
+
+(likewise inner), and C_mount = Exp(mounting_rad x) the IMU mounting misalignment from B
+to the inner-axis frame. The angle error is a once-per-turn encoder error whose slope at
+zero is `*_angle_scale`: a scale error near the zero position that never accumulates over
+full turns (a plain (1 + scale) * angle would make a fixture that has turned 360 deg off
+by 2 pi scale for every later sequence, which no rotary encoder does).
 """
 
 from __future__ import annotations
@@ -34,7 +40,7 @@ class FixtureImperfections:
 
     inner_tilt_rad: np.ndarray = field(default_factory=lambda: np.zeros(2))  # (x, y)
     outer_tilt_rad: np.ndarray = field(default_factory=lambda: np.zeros(2))  # (x_F, z_F)
-    inner_angle_scale: float = 0.0  # true angle = (1 + scale) * commanded + offset
+    inner_angle_scale: float = 0.0  # true = commanded + scale sin(commanded) + offset, rad
     inner_angle_offset_rad: float = 0.0
     outer_angle_scale: float = 0.0
     outer_angle_offset_rad: float = 0.0
@@ -102,8 +108,10 @@ class FixtureTruth:
         im = self.imperfections
         inner_deg, _ = self.inner.evaluate(t)
         outer_deg, _ = self.outer.evaluate(t)
-        inner = (1.0 + im.inner_angle_scale) * np.deg2rad(inner_deg) + im.inner_angle_offset_rad
-        outer = (1.0 + im.outer_angle_scale) * np.deg2rad(outer_deg) + im.outer_angle_offset_rad
+        inner = np.deg2rad(inner_deg)
+        outer = np.deg2rad(outer_deg)
+        inner = inner + im.inner_angle_scale * np.sin(inner) + im.inner_angle_offset_rad
+        outer = outer + im.outer_angle_scale * np.sin(outer) + im.outer_angle_offset_rad
         return inner, outer
 
     def c_b_f(self, t: np.ndarray) -> np.ndarray:
