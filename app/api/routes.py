@@ -1,0 +1,276 @@
+"""The /api/v1 endpoints: runs, run records, unit histories, coefficients, recordings."""
+
+from __future__ import annotations
+
+from datetime import UTC, datetime
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Depends, Header, Path, Query, Request, Response
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+
+from app.api.cursor import Cursor, CursorError
+from app.api.problems import ApiProblem, ProblemRoute, not_found, problem_responses
+from app.api.schemas import Outcome, RunCoefficients, RunPage, RunRecord, UnitHistory
+from station.mes.coefficient_table import (
+    CoefficientTableError,
+    coefficient_table,
+    table_to_csv,
+)
+from station.mes.recording_export import RecordingExportError, recording_from_run
+from station.mes.records import RunFilter, list_runs, record_etag, run_record, summary_from_row
+from station.mes.records import unit_history as store_unit_history
+from station.recording import recording_to_bytes
+from station.store import Database
+from station.store.tokens import ApiToken, authenticate
+
+MAX_LIMIT = 500
+DEFAULT_LIMIT = 50
+_RUN_ID = Path(ge=1, le=2**63 - 1, description="Run id.")
+_bearer = HTTPBearer(
+    auto_error=False,
+    scheme_name="ApiToken",
+    description="`Authorization: Bearer <token>`; create one with `srt-station token create`.",
+)
+
+
+def _unauthorized(detail: str, error: str | None = None) -> ApiProblem:
+    challenge = 'Bearer realm="srt-station"'
+    if error:
+        challenge += f', error="{error}"'
+    return ApiProblem(
+        401, "unauthorized", "Unauthorized", detail, headers={"WWW-Authenticate": challenge}
+    )
+
+
+def _utc_text(value: datetime, name: str) -> str:
+    if value.tzinfo is None or value.utcoffset() is None:
+        raise ApiProblem(
+            422, "invalid-request", "Invalid request",
+            f"{name} must carry a time zone, e.g. 2026-12-13T19:00:00Z",
+        )
+    try:
+        utc = value.astimezone(UTC)
+    except (OverflowError, ValueError) as e:
+        raise ApiProblem(
+            422, "invalid-request", "Invalid request", f"{name} is out of range: {e}"
+        ) from e
+    return utc.isoformat(timespec="milliseconds").replace("+00:00", "Z")
+
+
+def build_api_router(db: Database) -> APIRouter:
+    """The /api/v1 router (mount with `prefix="/api/v1"`), reading from `db`."""
+
+    def require_token(
+        credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
+    ) -> ApiToken:
+        if credentials is None:
+            raise _unauthorized("an API token is required: send `Authorization: Bearer <token>`")
+        token = authenticate(db, credentials.credentials)
+        if token is None:
+            raise _unauthorized(
+                "the API token is wrong or revoked: ask an admin for a valid token",
+                "invalid_token",
+            )
+        return token
+
+    # On the router: every endpoint needs the token, and OpenAPI says so for each.
+    router = APIRouter(
+        route_class=ProblemRoute, tags=["mes"], dependencies=[Depends(require_token)]
+    )
+
+    @router.get(
+        "/runs",
+        response_model=RunPage,
+        summary="List runs",
+        description=(
+            "Runs newest first; with `since`, oldest first from `since` on (for a client that "
+            "follows new results). Pages are keyset-paginated: pass `next_cursor` back as "
+            "`cursor` with the same filters; runs inserted meanwhile are neither skipped nor "
+            "repeated. `since`/`until` compare with the run's start time (`started_at`)."
+        ),
+        responses=problem_responses(400, 401, 422),
+    )
+    def get_runs(
+        since: Annotated[
+            datetime | None,
+            Query(description="Only runs started at or after this time (ISO-8601, with zone)."),
+        ] = None,
+        until: Annotated[
+            datetime | None,
+            Query(description="Only runs started before this time (ISO-8601, with zone)."),
+        ] = None,
+        outcome: Annotated[
+            Outcome | None, Query(description="Only runs with this outcome.")
+        ] = None,
+        serial: Annotated[
+            str | None, Query(min_length=1, max_length=64, description="Only this unit's runs.")
+        ] = None,
+        cursor: Annotated[
+            str | None, Query(max_length=512, description="`next_cursor` of the previous page.")
+        ] = None,
+        limit: Annotated[int, Query(ge=1, le=MAX_LIMIT, description="Page size.")] = DEFAULT_LIMIT,
+    ) -> dict[str, Any]:
+        direction = "asc" if since is not None else "desc"
+        after = None
+        if cursor is not None:
+            try:
+                c = Cursor.decode(cursor)
+            except CursorError as e:
+                raise ApiProblem(400, "bad-cursor", "Bad cursor", str(e)) from e
+            if c.direction != direction:
+                raise ApiProblem(
+                    400, "bad-cursor", "Bad cursor",
+                    "the cursor belongs to a listing "
+                    + ("with" if c.direction == "asc" else "without")
+                    + " `since`: repeat the filters of the first page",
+                )
+            after = (c.started_at, c.run_id)
+        flt = RunFilter(
+            since=None if since is None else _utc_text(since, "since"),
+            until=None if until is None else _utc_text(until, "until"),
+            outcome=outcome,
+            serial=serial,
+        )
+        with db.read() as conn:
+            rows = list_runs(conn, flt, direction=direction, after=after, limit=limit + 1)
+        more = len(rows) > limit
+        rows = rows[:limit]
+        next_cursor = None
+        if rows and (more or direction == "asc"):
+            last = rows[-1]
+            next_cursor = Cursor(last["started_at"], int(last["id"]), direction).encode()
+        elif not rows and direction == "asc" and cursor is not None:
+            next_cursor = cursor  # nothing new yet: poll again from the same place
+        return {
+            "runs": [summary_from_row(r) for r in rows],
+            "next_cursor": next_cursor,
+            "limit": limit,
+        }
+
+    def _record(run_id: int) -> dict[str, Any]:
+        with db.read() as conn:
+            record = run_record(conn, run_id)
+        if record is None:
+            raise not_found(f"there is no run {run_id}")
+        return record
+
+    @router.get(
+        "/runs/{run_id}",
+        response_model=RunRecord,
+        summary="A run's full record",
+        description=(
+            "Unit, station, operator, software and configuration version, limits version, "
+            "timestamps, outcome and reasons, every SRT parameter with value, sigma, limit "
+            "and verdict, per-sequence measurements and quality. Carries a strong `ETag`; "
+            "send it back in `If-None-Match` to get 304 when nothing changed."
+        ),
+        responses=problem_responses(304, 401, 404, 422),
+    )
+    def get_run(
+        run_id: Annotated[int, _RUN_ID],
+        response: Response,
+        if_none_match: Annotated[str | None, Header()] = None,
+    ) -> Any:
+        record = _record(run_id)
+        etag = record_etag(record)
+        if if_none_match is not None:
+            tags = {t.strip().removeprefix("W/") for t in if_none_match.split(",")}
+            if etag in tags or "*" in tags:
+                return Response(status_code=304, headers={"ETag": etag})
+        response.headers["ETag"] = etag
+        return record
+
+    @router.get(
+        "/units/{serial}",
+        response_model=UnitHistory,
+        summary="A unit's history",
+        description="The unit, all its runs (newest first) and its current approved coefficients.",
+        responses=problem_responses(401, 404, 422),
+    )
+    def get_unit(
+        serial: Annotated[str, Path(min_length=1, max_length=64, description="Serial number.")],
+    ) -> dict[str, Any]:
+        with db.read() as conn:
+            history = store_unit_history(conn, serial)
+        if history is None:
+            raise not_found(f"there is no unit with serial {serial!r}")
+        return history
+
+    @router.get(
+        "/runs/{run_id}/coefficients",
+        response_model=RunCoefficients,
+        summary="A run's coefficient set",
+        description=(
+            "The coefficients the run solved. With `Accept: text/csv`: a flat table "
+            "`name,value,sigma,unit` for loading into the IMU (names `triad.quantity.axes`, "
+            "e.g. `gyro.matrix.xy`; values as shortest exact decimal text)."
+        ),
+        responses={
+            200: {"content": {"text/csv": {"schema": {"type": "string"}}}},
+            **problem_responses(401, 404, 422),
+        },
+    )
+    def get_coefficients(
+        run_id: Annotated[int, _RUN_ID], request: Request
+    ) -> Any:
+        record = _record(run_id)
+        cset = record["coefficient_set"]
+        if cset is None:
+            raise not_found(f"run {run_id} has no coefficient set (status {record['status']})")
+        sigma = {p["name"]: p["sigma"] for p in cset["parameters"]}
+        try:
+            table = coefficient_table(cset["values"], sigma)
+        except CoefficientTableError as e:
+            raise ApiProblem(
+                500, "bad-coefficients", "Stored coefficients unreadable",
+                f"run {run_id}: {e}",
+            ) from e
+        if "text/csv" in request.headers.get("accept", ""):
+            return Response(
+                table_to_csv(table),
+                media_type="text/csv; charset=utf-8",
+                headers={
+                    "Content-Disposition": (
+                        f'attachment; filename="run-{run_id}-coefficients.csv"'
+                    )
+                },
+            )
+        return {"run_id": run_id, "serial": record["serial"], "coefficient_set": cset,
+                "table": table}
+
+    @router.get(
+        "/runs/{run_id}/recording",
+        summary="A run's raw data as a recording (.npz)",
+        description=(
+            "The raw IMU increments of the run's calibration sequences as a recording file, "
+            "version 1 (a NumPy .npz; see the station's INTERFACES.md section 1). "
+            "`srt-station process FILE` processes it offline."
+        ),
+        response_class=Response,
+        responses={
+            200: {
+                "content": {
+                    "application/octet-stream": {
+                        "schema": {"type": "string", "format": "binary"}
+                    }
+                }
+            },
+            **problem_responses(401, 404, 422),
+        },
+    )
+    def get_recording(run_id: Annotated[int, _RUN_ID]) -> Response:
+        with db.read() as conn:
+            exists = conn.execute("SELECT 1 FROM runs WHERE id = ?", (run_id,)).fetchone()
+            if exists is None:
+                raise not_found(f"there is no run {run_id}")
+            try:
+                rec = recording_from_run(conn, run_id)
+            except RecordingExportError as e:
+                raise not_found(str(e)) from e
+        return Response(
+            recording_to_bytes(rec),
+            media_type="application/octet-stream",
+            headers={"Content-Disposition": f'attachment; filename="run-{run_id}.npz"'},
+        )
+
+    return router

@@ -1,0 +1,153 @@
+"""Response models of /api/v1: the versioned JSON the MES relies on (fields only added)."""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+from pydantic import BaseModel, Field
+
+Outcome = Literal["PASS", "FAIL", "ABORTED"]
+RunStatus = Literal["running", "interrupted", "finished", "aborted"]
+
+
+class ProfileRef(BaseModel):
+    name: str = Field(description="Product profile the run used.")
+    version: int | None = Field(description="Version of that profile, if versioned.")
+
+
+class RunSummary(BaseModel):
+    id: int = Field(description="Run id, unique in this station's database.")
+    serial: str = Field(description="Serial number of the unit.")
+    model: str | None = Field(description="Model of the unit.")
+    station: str | None = Field(description="Name of the station that ran it.")
+    operator: str = Field(description="User who started the run.")
+    status: RunStatus
+    outcome: Outcome | None = Field(description="Set once the run has ended.")
+    started_at: str = Field(description="ISO-8601 UTC with milliseconds and Z suffix.")
+    ended_at: str | None
+    profile: ProfileRef
+    software_version: str
+
+
+class RunPage(BaseModel):
+    runs: list[RunSummary]
+    next_cursor: str | None = Field(
+        description=(
+            "Pass as `cursor` to get the next page; null when there is nothing after this "
+            "page now. An ascending listing (`since`) always returns a cursor after a "
+            "non-empty page, so a client can poll with it for runs that start later."
+        )
+    )
+    limit: int
+
+
+class Unit(BaseModel):
+    serial: str
+    model: str | None
+
+
+class LimitsVersion(BaseModel):
+    id: int
+    profile_name: str
+    version: int
+    sha256: str | None
+    created_at: str
+
+
+class ParameterLimit(BaseModel):
+    max_abs: float | None
+    max_sigma: float | None
+
+
+class Parameter(BaseModel):
+    """One of the 24 SRT error parameters as measured by a run (SRT-MATH.md section 5)."""
+
+    name: str = Field(description="Parameter name, e.g. kxx, nxy, lz.")
+    group: str = Field(description="Parameter group, e.g. gyro_scale, accel_bias.")
+    unit: str = Field(description="SI unit of value, sigma and limit: 1, rad or m/s^2.")
+    value: float | None = Field(description="Error measured by the run, SI units.")
+    sigma: float | None = Field(description="One-standard-deviation uncertainty of value.")
+    limit: float | None = Field(description="Largest allowed |value| under the run's limits.")
+    sigma_limit: float | None = Field(description="Largest allowed sigma under the run's limits.")
+    verdict: Literal["pass", "fail", "none"] = Field(
+        description="`pass`/`fail` against the limits; `none` when nothing was checked."
+    )
+
+
+class CoefficientSet(BaseModel):
+    id: int
+    run_id: int | None = Field(description="Run that produced the set (null for nominal).")
+    kind: Literal["solved", "verification", "nominal"]
+    values: Any = Field(description="Compensation coefficients as the station stores them.")
+    parameters: list[Parameter]
+    passed: bool | None = Field(description="Whether the set passed the run's limits.")
+    created_at: str
+    approved_by: str | None
+    approved_at: str | None
+
+
+class SequenceResult(BaseModel):
+    phase: Literal["calibration", "verification"]
+    key: str = Field(description="Sequence key, unique in the run (s0, s1, ...).")
+    id: str = Field(description="Table 1 sequence id or a user-defined name.")
+    position: int
+    attempt: int
+    status: Literal["running", "ok", "failed"]
+    start_window_s: list[float] | None = Field(description="[t0, t1] on the IMU clock, s.")
+    end_window_s: list[float] | None = Field(description="[t0, t1] on the IMU clock, s.")
+    measurements: Any = Field(description="dA_H and down measurements of this attempt.")
+    quality: Any = Field(description="Quality figures of this attempt.")
+    failure_reason: str | None
+    started_at: str
+    ended_at: str | None
+
+
+class RunRecord(RunSummary):
+    record_version: int = Field(description="Version of this record's shape (now 1).")
+    unit: Unit
+    station_site: Any = Field(description="Site configured for the station, if known.")
+    site: Any = Field(description="Site used by the run (latitude, height, heading, gravity).")
+    config_hash: str = Field(description="Hash of the station configuration used.")
+    limits_version: LimitsVersion | None
+    limits: dict[str, ParameterLimit] = Field(
+        description="Limits (SI) the run was judged against, by parameter name."
+    )
+    limits_error: str | None = Field(
+        description="Why the run's stored profile gave no limits, if it did not."
+    )
+    reasons: Any = Field(description="Why the run passed, failed or was aborted.")
+    aborted_by: str | None
+    duration_s: float | None = Field(description="Run duration on the station clock, s.")
+    sample_rate_hz: float | None
+    resumed_count: int
+    sequences_reused: int
+    coefficients_in: Any = Field(description="Coefficients applied during the run.")
+    coefficient_set: CoefficientSet | None = Field(description="The set the run solved.")
+    result: Any = Field(description="Processing result (errors, sigma, iterations, residuals).")
+    sequences: list[SequenceResult]
+
+
+class UnitHistory(BaseModel):
+    serial: str
+    model: str | None
+    created_at: str
+    runs: list[RunSummary] = Field(description="All runs of the unit, newest first.")
+    current_coefficient_set: CoefficientSet | None = Field(
+        description="The most recently approved coefficient set, if any."
+    )
+
+
+class CoefficientRow(BaseModel):
+    """One entry of the coefficient table (the JSON form of the CSV rows)."""
+
+    name: str = Field(description="`triad.quantity.axes`, e.g. gyro.matrix.xy, accel.bias.z.")
+    value: float
+    sigma: float | None = Field(description="Uncertainty of the SRT estimate behind the entry.")
+    unit: str
+
+
+class RunCoefficients(BaseModel):
+    run_id: int
+    serial: str
+    coefficient_set: CoefficientSet
+    table: list[CoefficientRow] = Field(description="The set as the IMU loads it.")

@@ -1,0 +1,334 @@
+"""The MES view of stored runs: run summaries, full run records, unit histories.
+
+Plain dicts of JSON values, built from the database by one module so that the REST API
+(`GET /api/v1/runs/{id}`) and the outbox push send the very same record. The shape is
+versioned by `RECORD_VERSION`; fields are only ever added.
+
+Each of the 24 SRT parameters (SRT-MATH.md section 5) is reported with its value (the
+error the run measured, SI units), sigma, the limit of the run's profile and a verdict.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import sqlite3
+from dataclasses import dataclass
+from typing import Any, Literal
+
+from station.config import ConfigError, profile_from_dict
+from station.srt.params import GROUP_OF, PARAM_NAMES
+
+RECORD_VERSION = 1
+
+Direction = Literal["desc", "asc"]
+
+_SUMMARY_COLUMNS = """
+    r.id, r.status, r.outcome, r.started_at, r.ended_at, r.operator, r.profile_name,
+    r.profile_version, r.software_version, u.serial, u.model, s.name AS station_name
+"""
+_FROM = """
+    FROM runs r JOIN units u ON u.id = r.unit_id LEFT JOIN stations s ON s.id = r.station_id
+"""
+
+
+@dataclass(frozen=True)
+class RunFilter:
+    """Filters of a run listing; timestamps in the store's ISO-8601 UTC text form."""
+
+    since: str | None = None  # started_at >= since
+    until: str | None = None  # started_at < until
+    outcome: str | None = None
+    serial: str | None = None
+
+
+def _json(text: str | None) -> Any:
+    return None if text is None else json.loads(text)
+
+
+def summary_from_row(row: sqlite3.Row) -> dict[str, Any]:
+    return {
+        "id": int(row["id"]),
+        "serial": row["serial"],
+        "model": row["model"],
+        "station": row["station_name"],
+        "operator": row["operator"],
+        "status": row["status"],
+        "outcome": row["outcome"],
+        "started_at": row["started_at"],
+        "ended_at": row["ended_at"],
+        "profile": {"name": row["profile_name"], "version": row["profile_version"]},
+        "software_version": row["software_version"],
+    }
+
+
+def list_runs(
+    conn: sqlite3.Connection,
+    flt: RunFilter,
+    *,
+    direction: Direction,
+    after: tuple[str, int] | None,
+    limit: int,
+) -> list[sqlite3.Row]:
+    """Up to `limit` runs in keyset order strictly after `after` = (started_at, id).
+
+    `desc`: newest first; `asc`: oldest first. Uses the (started_at, id) indexes, so a
+    page costs the same wherever it is in a long history.
+    """
+    where: list[str] = []
+    params: list[Any] = []
+    if flt.since is not None:
+        where.append("r.started_at >= ?")
+        params.append(flt.since)
+    if flt.until is not None:
+        where.append("r.started_at < ?")
+        params.append(flt.until)
+    if flt.outcome is not None:
+        where.append("r.outcome = ?")
+        params.append(flt.outcome)
+    if flt.serial is not None:
+        where.append("u.serial = ?")
+        params.append(flt.serial)
+    if after is not None:
+        op = "<" if direction == "desc" else ">"
+        where.append(f"(r.started_at, r.id) {op} (?, ?)")
+        params.extend(after)
+    order = "DESC" if direction == "desc" else "ASC"
+    sql = (
+        f"SELECT {_SUMMARY_COLUMNS} {_FROM}"
+        + (f" WHERE {' AND '.join(where)}" if where else "")
+        + f" ORDER BY r.started_at {order}, r.id {order} LIMIT ?"
+    )
+    params.append(limit)
+    return conn.execute(sql, params).fetchall()
+
+
+@dataclass(frozen=True)
+class RunLimits:
+    """Per-parameter limits of a run (SI): {name: (max_abs, max_sigma)}; `error` when the
+    stored profile could not be read, so that a record says so instead of judging nothing."""
+
+    by_name: dict[str, tuple[float | None, float | None]]
+    error: str | None = None
+
+
+def limits_of_profile(profile: Any) -> RunLimits:
+    """The limits of a stored profile body (`Profile.as_dict()`), parsed as the runner does."""
+    if not isinstance(profile, dict) or not profile:
+        return RunLimits({}, "the run has no stored profile")
+    try:
+        parsed = profile_from_dict(profile, "stored profile")
+    except ConfigError as e:
+        return RunLimits({}, str(e))
+    return RunLimits({n: (lim.max_abs, lim.max_sigma) for n, lim in parsed.limits.items()})
+
+
+def coefficient_entries(
+    errors: dict[str, Any] | None, sigma: dict[str, Any] | None, limits: RunLimits
+) -> list[dict[str, Any]]:
+    """The 24 parameters with value, sigma, unit, limits and verdict, PARAM_NAMES order.
+
+    verdict: `fail` when |value| > max_abs or sigma > max_sigma, `pass` when a limit was
+    checked and met, `none` when the parameter has no limit (or no value).
+    """
+    errors = errors or {}
+    sigma = sigma or {}
+    out = []
+    for name in PARAM_NAMES:
+        value = _finite(errors.get(name))
+        sig = _finite(sigma.get(name))
+        max_abs, max_sigma = limits.by_name.get(name, (None, None))
+        checks = []
+        if max_abs is not None and value is not None:
+            checks.append(abs(value) <= max_abs)
+        if max_sigma is not None and sig is not None:
+            checks.append(sig <= max_sigma)
+        verdict = "none" if not checks else ("pass" if all(checks) else "fail")
+        group = GROUP_OF[name]
+        out.append(
+            {
+                "name": name,
+                "group": group.key,
+                "unit": group.unit,
+                "value": value,
+                "sigma": sig,
+                "limit": max_abs,
+                "sigma_limit": max_sigma,
+                "verdict": verdict,
+            }
+        )
+    return out
+
+
+def _finite(v: Any) -> float | None:
+    if isinstance(v, bool) or not isinstance(v, int | float):
+        return None
+    f = float(v)
+    return f if math.isfinite(f) else None
+
+
+def coefficient_set_from_row(row: sqlite3.Row, limits: RunLimits) -> dict[str, Any]:
+    return {
+        "id": int(row["id"]),
+        "run_id": row["run_id"],
+        "kind": row["kind"],
+        "values": _json(row["values"]),
+        "parameters": coefficient_entries(_json(row["errors"]), _json(row["sigma"]), limits),
+        "passed": None if row["passed"] is None else bool(row["passed"]),
+        "created_at": row["created_at"],
+        "approved_by": row["approved_by"],
+        "approved_at": row["approved_at"],
+    }
+
+
+_SET_COLUMNS = (
+    'id, run_id, kind, "values", errors, sigma, passed, created_at, approved_by, approved_at'
+)
+
+
+def run_coefficient_set(conn: sqlite3.Connection, run_id: int, limits: RunLimits) -> dict | None:
+    """The coefficient set a run solved (its latest 'solved' set), or None."""
+    row = conn.execute(
+        f"SELECT {_SET_COLUMNS} FROM coefficient_sets WHERE run_id = ? AND kind = 'solved' "
+        "ORDER BY id DESC LIMIT 1",
+        (run_id,),
+    ).fetchone()
+    return coefficient_set_from_row(row, limits) if row else None
+
+
+def _run_limits(run_row: sqlite3.Row) -> RunLimits:
+    """Limits as the run used them: those of the profile stored with the run."""
+    return limits_of_profile(_json(run_row["profile"]))
+
+
+def run_record(conn: sqlite3.Connection, run_id: int) -> dict[str, Any] | None:
+    """The full record of run `run_id`, or None if there is no such run."""
+    conn.execute("BEGIN")  # one snapshot for all the reads below
+    try:
+        return _run_record(conn, run_id)
+    finally:
+        conn.execute("COMMIT")
+
+
+def _run_record(conn: sqlite3.Connection, run_id: int) -> dict[str, Any] | None:
+    row = conn.execute(
+        f"SELECT r.*, {_SUMMARY_COLUMNS}, s.site AS station_site {_FROM} WHERE r.id = ?",
+        (run_id,),
+    ).fetchone()
+    if row is None:
+        return None
+    limits = _run_limits(row)
+    lv = None
+    if row["limits_version_id"] is not None:
+        lvr = conn.execute(
+            "SELECT id, profile_name, version, sha256, created_at FROM limits_versions "
+            "WHERE id = ?",
+            (row["limits_version_id"],),
+        ).fetchone()
+        if lvr is not None:
+            lv = {
+                "id": int(lvr["id"]),
+                "profile_name": lvr["profile_name"],
+                "version": int(lvr["version"]),
+                "sha256": lvr["sha256"],
+                "created_at": lvr["created_at"],
+            }
+    seqs = conn.execute(
+        "SELECT phase, seq_key, seq_id, position, attempt, status, start_t0, start_t1, "
+        "end_t0, end_t1, measurements, quality, failure_reason, started_at, ended_at "
+        "FROM sequence_results WHERE run_id = ? ORDER BY phase, position, attempt",
+        (run_id,),
+    ).fetchall()
+    record = summary_from_row(row)
+    record.update(
+        {
+            "record_version": RECORD_VERSION,
+            "unit": {"serial": row["serial"], "model": row["model"]},
+            "station_site": _json(row["station_site"]),
+            "site": _json(row["site"]),
+            "config_hash": row["config_hash"],
+            "limits_version": lv,
+            "limits": {
+                name: {"max_abs": a, "max_sigma": sg} for name, (a, sg) in limits.by_name.items()
+            },
+            "limits_error": limits.error,
+            "reasons": _json(row["reasons"]),
+            "aborted_by": row["aborted_by"],
+            "duration_s": row["duration_s"],
+            "sample_rate_hz": row["sample_rate_hz"],
+            "resumed_count": int(row["resumed_count"]),
+            "sequences_reused": int(row["sequences_reused"]),
+            "coefficients_in": _json(row["coefficients_in"]),
+            "coefficient_set": run_coefficient_set(conn, run_id, limits),
+            "result": _json(row["result"]),
+            "sequences": [_sequence(s) for s in seqs],
+        }
+    )
+    return record
+
+
+def _window(t0: float | None, t1: float | None) -> list[float] | None:
+    return None if t0 is None or t1 is None else [float(t0), float(t1)]
+
+
+def _sequence(s: sqlite3.Row) -> dict[str, Any]:
+    return {
+        "phase": s["phase"],
+        "key": s["seq_key"],
+        "id": s["seq_id"],
+        "position": int(s["position"]),
+        "attempt": int(s["attempt"]),
+        "status": s["status"],
+        "start_window_s": _window(s["start_t0"], s["start_t1"]),
+        "end_window_s": _window(s["end_t0"], s["end_t1"]),
+        "measurements": _json(s["measurements"]),
+        "quality": _json(s["quality"]),
+        "failure_reason": s["failure_reason"],
+        "started_at": s["started_at"],
+        "ended_at": s["ended_at"],
+    }
+
+
+def record_etag(record: dict[str, Any]) -> str:
+    """A strong ETag of a record: the sha256 of its canonical JSON."""
+    canon = json.dumps(record, sort_keys=True, separators=(",", ":"), allow_nan=False)
+    return '"' + hashlib.sha256(canon.encode("utf-8")).hexdigest()[:32] + '"'
+
+
+def unit_history(conn: sqlite3.Connection, serial: str) -> dict[str, Any] | None:
+    """A unit, all its runs (newest first) and its current approved coefficient set."""
+    unit = conn.execute(
+        "SELECT id, serial, model, created_at FROM units WHERE serial = ?", (serial,)
+    ).fetchone()
+    if unit is None:
+        return None
+    runs = conn.execute(
+        f"SELECT {_SUMMARY_COLUMNS} {_FROM} WHERE r.unit_id = ? "
+        "ORDER BY r.started_at DESC, r.id DESC",
+        (unit["id"],),
+    ).fetchall()
+    # The station's own rule (station.store.runs.current_coefficients): the newest solved
+    # set that passed its limits or that an engineer approved.
+    approved = conn.execute(
+        f"SELECT {_SET_COLUMNS} FROM coefficient_sets WHERE unit_id = ? AND kind = 'solved' "
+        "AND (passed = 1 OR approved_by IS NOT NULL) ORDER BY created_at DESC, id DESC LIMIT 1",
+        (unit["id"],),
+    ).fetchone()
+    current = None
+    if approved is not None:
+        limits = RunLimits({}, "the set comes from no run")
+        if approved["run_id"] is not None:
+            run_row = conn.execute(
+                "SELECT profile FROM runs WHERE id = ?", (approved["run_id"],)
+            ).fetchone()
+            if run_row is not None:
+                limits = _run_limits(run_row)
+        current = coefficient_set_from_row(approved, limits)
+    return {
+        "serial": unit["serial"],
+        "model": unit["model"],
+        "created_at": unit["created_at"],
+        "runs": [summary_from_row(r) for r in runs],
+        "current_coefficient_set": current,
+    }
