@@ -56,6 +56,17 @@ class Templates:
         self.env.filters["tojson_script"] = to_json
         self.env.globals.update(globals_ or {})
 
+    def render_string(
+        self, request: Request, name: str, context: dict[str, Any] | None = None
+    ) -> str:
+        ctx: dict[str, Any] = {
+            "request": request,
+            "user": getattr(request.state, "user", None),
+            "csrf_token": getattr(request.state, "csrf_token", ""),
+        }
+        ctx.update(context or {})
+        return self.env.get_template(name).render(ctx)
+
     def render(
         self,
         request: Request,
@@ -65,13 +76,7 @@ class Templates:
         status_code: int = 200,
         headers: dict[str, str] | None = None,
     ) -> HTMLResponse:
-        ctx: dict[str, Any] = {
-            "request": request,
-            "user": getattr(request.state, "user", None),
-            "csrf_token": getattr(request.state, "csrf_token", ""),
-        }
-        ctx.update(context or {})
-        html = self.env.get_template(name).render(ctx)
+        html = self.render_string(request, name, context)
         return HTMLResponse(html, status_code=status_code, headers=headers)
 
     def page(

@@ -1,0 +1,73 @@
+"""The app factory: `create_app(settings, station=..., db=...)` builds the whole web station.
+
+Everything the app uses is handed in or built here from `settings`, so tests give it a
+temporary database and a station running on the simulators, and `srt-station serve`
+gives it the real ones.
+"""
+
+from __future__ import annotations
+
+from contextlib import asynccontextmanager
+from typing import TYPE_CHECKING, Any
+
+from fastapi import FastAPI
+from fastapi.staticfiles import StaticFiles
+
+from app.errors import install_error_handlers
+from app.ratelimit import LoginLimiter
+from app.settings import AppSettings
+from app.templating import Templates
+from station.store import Database, open_database
+
+if TYPE_CHECKING:
+    from station.runner.service import StationService
+
+
+def create_app(
+    settings: AppSettings,
+    *,
+    station: StationService | None = None,
+    db: Database | None = None,
+) -> FastAPI:
+    """The web station. Without `station` the pages that run units say the station is not
+    available (history and administration still work); without `db` the database at
+    `settings.db_path` is opened (and migrated), and closed when the app shuts down."""
+    owns_db = db is None
+    database = db if db is not None else open_database(settings.db_path)
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> Any:
+        try:
+            yield
+        finally:
+            if owns_db:
+                database.close()
+
+    app = FastAPI(
+        title="SRT calibration station",
+        lifespan=lifespan,
+        docs_url="/api/v1/docs",
+        redoc_url=None,
+        openapi_url="/api/v1/openapi.json",
+    )
+    templates = Templates(settings.templates_dir, {"station_name": settings.station_name})
+    app.state.settings = settings
+    app.state.db = database
+    app.state.station = station
+    app.state.templates = templates
+    app.state.login_limiter = LoginLimiter(settings.login_max_failures, settings.login_window_s)
+
+    install_error_handlers(app, templates)
+    app.mount("/static", StaticFiles(directory=settings.static_dir), name="static")
+
+    from app.pages import admin, live, login, operator, runs, trends, units
+
+    for module in (login, operator, live, units, runs, trends, admin):
+        app.include_router(module.router)
+
+    # The MES API is the api engineer's package; imported here so that app/api may depend
+    # on app.* helpers without an import cycle at module load.
+    from app.api import build_api_router
+
+    app.include_router(build_api_router(database), prefix="/api/v1")
+    return app

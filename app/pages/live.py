@@ -1,0 +1,86 @@
+"""/run/events: the operator panel pushed to the browser by server-sent events.
+
+Each runner event makes the server render the panel partial from the station's snapshot
+and send it as one `panel` event; static/station.js swaps it in. Events that arrive while
+a frame is being rendered are coalesced into the next frame, and frames are at most
+`MIN_FRAME_INTERVAL_S` apart, so a burst of runner events costs a few renders, not one
+each, while a single event still reaches the browser at once.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import time
+from collections.abc import AsyncIterator
+
+from fastapi import APIRouter, Request
+from fastapi.responses import StreamingResponse
+
+from app.auth import Operator
+from app.pages.operator import _station
+from app.panel import panel_view
+
+router = APIRouter(include_in_schema=False)
+
+MIN_FRAME_INTERVAL_S = 0.1
+# A comment line this often keeps proxies and the browser from timing the stream out.
+HEARTBEAT_S = 15.0
+
+
+def sse_frame(event: str, data: str) -> str:
+    lines = "".join(f"data: {line}\n" for line in data.splitlines() or [""])
+    return f"event: {event}\n{lines}\n"
+
+
+@router.get("/run/events")
+async def run_events(request: Request, user: Operator) -> StreamingResponse:
+    station = _station(request)
+    templates = request.app.state.templates
+
+    def frame() -> tuple[str, bool]:
+        panel = panel_view(station)
+        html = templates.render_string(request, "_panel.html", {
+            "panel": panel, "confirm_serial": "", "serial_value": "", "serial_error": "",
+        })
+        return sse_frame("panel", html), panel.active
+
+    async def stream() -> AsyncIterator[str]:
+        queue: asyncio.Queue[object] = asyncio.Queue()
+
+        async def pump() -> None:
+            async for event in station.subscribe():
+                queue.put_nowait(event)
+
+        pump_task = asyncio.create_task(pump())
+        try:
+            text, active = frame()
+            yield text
+            last = time.monotonic()
+            while active:
+                try:
+                    await asyncio.wait_for(queue.get(), HEARTBEAT_S)
+                except TimeoutError:
+                    if pump_task.done():
+                        break
+                    yield ": heartbeat\n\n"
+                    continue
+                wait = MIN_FRAME_INTERVAL_S - (time.monotonic() - last)
+                if wait > 0:
+                    await asyncio.sleep(wait)
+                while not queue.empty():
+                    queue.get_nowait()
+                text, active = frame()
+                last = time.monotonic()
+                yield text
+            yield sse_frame("end", "")
+        finally:
+            pump_task.cancel()
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await pump_task
+
+    return StreamingResponse(
+        stream(),
+        media_type="text/event-stream",
+        headers={"Cache-Control": "no-store", "X-Accel-Buffering": "no"},
+    )

@@ -1,0 +1,111 @@
+"""/login and /logout.
+
+The login form is protected against login CSRF with a double-submit token: a random value
+in a cookie that the form must echo, since there is no session yet to hold one.
+"""
+
+from __future__ import annotations
+
+import secrets
+
+from fastapi import APIRouter, Form, Request
+from fastapi.responses import RedirectResponse, Response
+
+from app.auth import (
+    LOGIN_CSRF_COOKIE,
+    SESSION_COOKIE,
+    Operator,
+    client_address,
+    database,
+    same_token,
+)
+from app.errors import CsrfError, RateLimited
+from station.store import users as store_users
+
+router = APIRouter(include_in_schema=False)
+
+
+def safe_next(target: str) -> str:
+    """Only local paths: an attacker's link must not send a fresh login elsewhere."""
+    if target.startswith("/") and not target.startswith("//") and "\\" not in target:
+        return target
+    return "/"
+
+
+def _login_page(
+    request: Request, *, next_: str, username: str = "", error: str = "", status: int = 200
+) -> Response:
+    token = request.cookies.get(LOGIN_CSRF_COOKIE) or secrets.token_urlsafe(32)
+    response = request.app.state.templates.render(
+        request,
+        "login.html",
+        {"login_csrf": token, "next": next_, "username": username, "error": error},
+        status_code=status,
+    )
+    response.set_cookie(
+        LOGIN_CSRF_COOKIE, token, httponly=True, samesite="strict",
+        secure=request.app.state.settings.cookie_secure, path="/login",
+    )
+    return response
+
+
+@router.get("/login")
+def login_form(request: Request, next: str = "/") -> Response:
+    return _login_page(request, next_=safe_next(next))
+
+
+@router.post("/login")
+def login(
+    request: Request,
+    username: str = Form(""),
+    password: str = Form(""),
+    csrf_token: str = Form(""),
+    next: str = Form("/"),
+) -> Response:
+    settings = request.app.state.settings
+    if not same_token(csrf_token, request.cookies.get(LOGIN_CSRF_COOKIE, "")):
+        raise CsrfError("The login form expired; reload the page and log in again.")
+    limiter = request.app.state.login_limiter
+    address = client_address(request)
+    keys = (f"user:{username.strip()}", f"ip:{address}")
+    wait = limiter.retry_after(*keys)
+    if wait > 0:
+        raise RateLimited(
+            f"Too many failed logins; wait {wait:.0f} s before trying again.", wait
+        )
+    db = database(request)
+    with db.read() as conn:
+        user = store_users.authenticate(conn, username.strip(), password)
+    if user is None:
+        limiter.failed(*keys)
+        with db.write() as conn:
+            store_users.audit(conn, username.strip() or None, "login.failed", ip=address)
+        return _login_page(
+            request, next_=safe_next(next), username=username,
+            error="Wrong user name or password (or the account is disabled).", status=401,
+        )
+    limiter.succeeded(*keys)
+    with db.write() as conn:
+        token, _ = store_users.create_session(conn, user.id, settings.session_ttl_s)
+        store_users.record_login(conn, user.id)
+        store_users.audit(conn, user.name, "login", f"user:{user.name}", ip=address)
+        store_users.purge_expired_sessions(conn)
+    response = RedirectResponse(safe_next(next), 303)
+    response.set_cookie(
+        SESSION_COOKIE, token, max_age=int(settings.session_ttl_s), httponly=True,
+        samesite="lax", secure=settings.cookie_secure, path="/",
+    )
+    response.delete_cookie(LOGIN_CSRF_COOKIE, path="/login")
+    return response
+
+
+@router.post("/logout")
+def logout(request: Request, user: Operator) -> Response:
+    db = database(request)
+    with db.write() as conn:
+        store_users.delete_session(conn, request.state.session_token)
+        store_users.audit(conn, user.name, "logout", f"user:{user.name}",
+                          ip=client_address(request))
+    response = RedirectResponse("/login", 303)
+    response.delete_cookie(SESSION_COOKIE, path="/")
+    return response

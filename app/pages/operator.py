@@ -1,0 +1,110 @@
+"""The operator's run panel at /: scan a serial, confirm, start, watch, abort, resume."""
+
+from __future__ import annotations
+
+import re
+from typing import Annotated
+
+from fastapi import APIRouter, Form, Request
+from fastapi.responses import Response
+
+from app.auth import Operator, client_address, database
+from app.errors import Conflict, StationUnavailable
+from app.panel import panel_view
+from station.store import users as store_users
+from station.store.users import User
+
+router = APIRouter(include_in_schema=False)
+
+
+def _station(request: Request):  # -> StationService
+    station = request.app.state.station
+    if station is None:
+        raise StationUnavailable(
+            "This server runs without a station (no fixture or IMU): runs cannot be started "
+            "here. Start it with `srt-station serve` on the station computer, or `--sim`."
+        )
+    return station
+
+
+def serial_problem(serial: str, pattern: str) -> str | None:
+    """None when `serial` is a well-formed serial number, else what is wrong with it."""
+    if not serial:
+        return "Scan or type a serial number."
+    if re.fullmatch(pattern, serial) is None:
+        return (
+            f"“{serial}” is not a valid serial number: use 3 to 32 capital letters, "
+            "digits and dashes, e.g. SN-0001."
+        )
+    return None
+
+
+def render_panel(request: Request, status_code: int = 200, **extra: object) -> Response:
+    ctx = {"panel": panel_view(request.app.state.station), "confirm_serial": "",
+           "serial_value": "", "serial_error": ""}
+    ctx.update(extra)
+    return request.app.state.templates.page(
+        request, "operator.html", "_panel.html", ctx, status_code=status_code
+    )
+
+
+def _audit(request: Request, user: User, action: str, target: str, detail: dict) -> None:
+    with database(request).write() as conn:
+        store_users.audit(conn, user.name, action, target, detail, ip=client_address(request))
+
+
+@router.get("/")
+def panel(request: Request, user: Operator) -> Response:
+    return render_panel(request)
+
+
+@router.post("/run/confirm")
+def confirm(request: Request, user: Operator, serial: Annotated[str, Form()] = "") -> Response:
+    serial = serial.strip()
+    problem = serial_problem(serial, request.app.state.settings.serial_pattern)
+    if problem:
+        return render_panel(request, 422, serial_value=serial, serial_error=problem)
+    return render_panel(request, confirm_serial=serial)
+
+
+@router.post("/run/start")
+async def start(request: Request, user: Operator, serial: Annotated[str, Form()] = "") -> Response:
+    serial = serial.strip()
+    problem = serial_problem(serial, request.app.state.settings.serial_pattern)
+    if problem:
+        return render_panel(request, 422, serial_value=serial, serial_error=problem)
+    station = _station(request)
+    try:
+        run_id = await station.start_run(serial, user.name)
+    except RuntimeError as e:  # the station refuses: a run is active, a fault, ...
+        raise Conflict(f"The run could not start: {e}") from e
+    _audit(request, user, "run.start", f"run:{run_id}", {"serial": serial})
+    return render_panel(request)
+
+
+@router.post("/run/abort")
+async def abort(
+    request: Request,
+    user: Operator,
+    run_id: Annotated[int, Form()],
+    reason: Annotated[str, Form()] = "operator abort",
+) -> Response:
+    reason = reason.strip() or "operator abort"
+    station = _station(request)
+    try:
+        await station.abort(run_id, user.name, reason)
+    except (RuntimeError, KeyError) as e:
+        raise Conflict(f"Run {run_id} could not be aborted: {e}") from e
+    _audit(request, user, "run.abort", f"run:{run_id}", {"reason": reason})
+    return render_panel(request)
+
+
+@router.post("/run/resume")
+async def resume(request: Request, user: Operator, run_id: Annotated[int, Form()]) -> Response:
+    station = _station(request)
+    try:
+        await station.resume(run_id, user.name)
+    except (RuntimeError, KeyError, ValueError) as e:
+        raise Conflict(f"Run {run_id} could not be resumed: {e}") from e
+    _audit(request, user, "run.resume", f"run:{run_id}", {})
+    return render_panel(request)

@@ -1,0 +1,205 @@
+"""Engineer pages of one run: detail, sequence plots, downloads, approval, re-processing."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Form, Request
+from fastapi.responses import Response
+
+from app import queries
+from app.auth import Engineer, client_address, database
+from app.coefficients import coefficient_rows, limits_of
+from app.errors import BadRequest, Conflict, NotFound
+from app.recordings import NoRecording, decimated_rates, run_recording, sequence_data
+from station.recording import RecordingError, recording_to_bytes
+from station.srt.earth import normal_gravity
+from station.srt.pipeline import ProcessingOptions, process
+from station.store import raw as store_raw
+from station.store import runs as store_runs
+from station.store import users as store_users
+
+router = APIRouter(include_in_schema=False)
+
+GYRO_COLORS = ("#d62728", "#2ca02c", "#1f77b4")
+
+
+def _load_run(request: Request, run_id: int) -> dict[str, Any]:
+    with database(request).read() as conn:
+        run = queries.run(conn, run_id)
+        if run is None:
+            raise NotFound(f"There is no run {run_id}.")
+        run["sequences"] = queries.sequence_results(conn, run_id)
+        run["events"] = queries.events(conn, run_id)
+        run["coefficient_sets"] = queries.coefficient_sets(conn, run_id)
+        run["raw_chunks"] = queries.raw_chunk_count(conn, run_id)
+    return run
+
+
+def residual_chart(result: dict[str, Any] | None) -> dict[str, Any] | None:
+    """Residuals of each sequence's measurement vector after the solution, in micro-g."""
+    seqs = (result or {}).get("sequences") or []
+    rows = [s for s in seqs if s.get("residual_mps2") is not None]
+    if not rows:
+        return None
+    width = max(len(s["residual_mps2"]) for s in rows)
+    names = ["dA_H 1", "dA_H 2", "down start", "down end"][:width]
+    if width > 4:
+        names += [f"r{i}" for i in range(4, width)]
+    g = 9.80665e-6
+    data: list[list[float | None]] = [list(range(len(rows)))]
+    for i in range(width):
+        data.append([
+            (s["residual_mps2"][i] / g) if i < len(s["residual_mps2"]) else None for s in rows
+        ])
+    colors = ("#d62728", "#2ca02c", "#1f77b4", "#9467bd") + ("#777",) * max(0, width - 4)
+    return {
+        "title": "Residuals per sequence (ug): " + " ".join(
+            f"{i}={s.get('key')}/{s.get('id', '')}" for i, s in enumerate(rows)),
+        "x_label": "sequence #", "y_label": "ug",
+        "series": [{"label": n, "color": c, "points": True}
+                   for n, c in zip(names, colors, strict=False)],
+        "data": data,
+    }
+
+
+@router.get("/runs/{run_id}")
+def run_detail(request: Request, user: Engineer, run_id: int) -> Response:
+    run = _load_run(request, run_id)
+    limits, limits_note = limits_of(run["profile"])
+    solved = [c for c in run["coefficient_sets"] if c["kind"] == "solved"]
+    result = run["result"] or {}
+    if solved:
+        cs = solved[-1]
+        errors, sigma = cs["errors"], cs["sigma"]
+    else:
+        cs = None
+        errors, sigma = result.get("errors"), result.get("sigma")
+    rows = coefficient_rows(errors, sigma, limits) if errors else []
+    ok_keys = {(s["seq_key"], s["attempt"]) for s in run["sequences"] if s["status"] == "ok"}
+    return request.app.state.templates.render(request, "run.html", {
+        "run": run, "rows": rows, "coefficient_set": cs, "limits_note": limits_note,
+        "result": result, "residuals": residual_chart(result), "ok_keys": ok_keys,
+    })
+
+
+@router.get("/runs/{run_id}/sequences/{seq_key}/{attempt}/plot")
+def sequence_plot(
+    request: Request, user: Engineer, run_id: int, seq_key: str, attempt: int,
+    phase: str = "calibration",
+) -> Response:
+    if phase not in ("calibration", "verification"):
+        raise BadRequest("phase must be calibration or verification")
+    data = store_raw.read_sequence(database(request), run_id, phase, seq_key, attempt)
+    if data.n == 0:
+        raise NotFound(f"Run {run_id} has no raw data for {seq_key} attempt {attempt}.")
+    d = decimated_rates(data.t, data.dtheta, data.dv)
+    axes = ("x", "y", "z")
+    gyro = {
+        "title": f"{seq_key} attempt {attempt}: angular rate (deg/s)", "x_label": "t (s)",
+        "y_label": "deg/s",
+        "series": [{"label": f"ω{a}", "color": c} for a, c in zip(axes, GYRO_COLORS, strict=True)],
+        "data": [d["t"], *d["gyro"]],
+    }
+    accel = {
+        "title": f"{seq_key} attempt {attempt}: specific force (m/s²)", "x_label": "t (s)",
+        "y_label": "m/s²",
+        "series": [{"label": f"f{a}", "color": c} for a, c in zip(axes, GYRO_COLORS, strict=True)],
+        "data": [d["t"], *d["accel"]],
+    }
+    return request.app.state.templates.render(request, "_sequence_plot.html", {
+        "id": f"{phase}-{seq_key}-{attempt}", "gyro": gyro, "accel": accel,
+        "n": data.n, "missing": data.missing, "crc_errors": data.crc_errors,
+    })
+
+
+@router.get("/runs/{run_id}/recording.npz")
+def download_recording(request: Request, user: Engineer, run_id: int) -> Response:
+    try:
+        rec = run_recording(database(request), run_id)
+        body = recording_to_bytes(rec)
+    except NoRecording as e:
+        raise NotFound(str(e)) from e
+    except RecordingError as e:
+        raise Conflict(f"Run {run_id}'s data do not form a valid recording: {e}") from e
+    name = f"{rec.serial}-run{run_id}.npz"
+    return Response(body, media_type="application/octet-stream",
+                    headers={"Content-Disposition": f'attachment; filename="{name}"'})
+
+
+@router.get("/runs/{run_id}/coefficients.json")
+def download_coefficients(request: Request, user: Engineer, run_id: int) -> Response:
+    run = _load_run(request, run_id)
+    solved = [c for c in run["coefficient_sets"] if c["kind"] == "solved"]
+    if not solved:
+        raise NotFound(f"Run {run_id} has no solved coefficient set.")
+    cs = solved[-1]
+    body = {
+        "serial": run["serial"], "run_id": run_id, "outcome": run["outcome"],
+        "coefficient_set_id": cs["id"], "created_at": cs["created_at"],
+        "approved_by": cs["approved_by"], "approved_at": cs["approved_at"],
+        "passed": None if cs["passed"] is None else bool(cs["passed"]),
+        "coefficients": cs["values"], "errors": cs["errors"], "sigma": cs["sigma"],
+    }
+    name = f"{run['serial']}-run{run_id}-coefficients.json"
+    return Response(json.dumps(body, indent=2), media_type="application/json",
+                    headers={"Content-Disposition": f'attachment; filename="{name}"'})
+
+
+@router.post("/runs/{run_id}/coefficients/{set_id}/approve")
+def approve(request: Request, user: Engineer, run_id: int, set_id: int) -> Response:
+    db = database(request)
+    with db.write() as conn:
+        row = conn.execute(
+            "SELECT id, approved_by FROM coefficient_sets WHERE id = ? AND run_id = ?",
+            (set_id, run_id)).fetchone()
+        if row is None:
+            raise NotFound(f"Run {run_id} has no coefficient set {set_id}.")
+        if row["approved_by"]:
+            raise Conflict(f"Coefficient set {set_id} was already approved by "
+                           f"{row['approved_by']}.")
+        store_runs.approve_coefficient_set(conn, set_id, user.name)
+        store_users.audit(conn, user.name, "coefficients.approve", f"coefficient_set:{set_id}",
+                          {"run_id": run_id}, ip=client_address(request))
+    return run_detail(request, user, run_id)
+
+
+@router.post("/runs/{run_id}/reprocess")
+async def reprocess(
+    request: Request,
+    user: Engineer,
+    run_id: int,
+    iterations: Annotated[int, Form(ge=1, le=20)] = 6,
+    tolerance: Annotated[float, Form(gt=0)] = 0.01,
+) -> Response:
+    """Process the stored raw data again; the result is shown, never stored over the run's."""
+    db = database(request)
+    run = _load_run(request, run_id)
+    try:
+        rec = await asyncio.to_thread(run_recording, db, run_id)
+    except NoRecording as e:
+        raise NotFound(str(e)) from e
+    options = ProcessingOptions(max_iterations=iterations, tolerance=tolerance)
+    try:
+        new = await asyncio.to_thread(process, sequence_data(rec), rec.site, options)
+    except ValueError as e:
+        raise Conflict(f"Re-processing run {run_id} failed: {e}") from e
+    with db.write() as conn:
+        store_users.audit(conn, user.name, "run.reprocess", f"run:{run_id}",
+                          {"iterations": iterations, "tolerance": tolerance},
+                          ip=client_address(request))
+    limits, _ = limits_of(run["profile"])
+    original = (run["result"] or {})
+    solved = [c for c in run["coefficient_sets"] if c["kind"] == "solved"]
+    o_errors = solved[-1]["errors"] if solved else original.get("errors")
+    o_sigma = solved[-1]["sigma"] if solved else original.get("sigma")
+    old_rows = coefficient_rows(o_errors, o_sigma, limits) if o_errors else []
+    new_rows = coefficient_rows(new.errors, new.sigma, limits)
+    pairs = [(n, old_rows[i] if old_rows else None) for i, n in enumerate(new_rows)]
+    g = rec.site.gravity_mps2 or normal_gravity(rec.site.latitude_deg, rec.site.height_m)
+    return request.app.state.templates.render(request, "_reprocess.html", {
+        "pairs": pairs, "new": new, "original": original, "options": options,
+        "gravity": g, "run": run,
+    })
