@@ -21,6 +21,7 @@ from station.srt.attitude import (
 )
 from station.srt.earth import Site
 from station.srt.model import horizontal_axes
+from station.srt.params import N_PARAMS, PARAM_NAMES, ErrorMatrices
 from station.srt.rotation import skew
 from station.srt.sequences import Sequence
 
@@ -66,6 +67,8 @@ class SequenceMeasurement:
     u_down : (3,) nominal down in B_Strt.  gyro_bias : (3,) rad/s, estimated from the start
         window (in the compensated frame; zero when not estimated).
     c_end : (3, 3) C_BEnd^BStrt from the gyros.
+    h : (4, 24) the model of eqs. [3]-[5] linearised about this sequence's actual motion
+        (`data_sensitivity`).
     quality : window noise, stillness and counts (JSON-ready).
     """
 
@@ -79,6 +82,7 @@ class SequenceMeasurement:
     u_down: np.ndarray
     gyro_bias: np.ndarray
     c_end: np.ndarray
+    h: np.ndarray
     quality: dict[str, Any] = field(default_factory=dict)
 
     def as_dict(self) -> dict[str, Any]:
@@ -230,6 +234,10 @@ def measure(
         options.gyro_bias == "start_window",
     )
     cov = cov + np.eye(4) * model_floor_mps2**2
+    h_data = data_sensitivity(
+        c_mid, dth_c, dvv / dt_all[:, None], s_loc, e_loc, w_s, w_e, dt_all, u, h, g,
+        options.gyro_bias == "start_window",
+    )
 
     # Quality figures.
     rate_s = dth_c[s_loc] / dt_all[s_loc, None]
@@ -254,7 +262,7 @@ def measure(
     return SequenceMeasurement(
         key=key, sequence_id=seq.id, dA_H=dA_H, down_start=down_s, down_end=down_e,
         vector=vector, cov=cov, u_down=u_model, gyro_bias=bias, c_end=c_end_att,
-        quality=quality,
+        h=h_data, quality=quality,
     )
 
 
@@ -281,13 +289,7 @@ def noise_covariance(
     M_k = W_k C_k - [k in start] P / T_S, W_k the weight of increment k in (end average -
     start average), P = sum_j W_j C_j dt_j (the gyro-bias estimate's leverage).
     """
-    n = c.shape[0]
-    fw_s = np.zeros(n)
-    fw_s[s_loc] = w_s
-    fw_e = np.zeros(n)
-    fw_e[e_loc] = w_e
-    # W_k = (end weights at or after k) - (start weights at or after k)
-    big_w = np.cumsum(fw_e[::-1])[::-1] - np.cumsum(fw_s[::-1])[::-1]
+    big_w = _window_weight_vector(c.shape[0], s_loc, e_loc, w_s, w_e)
     sg2 = sig_gyro**2
     # sum_k W_k^2 C_k diag(sg2) C_k^T
     cs = c * np.sqrt(sg2)[None, None, :]
@@ -306,3 +308,99 @@ def noise_covariance(
     j_e = np.vstack([h @ proj, np.zeros((1, 3)), u[None, :]])
     j_phi = np.vstack([g * (h @ skew(u)), np.zeros((2, 3))])
     return j_s @ cov_as @ j_s.T + j_e @ cov_ae @ j_e.T + j_phi @ cov_phi @ j_phi.T
+
+
+def _window_weight_vector(n: int, s_loc: np.ndarray, e_loc: np.ndarray, w_s: np.ndarray,
+                          w_e: np.ndarray) -> np.ndarray:
+    """W_k: weight of increment k in (end-window average - start-window average) of the
+    attitude error, i.e. end weights at or after k minus start weights at or after k."""
+    fw_s = np.zeros(n)
+    fw_s[s_loc] = w_s
+    fw_e = np.zeros(n)
+    fw_e[e_loc] = w_e
+    return np.cumsum(fw_e[::-1])[::-1] - np.cumsum(fw_s[::-1])[::-1]
+
+
+def data_sensitivity(
+    c: np.ndarray,
+    dtheta: np.ndarray,
+    f: np.ndarray,
+    s_loc: np.ndarray,
+    e_loc: np.ndarray,
+    w_s: np.ndarray,
+    w_e: np.ndarray,
+    dt: np.ndarray,
+    u: np.ndarray,
+    h: np.ndarray,
+    g: float,
+    bias_from_start: bool,
+) -> np.ndarray:
+    """d(measurement vector)/d(parameters), shape (4, 24), about the actual motion.
+
+    The same first-order model as eqs. [3]-[5], but evaluated on the measured trajectory
+    instead of the nominal one: a residual gyro error E acting on increment k tilts the
+    analytic platform by C_k E dtheta_k from then on (phi = sum C_k E dtheta_k, eq. [3] in
+    sampled form, earth rate and the actual rotation angles and tilts included, and less
+    what the start-window gyro-bias estimate absorbs); a residual accelerometer error L
+    changes each window average by sum w_k C_k L f_k (eq. [4]). With nominal motion this
+    reproduces `model.sequence_sensitivity`; with real fixture errors it stays exact to
+    first order, which is what lets the iteration converge to the micro-radian level.
+
+    c : (N, 3, 3) C_B^BStrt mid-increment.  dtheta : (N, 3) rad.  f : (N, 3) m/s^2 specific
+    force in B.  Other arguments as in `noise_covariance`.
+    """
+    n = c.shape[0]
+    big_w = _window_weight_vector(n, s_loc, e_loc, w_s, w_e)
+    # Gyro: phi for E[a, b] = 1 is sum_k W_k C_k[:, a] dtheta_k[b] (less the bias leverage).
+    tg = np.einsum("k,kia,kb->iab", big_w, c, dtheta)
+    tga = np.einsum("k,kia,ka->ia", big_w, c, np.abs(dtheta))
+    if bias_from_start:
+        t_s = float(np.sum(dt[s_loc]))
+        p = np.einsum("k,kij->ij", big_w * dt, c)
+        s_sum = dtheta[s_loc].sum(axis=0) / t_s
+        s_abs = np.abs(dtheta[s_loc]).sum(axis=0) / t_s
+        tg = tg - np.einsum("ia,b->iab", p, s_sum)
+        tga = tga - p * s_abs[None, :]
+    # Accelerometer: window averages of C_k[:, a] f_k[b] (and |f|, and 1 for the bias).
+    def wsum(loc: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        cc, ff = c[loc], f[loc]
+        return (np.einsum("k,kia,kb->iab", w, cc, ff),
+                np.einsum("k,kia,ka->ia", w, cc, np.abs(ff)),
+                np.einsum("k,kia->ia", w, cc))
+    vs, vsa, vsb = wsum(s_loc, w_s)
+    ve, vea, veb = wsum(e_loc, w_e)
+
+    proj = h @ (np.eye(3) - np.outer(u, u))  # (2, 3): horizontal components
+    gux = g * (h @ skew(u))  # (2, 3): g u x phi, horizontal components
+    out = np.zeros((4, N_PARAMS))
+
+    def gyro_col(e: np.ndarray, asym: np.ndarray | None = None) -> np.ndarray:
+        phi = np.einsum("ab,iab->i", e, tg) if asym is None else tga @ asym
+        return np.concatenate([gux @ phi, [0.0, 0.0]])
+
+    def accel_col(e: np.ndarray | None = None, asym: np.ndarray | None = None,
+                  bias: np.ndarray | None = None) -> np.ndarray:
+        if e is not None:
+            da_s, da_e = np.einsum("ab,iab->i", e, vs), np.einsum("ab,iab->i", e, ve)
+        elif asym is not None:
+            da_s, da_e = vsa @ asym, vea @ asym
+        else:
+            da_s, da_e = vsb @ bias, veb @ bias
+        return np.concatenate([proj @ (da_e - da_s), [u @ da_s, u @ da_e]])
+
+    for j, name in enumerate(PARAM_NAMES):
+        unit = np.zeros(N_PARAMS)
+        unit[j] = 1.0
+        em = ErrorMatrices.from_vector(unit)
+        if name[0] == "k":
+            out[:, j] = (gyro_col(em.k_lin) if len(name) == 3
+                         else gyro_col(em.k_lin, np.diag(em.k_asym)))
+        elif name[0] == "n":
+            out[:, j] = gyro_col(em.k_mis)
+        elif name in ("lx", "ly", "lz"):
+            out[:, j] = accel_col(bias=em.l_bias)
+        elif name[0] == "l" and len(name) == 4:
+            out[:, j] = accel_col(asym=np.diag(em.l_asym))
+        else:
+            out[:, j] = accel_col(e=em.l_lin + em.l_mis)
+    return out

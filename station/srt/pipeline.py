@@ -11,7 +11,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from collections.abc import Sequence as SeqType
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
@@ -53,6 +53,9 @@ class ProcessingOptions:
     tolerance : stop when the largest update is below this many ppm / urad / ug.
     model_floor_mps2 : floor on every measurement's noise (what the model leaves out).
     alpha : significance level of the residual chi-square check.
+    sensitivity : "data" linearises eqs. [3]-[5] about each sequence's measured motion
+        (`measurements.data_sensitivity`); "nominal" uses the seed's model on the nominal
+        Table 1 geometry (`model.sequence_sensitivity`), the plain linear method.
     """
 
     measure: MeasureOptions = field(default_factory=MeasureOptions)
@@ -60,6 +63,7 @@ class ProcessingOptions:
     tolerance: float = 0.01
     model_floor_mps2: float = 2e-7
     alpha: float = 1e-3
+    sensitivity: Literal["data", "nominal"] = "data"
 
 
 @dataclass(frozen=True)
@@ -127,10 +131,17 @@ def measure_sequence(
 
 
 def solve_measurements(
-    measurements: SeqType[SequenceMeasurement], specs: SeqType[Sequence], g: float, alpha: float
+    measurements: SeqType[SequenceMeasurement],
+    specs: SeqType[Sequence],
+    g: float,
+    alpha: float,
+    sensitivity: str = "data",
 ) -> Solution:
     """Weighted least squares of the residual errors over the given measurements."""
-    h = np.vstack([sequence_sensitivity(s, g) for s in specs])
+    if sensitivity == "data":
+        h = np.vstack([m.h for m in measurements])
+    else:
+        h = np.vstack([sequence_sensitivity(s, g) for s in specs])
     y = np.concatenate([m.vector for m in measurements])
     return solve(h, y, [m.cov for m in measurements], alpha)
 
@@ -170,7 +181,7 @@ def process(
             done += 1
             if progress:
                 progress(done / total, f"iteration {it}: sequence {s.spec.id}")
-        sol = solve_measurements(meas, specs, g, options.alpha)
+        sol = solve_measurements(meas, specs, g, options.alpha, options.sensitivity)
         mean_bias = np.mean([m.gyro_bias for m in meas], axis=0)
         coef = coef.updated(sol.x, mean_bias)
         step = float(np.max(np.abs(sol.x / DISPLAY_SCALE)))
