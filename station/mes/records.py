@@ -203,8 +203,14 @@ def _run_limits(run_row: sqlite3.Row) -> RunLimits:
 
 
 def run_record(conn: sqlite3.Connection, run_id: int) -> dict[str, Any] | None:
-    """The full record of run `run_id`, or None if there is no such run."""
-    conn.execute("BEGIN")  # one snapshot for all the reads below
+    """The full record of run `run_id`, or None if there is no such run.
+
+    Works on a reader connection (one snapshot for all its reads) and inside a write
+    transaction (e.g. the one finishing the run, to build its outbox payload).
+    """
+    if conn.in_transaction:
+        return _run_record(conn, run_id)
+    conn.execute("BEGIN")
     try:
         return _run_record(conn, run_id)
     finally:
