@@ -86,6 +86,7 @@ class SerialImuReader(ImuStream):
         self._connected = False
         self._ever_connected = False
         self._last_error: str | None = None
+        self._loss: str | None = None  # why the link is down, until it is re-opened
         self._last_packet_at: float | None = None
         self._rate_before_loss: float | None = None
         self._window: deque[tuple[float, int]] = deque()
@@ -150,8 +151,9 @@ class SerialImuReader(ImuStream):
                     loop, lambda: _Link(self), port, baudrate=self.settings.baud
                 )
             except (serial.SerialException, OSError, ValueError) as e:
+                lost = f"{self._loss} and " if self._loss else ""
                 self._last_error = (
-                    f"cannot open IMU port {port}: {e}; check the cable and the port "
+                    f"{lost}cannot open IMU port {port}: {e}; check the cable and the port "
                     f"setting; retrying in {delay:.1f} s"
                 )
                 await asyncio.sleep(delay)
@@ -166,19 +168,23 @@ class SerialImuReader(ImuStream):
                 self._reconnects += 1
                 self._reconnect_pending = self._last_counter is not None
                 self._last_error = (
-                    f"IMU link {port} re-opened after a loss (reconnect {self._reconnects})"
+                    f"{self._loss}; re-opened (reconnect {self._reconnects})"
                 )
+                self._loss = None
             self._ever_connected = True
             delay = self.reconnect_initial_s
             exc = await link.lost
+            # The rate over the connection's own time span, so measured before marking it
+            # closed; it sizes the gap across the outage (see _estimate_step).
+            self._rate_before_loss = self._rate(time.monotonic()) or None
             self._connected = False
             self._transport = None
             if self._stopping:
                 break
             self._disconnects += 1
-            self._rate_before_loss = self._rate(time.monotonic()) or None
             why = exc if exc is not None else "closed by the other end"
-            self._last_error = f"IMU link {port} lost ({why}); reconnecting"
+            self._loss = f"IMU link {port} lost ({why})"
+            self._last_error = f"{self._loss}; reconnecting"
 
     # -- data -----------------------------------------------------------------------------
 

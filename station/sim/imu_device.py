@@ -281,12 +281,21 @@ class SimulatedImu:
             self._thread.start()
         return address
 
-    def stop(self) -> None:
-        """Stop producing and close the link."""
+    def halt(self, drain_s: float = 2.0) -> None:
+        """Stop producing; keep sending what is queued for up to `drain_s` wall seconds.
+        The link stays open, so a reader can take the last bytes."""
         self._stop.set()
         if self._thread is not None:
             self._thread.join(5.0)
             self._thread = None
+        deadline = time.monotonic() + drain_s
+        while self._pending and time.monotonic() < deadline and self._down_until is None:
+            self._flush(time.monotonic())
+            time.sleep(self.tick_s)
+
+    def stop(self) -> None:
+        """Stop producing (sending what is queued) and close the link."""
+        self.halt()
         self.link.close()
 
     @property

@@ -1,0 +1,91 @@
+"""`srt-station imu monitor`: live packet rate and link health of an IMU, for technicians."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import sys
+import time
+
+from station.cli import CommandError
+from station.imu.reader import SerialImuReader
+from station.imu.settings import CODECS, ImuSettings
+from station.imu.stream import ImuStats
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("imu", help="IMU serial link tools (monitor)")
+    cmds = p.add_subparsers(dest="imu_command", metavar="ACTION", required=True)
+    m = cmds.add_parser(
+        "monitor", help="show the IMU packet rate and link health (CRC errors, gaps, resyncs)"
+    )
+    m.add_argument("--port", required=True,
+                   help="serial device, pty path or socket://127.0.0.1:PORT")
+    m.add_argument("--codec", choices=CODECS, default="kvh1750", help="message format")
+    m.add_argument("--baud", type=int, default=921600, help="line rate (default 921600)")
+    m.add_argument("--rate", type=float, default=1000.0,
+                   help="the IMU's sample rate, Hz (default 1000)")
+    m.add_argument("--seconds", type=float, default=None,
+                   help="stop after this many seconds (default: until Ctrl-C; 5 with --json)")
+    m.add_argument("--json", action="store_true",
+                   help="print one JSON object with the statistics at the end, nothing else")
+    m.set_defaults(func=_monitor)
+
+
+def _line(s: ImuStats) -> str:
+    state = "connected" if s.connected else "NOT CONNECTED"
+    health = "ok" if not (s.crc_errors or s.missing or s.resyncs) else "FAULTS"
+    text = (
+        f"{state:13} {s.rate_hz:8.1f} Hz  packets {s.packets:9d}  crc {s.crc_errors:5d}  "
+        f"missing {s.missing:6d}  resyncs {s.resyncs:4d}  garbage {s.garbage_bytes:7d} B  "
+        f"reconnects {s.reconnects:3d}  {health}"
+    )
+    if s.last_error and not s.connected:
+        text += f"  | {s.last_error}"
+    return text
+
+
+async def _run(settings: ImuSettings, seconds: float | None, live: bool) -> ImuStats:
+    reader = SerialImuReader(settings)
+    await reader.start()
+    start = time.monotonic()
+    tty = sys.stdout.isatty()
+    try:
+        while seconds is None or time.monotonic() - start < seconds:
+            await asyncio.sleep(min(0.5, seconds - (time.monotonic() - start))
+                                if seconds is not None else 0.5)
+            if live:
+                text = _line(reader.stats)
+                if tty:
+                    sys.stdout.write("\r" + text[:200].ljust(200))
+                else:
+                    sys.stdout.write(text + "\n")
+                sys.stdout.flush()
+    finally:
+        stats = reader.stats
+        await reader.stop()
+        if live and tty:
+            sys.stdout.write("\n")
+    return stats
+
+
+def _monitor(args: argparse.Namespace) -> int:
+    try:
+        settings = ImuSettings(
+            port=args.port, baud=args.baud, codec=args.codec, sample_rate_hz=args.rate
+        )
+    except ValueError as e:
+        raise CommandError(str(e)) from e
+    seconds = args.seconds if args.seconds is not None else (5.0 if args.json else None)
+    if seconds is not None and seconds <= 0:
+        raise CommandError(f"--seconds must be positive, got {seconds}")
+    stats = asyncio.run(_run(settings, seconds, live=not args.json))
+    if stats.packets == 0 and stats.reconnects == 0 and not stats.connected:
+        # The reader's message ends with its retry plan, which is over now.
+        message = (stats.last_error or f"cannot open IMU port {args.port}").split("; retrying")[0]
+        raise CommandError(message)
+    if args.json:
+        out = {"port": args.port, "codec": args.codec, "seconds": seconds, **stats.as_dict()}
+        print(json.dumps(out))
+    return 0
