@@ -92,7 +92,7 @@ def login(
         store_users.purge_expired_sessions(conn)
     response = RedirectResponse(safe_next(next), 303)
     response.set_cookie(
-        SESSION_COOKIE, token, max_age=int(settings.session_ttl_s), httponly=True,
+        SESSION_COOKIE, token, max_age=max(1, round(settings.session_ttl_s)), httponly=True,
         samesite="lax", secure=settings.cookie_secure, path="/",
     )
     response.delete_cookie(LOGIN_CSRF_COOKIE, path="/login")
