@@ -27,7 +27,8 @@ from dataclasses import dataclass, field
 from typing import Protocol
 
 from pymodbus.constants import ExcCodes
-from pymodbus.server import ModbusTcpServer
+from pymodbus.framer import FramerType
+from pymodbus.server import ModbusSerialServer, ModbusTcpServer
 from pymodbus.simulator import DataType, SimData, SimDevice
 
 from station.fixture import registers as R
@@ -161,11 +162,17 @@ class SimulatedFixture:
         config: SimFixtureConfig | None = None,
         host: str = "127.0.0.1",
         port: int = 0,
+        serial_port: str | None = None,
+        baudrate: int = 115200,
     ) -> None:
+        """Modbus TCP on host:port (port 0: an ephemeral port), or Modbus RTU on the serial
+        device `serial_port` when given (e.g. one end of a pseudo-terminal pair)."""
         self.cfg = config or SimFixtureConfig()
         self.now = time_source
         self.host = host
         self._port = port
+        self.serial_port = serial_port
+        self.baudrate = baudrate
         self.axes = {
             "inner": _AxisController("inner", fixture.inner, self.cfg),
             "outer": _AxisController("outer", fixture.outer, self.cfg),
@@ -178,13 +185,28 @@ class SimulatedFixture:
         #: Fault injection: every request is answered this many wall seconds late.
         self.response_delay_s = 0.0
         self.requests = 0
-        self._server: ModbusTcpServer | None = None
+        self._server: ModbusTcpServer | ModbusSerialServer | None = None
         self._tick_task: asyncio.Task | None = None
+
+    @classmethod
+    def for_model(
+        cls, model, config: SimFixtureConfig | None = None, host: str = "127.0.0.1",
+        port: int = 0,
+    ) -> SimulatedFixture:  # fmt: skip
+        """The fixture of a station.sim.physics.PhysicsModel, commanding its axes at
+        `model.command_time()` so that IMU samples already generated never change."""
+        return cls(model.fixture, model.command_time, config, host=host, port=port)
 
     # -- life cycle ------------------------------------------------------------------------
 
     async def start(self) -> SimulatedFixture:
-        self._server = ModbusTcpServer(self._device(), address=(self.host, self._port))
+        if self.serial_port is None:
+            self._server = ModbusTcpServer(self._device(), address=(self.host, self._port))
+        else:
+            self._server = ModbusSerialServer(
+                self._device(), port=self.serial_port, framer=FramerType.RTU,
+                baudrate=self.baudrate,
+            )  # fmt: skip
         await self._server.serve_forever(background=True)
         self._tick_task = asyncio.get_running_loop().create_task(
             self._tick_loop(), name="sim-fixture-tick"
@@ -213,6 +235,8 @@ class SimulatedFixture:
         """The TCP port listened on (the ephemeral one when constructed with port=0)."""
         if self._server is None or self._server.transport is None:
             raise RuntimeError("the simulated fixture is not running")
+        if self.serial_port is not None:
+            raise RuntimeError(f"the simulated fixture is on {self.serial_port}, not TCP")
         return self._server.transport.sockets[0].getsockname()[1]
 
     def drop_connections(self) -> None:
