@@ -31,6 +31,9 @@ GyroBiasMode = Literal["start_window", "none"]
 
 #: Fewest samples a window may hold.
 MIN_WINDOW_SAMPLES = 10
+#: Floor on the noise of a window's mean gyro rate when it is used to find the azimuth of
+#: the earth-rate frame: what bias drift between the windows may leave, rad/s.
+HEADING_RATE_FLOOR_RADPS = 2e-10
 
 
 class MeasurementError(ValueError):
@@ -48,6 +51,10 @@ class MeasureOptions:
         compensation coefficients.
     level : level the earth-rate frame C_NED^BStrt with the start window's specific force.
     coning : add the two-sample coning correction to the angle increments.
+    heading_sigma_rad : uncertainty of the azimuth of the earth-rate frame C_NED^BStrt
+        (fixture heading, IMU mounting, axis angle errors; levelling removes only the
+        tilt). Its effect on each sequence is added to the measurement covariance, which
+        is the same as estimating a per-sequence azimuth error with that prior.
     """
 
     averaging: Averaging = "mean"
@@ -55,6 +62,7 @@ class MeasureOptions:
     gyro_bias: GyroBiasMode = "start_window"
     level: bool = True
     coning: bool = False
+    heading_sigma_rad: float = 3e-3
 
 
 @dataclass(frozen=True)
@@ -234,6 +242,23 @@ def measure(
         options.gyro_bias == "start_window",
     )
     cov = cov + np.eye(4) * model_floor_mps2**2
+    # Azimuth of the earth-rate frame (levelling fixes only its tilt): estimated from the
+    # end window's gyro average where the rotation makes it visible, else its prior.
+    j_psi = heading_sensitivity(c_all, s_loc, e_loc, w_s, w_e, dt_all, u, h, g, w_ie,
+                                options.gyro_bias == "start_window")
+    psi, var_psi = 0.0, options.heading_sigma_rad**2
+    if options.gyro_bias == "start_window" and var_psi > 0:
+        c_e = quat_to_matrix(q[e_loc]).mean(axis=0)
+        w_end = dth_c[e_loc].sum(axis=0) / float(np.sum(dt_all[e_loc]))
+        z = w_end - c_e.T @ w_ie
+        j_z = (c_e.T - np.eye(3)) @ np.cross(u, w_ie)
+        var_z = sig_g**2 * (1.0 / s_loc.size + 1.0 / e_loc.size) / dt_mean**2
+        var_z = var_z + HEADING_RATE_FLOOR_RADPS**2
+        info = float(np.sum(j_z**2 / var_z)) + 1.0 / var_psi
+        psi = float(np.sum(j_z * z / var_z)) / info
+        var_psi = 1.0 / info
+    vector = vector - psi * j_psi
+    cov = cov + var_psi * np.outer(j_psi, j_psi)
     h_data = data_sensitivity(
         c_mid, dth_c, dvv / dt_all[:, None], s_loc, e_loc, w_s, w_e, dt_all, u, h, g,
         options.gyro_bias == "start_window",
@@ -258,6 +283,8 @@ def measure(
         "end_window_rotation_rad": float(drift),
         "tilt_from_nominal_rad": float(np.arccos(np.clip(u_nom @ u_meas, -1.0, 1.0))),
         "gravity_residual_mps2": float(np.linalg.norm(a_s) - g),
+        "heading_error_rad": psi,
+        "heading_sigma_rad": float(np.sqrt(var_psi)),
     }
     return SequenceMeasurement(
         key=key, sequence_id=seq.id, dA_H=dA_H, down_start=down_s, down_end=down_e,
@@ -404,3 +431,32 @@ def data_sensitivity(
         else:
             out[:, j] = accel_col(e=em.l_lin + em.l_mis)
     return out
+
+
+def heading_sensitivity(
+    c: np.ndarray,
+    s_loc: np.ndarray,
+    e_loc: np.ndarray,
+    w_s: np.ndarray,
+    w_e: np.ndarray,
+    dt: np.ndarray,
+    u: np.ndarray,
+    h: np.ndarray,
+    g: float,
+    w_ie: np.ndarray,
+    bias_from_start: bool,
+) -> np.ndarray:
+    """d(measurement vector)/d(azimuth error of C_NED^BStrt), shape (4,), m/s^2 per rad.
+
+    An azimuth error psi leaves an earth-rate error dw = psi (u x w_ie), constant in the
+    start frame, in eq. [2]. When the start window's gyro average sets the bias, that
+    absorbs dw in the start orientation only, so the platform drifts at (I - C(t)) dw;
+    otherwise at dw. The measurement sees g u x (end minus start average of the drift).
+    """
+    big_w = _window_weight_vector(c.shape[0], s_loc, e_loc, w_s, w_e)
+    dw = np.cross(u, w_ie)
+    lever = np.sum(big_w * dt) * np.eye(3)
+    if bias_from_start:
+        lever = lever - np.einsum("k,kij->ij", big_w * dt, c)
+    phi = lever @ dw
+    return np.concatenate([g * (h @ np.cross(u, phi)), [0.0, 0.0]])

@@ -1,0 +1,144 @@
+"""`srt-station process RECORDING.npz`: calibrate offline from a recording (INTERFACES.md 2)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from station.cli import CommandError
+from station.progress import Progress
+from station.recording import Recording, RecordingError, load_recording
+from station.srt.compensation import CoefficientSet
+from station.srt.measurements import MeasurementError, MeasureOptions
+from station.srt.params import DISPLAY_SCALE, PARAM_NAMES, vector_from_dict
+from station.srt.pipeline import ProcessingOptions, ProcessResult, SequenceData, process
+from station.srt.report import parameter_table
+from station.srt.solver import SolveError
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "process",
+        help="calibrate from a recording (.npz) offline",
+        description="Measure every sequence of a recording, solve and iterate; print the "
+        "24 SRT errors of the recorded data with their one-sigma uncertainty.",
+    )
+    p.add_argument("recording", help="recording file (INTERFACES.md section 1)")
+    p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    p.add_argument("--iterations", type=int, default=6, metavar="N",
+                   help="re-processing passes at most (1 = the plain linear method; default 6)")
+    p.add_argument("--coefficients", metavar="FILE",
+                   help="JSON coefficient set to start from (default nominal)")
+    p.add_argument("--coefficients-out", metavar="FILE",
+                   help="write the new coefficient set (JSON) to FILE")
+    p.add_argument("--truth", metavar="FILE",
+                   help="truth JSON of a simulated unit (from `simulate --truth-out`): "
+                   "also print the difference")
+    p.add_argument("--averaging", choices=("mean", "average_of_averages"), default="mean")
+    p.add_argument("--down-form", choices=("norm", "projection"), default="norm",
+                   help="down measurement: g - |a| (default) or u_Dwn . a + g")
+    p.add_argument("--gyro-bias", choices=("start_window", "none"), default="start_window",
+                   help="estimate each sequence's gyro bias from its start window (default)")
+    p.add_argument("--no-level", action="store_true",
+                   help="do not level the earth-rate frame with the start window")
+    p.add_argument("--coning", action="store_true", help="apply the coning correction")
+    p.add_argument("--sensitivity", choices=("data", "nominal"), default="data",
+                   help="linearise about the measured motion (default) or the nominal one")
+    p.set_defaults(func=run)
+
+
+def sequence_data(rec: Recording) -> list[SequenceData]:
+    """The processing inputs of every sequence of a recording."""
+    return [
+        SequenceData(s.key, s.spec, s.t, s.dtheta, s.dv, s.start_window_s, s.end_window_s,
+                     s.rate_dps)
+        for s in rec.sequences
+    ]
+
+
+def _read_json(path: str, what: str) -> Any:
+    try:
+        return json.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise CommandError(f"{what} file {path} not found") from None
+    except (OSError, ValueError) as e:
+        raise CommandError(f"{what} file {path} is not readable JSON: {e}") from None
+
+
+def options_from_args(args: argparse.Namespace) -> ProcessingOptions:
+    if args.iterations < 1:
+        raise CommandError("--iterations must be at least 1")
+    return ProcessingOptions(
+        measure=MeasureOptions(
+            averaging=args.averaging, down_form=args.down_form, gyro_bias=args.gyro_bias,
+            level=not args.no_level, coning=args.coning,
+        ),
+        max_iterations=args.iterations,
+        sensitivity=args.sensitivity,
+    )
+
+
+def result_json(result: ProcessResult) -> dict[str, Any]:
+    """The INTERFACES.md section 2 object: errors, sigma, gyro_bias_radps, iterations,
+    residual_rms_mps2, sequences (plus chi-square fields and the coefficient set)."""
+    return result.as_dict()
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        rec = load_recording(args.recording)
+    except RecordingError as e:
+        raise CommandError(str(e)) from None
+    options = options_from_args(args)
+    start = None
+    if args.coefficients:
+        try:
+            start = CoefficientSet.from_dict(_read_json(args.coefficients, "coefficients"))
+        except ValueError as e:
+            raise CommandError(f"coefficients file {args.coefficients}: {e}") from None
+    truth = None
+    if args.truth:
+        t = _read_json(args.truth, "truth")
+        truth = t.get("errors") if isinstance(t, dict) else None
+        if not isinstance(truth, dict):
+            raise CommandError(f"truth file {args.truth} has no 'errors' object")
+    data = sequence_data(rec)
+    try:
+        with Progress("processing", 1.0, enabled=not args.json) as bar:
+            result = process(data, rec.site, options, start,
+                             progress=lambda f, note: bar.update(f, note))
+    except (MeasurementError, SolveError) as e:
+        raise CommandError(f"{args.recording}: {e}") from None
+    if args.coefficients_out:
+        Path(args.coefficients_out).write_text(json.dumps(result.coefficients.as_dict(), indent=2))
+    if args.json:
+        out = result_json(result)
+        if truth is not None:
+            out["truth_difference"] = {n: out["errors"][n] - float(truth.get(n, 0.0))
+                                       for n in PARAM_NAMES}
+        json.dump(out, sys.stdout)
+        sys.stdout.write("\n")
+        return 0
+    print(f"recording {args.recording}: unit {rec.serial}, {len(data)} sequences, "
+          f"{rec.sample_rate_hz:g} Hz, g = {rec.site.g:.6f} m/s^2")
+    print(parameter_table(result.errors, result.sigma, truth))
+    b = result.gyro_bias_radps
+    print(f"gyro bias (mean of sequences): {np.rad2deg(b['bx']) * 3600:+.4f} "
+          f"{np.rad2deg(b['by']) * 3600:+.4f} {np.rad2deg(b['bz']) * 3600:+.4f} deg/h")
+    verdict = "consistent" if result.consistent else "INCONSISTENT with the model"
+    print(f"iterations {result.iterations} ({'converged' if result.converged else 'not converged'}"
+          f"), residual rms {result.residual_rms_mps2:.3e} m/s^2, chi2 {result.chi2:.1f} on "
+          f"{result.dof} dof (p = {result.p_value:.3g}): {verdict}")
+    if result.fixed:
+        print("not observable from these sequences (held at zero): " + ", ".join(result.fixed))
+    if truth is not None:
+        diff = (vector_from_dict(result.errors) - vector_from_dict(
+            {k: float(v) for k, v in truth.items() if k in PARAM_NAMES})) / DISPLAY_SCALE
+        print(f"difference from truth: max {np.max(np.abs(diff)):.3f}, rms "
+              f"{np.sqrt(np.mean(diff**2)):.3f} ppm / urad / ug")
+    return 0
