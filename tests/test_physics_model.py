@@ -170,3 +170,25 @@ def test_random_unit_and_grades():
     assert GRADES["navigation"].noise.arw_rad_per_sqrt_s == pytest.approx(
         0.002 * np.pi / 180 / 60
     )
+
+
+def test_dv_during_motion_matches_a_fine_reference_integral():
+    m = _model(imperfections=FixtureImperfections.random(1e-3, 9), rate=100.0)
+    # breakpoints at awkward times, not on the sample grid
+    m.fixture.outer.move_absolute(0.2003, -90.0, 33.0, 77.0)
+    m.fixture.inner.move_absolute(0.4567, 180.0, 50.0, 91.0, 45.0)
+    t, _, dv = m.generate(m.samples_until(6.0))
+    edges = np.concatenate([[0.0], t])
+    sub = 200  # midpoint rule on 200 sub-steps per increment: error ~ (dt/sub)^2 f''
+    h = np.diff(edges)[:, None] / sub
+    tm = edges[:-1, None] + h * (np.arange(sub)[None, :] + 0.5)
+    c = m.fixture.c_b_f(tm.reshape(-1)).reshape(len(t), sub, 3, 3)
+    ref = -SITE.g * (c[:, :, 2, :] * h[:, :, None]).sum(axis=1)
+    assert np.abs(dv - ref).max() < 1e-9
+
+
+def test_generate_zero_samples_is_empty():
+    m = _model(noise=GRADES["tactical"].noise)
+    t, dtheta, dv = m.generate(0)
+    assert t.shape == (0,) and dtheta.shape == (0, 3) and dv.shape == (0, 3)
+    assert m.time == 0.0

@@ -10,6 +10,7 @@ Angles are the commanded (encoder) angles in degrees; imperfections live in Fixt
 from __future__ import annotations
 
 import math
+import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -50,12 +51,16 @@ class Axis:
         self._target: float | None = float(initial_deg)
         self._last_command = float(t0)
         self._arrays: tuple[np.ndarray, ...] | None = None
+        # A command re-plans in several steps; evaluation in another thread (an IMU
+        # simulator generating in an executor) must see the plan before or after, whole.
+        self._lock = threading.RLock()
 
     # -- evaluation -----------------------------------------------------------------------
     def _segments(self) -> tuple[np.ndarray, ...]:
-        if self._arrays is None:
-            self._arrays = tuple(np.array(x) for x in (self._t, self._p, self._v, self._a))
-        return self._arrays
+        with self._lock:
+            if self._arrays is None:
+                self._arrays = tuple(np.array(x) for x in (self._t, self._p, self._v, self._a))
+            return self._arrays
 
     def evaluate(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Commanded angle (deg) and rate (deg/s) at times t, arrays of the shape of t."""
@@ -66,6 +71,10 @@ class Axis:
         return ps[i] + vs[i] * dt + 0.5 * as_[i] * dt * dt, vs[i] + as_[i] * dt
 
     def state(self, t: float) -> AxisState:
+        with self._lock:
+            return self._state(t)
+
+    def _state(self, t: float) -> AxisState:
         pos, vel = self.evaluate(np.array([float(t)]))
         i = max(0, int(np.searchsorted(self._segments()[0], t, side="right")) - 1)
         moving = t < self._end
@@ -76,6 +85,10 @@ class Axis:
             moving=moving,
             target_deg=self._target,
         )
+
+    def breakpoints(self) -> np.ndarray:
+        """Start times of the motion segments (where the acceleration may jump), s."""
+        return self._segments()[0]
 
     @property
     def motion_end(self) -> float:
@@ -170,10 +183,12 @@ class Axis:
         vmax = _positive(vel_dps, "velocity (deg/s)")
         acc = _positive(acc_dps2, "acceleration (deg/s^2)")
         dec = acc if dec_dps2 is None else _positive(dec_dps2, "deceleration (deg/s^2)")
-        p, v = self._begin(t)
-        self._end = self._plan_to(float(t), p, v, target, vmax, acc, dec)
-        self._target = target
-        return self._end
+        with self._lock:
+            p, v = self._begin(t)
+            self._end = self._plan_to(float(t), p, v, target, vmax, acc, dec)
+            self._target = target
+            self._arrays = None
+            return self._end
 
     def move_relative(
         self,
@@ -184,8 +199,9 @@ class Axis:
         dec_dps2: float | None = None,
     ) -> float:
         """Move by `delta_deg` from the angle at time t; returns the planned arrival time."""
-        pos = float(self.evaluate(np.array([float(t)]))[0][0])
-        return self.move_absolute(t, pos + float(delta_deg), vel_dps, acc_dps2, dec_dps2)
+        with self._lock:
+            pos = float(self.evaluate(np.array([float(t)]))[0][0])
+            return self.move_absolute(t, pos + float(delta_deg), vel_dps, acc_dps2, dec_dps2)
 
     def run_at_rate(self, t: float, rate_dps: float, acc_dps2: float) -> None:
         """Change rate to `rate_dps` (signed) with `acc_dps2` and keep turning."""
@@ -193,8 +209,11 @@ class Axis:
         if not math.isfinite(rate):
             raise ValueError(f"rate must be finite, got {rate_dps!r}")
         acc = _positive(acc_dps2, "acceleration (deg/s^2)")
+        with self._lock:
+            self._run_at_rate(float(t), rate, acc)
+
+    def _run_at_rate(self, t: float, rate: float, acc: float) -> None:
         p, v = self._begin(t)
-        t = float(t)
         dv = rate - v
         if abs(dv) > 0.0:
             ta = abs(dv) / acc
@@ -205,12 +224,16 @@ class Axis:
         self._push(t, p, rate, 0.0)
         self._end = math.inf if rate != 0.0 else t
         self._target = None if rate != 0.0 else p
+        self._arrays = None
 
     def stop(self, t: float, dec_dps2: float) -> float:
         """Decelerate to rest from time t; returns the time it stands still."""
         dec = _positive(dec_dps2, "deceleration (deg/s^2)")
+        with self._lock:
+            return self._stop(float(t), dec)
+
+    def _stop(self, t: float, dec: float) -> float:
         p, v = self._begin(t)
-        t = float(t)
         if v != 0.0:
             tb = abs(v) / dec
             a = -math.copysign(dec, v)
@@ -220,4 +243,5 @@ class Axis:
         self._push(t, p, 0.0, 0.0)
         self._end = t
         self._target = p
+        self._arrays = None
         return t

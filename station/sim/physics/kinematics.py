@@ -74,10 +74,30 @@ def true_increments(
     rel = np.swapaxes(c[:-1], -1, -2) @ earth_turn @ c[1:]
     dtheta = log_rotation(rel)
 
-    half = 0.5 * dt
-    mid = times[:-1] + half
-    nodes = mid[:, None] + half[:, None] * _GL_X[None, :]  # (N, 3 nodes)
-    c_nodes = fixture.c_b_f(nodes.reshape(-1)).reshape(len(dt), len(_GL_X), 3, 3)
-    down_b = c_nodes[:, :, 2, :]  # C_B^F^T z_F = third row of C_B^F
-    dv = -site.g * np.einsum("j,njk->nk", _GL_W, down_b) * half[:, None]
+    dv = _specific_force_integral(site.g, fixture, times[:-1], times[1:])
+    # The fixture acceleration jumps at motion breakpoints, where the integrand is not
+    # smooth: integrate the few increments that contain one piecewise, so dv stays exact.
+    bps = np.concatenate([fixture.inner.breakpoints(), fixture.outer.breakpoints()])
+    bps = np.unique(bps[(bps > times[0]) & (bps < times[-1])])
+    if len(bps):
+        k = np.searchsorted(times, bps, side="left") - 1
+        inside = times[k] < bps  # a breakpoint on a sample time needs no split
+        for kk in np.unique(k[inside]):
+            edges = np.concatenate([[times[kk]], bps[k == kk], [times[kk + 1]]])
+            dv[kk] = _specific_force_integral(site.g, fixture, edges[:-1], edges[1:]).sum(axis=0)
     return dtheta, dv
+
+
+def _specific_force_integral(
+    g: float, fixture: FixtureTruth, t0: np.ndarray, t1: np.ndarray
+) -> np.ndarray:
+    """Integral of f^B = -g C_B^F(t)^T z_F over each (t0, t1], shape (N, 3), m/s.
+
+    Three-point Gauss-Legendre: exact to rounding for the smooth motion inside a segment.
+    """
+    half = 0.5 * (t1 - t0)
+    mid = t0 + half
+    nodes = mid[:, None] + half[:, None] * _GL_X[None, :]  # (N, 3 nodes)
+    c_nodes = fixture.c_b_f(nodes.reshape(-1)).reshape(len(t0), len(_GL_X), 3, 3)
+    down_b = c_nodes[:, :, 2, :]  # C_B^F^T z_F = third row of C_B^F
+    return -g * np.einsum("j,njk->nk", _GL_W, down_b) * half[:, None]

@@ -7,6 +7,7 @@ because a command never takes effect before `model.time`.
 
 from __future__ import annotations
 
+import threading
 from typing import Protocol
 
 import numpy as np
@@ -55,6 +56,10 @@ class PhysicsModel:
         self.count = 0  # samples generated so far
         #: Optional pacing clock (SimClock); command_time() never precedes its now().
         self.clock: Clock | None = None
+        # generate() may run in an executor thread while commands arrive on the event loop:
+        # the lock guards the count and the time up to which samples are being computed.
+        self._lock = threading.Lock()
+        self._reserved_until = self.t0
         self._matrices = unit.matrices()
         self._noise = NoiseStream(noise, rate, seed) if noise is not None else None
 
@@ -72,10 +77,13 @@ class PhysicsModel:
         return self.t0 + k / self.sample_rate_hz
 
     def command_time(self) -> float:
-        """When a command received now takes effect: never before the last sample's end."""
-        if self.clock is None:
-            return self.time
-        return max(self.time, float(self.clock.now()))
+        """When a command received now takes effect: never before the end of the samples
+        generated (or being generated), nor before the pacing clock's now()."""
+        with self._lock:
+            t = max(self.time, self._reserved_until)
+        if self.clock is not None:
+            t = max(t, float(self.clock.now()))
+        return t
 
     def samples_until(self, t: float) -> int:
         """Number of further samples needed for `time` to reach at least t."""
@@ -87,8 +95,10 @@ class PhysicsModel:
         n = int(n)
         if n < 0:
             raise ValueError(f"cannot generate a negative number of samples ({n})")
-        k = self.count + np.arange(n + 1)
-        times = self.t0 + k / self.sample_rate_hz
+        with self._lock:
+            k = self.count + np.arange(n + 1)
+            times = self.t0 + k / self.sample_rate_hz
+            self._reserved_until = float(times[-1])
         dtheta_true, dv_true = true_increments(self.site, self.fixture, times)
         bias: np.ndarray = self.unit.gyro_bias_radps
         if self._noise is not None:
@@ -98,7 +108,8 @@ class PhysicsModel:
         if self._noise is not None:
             dtheta += gyro_noise
             dv += accel_noise
-        self.count += n
+        with self._lock:
+            self.count += n
         return times[1:], dtheta, dv
 
     def c_b_i(self, t: np.ndarray) -> np.ndarray:
