@@ -251,6 +251,8 @@ async def test_commands_refused_with_reason(fx):
         await fx.move_absolute("inner", 10.0, VEL, ACC)
     with pytest.raises(ValueError, match="must be > 0"):
         await fx.move_relative("inner", 10.0, 0.0, ACC)
+    with pytest.raises(ValueError, match="takes one fixture axis"):
+        await fx.move_relative("both", 10.0, VEL, ACC)
     # A refused command leaves the link usable.
     await fx.move_relative("inner", 10.0, VEL, ACC)
     st = await fx.wait_in_position("inner", timeout_s=5)
