@@ -171,6 +171,7 @@ def measure(
     site: Site,
     options: MeasureOptions = MeasureOptions(),
     model_floor_mps2: float = 0.0,
+    known_noise: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> SequenceMeasurement:
     """Measure one sequence (eq. [1]) from compensated increments.
 
@@ -178,6 +179,8 @@ def measure(
     start_window, end_window : (t0, t1) s on the same clock as t.
     model_floor_mps2 : a floor added to every measurement's standard deviation for what the
         linear model leaves out; it keeps noise-free data from getting infinite weight.
+    known_noise : (gyro, accel) per-sample white-noise std, (3,) rad and (3,) m/s, to use
+        instead of the windows' own scatter (test design on synthetic data).
     """
     g = site.g
     s_idx = window_indices(t, start_window, f"sequence {key}: start")
@@ -233,8 +236,11 @@ def measure(
     vector = np.array([h[0] @ dA_H, h[1] @ dA_H, down_s, down_e])
 
     # Noise, from the windows' own scatter.
-    sig_g = np.sqrt(0.5 * (_noise_std(dth_c[s_loc]) ** 2 + _noise_std(dth_c[e_loc]) ** 2))
-    sig_a = np.sqrt(0.5 * (_noise_std(dvv[s_loc]) ** 2 + _noise_std(dvv[e_loc]) ** 2))
+    if known_noise is None:
+        sig_g = np.sqrt(0.5 * (_noise_std(dth_c[s_loc]) ** 2 + _noise_std(dth_c[e_loc]) ** 2))
+        sig_a = np.sqrt(0.5 * (_noise_std(dvv[s_loc]) ** 2 + _noise_std(dvv[e_loc]) ** 2))
+    else:
+        sig_g, sig_a = (np.broadcast_to(np.asarray(x, dtype=float), (3,)) for x in known_noise)
     dt_mean = float(np.mean(dt_all))
     c_all = quat_to_matrix(q)
     cov = noise_covariance(
