@@ -125,6 +125,13 @@ def install_error_handlers(app: FastAPI, templates: Templates) -> None:
             parts.append(f"{where}: {err.get('msg', 'invalid')}")
         return render(request, 400, "Invalid request", "; ".join(parts) or "invalid input")
 
+    async def on_unexpected(request: Request, exc: Exception) -> Response:
+        # Starlette logs the traceback; the user gets a page that says what to do.
+        return render(request, 500, "Internal error",
+                      f"The station hit an unexpected error ({type(exc).__name__}: {exc}). "
+                      "It is logged; reload the page, and tell the engineer if it persists.")
+
     app.add_exception_handler(AppError, on_app_error)
+    app.add_exception_handler(Exception, on_unexpected)
     app.add_exception_handler(StarletteHTTPException, on_http_error)
     app.add_exception_handler(RequestValidationError, on_validation_error)

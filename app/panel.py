@@ -7,7 +7,10 @@ internal shapes; `panel_view` is the one place that knows them.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from station.runner.service import StationService
 
 TILE_STATES = ("pending", "moving", "settling", "averaging", "rotating", "done", "repeated",
                "failed")
@@ -41,42 +44,55 @@ class PanelView:
     interrupted: list[dict[str, Any]] = field(default_factory=list)
 
 
-def _get(obj: Any, name: str, default: Any = None) -> Any:
-    if isinstance(obj, dict):
-        return obj.get(name, default)
-    return getattr(obj, name, default)
+def imu_health(imu: dict[str, Any]) -> tuple[bool, str]:
+    """(healthy, words) from the snapshot's IMU figures."""
+    if not imu.get("connected"):
+        why = imu.get("last_error") or "no data"
+        return False, f"IMU not connected: {why}"
+    missing = int(imu.get("missing") or 0)
+    crc = int(imu.get("crc_errors") or 0)
+    words = f"{missing} missing, {crc} CRC errors"
+    if imu.get("last_error"):
+        return False, f"{words}; {imu['last_error']}"
+    return True, words
 
 
-def panel_view(station: Any) -> PanelView:
+def panel_view(station: StationService | None, *, fresh: bool = False) -> PanelView:
+    """The panel of `station` now. `fresh`: the operator asked for the next unit, so the
+    last run's result is not shown (a run in progress always is)."""
     if station is None:
         return PanelView(available=False, instructions=[
             "This server runs without a station: runs cannot be started here."])
     snap = station.snapshot()
+    busy = bool(snap["busy"])
     tiles = [
-        Tile(key=str(_get(t, "key")), label=str(_get(t, "label", _get(t, "seq_id", ""))),
-             state=str(_get(t, "state", "pending")), attempt=int(_get(t, "attempt", 1) or 1))
-        for t in _get(snap, "tiles", []) or []
+        Tile(key=str(t["key"]), label=str(t.get("id") or t["key"]), state=str(t["state"]),
+             attempt=int(t.get("attempt") or 1))
+        for t in snap.get("tiles") or []
     ]
     interrupted = [
-        {"run_id": _get(r, "run_id", _get(r, "id")), "serial": _get(r, "serial"),
-         "started_at": _get(r, "started_at")}
-        for r in (station.interrupted_runs() or [])
-    ]
+        {"run_id": r["id"], "serial": r.get("serial"), "started_at": r.get("started_at")}
+        for r in station.interrupted_runs()
+    ] if snap.get("interrupted_runs") else []
+    healthy, health = imu_health(snap.get("imu") or {})
+    fixture = snap.get("fixture") or {}
+    outcome = snap.get("outcome")
+    show_result = not busy and outcome is not None and not fresh
     return PanelView(
         available=True,
-        active=bool(_get(snap, "active", False)),
-        run_id=_get(snap, "run_id"),
-        serial=_get(snap, "serial"),
-        tiles=tiles,
-        step=str(_get(snap, "step", "") or ""),
-        time_left_s=_get(snap, "time_left_s"),
-        inner_deg=_get(snap, "inner_deg"),
-        outer_deg=_get(snap, "outer_deg"),
-        imu_rate_hz=_get(snap, "imu_rate_hz"),
-        imu_healthy=bool(_get(snap, "imu_healthy", True)),
-        imu_health=str(_get(snap, "imu_health", "") or ""),
-        outcome=_get(snap, "outcome"),
-        reasons=list(_get(snap, "reasons", []) or []),
-        instructions=list(_get(snap, "instructions", []) or []),
+        active=busy,
+        run_id=snap.get("run_id") if busy or show_result else None,
+        serial=snap.get("serial") if busy or show_result else None,
+        tiles=tiles if busy or show_result else [],
+        step=str(snap.get("step") or ""),
+        time_left_s=snap.get("time_left_s") if busy else None,
+        inner_deg=fixture.get("inner"),
+        outer_deg=fixture.get("outer"),
+        imu_rate_hz=(snap.get("imu") or {}).get("rate_hz"),
+        imu_healthy=healthy,
+        imu_health=health,
+        outcome=outcome if show_result else None,
+        reasons=list(snap.get("reasons") or []) if show_result else [],
+        instructions=list(snap.get("instructions") or []),
         interrupted=interrupted,
     )

@@ -11,6 +11,7 @@ from fastapi.responses import Response
 from app.auth import Operator, client_address, database
 from app.errors import Conflict, StationUnavailable
 from app.panel import panel_view
+from station.runner.service import StationBusy
 from station.store import users as store_users
 from station.store.users import User
 
@@ -39,8 +40,10 @@ def serial_problem(serial: str, pattern: str) -> str | None:
     return None
 
 
-def render_panel(request: Request, status_code: int = 200, **extra: object) -> Response:
-    ctx = {"panel": panel_view(request.app.state.station), "confirm_serial": "",
+def render_panel(
+    request: Request, status_code: int = 200, *, fresh: bool = False, **extra: object
+) -> Response:
+    ctx = {"panel": panel_view(request.app.state.station, fresh=fresh), "confirm_serial": "",
            "serial_value": "", "serial_error": ""}
     ctx.update(extra)
     return request.app.state.templates.page(
@@ -53,18 +56,21 @@ def _audit(request: Request, user: User, action: str, target: str, detail: dict)
         store_users.audit(conn, user.name, action, target, detail, ip=client_address(request))
 
 
+# The panel routes are async: StationService is used from the event loop it runs on.
 @router.get("/")
-def panel(request: Request, user: Operator) -> Response:
-    return render_panel(request)
+async def panel(request: Request, user: Operator, new: bool = False) -> Response:
+    return render_panel(request, fresh=new)
 
 
 @router.post("/run/confirm")
-def confirm(request: Request, user: Operator, serial: Annotated[str, Form()] = "") -> Response:
+async def confirm(
+    request: Request, user: Operator, serial: Annotated[str, Form()] = ""
+) -> Response:
     serial = serial.strip()
     problem = serial_problem(serial, request.app.state.settings.serial_pattern)
     if problem:
-        return render_panel(request, 422, serial_value=serial, serial_error=problem)
-    return render_panel(request, confirm_serial=serial)
+        return render_panel(request, 422, fresh=True, serial_value=serial, serial_error=problem)
+    return render_panel(request, fresh=True, confirm_serial=serial)
 
 
 @router.post("/run/start")
@@ -72,11 +78,11 @@ async def start(request: Request, user: Operator, serial: Annotated[str, Form()]
     serial = serial.strip()
     problem = serial_problem(serial, request.app.state.settings.serial_pattern)
     if problem:
-        return render_panel(request, 422, serial_value=serial, serial_error=problem)
+        return render_panel(request, 422, fresh=True, serial_value=serial, serial_error=problem)
     station = _station(request)
     try:
         run_id = await station.start_run(serial, user.name)
-    except RuntimeError as e:  # the station refuses: a run is active, a fault, ...
+    except (StationBusy, ValueError, RuntimeError) as e:  # a run is active, not started, ...
         raise Conflict(f"The run could not start: {e}") from e
     _audit(request, user, "run.start", f"run:{run_id}", {"serial": serial})
     return render_panel(request)
@@ -93,7 +99,7 @@ async def abort(
     station = _station(request)
     try:
         await station.abort(run_id, user.name, reason)
-    except (RuntimeError, KeyError) as e:
+    except (ValueError, RuntimeError) as e:
         raise Conflict(f"Run {run_id} could not be aborted: {e}") from e
     _audit(request, user, "run.abort", f"run:{run_id}", {"reason": reason})
     return render_panel(request)
@@ -104,7 +110,7 @@ async def resume(request: Request, user: Operator, run_id: Annotated[int, Form()
     station = _station(request)
     try:
         await station.resume(run_id, user.name)
-    except (RuntimeError, KeyError, ValueError) as e:
+    except (StationBusy, ValueError, RuntimeError) as e:
         raise Conflict(f"Run {run_id} could not be resumed: {e}") from e
     _audit(request, user, "run.resume", f"run:{run_id}", {})
     return render_panel(request)

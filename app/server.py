@@ -1,0 +1,72 @@
+"""Run the web station under uvicorn together with its StationService, in one event loop.
+
+The station's drivers (Modbus client, serial reader) and the simulators live on the
+event loop that serves the pages, so the service is started inside `serve_station`
+rather than by uvicorn's lifespan: `srt-station serve` and the browser tests both use it.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+from collections.abc import Awaitable, Callable
+
+import uvicorn
+
+from app.main import create_app
+from app.settings import AppSettings
+from station.runner.service import StationService
+from station.store import Database
+
+StationFactory = Callable[[], Awaitable[StationService | None]]
+
+
+async def serve_station(
+    settings: AppSettings,
+    db: Database,
+    make_station: StationFactory,
+    *,
+    host: str = "127.0.0.1",
+    port: int = 8000,
+    on_ready: Callable[[uvicorn.Server, StationService | None], None] | None = None,
+    should_exit: asyncio.Event | None = None,
+    log_level: str = "warning",
+) -> None:
+    """Build and start the station, serve the app until stopped, then stop the station.
+
+    `port=0` picks a free port; `on_ready(server, station)` is called once listening (the
+    bound port is in `server.servers[0].sockets[0]`). Setting `should_exit` stops the
+    server, as does SIGINT/SIGTERM.
+    """
+    station = await make_station()
+    if station is not None:
+        await station.start()
+    try:
+        app = create_app(settings, station=station, db=db)
+        config = uvicorn.Config(app, host=host, port=port, log_level=log_level,
+                                lifespan="on", access_log=False)
+        server = uvicorn.Server(config)
+
+        async def watch() -> None:
+            while not server.started:
+                await asyncio.sleep(0.02)
+            if on_ready is not None:
+                on_ready(server, station)
+            if should_exit is not None:
+                await should_exit.wait()
+                server.should_exit = True
+
+        watcher = asyncio.create_task(watch())
+        try:
+            await server.serve()
+        finally:
+            watcher.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await watcher
+    finally:
+        if station is not None:
+            await station.stop()
+
+
+def bound_port(server: uvicorn.Server) -> int:
+    return int(server.servers[0].sockets[0].getsockname()[1])

@@ -1,0 +1,131 @@
+"""`srt-station serve`: the web station (operator panel, engineer pages, admin, /api/v1).
+
+With `--sim` the simulated fixture (Modbus TCP on loopback) and IMU (pseudo-terminal) are
+started too and driven by one physics model, so a new user sees a working station at once.
+Without it the fixture and IMU of the station config (`--config FILE`) are used.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import os
+import secrets
+from pathlib import Path
+
+from station.cli import CommandError
+from station.store import Database, SchemaError, open_database
+from station.store import users as store_users
+
+DEFAULT_DB = "var/station.db"
+ADMIN_NAME = "admin"
+ADMIN_PASSWORD_ENV = "SRT_ADMIN_PASSWORD"
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("serve", help="start the web station (add --sim for simulated hardware)")
+    p.add_argument("--sim", action="store_true",
+                   help="start a simulated fixture and IMU and calibrate a simulated unit")
+    p.add_argument("--host", default=None,
+                   help="address to listen on (default 127.0.0.1, or [web] host of --config)")
+    p.add_argument("--port", type=int, default=None,
+                   help="port (default 8000, or [web] port of --config)")
+    p.add_argument("--db", default=None,
+                   help=f"station database (default {DEFAULT_DB}, or [station] database)")
+    p.add_argument("--config", default=None, help="station config (TOML): site, IMU, fixture")
+    p.add_argument("--profile", default=None,
+                   help="product profile (TOML; default profiles/default.toml)")
+    p.add_argument("--speed", type=float, default=20.0,
+                   help="with --sim: simulated time runs this many times faster (default 20)")
+    p.add_argument("--grade", default="tactical", choices=("navigation", "tactical", "mems"),
+                   help="with --sim: grade of the simulated unit (default tactical)")
+    p.add_argument("--seed", type=int, default=1, help="with --sim: seed of the simulated unit")
+    p.set_defaults(func=_serve)
+
+
+def ensure_admin(db: Database) -> str | None:
+    """Create the first admin account when there is none; returns its password if created.
+
+    The password comes from $SRT_ADMIN_PASSWORD, else it is random and shown once.
+    """
+    with db.write() as conn:
+        if store_users.count_admins(conn) > 0:
+            return None
+        password = os.environ.get(ADMIN_PASSWORD_ENV) or secrets.token_urlsafe(12)
+        name = ADMIN_NAME
+        if store_users.get_user_by_name(conn, name) is not None:
+            name = f"{ADMIN_NAME}-{secrets.token_hex(2)}"
+        try:
+            store_users.create_user(conn, name, "admin", password)
+        except store_users.UserError as e:
+            raise CommandError(f"cannot create the first admin: {e} (${ADMIN_PASSWORD_ENV})") from e
+        store_users.audit(conn, None, "user.create", f"user:{name}",
+                          {"role": "admin", "first_admin": True})
+    return f"{name}:{password}"
+
+
+def _serve(args: argparse.Namespace) -> int:
+    from app.server import bound_port, serve_station
+    from app.settings import AppSettings
+    from station.config import ConfigError, load_profile, load_station_config
+
+    try:
+        config = load_station_config(args.config) if args.config else None
+        profile = load_profile(args.profile or (config.profile if config else None))
+    except (ConfigError, OSError) as e:
+        raise CommandError(str(e)) from e
+    if config is None and not args.sim:
+        raise CommandError("no hardware configured: give --config FILE (site, IMU, fixture) "
+                           "or --sim for the simulated station")
+    db_path = Path(args.db or (config.database if config else DEFAULT_DB))
+    host = args.host or (config.web_host if config else "127.0.0.1")
+    port = args.port if args.port is not None else (config.web_port if config else 8000)
+    if args.sim and args.speed <= 0:
+        raise CommandError(f"--speed must be positive, got {args.speed}")
+    try:
+        db_path.parent.mkdir(parents=True, exist_ok=True)
+        db = open_database(db_path)
+    except (SchemaError, OSError) as e:
+        raise CommandError(str(e)) from e
+
+    created = ensure_admin(db)
+    station_name = config.station_name if config else "sim-station"
+    settings = AppSettings(db_path=db_path, station_name=station_name)
+
+    async def make_station():  # -> StationService
+        if args.sim:
+            from station.runner.sim import build_sim_station
+
+            return await build_sim_station(
+                db, profile, grade=args.grade, seed=args.seed, speed=args.speed,
+                site=config.site if config else None, station_name=station_name)
+        from station.fixture.client import ModbusFixture
+        from station.imu.reader import SerialImuReader
+        from station.runner.service import StationService
+
+        assert config is not None
+        return StationService(db, ModbusFixture(config.fixture), SerialImuReader(config.imu),
+                              station_name=station_name, site=config.site, profile=profile,
+                              station_config=config.body)
+
+    def ready(server, station) -> None:  # type: ignore[no-untyped-def]
+        url = f"http://{host}:{bound_port(server)}/"
+        mode = f"simulated {args.grade} unit, speed x{args.speed:g}" if args.sim else "hardware"
+        print(f"SRT station at {url} ({mode}; database {db_path})", flush=True)
+        if created:
+            name, password = created.split(":", 1)
+            print(f"First admin account created: user {name!r}, password {password!r}. "
+                  "Log in and add operators under Users; the password is not shown again.",
+                  flush=True)
+        if host not in ("127.0.0.1", "localhost", "::1"):
+            print(f"warning: listening on {host}, reachable from the network", flush=True)
+        print("Stop with Ctrl-C.", flush=True)
+
+    try:
+        asyncio.run(serve_station(settings, db, make_station, host=host, port=port,
+                                  on_ready=ready))
+    except OSError as e:
+        raise CommandError(f"cannot serve on {host}:{port}: {e}") from e
+    finally:
+        db.close()
+    return 0
