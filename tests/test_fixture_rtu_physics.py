@@ -69,7 +69,7 @@ async def test_rtu_link_moves_both_axes(serial_line):
                 "request_timeout_s": 0.5,
                 "retries": 0,
                 "heartbeat_period_s": 0.02,
-                "heartbeat_timeout_ms": 20000,
+                "heartbeat_timeout_ms": 60000,
                 "poll_interval_s": 0.01,
             }
         )
@@ -98,7 +98,7 @@ async def test_commands_move_the_physics_model_and_encoder_ignores_imperfections
     async with SimulatedFixture.for_model(model) as sim:
         fx = ModbusFixture(
             FixtureSettings.from_dict(
-                {"port": sim.port, "heartbeat_period_s": 0.02, "heartbeat_timeout_ms": 20000,
+                {"port": sim.port, "heartbeat_period_s": 0.02, "heartbeat_timeout_ms": 60000,
                  "poll_interval_s": 0.01}
             )
         )  # fmt: skip
