@@ -12,6 +12,7 @@ from collections.abc import Callable, Coroutine
 from typing import Any
 
 from fastapi import Request, Response
+from fastapi.dependencies.models import Dependant
 from fastapi.exceptions import RequestValidationError
 from fastapi.routing import APIRoute
 from pydantic import BaseModel, Field
@@ -76,13 +77,42 @@ def _validation_detail(exc: RequestValidationError) -> str:
     return "; ".join(parts) or "the request is not valid"
 
 
+def _query_names(dependant: Dependant) -> set[str]:
+    names = {p.alias for p in dependant.query_params}
+    for sub in dependant.dependencies:
+        names |= _query_names(sub)
+    return names
+
+
 class ProblemRoute(APIRoute):
     """An APIRoute whose errors are problem+json responses."""
 
     def get_route_handler(self) -> Callable[[Request], Coroutine[Any, Any, Response]]:
         handler = super().get_route_handler()
+        # Unknown query parameters are refused, not ignored: a misspelt filter (`sinse=`)
+        # would otherwise silently return unfiltered data.
+        known = _query_names(self.dependant)
 
         async def route_handler(request: Request) -> Response:
+            unknown = sorted(set(request.query_params) - known)
+            if unknown:
+                names = ", ".join(repr(u) for u in unknown)
+                allowed = ", ".join(sorted(known)) or "none"
+                return problem_response(
+                    ApiProblem(
+                        422, "invalid-request", "Invalid request",
+                        f"unknown query parameter(s) {names}; this endpoint takes: {allowed}",
+                    )
+                )
+            repeated = sorted(k for k in known if len(request.query_params.getlist(k)) > 1)
+            if repeated:
+                return problem_response(
+                    ApiProblem(
+                        422, "invalid-request", "Invalid request",
+                        f"query parameter(s) {', '.join(repeated)} given more than once; "
+                        "give each at most once",
+                    )
+                )
             try:
                 return await handler(request)
             except ApiProblem as e:

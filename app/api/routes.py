@@ -106,7 +106,12 @@ def build_api_router(db: Database) -> APIRouter:
             str | None, Query(min_length=1, max_length=64, description="Only this unit's runs.")
         ] = None,
         cursor: Annotated[
-            str | None, Query(max_length=512, description="`next_cursor` of the previous page.")
+            str | None,
+            Query(
+                max_length=512,
+                pattern=r"^[A-Za-z0-9_-]+$",
+                description="`next_cursor` of the previous page (opaque).",
+            ),
         ] = None,
         limit: Annotated[int, Query(ge=1, le=MAX_LIMIT, description="Page size.")] = DEFAULT_LIMIT,
     ) -> dict[str, Any]:
