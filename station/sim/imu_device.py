@@ -222,6 +222,8 @@ class SimulatedImu:
     device : ImuSettings of the simulated device (codec, rate, output types; its `port`
         is not used). speed : simulated seconds per wall second (ignored with `clock`).
     clock : a shared SimClock (e.g. the fixture simulator's), else a new one at `start()`.
+        Sample k is produced once clock.now() >= k / rate, so the source's first sample
+        must start at clock time 0 (a PhysicsModel with t0 = 0 and clock start 0).
     """
 
     tick_s = 0.002
