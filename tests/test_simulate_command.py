@@ -100,6 +100,7 @@ def test_simulate_command_writes_a_loadable_recording(tmp_path: Path, capsys):
         (["--sequences", "1,99"], "unknown sequence id(s) 99"),
         (["--rate-dps", "0"], "rate_dps must be positive"),
         (["--latitude", "100"], "outside -90..90"),
+        (["--window-s", "0.05"], "window_s 0.05 is too short"),
     ],
 )
 def test_simulate_command_bad_options_exit_with_one_line(tmp_path: Path, args, expected):

@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from station.recording import Recording, SequenceRecord
+from station.recording import MIN_WINDOW_S, MIN_WINDOW_SAMPLES, Recording, SequenceRecord
 from station.sim.physics.fixture_model import FixtureImperfections, FixtureTruth
 from station.sim.physics.grades import grade, random_unit
 from station.sim.physics.imu_model import ImuErrors, NoiseModel
@@ -64,6 +64,11 @@ class ScenarioConfig:
             raise ValueError(f"fixture_error_rad must be >= 0, got {self.fixture_error_rad!r}")
         if not self.sequences:
             raise ValueError("at least one sequence is needed")
+        if self.window_s < MIN_WINDOW_S or self.window_s * self.sample_rate_hz < MIN_WINDOW_SAMPLES:
+            raise ValueError(
+                f"window_s {self.window_s} is too short: a recording needs windows of at least "
+                f"{MIN_WINDOW_S} s and {MIN_WINDOW_SAMPLES} samples"
+            )
 
     def resolved_sequences(self) -> tuple[Sequence, ...]:
         out = []
