@@ -41,6 +41,8 @@ class PhysicsModel:
         rate = float(sample_rate_hz)
         if not (np.isfinite(rate) and rate > 0):
             raise ValueError(f"sample rate must be positive, got {sample_rate_hz!r}")
+        if int(seed) < 0:
+            raise ValueError(f"seed must be a non-negative integer, got {seed}")
         if abs(fixture.heading_deg - site.fixture_heading_deg) > 1e-12:
             raise ValueError(
                 f"fixture heading {fixture.heading_deg} deg differs from the site's "

@@ -54,6 +54,8 @@ class ScenarioConfig:
 
     def __post_init__(self) -> None:
         grade(self.grade)  # validates the name
+        if int(self.seed) < 0:
+            raise ValueError(f"seed must be a non-negative integer, got {self.seed}")
         for name in ("rate_dps", "accel_dps2", "sample_rate_hz", "window_s"):
             v = float(getattr(self, name))
             if not (np.isfinite(v) and v > 0):
