@@ -205,3 +205,20 @@ async def test_missing_port_gives_clear_error_and_keeps_trying(tmp_path: Path) -
             sim.stop()
     finally:
         await reader.stop()
+
+
+async def test_wrong_codec_is_named_in_the_error() -> None:
+    sim = SimulatedImu(StationarySource(1000.0), PtyLink(), ImuSettings(port="sim"), speed=4.0)
+    reader = SerialImuReader(ImuSettings(port=sim.open(), codec="stim300"))
+    await reader.start()
+    try:
+        await _until(lambda: reader.stats.connected, 5.0, "the port")
+        sim.start()
+        await _until(lambda: reader.stats.bytes_received > 8192, 5.0, "bytes")
+    finally:
+        sim.stop()
+        await reader.stop()
+    s = reader.stats
+    assert s.packets == 0 and s.garbage_bytes > 4096
+    assert "no valid stim300 packets" in (s.last_error or "")
+    assert "codec" in (s.last_error or "")

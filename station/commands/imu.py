@@ -35,11 +35,11 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def _line(s: ImuStats) -> str:
     state = "connected" if s.connected else "NOT CONNECTED"
-    health = "ok" if not (s.crc_errors or s.missing or s.resyncs) else "FAULTS"
+    health = "ok" if not (s.crc_errors or s.missing or s.resyncs or s.bad_status) else "FAULTS"
     text = (
         f"{state:13} {s.rate_hz:8.1f} Hz  packets {s.packets:9d}  crc {s.crc_errors:5d}  "
         f"missing {s.missing:6d}  resyncs {s.resyncs:4d}  garbage {s.garbage_bytes:7d} B  "
-        f"reconnects {s.reconnects:3d}  {health}"
+        f"bad status {s.bad_status:5d}  reconnects {s.reconnects:3d}  {health}"
     )
     if s.last_error and not s.connected:
         text += f"  | {s.last_error}"
@@ -88,4 +88,8 @@ def _monitor(args: argparse.Namespace) -> int:
     if args.json:
         out = {"port": args.port, "codec": args.codec, "seconds": seconds, **stats.as_dict()}
         print(json.dumps(out))
+    if stats.packets == 0:
+        print(f"srt-station imu: no valid packets in {seconds} s"
+              + (f": {stats.last_error}" if stats.last_error else ""), file=sys.stderr)
+        return 1
     return 0

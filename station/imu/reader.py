@@ -87,6 +87,8 @@ class SerialImuReader(ImuStream):
         self._ever_connected = False
         self._last_error: str | None = None
         self._loss: str | None = None  # why the link is down, until it is re-opened
+        self._said_no_packets = False
+        self._bad_status = 0
         self._last_packet_at: float | None = None
         self._rate_before_loss: float | None = None
         self._window: deque[tuple[float, int]] = deque()
@@ -123,6 +125,7 @@ class SerialImuReader(ImuStream):
             packets=self._packets,
             crc_errors=c.crc_errors,
             missing=self._missing,
+            bad_status=self._bad_status,
             resyncs=c.resyncs,
             garbage_bytes=c.garbage_bytes,
             false_headers=c.false_headers,
@@ -201,6 +204,13 @@ class SerialImuReader(ImuStream):
         rows, crc_before = self._framer.feed(data)
         if len(rows):
             self._on_packets(rows, crc_before, time.monotonic())
+        elif self._packets == 0 and not self._said_no_packets and self._bytes > 4096:
+            # Bytes but never a packet: the usual cause is a wrong codec or baud rate.
+            self._said_no_packets = True
+            self._last_error = (
+                f"receiving bytes on {self.settings.port} but no valid {self.codec.name} "
+                f"packets: check the codec and baud settings ({self.settings.baud} baud)"
+            )
 
     def _on_packets(self, rows: np.ndarray, crc_before: np.ndarray, now: float) -> None:
         codec = self.codec
@@ -224,6 +234,7 @@ class SerialImuReader(ImuStream):
         dtheta, dv = self.settings.to_increments(batch.gyro, batch.accel)
         t = (index + 1) / self.sample_rate_hz
         status_ok = codec.status_ok(batch.status)
+        self._bad_status += int(n - np.count_nonzero(status_ok))
         starts = np.flatnonzero((gaps > 0) | (crc_before > 0))
         if len(starts) == 0 or starts[0] != 0:
             starts = np.concatenate(([0], starts))

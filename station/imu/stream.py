@@ -105,7 +105,8 @@ class ImuStats:
 
     packets: valid packets received. crc_errors: packets rejected by their CRC.
     missing: samples missing by the sequence counter (dropped or corrupted; estimated
-    across reconnects). resyncs: times the reader lost packet alignment and found it
+    across reconnects). bad_status: samples whose status says a sensor is not valid.
+    resyncs: times the reader lost packet alignment and found it
     again. garbage_bytes: bytes discarded that were not part of a valid packet (includes
     the bytes of corrupted packets). false_headers: header patterns found while searching
     that failed their CRC and were not at a packet boundary. rate_hz: valid packets per
@@ -118,6 +119,7 @@ class ImuStats:
     packets: int = 0
     crc_errors: int = 0
     missing: int = 0
+    bad_status: int = 0
     resyncs: int = 0
     garbage_bytes: int = 0
     false_headers: int = 0
