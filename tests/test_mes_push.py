@@ -170,3 +170,21 @@ def test_settings_are_validated():
         PushSettings(url="ftp://mes")
     with pytest.raises(ValueError, match="timeout_s"):
         PushSettings(url="http://127.0.0.1:1/x", timeout_s=0)
+
+
+async def test_outbox_push_runs_only_with_a_url(tmp_path):
+    from station.mes.push import outbox_push
+
+    db = open_database(tmp_path / "station.db")
+    async with outbox_push(db, None) as nothing:
+        assert nothing is None
+    receiver = Receiver()
+    server = ServerThread(receiver.app).start()
+    async with outbox_push(db, server.url + "/results", idle_poll_s=0.1) as pusher:
+        assert pusher is not None
+        store_light_run(db, "CTX-1", outbox=True)
+        pusher.wake()
+        await _wait_for(lambda: _statuses(db)["delivered"] == 1, 10, "delivery")
+    server.stop()
+    assert len(receiver.stored) == 1
+    db.close()

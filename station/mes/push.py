@@ -22,7 +22,7 @@ import asyncio
 import contextlib
 import logging
 import random
-from collections.abc import Mapping
+from collections.abc import AsyncIterator, Mapping
 from dataclasses import dataclass, field
 from datetime import UTC, datetime, timedelta
 
@@ -228,3 +228,23 @@ class OutboxPusher:
         await asyncio.to_thread(store.schedule_retry, self.db, row.id, _stamp(delay), detail)
         log.info("outbox row %s: %s", row.id, detail)
         return Attempt(row.id, "retry", detail)
+
+
+@contextlib.asynccontextmanager
+async def outbox_push(
+    db: Database, mes_url: str | None, **settings: float
+) -> AsyncIterator[OutboxPusher | None]:
+    """Run the pusher for the duration of the block when `mes_url` is set (else yield None).
+
+        async with outbox_push(db, config.mes_url) as pusher:
+            ...  # serve; `pusher.wake()` after a run finished delivers at once
+    """
+    if not mes_url:
+        yield None
+        return
+    pusher = OutboxPusher(db, PushSettings(url=mes_url, **settings))  # type: ignore[arg-type]
+    pusher.start()
+    try:
+        yield pusher
+    finally:
+        await pusher.stop()
