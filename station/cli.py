@@ -73,4 +73,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    # Run through the imported module, so that `python -m station.cli` and the commands
+    # share one CommandError class (as `__main__` this file would define a second one).
+    from station import cli
+
+    sys.exit(cli.main())

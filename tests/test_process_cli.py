@@ -1,0 +1,124 @@
+"""`srt-station process` as a user runs it: JSON output, table, and bad files."""
+
+from __future__ import annotations
+
+import io
+import json
+import subprocess
+import sys
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from station.recording import save_recording
+from station.sim.physics.scenario import ScenarioConfig, simulate_run
+from station.srt.params import PARAM_NAMES
+
+
+def _cli(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "station.cli", *args],
+                          capture_output=True, text=True, timeout=120)
+
+
+@pytest.fixture(scope="module")
+def good(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    cfg = ScenarioConfig(grade="tactical", seed=5, noise=True, sample_rate_hz=100.0)
+    rec, truth = simulate_run(cfg)
+    d = tmp_path_factory.mktemp("rec")
+    save_recording(d / "good.npz", rec)
+    (d / "truth.json").write_text(json.dumps(truth))
+    return d / "good.npz"
+
+
+def test_json_output_is_the_promised_object(good: Path) -> None:
+    r = _cli("process", str(good), "--json")
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    assert set(out["errors"]) == set(PARAM_NAMES) == set(out["sigma"])
+    assert set(out["gyro_bias_radps"]) == {"bx", "by", "bz"}
+    assert out["iterations"] >= 1 and out["residual_rms_mps2"] > 0
+    assert len(out["sequences"]) == 17
+    s0 = out["sequences"][0]
+    assert {"key", "id", "dA_H_mps2", "down_start_mps2", "down_end_mps2"} <= set(s0)
+    assert len(s0["dA_H_mps2"]) == 3
+    assert r.stderr == ""  # no progress bar when not on a terminal / with --json
+
+
+def test_table_with_truth_and_coefficients_round_trip(good: Path, tmp_path: Path) -> None:
+    coef = tmp_path / "coef.json"
+    r = _cli("process", str(good), "--truth", str(good.parent / "truth.json"),
+             "--coefficients-out", str(coef))
+    assert r.returncode == 0, r.stderr
+    assert "difference from truth" in r.stdout and "kxx" in r.stdout
+    # Starting from the solved coefficients gives the same errors of the raw data.
+    a = json.loads(_cli("process", str(good), "--json").stdout)["errors"]
+    b = json.loads(_cli("process", str(good), "--json", "--coefficients", str(coef)).stdout)
+    for n in PARAM_NAMES:
+        assert b["errors"][n] == pytest.approx(a[n], abs=1e-3 * abs(a[n]) + 1e-9)
+
+
+def _rewrite(src: Path, dst: Path, change) -> Path:
+    with np.load(src) as z:
+        arrays = {k: z[k] for k in z.files}
+    meta = json.loads(str(arrays["meta"]))
+    change(meta, arrays)
+    arrays["meta"] = np.array(json.dumps(meta))
+    np.savez_compressed(dst, **arrays)
+    return dst
+
+
+def _nan(meta, arrays):
+    arrays["s2_dv"] = arrays["s2_dv"].copy()
+    arrays["s2_dv"][5, 1] = np.nan
+
+
+def _inf(meta, arrays):
+    arrays["s0_dtheta"] = arrays["s0_dtheta"].copy()
+    arrays["s0_dtheta"][9, 0] = np.inf
+
+
+BAD = {
+    "missing array": (lambda m, a: a.pop("s1_dtheta"), "s1_dtheta"),
+    "wrong shape": (lambda m, a: a.__setitem__("s0_dv", a["s0_dv"][:, :2]), "s0_dv"),
+    "NaN": (_nan, "s2_dv"),
+    "inf": (_inf, "s0_dtheta"),
+    "unknown axis": (lambda m, a: m["sequences"][3].__setitem__("rotations", [["W", 360.0]]), "W"),
+    "inverted window": (lambda m, a: m["sequences"][0].__setitem__(
+        "start_window_s", m["sequences"][0]["start_window_s"][::-1]), "inverted"),
+    "too short window": (lambda m, a: m["sequences"][0].__setitem__(
+        "end_window_s", [m["sequences"][0]["end_window_s"][0],
+                         m["sequences"][0]["end_window_s"][0] + 0.02]), "end_window_s"),
+    "wrong version": (lambda m, a: m.__setitem__("version", 7), "version"),
+    "missing meta field": (lambda m, a: m.pop("site"), "site"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD))
+def test_malformed_recording_gives_one_line(case: str, good: Path, tmp_path: Path) -> None:
+    change, word = BAD[case]
+    bad = _rewrite(good, tmp_path / "bad.npz", change)
+    r = _cli("process", str(bad), "--json")
+    assert r.returncode != 0
+    assert r.stdout == ""
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1, r.stderr
+    assert "Traceback" not in r.stderr and word in lines[0], lines[0]
+
+
+def test_not_a_zip_and_missing_file(tmp_path: Path) -> None:
+    junk = tmp_path / "junk.npz"
+    junk.write_bytes(b"this is not a zip archive")
+    for path in (junk, tmp_path / "absent.npz"):
+        r = _cli("process", str(path))
+        assert r.returncode != 0
+        assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr
+    # A zip that is not an npz recording
+    z = tmp_path / "other.npz"
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w") as f:
+        f.writestr("hello.txt", "hi")
+    z.write_bytes(buf.getvalue())
+    r = _cli("process", str(z))
+    assert r.returncode != 0 and "meta" in r.stderr and "Traceback" not in r.stderr
