@@ -18,12 +18,16 @@ import sys
 import tempfile
 import time
 
+import numpy as np
+
 from station.imu.reader import SerialImuReader
 from station.imu.settings import ImuSettings
 from station.imu.stream import ImuStats
 
 RATE = 4000.0
 SECONDS = 10.0
+LOOP_LATENESS = (0.0, 0.0)  # p99, max seconds, set by _reader_run
+PER_READ = (0, 0.0, 0.0, 0.0)  # reads, mean, p99 and max seconds of the reader's work per read
 
 _SIM = """
 import json, sys
@@ -81,6 +85,26 @@ async def _reader_run(path: str, sim: _Sim) -> tuple[dict[str, int], ImuStats, f
             samples += b.n
 
     task = asyncio.create_task(consume())
+    lateness: list[float] = []
+
+    async def ticker() -> None:
+        # How long the event loop is held: lateness of a 5 ms sleep, while data flow.
+        while True:
+            t = time.monotonic()
+            await asyncio.sleep(0.005)
+            lateness.append(time.monotonic() - t - 0.005)
+
+    tick = asyncio.create_task(ticker())
+    handle = reader._on_data
+    durations: list[float] = []
+
+    def timed(data: bytes) -> None:  # the reader's whole work per read, in CPU time
+        # (thread CPU time: on a shared machine wall time would include preemption)
+        t = time.thread_time()
+        handle(data)
+        durations.append(time.thread_time() - t)
+
+    reader._on_data = timed  # type: ignore[method-assign]
     while not reader.stats.connected:
         await asyncio.sleep(0.01)
     cpu0, wall0 = _cpu(), time.monotonic()
@@ -90,6 +114,12 @@ async def _reader_run(path: str, sim: _Sim) -> tuple[dict[str, int], ImuStats, f
     while reader.stats.packets < counts["sent"] and time.monotonic() < deadline:
         await asyncio.sleep(0.01)
     cpu, wall = _cpu() - cpu0, time.monotonic() - wall0
+    tick.cancel()
+    global LOOP_LATENESS
+    LOOP_LATENESS = (float(np.percentile(lateness, 99)), max(lateness))
+    global PER_READ
+    PER_READ = (len(durations), float(np.mean(durations)),
+                float(np.percentile(durations, 99)), max(durations))
     await reader.stop()
     await task
     assert samples == reader.stats.packets
@@ -140,6 +170,11 @@ def main() -> None:
     print(f"reader: packets {s.packets} lost {lost} missing {s.missing} "
           f"crc_errors {s.crc_errors} resyncs {s.resyncs}")
     print(f"reader CPU {cpu:.2f} s = {pct:.1f} % of one core (target < 25 %)")
+    print(f"reader CPU per read: {PER_READ[0]} reads, mean {PER_READ[1] * 1e6:.0f} us, "
+          f"p99 {PER_READ[2] * 1e6:.0f} us, max {PER_READ[3] * 1e3:.2f} ms "
+          "(how long the reader holds the event loop)")
+    print(f"event loop lateness of a 5 ms sleep: p99 {LOOP_LATENESS[0] * 1e3:.2f} ms, "
+          f"max {LOOP_LATENESS[1] * 1e3:.2f} ms")
     print(f"baseline os.read loop: {got // 36} packets, CPU {base_cpu:.2f} s = "
           f"{base_pct:.1f} % of one core")
     print(f"ratio reader/baseline CPU: {cpu / max(base_cpu, 1e-9):.1f}x")
