@@ -250,13 +250,19 @@ def _number(value: Any, where: str, name: str) -> float:
 
 
 def _parse_site(d: dict[str, Any], name: str) -> tuple[Site, dict[str, Any]]:
-    if "latitude_deg" not in d:
-        raise RecordingError(f"{name}: meta.site has no 'latitude_deg' field")
+    # Earth rate needs latitude and heading; gravity needs height unless it was surveyed.
+    required = ["latitude_deg", "fixture_heading_deg"]
+    if d.get("gravity_mps2") is None:
+        required.append("height_m")
+    for f in required:
+        if f not in d:
+            why = " (needed for normal gravity without gravity_mps2)" if f == "height_m" else ""
+            raise RecordingError(f"{name}: meta.site has no '{f}' field{why}")
     lat = _number(d["latitude_deg"], "site.latitude_deg", name)
     if not -90.0 <= lat <= 90.0:
         raise RecordingError(f"{name}: site.latitude_deg {lat} is outside -90..90")
     height = _number(d.get("height_m", 0.0), "site.height_m", name)
-    heading = _number(d.get("fixture_heading_deg", 0.0), "site.fixture_heading_deg", name)
+    heading = _number(d["fixture_heading_deg"], "site.fixture_heading_deg", name)
     grav = d.get("gravity_mps2")
     if grav is not None:
         grav = _number(grav, "site.gravity_mps2", name)

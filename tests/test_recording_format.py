@@ -154,6 +154,10 @@ BAD_CASES = {
     "no imu": (_edit_meta(lambda m: _delete(m, "imu")), "no 'imu'"),
     "no sequences": (_edit_meta(lambda m: _delete(m, "sequences")), "no 'sequences'"),
     "no latitude": (_edit_meta(lambda m: _delete(m, "site.latitude_deg")), "latitude_deg"),
+    "no heading": (_edit_meta(lambda m: _delete(m, "site.fixture_heading_deg")), "heading_deg"),
+    "no height nor gravity": (
+        _edit_meta(lambda m: (_delete(m, "site.height_m"), _delete(m, "site.gravity_mps2"))),
+        "no 'height_m'"),
     "no sample rate": (_edit_meta(lambda m: _delete(m, "imu.sample_rate_hz")), "sample_rate_hz"),
     "zero sample rate": (_edit_meta(lambda m: _set(m, "imu.sample_rate_hz", 0)), "positive"),
     "sequence no key": (_edit_meta(lambda m: _delete(m, "sequences.1.key")), "no 'key'"),
@@ -196,6 +200,13 @@ def test_malformed_recording_gives_one_line_error_naming_it(case: str, tmp_path:
     assert "\n" not in message
     assert expected in message
     assert str(path) in message
+
+
+def test_height_may_be_left_out_when_gravity_is_surveyed():
+    meta = _meta()
+    del meta["site"]["height_m"]
+    rec = recording_from_bytes(_npz(meta, _arrays()))
+    assert rec.site.g == 9.80665
 
 
 def test_minimum_window_is_in_samples_too():
