@@ -145,18 +145,29 @@ async def test_rate_mode_then_stop(ready):
     p2 = (await ready.status()).outer.act_pos_deg
     assert p2 < p1 - 50.0
     await ready.stop("outer")
-    st = await ready.wait_in_position("outer", timeout_s=5)
-    assert st.outer.act_vel_dps == 0.0 and not st.outer.at_rate
+    st = await ready.wait_standstill("outer", timeout_s=5)
+    assert st.outer.act_vel_dps == 0.0 and not st.outer.at_rate and not st.outer.moving
+    assert not st.outer.in_position  # a rate has no target to be in position at
 
 
 async def test_stop_on_command_halts_short_of_target(ready):
     await ready.move_absolute("inner", 3600.0, VEL, ACC)
     await asyncio.sleep(0.1)
     await ready.stop()
-    st = await ready.wait_in_position("both", timeout_s=5)
+    st = await ready.wait_standstill(timeout_s=5)
     assert 10.0 < st.inner.act_pos_deg < 3000.0
+    # The target was abandoned: not in position, and POS_ERR says how far short.
+    assert not st.inner.in_position and st.inner.act_vel_dps == 0.0
+    assert st.inner.pos_err_deg == pytest.approx(3600.0 - st.inner.act_pos_deg, abs=1e-3)
+    assert st.outer.in_position  # it was standing at its target and stays there
+    with pytest.raises(FixtureStopped, match="short of its target"):
+        await ready.wait_in_position("inner", timeout_s=5)
     await asyncio.sleep(0.05)
     assert (await ready.status()).inner.act_pos_deg == st.inner.act_pos_deg
+    # A relative move after a stop starts from where the axis stands.
+    await ready.move_relative("inner", 10.0, VEL, ACC)
+    st2 = await ready.wait_in_position("inner", timeout_s=5)
+    assert abs(st2.inner.act_pos_deg - (st.inner.act_pos_deg + 10.0)) < TOL
 
 
 async def test_heartbeat_stall_stops_the_axes(ready, sim):
@@ -268,7 +279,9 @@ async def test_software_stop_holds_motion(ready):
         await ready.move_relative("outer", 5.0, VEL, ACC)
     await ready.set_sw_stop(False)
     await ready.move_relative("outer", 5.0, VEL, ACC)
-    await ready.wait_in_position("both", timeout_s=5)
+    st = await ready.wait_in_position("outer", timeout_s=5)
+    assert abs(st.outer.act_pos_deg - 5.0) < TOL
+    assert not st.inner.moving and not st.inner.in_position  # stopped from its rate
 
 
 async def test_soft_limits_fault_and_limit_bits():

@@ -116,6 +116,7 @@ def _action(
             await fx.wait_in_position(args.axis, timeout_s=args.timeout)
         elif args.action == "stop":
             await fx.stop(args.axis)
+            await fx.wait_standstill(args.axis, timeout_s=args.timeout)
         elif args.action == "reset":
             await fx.fault_reset(args.axis)
 

@@ -89,7 +89,12 @@ class _AxisController:
         self.fault_code = 0
         self.rate_mode = False
         self.rate_dps = 0.0
-        self.settled_at = -math.inf  # time IN_POSITION may show (motion end + settling)
+        # The commanded target of the last absolute/relative/home move (None at power-up
+        # and in rate mode) and whether a stop abandoned it short of arrival: IN_POSITION
+        # means "standing at the commanded target", never "standing where a stop left it".
+        self.target: float | None = None
+        self.abandoned = False
+        self.settled_at = math.inf  # time IN_POSITION may show (motion end + settling)
         self.homing_until: float | None = None
         self.cmd_seq_ack = 0
         self.reject_seq = 0
@@ -109,11 +114,13 @@ class _AxisController:
         return bits
 
     def halt(self, t: float, decel: float) -> None:
-        """Stop moving (any mode); the axis then stands where it stops."""
-        end = self.model.stop(t, decel)
+        """Stop moving (any mode); a target not reached yet is abandoned."""
+        if self.model.state(t).moving:
+            self.abandoned = True
+            end = self.model.stop(t, decel)
+            self.settled_at = end + self.cfg.settle_s
         self.rate_mode = False
         self.homing_until = None
-        self.settled_at = end + self.cfg.settle_s
 
     def trip(self, t: float, code: int) -> None:
         """A fault: quick stop, drive disabled, code latched until FAULT_RESET."""
@@ -132,11 +139,11 @@ class _AxisController:
             bits |= StatusBit.ENABLED
         if st.moving:
             bits |= StatusBit.MOVING
-        err = 0.0 if st.target_deg is None or self.rate_mode else st.target_deg - st.pos_deg
+        err = 0.0 if self.target is None else self.target - st.pos_deg
         if (
             not st.moving
-            and not self.rate_mode
-            and st.target_deg is not None
+            and self.target is not None
+            and not self.abandoned
             and abs(err) < self.cfg.in_position_tol_deg
             and t >= self.settled_at
         ):
@@ -395,6 +402,7 @@ class SimulatedFixture:
             ax.rate_mode = False
             end = ax.model.move_absolute(t, 0.0, self.cfg.home_vel_dps, self.cfg.home_acc_dps2)
             ax.homing_until = end
+            ax.target, ax.abandoned = 0.0, False
             ax.settled_at = end + self.cfg.settle_s
             return 0
         return self._start(t, ax, off, new)
@@ -419,6 +427,7 @@ class SimulatedFixture:
                 return R.REJECT_OUTSIDE_LIMITS
             ax.model.run_at_rate(t, vel, acc)
             ax.rate_mode, ax.rate_dps = True, vel
+            ax.target, ax.abandoned = None, False
             ax.settled_at = math.inf
             ax.homing_until = None
             return 0
@@ -428,14 +437,15 @@ class SimulatedFixture:
             if not ax.homed:
                 return R.REJECT_NOT_HOMED
             target = pos
-        else:  # relative to the commanded position, so repeated moves do not drift
-            base = st.pos_deg if st.target_deg is None or ax.rate_mode else st.target_deg
-            target = base + pos
+        else:  # relative to the commanded target, so repeated moves do not drift
+            standing_at_target = ax.target is not None and not ax.abandoned
+            target = (ax.target if standing_at_target else st.pos_deg) + pos
         if lim is not None and not lim[0] <= target <= lim[1]:
             return R.REJECT_OUTSIDE_LIMITS
         end = ax.model.move_absolute(t, target, vel, acc, dec if dec > 0 else None)
         ax.rate_mode = False
         ax.homing_until = None
+        ax.target, ax.abandoned = target, False
         ax.settled_at = end + self.cfg.settle_s
         return 0
 
