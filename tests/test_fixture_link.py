@@ -13,6 +13,8 @@ import socket
 import time
 
 import pytest
+from pymodbus.server import ModbusTcpServer
+from pymodbus.simulator import DataType, SimData, SimDevice
 
 from station.fixture.client import ModbusFixture
 from station.fixture.errors import (
@@ -20,6 +22,7 @@ from station.fixture.errors import (
     FixtureConnectionError,
     FixtureEstop,
     FixtureFault,
+    FixtureProtocolError,
     FixtureStopped,
     FixtureTimeout,
 )
@@ -359,3 +362,28 @@ async def test_slow_responses_time_out(sim):
     finally:
         sim.response_delay_s = 0.0
         await fx.close()
+
+
+async def test_modbus_exception_is_a_protocol_error_naming_the_cause(sim):
+    # The outer block is configured where this fixture has no registers.
+    fx = ModbusFixture(client_settings(sim.port, axis_bases={"inner": 0x000, "outer": 0x080}))
+    with pytest.raises(FixtureProtocolError) as e:
+        await fx.connect()
+    assert "Modbus exception 2 (illegal data address)" in str(e.value)
+    assert "axis bases" in str(e.value)
+
+
+async def test_a_device_that_is_not_this_fixture_is_refused():
+    # Some other Modbus device: registers where the global block should be, wrong identity.
+    other = SimDevice(
+        id=1, simdata=[SimData(0, count=0x110, values=0, datatype=DataType.REGISTERS)]
+    )
+    server = ModbusTcpServer(other, address=("127.0.0.1", 0))
+    await server.serve_forever(background=True)
+    try:
+        port = server.transport.sockets[0].getsockname()[1]
+        fx = ModbusFixture(client_settings(port))
+        with pytest.raises(FixtureProtocolError, match="not a fixture with register map v1"):
+            await fx.connect()
+    finally:
+        await server.shutdown()
