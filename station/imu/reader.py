@@ -25,6 +25,8 @@ from station.imu.framer import Framer
 from station.imu.settings import ImuSettings
 from station.imu.stream import ImuBlock, ImuStats, ImuStream
 
+READ_SIZE = 65536
+
 
 class _Link(asyncio.Protocol):
     """One open connection; hands bytes to the reader and reports the loss."""
@@ -34,6 +36,13 @@ class _Link(asyncio.Protocol):
         self.lost: asyncio.Future[BaseException | None] = (
             asyncio.get_running_loop().create_future()
         )
+
+    def connection_made(self, transport: asyncio.BaseTransport) -> None:
+        # SerialTransport reads at most 1024 bytes per wake-up (its own TODO asks for
+        # more); at a 50x simulator speed that is ~1800 reads/s, each a numpy batch.
+        # Larger reads take whatever has arrived, so fewer, bigger batches.
+        if hasattr(transport, "_max_read_size"):
+            transport._max_read_size = READ_SIZE  # type: ignore[attr-defined]
 
     def data_received(self, data: bytes) -> None:
         self.reader._on_data(data)
