@@ -17,16 +17,16 @@ from station.recording import recording_from_bytes
 from station.srt.params import PARAM_NAMES
 from station.store import open_database
 from station.store.tokens import create_token, get_token, revoke_token
-from tests.test_api_support import api_server, store_calibrated_run, store_light_run
+from tests.test_api_support import api_server, calibrate_sim_run, store_light_run
 
-SERIAL = "SIM-0001"
+SERIAL = "SIM-REAL-1"
 
 
 @pytest.fixture(scope="module")
 def station(tmp_path_factory):
     path = tmp_path_factory.mktemp("api") / "station.db"
     db = open_database(path)
-    run_id = store_calibrated_run(db, SERIAL, seed=1)
+    run_id = calibrate_sim_run(db, SERIAL)  # a real run by the runner on the simulators
     for i in range(5):
         store_light_run(db, f"LIGHT-{i}", "FAIL" if i % 2 else "PASS")
     token, secret = create_token(db, "mes-test")
@@ -160,13 +160,13 @@ def test_run_record_is_complete_and_has_an_etag(station, client):
     r = client.get(f"/runs/{run_id}")
     assert r.status_code == 200
     rec = r.json()
-    assert rec["unit"] == {"serial": SERIAL, "model": "SIM-IMU"}
-    assert rec["station"] == "station-1"
+    assert rec["unit"]["serial"] == SERIAL
+    assert rec["station"] == "sim-station"
     assert rec["operator"] == "alice"
-    assert rec["software_version"] == "0.1.0"
-    assert rec["config_hash"] == "cfg-test"
-    assert rec["limits_version"]["profile_name"] == "default"
-    assert rec["outcome"] == "PASS" and rec["reasons"]
+    assert rec["software_version"]
+    assert rec["config_hash"]
+    assert rec["limits_version"]["profile_name"] == "api-test-short"
+    assert rec["outcome"] == "PASS" and rec["status"] == "finished"
     assert rec["started_at"] and rec["ended_at"]
     params = rec["coefficient_set"]["parameters"]
     assert [p["name"] for p in params] == list(PARAM_NAMES)
@@ -176,8 +176,11 @@ def test_run_record_is_complete_and_has_an_etag(station, client):
         assert p["value"] == stored[p["name"]]
         assert p["sigma"] is not None and p["sigma"] > 0
         assert p["limit"] is not None and p["verdict"] == "pass"
-    assert len(rec["sequences"]) == 17
-    assert all(s["status"] == "ok" and s["start_window_s"] for s in rec["sequences"])
+    calibration = [s for s in rec["sequences"] if s["phase"] == "calibration"]
+    ok = {s["key"] for s in calibration if s["status"] == "ok"}
+    assert len(ok) == 17
+    assert all(s["start_window_s"] and s["measurements"] for s in calibration
+               if s["status"] == "ok")
     etag = r.headers["etag"]
     again = client.get(f"/runs/{run_id}", headers={"If-None-Match": etag})
     assert again.status_code == 304 and again.content == b""
@@ -203,7 +206,7 @@ def test_unit_history_with_current_coefficients(station, client):
     r = client.get(f"/units/{SERIAL}")
     assert r.status_code == 200
     u = r.json()
-    assert u["serial"] == SERIAL and u["model"] == "SIM-IMU"
+    assert u["serial"] == SERIAL
     assert [x["id"] for x in u["runs"]] == [station["run_id"]]
     cur = u["current_coefficient_set"]
     assert cur is not None and cur["run_id"] == station["run_id"] and cur["kind"] == "solved"
@@ -264,10 +267,11 @@ def test_downloaded_recording_is_accepted_by_processing(station, client, tmp_pat
                           s.end_window_s, s.rate_dps) for s in rec.sequences],
             rec.site,
         ).errors
-    # Same raw data, same pipeline: the offline result agrees with the station's own to
-    # far below the parameters' sigma (which is ~1e-7 here).
+    # Same raw data, same pipeline: the offline result agrees with the station's own far
+    # inside the noise (iteration settings may differ, so not bit for bit).
     for name in PARAM_NAMES:
-        assert abs(errors[name] - stored["errors"][name]) < 1e-9, name
+        sigma = stored["sigma"][name]
+        assert abs(errors[name] - stored["errors"][name]) < 0.1 * sigma, name
     assert np.isfinite(list(errors.values())).all()
     no_raw = store_light_run(station["db"], "NORAW-1")
     r = client.get(f"/runs/{no_raw}/recording")

@@ -111,6 +111,34 @@ def store_calibrated_run(db: Database, serial: str = "SIM-0001", seed: int = 1) 
     return run_id
 
 
+def calibrate_sim_run(db: Database, serial: str = "SIM-REAL-1", seed: int = 3) -> int:
+    """One real calibration by the station's runner on the simulated fixture and IMU
+    (Modbus on loopback, KVH packets on a pty), short windows to keep it near 15 s."""
+    import asyncio
+
+    from station.config import profile_with
+    from station.runner.sim import build_sim_station
+
+    async def run() -> int:
+        profile = profile_with(
+            load_profile(), **{"windows.length_s": 2.0, "profile.name": "api-test-short"}
+        )
+        station = await build_sim_station(
+            db, profile, grade="navigation", seed=seed, speed=40.0, sample_rate_hz=200.0
+        )
+        await station.start()
+        try:
+            run_id = await station.start_run(serial, "alice")
+            outcome = await station.wait(run_id)
+        finally:
+            await station.stop()
+        if outcome.outcome != "PASS":
+            raise RuntimeError(f"simulated calibration did not pass: {outcome.reasons}")
+        return run_id
+
+    return asyncio.run(run())
+
+
 def store_light_run(
     db: Database, serial: str, outcome: str = "PASS", *, outbox: bool = False
 ) -> int:
