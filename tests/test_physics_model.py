@@ -192,3 +192,46 @@ def test_generate_zero_samples_is_empty():
     t, dtheta, dv = m.generate(0)
     assert t.shape == (0,) and dtheta.shape == (0, 3) and dv.shape == (0, 3)
     assert m.time == 0.0
+
+
+def test_commands_from_another_thread_never_change_generated_samples():
+    # The IMU simulator generates in its own thread while the fixture server commands the
+    # axes on the event loop: replaying the same commands must give the very same data.
+    import threading
+    import time
+
+    unit = random_unit("tactical", 2)
+    imperfect = FixtureImperfections.random(1e-3, 4)
+    live = _model(unit=unit, imperfections=imperfect, rate=2000.0)
+    live.clock = SimClock(speed=20.0)
+    chunks: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+    stop = threading.Event()
+
+    def imu_thread() -> None:
+        rng = np.random.default_rng(0)
+        while not stop.is_set():
+            chunks.append(live.generate(int(rng.integers(1, 400))))
+
+    worker = threading.Thread(target=imu_thread)
+    worker.start()
+    log = []
+    rng = np.random.default_rng(1)
+    try:
+        for i in range(40):
+            t = live.command_time()
+            axis = "inner" if i % 2 else "outer"
+            target = float(rng.uniform(-400, 400))
+            getattr(live.fixture, axis).move_absolute(t, target, 50.0, 200.0)
+            log.append((t, axis, target))
+            time.sleep(0.005)
+    finally:
+        stop.set()
+        worker.join()
+    got = [np.concatenate([c[i] for c in chunks]) for i in range(3)]
+    replay = _model(unit=unit, imperfections=imperfect, rate=2000.0)
+    for t, axis, target in log:
+        getattr(replay.fixture, axis).move_absolute(t, target, 50.0, 200.0)
+    want = replay.generate(len(got[0]))
+    assert len(got[0]) > 1000
+    for a, b in zip(got, want, strict=True):
+        np.testing.assert_array_equal(a, b)
