@@ -1,6 +1,17 @@
 """Truth model of a simulated SRT: fixture kinematics, earth, gravity, IMU errors and noise.
 
-The names below are the public API used by the IMU and fixture simulators and `simulate`.
+Online (the fixture and IMU simulators share one model)::
+
+    site = Site(45.0, 100.0, fixture_heading_deg=30.0)
+    fixture = FixtureTruth.for_site(site, FixtureImperfections.random(1e-3, seed=1))
+    model = PhysicsModel(site, random_unit("tactical", 1), GRADES["tactical"].noise,
+                         fixture, sample_rate_hz=1000.0, seed=1)
+    model.clock = SimClock(speed=50.0)          # optional: commands never precede now()
+    model.fixture.outer.move_relative(model.command_time(), 360.0, 30.0, 60.0)
+    t, dtheta, dv = model.generate(1000)       # next samples, rad and m/s, raw IMU output
+
+Offline: ``simulate_run(ScenarioConfig(grade="tactical", noise=False, seed=1))`` returns
+a station.recording.Recording of the Table 1 sequences and the truth dictionary.
 """
 
 from station.sim.physics.axis import Axis, AxisState
