@@ -1,22 +1,31 @@
-"""`srt-station sim fixture` and `srt-station fixture ...` as separate processes on loopback."""
+"""`srt-station fixture ...` and `srt-station sim fixture` on loopback.
+
+The technician commands run in-process (`station.cli.main`) against a simulated fixture
+served from a thread with its own event loop; `sim fixture` runs as a real process once.
+"""
 
 from __future__ import annotations
 
+import asyncio
 import json
 import re
 import signal
 import socket
 import subprocess
 import sys
+import threading
 from pathlib import Path
 
 import pytest
 
+from station.cli import main
+from station.sim.clock import SimClock
+from station.sim.fixture_server import SimulatedFixture
+from station.sim.physics.axis import Axis
+from station.sim.physics.fixture_model import FixtureTruth
+
 pytestmark = pytest.mark.timeout(90)
 
-# The installed entry point (not `python -m station.cli`, where CommandError would be
-# __main__.CommandError and escape as a traceback).
-CLI = [str(Path(sys.executable).parent / "srt-station")]
 SPEED = 50
 # The watchdog counts fixture time: at SPEED 50 the default 0.25 s heartbeat period is
 # 12.5 s of fixture time, so allow 50 s.
@@ -25,17 +34,98 @@ HB = ["--heartbeat-timeout-ms", "50000"]
 
 @pytest.fixture(scope="module")
 def sim_port():
-    proc = subprocess.Popen(
-        [*CLI, "sim", "fixture", "--port", "0", "--speed", str(SPEED), "--inner-deg", "20"],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
+    ready = threading.Event()
+    box: dict = {}
+
+    async def serve() -> None:
+        truth = FixtureTruth(inner=Axis(20.0), outer=Axis(0.0))
+        async with SimulatedFixture(truth, SimClock(SPEED).now) as sim:
+            box["port"], box["stop"] = sim.port, asyncio.Event()
+            box["loop"] = asyncio.get_running_loop()
+            ready.set()
+            await box["stop"].wait()
+
+    thread = threading.Thread(target=asyncio.run, args=(serve(),), daemon=True)
+    thread.start()
+    assert ready.wait(10), "the simulated fixture did not start"
+    yield box["port"]
+    box["loop"].call_soon_threadsafe(box["stop"].set)
+    thread.join(10)
+
+
+def run_cli(capsys, *argv: str) -> tuple[int, str, str]:
+    code = main(list(argv))
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def test_status_home_move_stop(sim_port, capsys):
+    port = ["--port", str(sim_port)]
+    code, out, err = run_cli(capsys, "fixture", "status", "--json", *port)
+    assert code == 0, err
+    st = json.loads(out)
+    assert st["inner"]["act_pos_deg"] == pytest.approx(20.0)
+    assert not st["inner"]["homed"] and st["device_id"] == 0x5352
+
+    code, out, err = run_cli(capsys, "fixture", "home", "--json", *port, *HB)
+    assert code == 0, err
+    st = json.loads(out)
+    assert st["inner"]["homed"] and st["outer"]["homed"]
+    assert abs(st["inner"]["act_pos_deg"]) < 0.01
+
+    code, out, err = run_cli(
+        capsys, "fixture", "move", "--axis", "outer", "--deg", "90", "--vel", "60", "--json",
+        *port, *HB,
+    )  # fmt: skip
+    assert code == 0, err
+    st = json.loads(out)
+    assert abs(st["outer"]["act_pos_deg"] - 90.0) < 0.01 and st["outer"]["in_position"]
+
+    code, out, err = run_cli(
+        capsys, "fixture", "move", "--axis", "outer", "--deg", "-45", "--relative", *port, *HB
     )
+    assert code == 0, err
+    assert re.search(r"outer\s+45\.0000\s+0\.000", out), out
+    assert "IN_POSITION HOMED" in out and "e-stop released" in out
+
+    code, out, err = run_cli(capsys, "fixture", "stop", "--json", *port)
+    assert code == 0, err
+    assert not json.loads(out)["outer"]["moving"]
+
+
+def test_user_errors_are_one_line(sim_port, capsys):
+    code, _, err = run_cli(capsys, "fixture", "move", "--axis", "inner", "--port", str(sim_port))
+    assert code == 2
+    assert err.strip() == "srt-station fixture: move needs --axis inner|outer and --deg X"
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        dead = s.getsockname()[1]
+    code, _, err = run_cli(capsys, "fixture", "status", "--port", str(dead))
+    assert code == 2
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "cannot reach the fixture controller" in lines[0], err
+
+    code, _, err = run_cli(capsys, "fixture", "status", "--port", "0")
+    assert code == 2 and "'port' must be 1..65535" in err
+
+
+def test_sim_fixture_process_serves_until_ctrl_c(capsys):
+    # The installed entry point (with `python -m station.cli` CommandError would be
+    # __main__.CommandError).
+    exe = str(Path(sys.executable).parent / "srt-station")
+    proc = subprocess.Popen(
+        [exe, "sim", "fixture", "--port", "0", "--speed", "20", "--outer-deg", "-12.5"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
     try:
         line = proc.stdout.readline()
-        m = re.search(r"listening on 127\.0\.0\.1:(\d+)", line)
-        assert m, f"unexpected first line {line!r}; stderr: {proc.stderr.read()}"
-        yield int(m.group(1))
+        m = re.search(r"listening on 127\.0\.0\.1:(\d+) \(Modbus TCP, unit 1, speed 20x\)", line)
+        assert m, f"unexpected first line {line!r}"
+        assert "heartbeat_timeout_ms >= 20000" in proc.stdout.readline()
+        code, out, err = run_cli(capsys, "fixture", "status", "--json", "--port", m.group(1))
+        assert code == 0, err
+        assert json.loads(out)["outer"]["act_pos_deg"] == pytest.approx(-12.5)
     finally:
         proc.send_signal(signal.SIGINT)
         try:
@@ -45,61 +135,8 @@ def sim_port():
             proc.wait()
     assert proc.returncode == 130  # Ctrl-C is how it is meant to stop
 
-
-def fixture_cmd(port: int, *args: str) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [*CLI, "fixture", *args, "--port", str(port)],
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
-
-
-def test_status_home_move_as_json(sim_port):
-    r = fixture_cmd(sim_port, "status", "--json")
-    assert r.returncode == 0, r.stderr
-    st = json.loads(r.stdout)
-    assert st["inner"]["act_pos_deg"] == pytest.approx(20.0)
-    assert not st["inner"]["homed"] and st["device_id"] == 0x5352
-
-    r = fixture_cmd(sim_port, "home", "--json", *HB)
-    assert r.returncode == 0, r.stderr
-    st = json.loads(r.stdout)
-    assert st["inner"]["homed"] and st["outer"]["homed"]
-    assert abs(st["inner"]["act_pos_deg"]) < 0.01
-
-    r = fixture_cmd(sim_port, "move", "--axis", "outer", "--deg", "90", "--vel", "60", "--json",
-                    *HB)
-    assert r.returncode == 0, r.stderr
-    st = json.loads(r.stdout)
-    assert abs(st["outer"]["act_pos_deg"] - 90.0) < 0.01 and st["outer"]["in_position"]
-
-    r = fixture_cmd(sim_port, "move", "--axis", "outer", "--deg", "-45", "--relative", *HB)
-    assert r.returncode == 0, r.stderr
-    assert re.search(r"outer\s+45\.0000\s+0\.000", r.stdout), r.stdout
-    assert "IN_POSITION HOMED" in r.stdout and "e-stop released" in r.stdout
-
-    r = fixture_cmd(sim_port, "stop")
-    assert r.returncode == 0, r.stderr
-
-
-def test_user_errors_are_one_line(sim_port):
-    r = fixture_cmd(sim_port, "move", "--axis", "inner")
-    assert r.returncode == 2
-    assert r.stderr.strip() == "srt-station fixture: move needs --axis inner|outer and --deg X"
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        dead = s.getsockname()[1]
-    r = fixture_cmd(dead, "status")
-    assert r.returncode == 2
-    lines = r.stderr.strip().splitlines()
-    assert len(lines) == 1 and "cannot reach the fixture controller" in lines[0], r.stderr
-
-
-def test_sim_refuses_a_bad_speed():
     r = subprocess.run(
-        [*CLI, "sim", "fixture", "--port", "0", "--speed", "0"],
+        [exe, "sim", "fixture", "--port", "0", "--speed", "0"],
         capture_output=True, text=True, timeout=30,
     )  # fmt: skip
     assert r.returncode == 2 and "--speed must be > 0" in r.stderr
