@@ -8,6 +8,7 @@ responses inside the route itself, independent of the application's handlers.
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Callable, Coroutine
 from typing import Any
 
@@ -17,6 +18,8 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.routing import APIRoute
 from pydantic import BaseModel, Field
 from starlette.responses import JSONResponse
+
+log = logging.getLogger(__name__)
 
 PROBLEM_MEDIA_TYPE = "application/problem+json"
 PROBLEM_BASE = "https://srt-station.invalid/problems/"
@@ -120,6 +123,17 @@ class ProblemRoute(APIRoute):
             except RequestValidationError as e:
                 return problem_response(
                     ApiProblem(422, "invalid-request", "Invalid request", _validation_detail(e))
+                )
+            except Exception as e:
+                # Machine clients get a problem body for this too; the traceback goes to
+                # the log, where the station's engineer can find it.
+                log.exception("unexpected error in %s %s", request.method, request.url.path)
+                return problem_response(
+                    ApiProblem(
+                        500, "internal-error", "Internal error",
+                        f"the station hit an unexpected error ({type(e).__name__}); it is "
+                        "logged: retry later, and tell the station's engineer if it persists",
+                    )
                 )
 
         return route_handler

@@ -16,7 +16,11 @@ from station.mes.coefficient_table import (
     coefficient_table,
     table_to_csv,
 )
-from station.mes.recording_export import RecordingExportError, recording_from_run
+from station.mes.recording_export import (
+    RecordingDataError,
+    RecordingExportError,
+    recording_from_run,
+)
 from station.mes.records import RunFilter, list_runs, record_etag, run_record, summary_from_row
 from station.mes.records import unit_history as store_unit_history
 from station.recording import recording_to_bytes
@@ -270,6 +274,11 @@ def build_api_router(db: Database) -> APIRouter:
                 raise not_found(f"there is no run {run_id}")
             try:
                 rec = recording_from_run(conn, run_id)
+            except RecordingDataError as e:
+                raise ApiProblem(
+                    500, "bad-recording", "Stored raw data unreadable",
+                    f"{e}; the station's engineer must look at the database",
+                ) from e
             except RecordingExportError as e:
                 raise not_found(str(e)) from e
         return Response(

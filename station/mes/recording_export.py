@@ -20,7 +20,11 @@ from station.srt.sequences import SequenceError, sequence_from_spec
 
 
 class RecordingExportError(Exception):
-    """The run cannot be exported as a recording; the message says why."""
+    """The run has no (complete) raw data to export; the message says why."""
+
+
+class RecordingDataError(RecordingExportError):
+    """The stored raw data or sequence spec cannot be read: damaged, not just missing."""
 
 
 def _site(d: Any, run_id: int) -> Site:
@@ -44,7 +48,7 @@ def _chunk_arrays(blob: bytes, where: str) -> tuple[np.ndarray, np.ndarray, np.n
                 np.asarray(z["dv"], dtype=np.float64),
             )
     except (KeyError, ValueError, OSError) as e:
-        raise RecordingExportError(f"{where}: raw chunk is not readable: {e}") from e
+        raise RecordingDataError(f"{where}: raw chunk is not readable: {e}") from e
 
 
 def recording_from_run(conn: sqlite3.Connection, run_id: int) -> Recording:
@@ -79,7 +83,7 @@ def recording_from_run(conn: sqlite3.Connection, run_id: int) -> Recording:
         try:
             seq = sequence_from_spec({**spec, "id": spec.get("id", a["seq_id"])})
         except (SequenceError, KeyError, TypeError, ValueError) as e:
-            raise RecordingExportError(f"{where}: stored sequence spec is not valid: {e}") from e
+            raise RecordingDataError(f"{where}: stored sequence spec is not valid: {e}") from e
         chunks = conn.execute(
             "SELECT codec, arrays FROM raw_chunks WHERE run_id = ? AND phase = 'calibration' "
             "AND seq_key = ? AND attempt = ? ORDER BY first_sample_index",
@@ -118,4 +122,4 @@ def recording_from_run(conn: sqlite3.Connection, run_id: int) -> Recording:
     )
 
 
-__all__ = ["RecordingError", "RecordingExportError", "recording_from_run"]
+__all__ = ["RecordingDataError", "RecordingError", "RecordingExportError", "recording_from_run"]
