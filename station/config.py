@@ -30,7 +30,7 @@ from station.srt.sequences import SEQUENCES, Sequence, SequenceError
 _MISSING = object()
 REPO_ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_PROFILE = REPO_ROOT / "profiles" / "default.toml"
-AVERAGING_METHODS = ("mean",)
+AVERAGING_METHODS = ("mean", "average_of_averages")  # station.srt.measurements
 
 
 class ConfigError(ValueError):

@@ -1,7 +1,7 @@
 """Raw IMU data chunks: written as they arrive (about one second each), read back whole.
 
 A chunk holds consecutive samples of one attempt at one sequence: the decoded arrays
-(codec 'npz': a compressed .npz of t (n,), dtheta (n, 3), dv (n, 3), counter (n,),
+(codec 'npz': an .npz of t (n,), dtheta (n, 3), dv (n, 3), counter (n,),
 status (n,)) and the packets exactly as received. One chunk, one transaction: a crash
 loses at most the chunk being filled.
 """
@@ -43,8 +43,10 @@ class RawData:
 
 def encode_arrays(t: np.ndarray, dtheta: np.ndarray, dv: np.ndarray, counter: np.ndarray,
                   status: np.ndarray) -> bytes:
+    # Uncompressed: sensor noise hardly compresses, and at a simulator's 50x speed the
+    # compression cost made the station fall behind the IMU.
     buf = io.BytesIO()
-    np.savez_compressed(
+    np.savez(
         buf, t=np.asarray(t, dtype=np.float64), dtheta=np.asarray(dtheta, dtype=np.float64),
         dv=np.asarray(dv, dtype=np.float64), counter=np.asarray(counter, dtype=np.int64),
         status=np.asarray(status, dtype=np.int64),

@@ -1,0 +1,164 @@
+"""`srt-station calibrate`: one whole calibration run, headless, with a progress display.
+
+    srt-station calibrate --sim --serial SN [--grade G] [--seed N] [--speed X] [--db PATH]
+                          [--profile FILE] [--json] [--resume]
+    srt-station calibrate --config station.toml --serial SN [--operator NAME] ...
+
+With --sim the fixture and IMU are simulators speaking their real protocols on loopback
+and a pseudo-terminal; without it the station config names the real hardware.
+--resume continues the newest interrupted run in the database (its serial, profile and,
+on the simulator, its simulated unit) instead of starting a new one.
+Exit code 0 for PASS, 1 for FAIL, 3 for ABORTED.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+from station.cli import CommandError
+from station.config import ConfigError, load_profile, load_station_config
+from station.progress import Progress
+from station.runner.run import RunOutcome
+from station.runner.service import StationService
+from station.store import SchemaError, open_database
+from station.store import runs as runs_store
+
+EXIT = {"PASS": 0, "FAIL": 1, "ABORTED": 3}
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("calibrate", help="calibrate one unit (simulated or real hardware)")
+    p.add_argument("--sim", action="store_true", help="use the simulated fixture and IMU")
+    p.add_argument("--serial", help="serial number of the unit (not needed with --resume)")
+    p.add_argument("--operator", default="cli", help="who runs it (default: cli)")
+    p.add_argument("--grade", default="navigation",
+                   help="simulated unit grade: navigation, tactical, mems, consumer")
+    p.add_argument("--seed", type=int, default=1, help="simulated unit and noise seed")
+    p.add_argument("--speed", type=float, default=50.0,
+                   help="simulated time per wall second (default 50)")
+    p.add_argument("--rate", type=float, default=200.0,
+                   help="simulated IMU sample rate, Hz (default 200)")
+    p.add_argument("--db", help="database file (default: the config's, or var/station.db)")
+    p.add_argument("--profile", help="product profile TOML (default profiles/default.toml)")
+    p.add_argument("--config", help="station config TOML (required without --sim)")
+    p.add_argument("--resume", action="store_true", help="resume the interrupted run")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        return asyncio.run(_main(args))
+    except (ConfigError, SchemaError, ValueError) as e:
+        raise CommandError(str(e)) from e
+
+
+async def _main(args: argparse.Namespace) -> int:
+    cfg = None
+    if args.config:
+        cfg = load_station_config(args.config)
+    elif not args.sim:
+        raise CommandError("give --sim for the simulator, or --config station.toml for the "
+                           "real fixture and IMU")
+    db_path = Path(args.db) if args.db else (cfg.database if cfg else Path("var/station.db"))
+    db_path.parent.mkdir(parents=True, exist_ok=True)
+    db = open_database(db_path)
+    profile = load_profile(args.profile or (cfg.profile if cfg else None))
+    resume_id: int | None = None
+    grade, seed = args.grade, args.seed
+    if args.resume:
+        interrupted = runs_store.interrupted_runs(db) + runs_store.list_runs(db, status="running")
+        if not interrupted:
+            raise CommandError(f"no interrupted run in {db_path} to resume")
+        resume_id = int(interrupted[0]["id"])
+        truth = interrupted[0].get("sim_truth")
+        if args.sim and truth:
+            grade, seed = truth.get("grade", grade), int(truth.get("seed", seed))
+    elif not args.serial:
+        raise CommandError("give --serial SN (or --resume)")
+
+    service = await _build(args, cfg, db, profile, grade, seed)
+    try:
+        await service.start()
+        if resume_id is not None:
+            run_id = await service.resume(resume_id, args.operator)
+        else:
+            run_id = await service.start_run(args.serial, args.operator)
+        outcome = await _watch(service, run_id, quiet=args.json)
+    finally:
+        await service.stop()
+        db.close()
+    return _report(args, outcome, service, db_path)
+
+
+async def _build(args: argparse.Namespace, cfg: Any, db: Any, profile: Any, grade: str,
+                 seed: int) -> StationService:
+    if args.sim:
+        from station.runner.sim import build_sim_station
+
+        return await build_sim_station(db, profile, grade, seed, args.speed,
+                                       sample_rate_hz=args.rate,
+                                       site=cfg.site if cfg else None)
+    from station.fixture.client import ModbusFixture
+    from station.imu.reader import SerialImuReader
+
+    return StationService(db, ModbusFixture(cfg.fixture), SerialImuReader(cfg.imu),
+                          station_name=cfg.station_name, site=cfg.site, profile=profile,
+                          station_config=cfg.body)
+
+
+async def _watch(service: StationService, run_id: int, quiet: bool) -> RunOutcome:
+    run = service.current
+    assert run is not None
+    total = max(1, len(run.profile.sequences))
+
+    async def draw() -> None:
+        with Progress("calibrating", total, enabled=not quiet) as bar:
+            while not run.done.is_set():
+                done = sum(1 for t in run.tiles.values() if t["state"] == "done")
+                bar.update(done, run.step)
+                await asyncio.sleep(0.2)
+            bar.update(total, run.outcome or "")
+
+    task = asyncio.create_task(draw())
+    try:
+        return await service.wait(run_id)
+    finally:
+        await task
+
+
+def _report(args: argparse.Namespace, o: RunOutcome, service: StationService,
+            db_path: Path) -> int:
+    r = o.result or {}
+    out: dict[str, Any] = {
+        "run_id": o.run_id, "serial": o.serial, "outcome": o.outcome, "reasons": o.reasons,
+        "errors": r.get("errors"), "sigma": r.get("sigma"),
+        "gyro_bias_radps": r.get("gyro_bias_radps"), "coefficients": r.get("coefficients"),
+        "residual_rms_mps2": r.get("residual_rms_mps2"), "duration_s": o.duration_s,
+        "db": str(db_path),
+    }
+    last = service.current
+    if last is not None and last.schedule is not None:
+        out["schedule"] = {"duration_s": last.schedule.duration_s,
+                           "naive_duration_s": last.schedule.naive_duration_s,
+                           "shared_windows": last.schedule.shared_windows}
+    if o.resumed:
+        out["resumed"] = True
+        out["sequences_reused"] = o.sequences_reused
+    if args.sim and service.sim is not None:
+        out["truth"] = service.sim.truth
+    if args.json:
+        print(json.dumps(out, allow_nan=False))
+    else:
+        print(f"run {o.run_id}  unit {o.serial}: {o.outcome}"
+              + (f" (resumed, {o.sequences_reused} sequences reused)" if o.resumed else ""))
+        for reason in o.reasons:
+            print(f"  - {reason}")
+        print(f"station time {o.duration_s:.0f} s; database {db_path}")
+    sys.stdout.flush()
+    return EXIT[o.outcome]

@@ -1,0 +1,207 @@
+"""`StationService`: the station as the web app and the CLI see it. One run at a time.
+
+    service = StationService(db, fixture, imu, station_name="bench-1", site=site,
+                             profile=load_profile())
+    await service.start()                       # connects fixture and IMU, finds
+                                                # interrupted runs (marks 'running' ones)
+    run_id = await service.start_run("SN-1", operator="alice")
+    async for event in service.subscribe():     # live events (runner.events.Event)
+        ...
+    outcome = await service.wait(run_id)        # RunOutcome, once the run has ended
+    await service.stop()                        # a run still going is left 'interrupted'
+
+All methods are called from the event loop that called `start()`. None blocks for long:
+`start_run`, `abort` and `resume` return once the request is recorded (the run goes on
+in a task); database writes they make are small and synchronous.
+
+`snapshot()` is a plain JSON-able dict for the operator panel::
+
+    {"station": str, "busy": bool, "run_id": int | None, "serial": str | None,
+     "state": "idle" | "starting" | "homing" | "sequences" | "processing" |
+              "verification" | "finished" | "aborted",
+     "step": str,                                 # current step, for people
+     "tiles": [{"key": "s0", "id": "1", "position": 0, "attempt": 1, "reused": bool,
+                "state": "pending" | "moving" | "settling" | "averaging" | "rotating" |
+                         "done" | "repeated" | "failed"}],
+     "time_left_s": float, "duration_s": float,   # station (IMU clock) seconds
+     "fixture": {"inner": deg, "outer": deg},
+     "imu": {"rate_hz", "connected", "missing", "crc_errors", "last_error"},
+     "outcome": "PASS" | "FAIL" | "ABORTED" | None, "reasons": [str],
+     "instructions": [str],                       # what the operator must do now
+     "schedule": {"duration_s", "naive_duration_s", "shared_windows"} | None,
+     "interrupted_runs": [run ids]}
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+from collections.abc import AsyncIterator, Awaitable, Callable
+from typing import Any
+
+from station.config import Profile
+from station.fixture.interface import Fixture
+from station.imu.stream import ImuStream
+from station.runner.events import Event, EventBus
+from station.runner.run import CalibrationRun, RunOutcome, RunRequest
+from station.srt.earth import Site
+from station.store import runs as runs_store
+from station.store.db import Database
+
+
+class StationBusy(Exception):
+    """A run is already going on this station."""
+
+
+class StationService:
+    def __init__(
+        self, db: Database, fixture: Fixture, imu: ImuStream, *, station_name: str,
+        site: Site, profile: Profile, station_config: dict[str, Any] | None = None,
+        sim_truth: dict[str, Any] | None = None, model: str | None = None,
+        fixture_timeout_s: float = 120.0,
+        on_stop: Callable[[], Awaitable[None]] | None = None,
+    ) -> None:
+        self.db = db
+        self.fixture = fixture
+        self.imu = imu
+        self.station_name = station_name
+        self.site = site
+        self.profile = profile
+        self.station_config = station_config
+        self.sim_truth = sim_truth
+        self.model = model
+        self.fixture_timeout_s = fixture_timeout_s
+        self.bus = EventBus()
+        self.current: CalibrationRun | None = None
+        self.last: CalibrationRun | None = None
+        self._task: asyncio.Task | None = None
+        self._on_stop = on_stop
+        self._started = False
+        #: Set by the simulator factory: the simulated devices, for demos and tests.
+        self.sim: Any = None
+
+    # -- life cycle ---------------------------------------------------------------------
+
+    async def start(self) -> None:
+        """Mark runs left 'running' by a crash as interrupted; connect IMU and fixture."""
+        with self.db.write() as conn:
+            found = runs_store.mark_running_as_interrupted(conn)
+        for rid in found:
+            self.bus.publish(Event("state", f"run {rid} was interrupted (station stopped or "
+                                   "crashed): it can be resumed", rid, "warning"))
+        await self.imu.start()
+        await self.fixture.connect()
+        self._started = True
+
+    async def stop(self) -> None:
+        """Stop the station; a run still going stays 'interrupted' (resumable)."""
+        if self._task is not None and not self._task.done():
+            self._task.cancel()
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await self._task
+        with contextlib.suppress(Exception):
+            await asyncio.wait_for(self.fixture.stop(), 5.0)
+        with contextlib.suppress(Exception):
+            await self.fixture.close()
+        with contextlib.suppress(Exception):
+            await self.imu.stop()
+        self.bus.close()
+        if self._on_stop is not None:
+            await self._on_stop()
+        self._started = False
+
+    async def __aenter__(self) -> StationService:
+        await self.start()
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        await self.stop()
+
+    # -- runs ---------------------------------------------------------------------------
+
+    @property
+    def busy(self) -> bool:
+        return self._task is not None and not self._task.done()
+
+    def _launch(self, run: CalibrationRun) -> int:
+        if not self._started:
+            raise RuntimeError("StationService.start() has not been called")
+        if self.busy:
+            raise StationBusy(
+                f"run {self.current.run_id if self.current else '?'} is in progress on this "
+                "station: wait for it to end or abort it"
+            )
+        run_id = run.prepare()
+        self.current = run
+        self._task = asyncio.create_task(run.execute(), name=f"run {run_id}")
+        self._task.add_done_callback(self._ended)
+        return run_id
+
+    def _ended(self, task: asyncio.Task) -> None:
+        self.last = self.current
+
+    async def start_run(self, serial: str, operator: str, profile: Profile | None = None) -> int:
+        """Start calibrating unit `serial`; returns the new run id at once."""
+        serial = serial.strip()
+        if not serial:
+            raise ValueError("serial number is empty: scan or type the unit's serial number")
+        req = RunRequest(serial=serial, operator=operator, station_name=self.station_name,
+                         site=self.site, profile=profile or self.profile, model=self.model,
+                         sim_truth=self.sim_truth, station_config=self.station_config)
+        run = CalibrationRun(self.db, self.fixture, self.imu, self.bus, request=req,
+                             fixture_timeout_s=self.fixture_timeout_s)
+        return self._launch(run)
+
+    async def resume(self, run_id: int, by: str) -> int:
+        """Resume an interrupted run: re-home, then the sequences not yet complete."""
+        run = CalibrationRun(self.db, self.fixture, self.imu, self.bus, resume_run_id=run_id,
+                             resumed_by=by, fixture_timeout_s=self.fixture_timeout_s)
+        return self._launch(run)
+
+    async def abort(self, run_id: int, by: str, reason: str) -> None:
+        """Abort the current run: both axes stopped, run ABORTED by `by` with `reason`."""
+        run = self.current
+        if run is None or run.run_id != run_id or not self.busy:
+            raise ValueError(f"run {run_id} is not in progress on this station")
+        run.request_abort(by, reason or "aborted by the operator")
+        assert self._task is not None
+        self._task.cancel()
+
+    async def wait(self, run_id: int | None = None) -> RunOutcome:
+        """The outcome of the current (or given) run once it has ended."""
+        run = self.current
+        if run is None or (run_id is not None and run.run_id != run_id):
+            raise ValueError(f"run {run_id} is not the station's current run")
+        await run.done.wait()
+        assert run.final is not None
+        return run.final
+
+    def interrupted_runs(self) -> list[dict[str, Any]]:
+        """Interrupted runs (newest first): id, serial, operator, started_at, ..."""
+        return runs_store.interrupted_runs(self.db)
+
+    # -- observation --------------------------------------------------------------------
+
+    def snapshot(self) -> dict[str, Any]:
+        base: dict[str, Any] = {"station": self.station_name, "busy": self.busy,
+                                "interrupted_runs": [r["id"] for r in self.interrupted_runs()]}
+        run = self.current
+        if run is None:
+            stats = self.imu.stats.as_dict()
+            base.update({"run_id": None, "serial": None, "state": "idle",
+                         "step": "ready: scan a serial number to start", "tiles": [],
+                         "time_left_s": 0.0, "duration_s": 0.0,
+                         "fixture": {"inner": None, "outer": None},
+                         "imu": {k: stats.get(k) for k in
+                                 ("rate_hz", "connected", "missing", "crc_errors",
+                                  "last_error")},
+                         "outcome": None, "reasons": [], "instructions": [], "schedule": None})
+            return base
+        base.update(run.snapshot())
+        return base
+
+    async def subscribe(self) -> AsyncIterator[Event]:
+        """Live events from now on (state, sequence, progress, fixture, imu, fault,
+        outcome, instruction); ends when the station stops."""
+        async for e in self.bus.subscribe():
+            yield e

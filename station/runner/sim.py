@@ -1,0 +1,96 @@
+"""A station on simulated hardware: the same StationService, real protocols on loopback.
+
+One physics model (station.sim.physics) drives both simulators: the fixture is a real
+Modbus TCP server on 127.0.0.1 (station.sim.fixture_server), the IMU sends real KVH
+packets on a pseudo-terminal (station.sim.imu_device). The station talks to them with
+its production drivers (ModbusFixture, SerialImuReader), as it would to hardware.
+`speed` runs simulated time faster than the wall clock; every time the runner counts is
+on the IMU sample clock, so the data are those of a real-time run.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+from station.config import Profile
+from station.fixture.client import ModbusFixture
+from station.fixture.settings import FixtureSettings
+from station.imu.reader import SerialImuReader
+from station.imu.settings import ImuSettings
+from station.runner.service import StationService
+from station.sim.clock import SimClock
+from station.sim.fixture_server import SimFixtureConfig, SimulatedFixture
+from station.sim.imu_device import PtyLink, SimulatedImu
+from station.sim.physics import (
+    FixtureImperfections,
+    FixtureTruth,
+    PhysicsModel,
+    random_unit,
+)
+from station.sim.physics import grade as grade_of
+from station.srt.earth import Site
+from station.store.db import Database
+
+DEFAULT_SITE = Site(latitude_deg=45.0, height_m=100.0, fixture_heading_deg=30.0)
+
+
+@dataclass
+class SimHandles:
+    """The simulated devices behind a sim station, for fault injection and the truth."""
+
+    model: PhysicsModel
+    clock: SimClock
+    fixture_server: SimulatedFixture
+    imu_device: SimulatedImu
+    truth: dict[str, Any]
+
+
+async def build_sim_station(
+    db: Database, profile: Profile, grade: str = "navigation", seed: int = 0,
+    speed: float = 50.0, *, site: Site | None = None, sample_rate_hz: float = 1000.0,
+    fixture_error_rad: float = 1e-3, noise: bool = True, station_name: str = "sim-station",
+) -> StationService:
+    """A StationService on a simulated unit of `grade` drawn with `seed`; call `start()`.
+
+    The simulators are started here (the fixture server listens, the IMU sends); they
+    are stopped by the service's `stop()`. `service.sim` holds the SimHandles.
+    """
+    site = site or DEFAULT_SITE
+    g = grade_of(grade)
+    unit = random_unit(grade, seed)
+    imperfections = FixtureImperfections.random(fixture_error_rad, seed)
+    truth_fixture = FixtureTruth.for_site(site, imperfections)
+    model = PhysicsModel(site, unit, g.noise if noise else None, truth_fixture,
+                         sample_rate_hz, seed)
+    clock = SimClock(speed)
+    model.clock = clock
+    # The watchdog counts fixture (simulated) time: give it about one wall second.
+    hb_timeout_ms = int(min(65535, max(1000, math.ceil(speed * 1000.0))))
+    server = SimulatedFixture(truth_fixture, model.command_time,
+                              SimFixtureConfig(heartbeat_timeout_ms=hb_timeout_ms))
+    await server.start()
+    device = ImuSettings(port="sim", sample_rate_hz=sample_rate_hz)
+    imu_dev = SimulatedImu(model, PtyLink(), device, clock=clock, seed=seed)
+    path = imu_dev.start()
+    reader = SerialImuReader(ImuSettings(port=path, sample_rate_hz=sample_rate_hz))
+    fixture = ModbusFixture(FixtureSettings(
+        host="127.0.0.1", port=server.port, heartbeat_period_s=0.1,
+        heartbeat_timeout_ms=hb_timeout_ms,
+    ))
+    truth: dict[str, Any] = {
+        **unit.as_dict(), "grade": grade, "seed": int(seed),
+        "fixture_imperfections": imperfections.as_dict(), "noise": bool(noise),
+        "speed": float(speed), "sample_rate_hz": float(sample_rate_hz),
+    }
+
+    async def stop_sims() -> None:
+        imu_dev.stop()
+        await server.stop()
+
+    service = StationService(db, fixture, reader, station_name=station_name, site=site,
+                             profile=profile, sim_truth=truth, model=f"simulated {grade}",
+                             on_stop=stop_sims)
+    service.sim = SimHandles(model, clock, server, imu_dev, truth)
+    return service
