@@ -188,3 +188,60 @@ async def test_outbox_push_runs_only_with_a_url(tmp_path):
     server.stop()
     assert len(receiver.stored) == 1
     db.close()
+
+
+_PUSHER_PROCESS = """
+import asyncio, sys
+from station.mes.push import OutboxPusher, PushSettings
+from station.store import open_database
+
+async def main():
+    db = open_database(sys.argv[1])
+    settings = PushSettings(url=sys.argv[2], timeout_s=2.0, backoff_base_s=0.05,
+                            backoff_max_s=0.3, idle_poll_s=0.1)
+    await OutboxPusher(db, settings).run()
+
+asyncio.run(main())
+"""
+
+
+async def test_delivery_survives_a_killed_station_process(tmp_path):
+    """SIGKILL of the process that delivers, mid-request; a new process finishes the job."""
+    import signal
+    import subprocess
+    import sys
+
+    path = tmp_path / "station.db"
+    db = open_database(path)
+    for i in range(6):
+        store_light_run(db, f"KILL-{i}", outbox=True)
+    receiver = Receiver(hang_s=1.5)
+    server = ServerThread(receiver.app).start()
+    url = server.url + "/results"
+    receiver.plan = ["ok", "ok", "hang"]  # the third result is stored, its answer never read
+
+    def spawn() -> subprocess.Popen:
+        return subprocess.Popen([sys.executable, "-c", _PUSHER_PROCESS, str(path), url])
+
+    first = spawn()
+    try:
+        await _wait_for(lambda: len(receiver.requests) >= 3, 20, "the hanging request")
+        await asyncio.sleep(0.2)
+        first.send_signal(signal.SIGKILL)
+        first.wait(10)
+        assert _statuses(db)["delivered"] == 2
+        second = spawn()
+        try:
+            await _wait_for(lambda: _statuses(db)["delivered"] == 6, 30, "all 6 delivered")
+        finally:
+            second.terminate()
+            second.wait(10)
+    finally:
+        if first.poll() is None:
+            first.kill()
+        server.stop()
+    keys = {r.idempotency_key for r in store.list_rows(db)}
+    assert set(receiver.stored) == keys and all(n == 1 for n in receiver.store_count.values())
+    hung_key = receiver.requests[2][1]
+    assert [k for _, k, _ in receiver.requests].count(hung_key) == 2  # re-sent, stored once
+    db.close()
