@@ -68,7 +68,8 @@ def panel_view(station: StationService | None, *, fresh: bool = False) -> PanelV
     tiles = [
         Tile(key=str(t["key"]), label=str(t.get("id") or t["key"]), state=str(t["state"]),
              attempt=int(t.get("attempt") or 1))
-        for t in snap.get("tiles") or []
+        # In the order the fixture runs them (the schedule may reorder the profile's list).
+        for t in sorted(snap.get("tiles") or [], key=lambda t: t.get("position", 0))
     ]
     interrupted = [
         {"run_id": r["id"], "serial": r.get("serial"), "started_at": r.get("started_at")}

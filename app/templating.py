@@ -36,6 +36,30 @@ def fmt_time(value: str | None) -> str:
     return value.replace("T", " ")[:19]
 
 
+def fixed(value: Any, digits: int = 0) -> str:
+    """A number with a fixed count of decimals (rates, angles on the operator panel)."""
+    if value is None:
+        return "-"
+    return f"{float(value):.{digits}f}"
+
+
+def brief(value: Any) -> str:
+    """A quality figure in a table cell: numbers to 3 figures, short lists of numbers,
+    anything bigger summarised (the whole record is in the run's JSON)."""
+    if isinstance(value, bool) or value is None or isinstance(value, str):
+        return str(value)
+    if isinstance(value, int | float):
+        return fmt_num(value, 3)
+    if isinstance(value, list) and len(value) <= 4 and all(
+        isinstance(v, int | float) and not isinstance(v, bool) for v in value
+    ):
+        return "[" + ", ".join(fmt_num(v, 3) for v in value) + "]"
+    if isinstance(value, dict):
+        return "{" + ", ".join(f"{k}: {brief(v)}" for k, v in list(value.items())[:4]) + (
+            ", …}" if len(value) > 4 else "}")
+    return f"({len(value)} values)" if isinstance(value, list) else str(value)
+
+
 def to_json(value: Any) -> Markup:
     """JSON safe to embed in a <script type="application/json"> element."""
     text = json.dumps(value, separators=(",", ":"), allow_nan=False)
@@ -54,6 +78,8 @@ class Templates:
         self.env.filters["num"] = fmt_num
         self.env.filters["time"] = fmt_time
         self.env.filters["tojson_script"] = to_json
+        self.env.filters["fixed"] = fixed
+        self.env.filters["brief"] = brief
         self.env.globals.update(globals_ or {})
 
     def render_string(

@@ -84,6 +84,7 @@ def build_api_router(db: Database) -> APIRouter:
 
     @router.get(
         "/runs",
+        operation_id="listRuns",
         response_model=RunPage,
         summary="List runs",
         description=(
@@ -165,6 +166,7 @@ def build_api_router(db: Database) -> APIRouter:
 
     @router.get(
         "/runs/{run_id}",
+        operation_id="getRun",
         response_model=RunRecord,
         summary="A run's full record",
         description=(
@@ -191,6 +193,7 @@ def build_api_router(db: Database) -> APIRouter:
 
     @router.get(
         "/units/{serial}",
+        operation_id="getUnit",
         response_model=UnitHistory,
         summary="A unit's history",
         description="The unit, all its runs (newest first) and its current approved coefficients.",
@@ -207,6 +210,7 @@ def build_api_router(db: Database) -> APIRouter:
 
     @router.get(
         "/runs/{run_id}/coefficients",
+        operation_id="getRunCoefficients",
         response_model=RunCoefficients,
         summary="A run's coefficient set",
         description=(
@@ -216,7 +220,7 @@ def build_api_router(db: Database) -> APIRouter:
         ),
         responses={
             200: {"content": {"text/csv": {"schema": {"type": "string"}}}},
-            **problem_responses(401, 404, 422),
+            **problem_responses(401, 404, 422, 500),
         },
     )
     def get_coefficients(
@@ -249,6 +253,7 @@ def build_api_router(db: Database) -> APIRouter:
 
     @router.get(
         "/runs/{run_id}/recording",
+        operation_id="getRunRecording",
         summary="A run's raw data as a recording (.npz)",
         description=(
             "The raw IMU increments of the run's calibration sequences as a recording file, "
@@ -264,7 +269,7 @@ def build_api_router(db: Database) -> APIRouter:
                     }
                 }
             },
-            **problem_responses(401, 404, 422),
+            **problem_responses(401, 404, 422, 500),
         },
     )
     def get_recording(run_id: Annotated[int, _RUN_ID]) -> Response:

@@ -13,6 +13,7 @@ import asyncio
 import contextlib
 import time
 from collections.abc import AsyncIterator
+from typing import Any
 
 from fastapi import APIRouter, Request
 from fastapi.responses import StreamingResponse
@@ -28,9 +29,13 @@ MIN_FRAME_INTERVAL_S = 0.1
 HEARTBEAT_S = 15.0
 
 
-def sse_frame(event: str, data: str) -> str:
+def sse_frame(event: str, data: str, event_id: str = "") -> str:
+    """One server-sent event. `event_id` (the SSE id, seen by the browser as lastEventId)
+    is the time stamp of the oldest runner event the frame shows, so a client can measure
+    how long an event took to reach it."""
     lines = "".join(f"data: {line}\n" for line in data.splitlines() or [""])
-    return f"event: {event}\n{lines}\n"
+    head = f"id: {event_id}\n" if event_id else ""
+    return f"{head}event: {event}\n{lines}\n"
 
 
 @router.get("/run/events")
@@ -38,15 +43,15 @@ async def run_events(request: Request, user: Operator) -> StreamingResponse:
     station = _station(request)
     templates = request.app.state.templates
 
-    def frame() -> tuple[str, bool]:
+    def frame(event_id: str = "") -> tuple[str, bool]:
         panel = panel_view(station)
         html = templates.render_string(request, "_panel.html", {
             "panel": panel, "confirm_serial": "", "serial_value": "", "serial_error": "",
         })
-        return sse_frame("panel", html), panel.active
+        return sse_frame("panel", html, event_id), panel.active
 
     async def stream() -> AsyncIterator[str]:
-        queue: asyncio.Queue[object] = asyncio.Queue()
+        queue: asyncio.Queue[Any] = asyncio.Queue()
 
         async def pump() -> None:
             async for event in station.subscribe():
@@ -59,7 +64,7 @@ async def run_events(request: Request, user: Operator) -> StreamingResponse:
             last = time.monotonic()
             while active:
                 try:
-                    await asyncio.wait_for(queue.get(), HEARTBEAT_S)
+                    first = await asyncio.wait_for(queue.get(), HEARTBEAT_S)
                 except TimeoutError:
                     if pump_task.done():
                         break
@@ -70,7 +75,7 @@ async def run_events(request: Request, user: Operator) -> StreamingResponse:
                     await asyncio.sleep(wait)
                 while not queue.empty():
                     queue.get_nowait()
-                text, active = frame()
+                text, active = frame(first.ts)
                 last = time.monotonic()
                 yield text
             yield sse_frame("end", "")
