@@ -91,7 +91,11 @@ def build_api_router(db: Database) -> APIRouter:
             "Runs newest first; with `since`, oldest first from `since` on (for a client that "
             "follows new results). Pages are keyset-paginated: pass `next_cursor` back as "
             "`cursor` with the same filters; runs inserted meanwhile are neither skipped nor "
-            "repeated. `since`/`until` compare with the run's start time (`started_at`)."
+            "repeated. `since`/`until` compare with the run's start time (`started_at`), "
+            "which never changes; a run is listed from its start, with `status` `running` "
+            "until it ends (an interrupted run resumed later ends after runs that started "
+            "after it), so a client that follows results re-reads unfinished runs by id or "
+            "takes them from the push."
         ),
         responses=problem_responses(400, 401, 422),
     )
