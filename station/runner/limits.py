@@ -26,22 +26,26 @@ def evaluate(profile: Profile, errors: Mapping[str, float],
     """
     reasons: list[str] = []
     table: dict[str, dict] = {}
+    unobservable = [n for n in PARAM_NAMES if sigma.get(n) is None]
+    if unobservable:
+        reasons.append("not observable with this profile's sequences (add sequences): "
+                       + ", ".join(unobservable))
     for n in PARAM_NAMES:
         lim = profile.limits[n]
         v = float(errors[n])
         s = sigma.get(n)
         ok = True
+        if s is None:
+            table[n] = {"value": v, "sigma": None, "max_abs": lim.max_abs,
+                        "max_sigma": lim.max_sigma, "pass": False}
+            continue
         if lim.max_abs is not None and abs(v) > lim.max_abs:
             ok = False
             reasons.append(f"{n} = {_fmt(n, v)} exceeds the limit of +/-{_fmt(n, lim.max_abs)}")
-        if lim.max_sigma is not None:
-            if s is None:
-                ok = False
-                reasons.append(f"{n} is not observable with this profile's sequences")
-            elif s > lim.max_sigma:
-                ok = False
-                reasons.append(f"{n} uncertainty {_fmt(n, s)} exceeds the limit of "
-                               f"{_fmt(n, lim.max_sigma)}")
+        if lim.max_sigma is not None and s > lim.max_sigma:
+            ok = False
+            reasons.append(f"{n} uncertainty {_fmt(n, s)} exceeds the limit of "
+                           f"{_fmt(n, lim.max_sigma)}")
         table[n] = {"value": v, "sigma": s, "max_abs": lim.max_abs,
                     "max_sigma": lim.max_sigma, "pass": ok}
     if profile.residual_rms_max_mps2 is not None and \

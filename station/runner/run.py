@@ -52,6 +52,7 @@ from station.srt.earth import Site
 from station.srt.measurements import MeasureOptions
 from station.srt.pipeline import ProcessingOptions, SequenceData, measure_sequence, process
 from station.srt.sequences import Sequence, fixture_moves
+from station.srt.solver import SolveError
 from station.store import events as ev_store
 from station.store import raw as raw_store
 from station.store import runs as runs_store
@@ -652,7 +653,10 @@ class CalibrationRun:
 
     async def _process(self) -> tuple[Any, list[str]]:
         data = self._sequence_data("calibration")
-        result = await asyncio.to_thread(process, data, self.site, self._options())
+        try:
+            result = await asyncio.to_thread(process, data, self.site, self._options())
+        except SolveError as e:
+            raise _RunFailed(f"the measurements cannot be solved: {e}") from e
         reasons, table = limits_mod.evaluate(self.profile, result.errors, result.sigma,
                                              result.residual_rms_mps2)
         self.result = _jsonable(result.as_dict())

@@ -51,6 +51,7 @@ async def build_sim_station(
     db: Database, profile: Profile, grade: str = "navigation", seed: int = 0,
     speed: float = 50.0, *, site: Site | None = None, sample_rate_hz: float = 1000.0,
     fixture_error_rad: float = 1e-3, noise: bool = True, station_name: str = "sim-station",
+    heartbeat_timeout_ms: int | None = None,
 ) -> StationService:
     """A StationService on a simulated unit of `grade` drawn with `seed`; call `start()`.
 
@@ -67,7 +68,7 @@ async def build_sim_station(
     clock = SimClock(speed)
     model.clock = clock
     # The watchdog counts fixture (simulated) time: give it about one wall second.
-    hb_timeout_ms = int(min(65535, max(1000, math.ceil(speed * 1000.0))))
+    hb_timeout_ms = heartbeat_timeout_ms or int(min(65535, max(1000, math.ceil(speed * 1000.0))))
     server = SimulatedFixture(truth_fixture, model.command_time,
                               SimFixtureConfig(heartbeat_timeout_ms=hb_timeout_ms))
     await server.start()
