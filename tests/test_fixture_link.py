@@ -97,6 +97,30 @@ async def test_home_sets_homed_and_zero(fx):
         assert abs(a.act_pos_deg) < TOL
 
 
+async def test_home_goes_to_the_nearest_whole_turn_and_zeroes_the_encoder():
+    truth = FixtureTruth(inner=Axis(initial_deg=1090.0), outer=Axis(initial_deg=-200.0))
+    async with SimulatedFixture(truth, SimClock(SPEED).now) as sim:
+        fx = ModbusFixture(client_settings(sim.port))
+        await fx.connect()
+        try:
+            assert (await fx.status()).inner.act_pos_deg == pytest.approx(1090.0)
+            await fx.enable()
+            await fx.home(timeout_s=5)
+            st = await fx.status()
+            assert abs(st.inner.act_pos_deg) < TOL and abs(st.outer.act_pos_deg) < TOL
+            await fx.move_absolute("inner", 90.0, VEL, ACC)
+            await fx.move_relative("outer", -30.0, VEL, ACC)
+            st = await fx.wait_in_position("both", timeout_s=5)
+            assert abs(st.inner.act_pos_deg - 90.0) < TOL
+            assert abs(st.outer.act_pos_deg + 30.0) < TOL
+        finally:
+            await fx.close()
+    # The model turned 10 deg back to 1080 (3 turns, the same attitude as 0), then 90.
+    t = sim.now()
+    assert truth.inner.state(t).pos_deg == pytest.approx(1170.0, abs=1e-9)
+    assert truth.outer.state(t).pos_deg == pytest.approx(-390.0, abs=1e-9)
+
+
 async def test_moves_both_axes_to_commanded_angles(ready):
     await ready.move_absolute("inner", 720.0, VEL, ACC)
     await ready.move_absolute("outer", -90.0, VEL, ACC, dec=120.0)

@@ -11,7 +11,8 @@ Motion comes from the physics model (station.sim.physics): each axis is an objec
 `move_absolute(t, target, vel, acc, dec) -> end`, `run_at_rate(t, rate, acc)`,
 `stop(t, dec) -> end` and `state(t)`, and the fixture's time is `time_source()` (seconds of
 simulated time, e.g. the physics model's command time, or scaled wall time). ACT_POS is the
-commanded-frame (encoder) angle; the axis imperfections are truth the encoder cannot see.
+commanded-frame (encoder) angle, zeroed by homing at the nearest whole turn; the axis
+imperfections are truth the encoder cannot see.
 
 Fault injection for tests and demos: `inject_fault`, `set_estop`, `response_delay_s`,
 `drop_connections`, `stop()` (the controller dies).
@@ -92,8 +93,13 @@ class _AxisController:
         # The commanded target of the last absolute/relative/home move (None at power-up
         # and in rate mode) and whether a stop abandoned it short of arrival: IN_POSITION
         # means "standing at the commanded target", never "standing where a stop left it".
-        self.target: float | None = None
+        self.target: float | None = None  # encoder degrees
         self.abandoned = False
+        # Homing goes to the nearest index mark (a whole turn of the model's angle) and
+        # zeroes the encoder there: encoder angle = model angle - zero. Whole turns leave
+        # the attitude unchanged, so the physics truth needs no offset of its own.
+        self.zero = 0.0
+        self.homing_zero = 0.0
         self.settled_at = math.inf  # time IN_POSITION may show (motion end + settling)
         self.homing_until: float | None = None
         self.cmd_seq_ack = 0
@@ -132,14 +138,15 @@ class _AxisController:
     def status(self, t: float, estop: bool) -> tuple[int, float, float, float]:
         """(STATUS word, ACT_POS, ACT_VEL, POS_ERR) at time t."""
         st = self.model.state(t)
-        bits = self.limit_bits(st.pos_deg)
+        pos = st.pos_deg - self.zero
+        bits = self.limit_bits(pos)
         if not self.fault_code and not estop:
             bits |= StatusBit.READY
         if self.enabled:
             bits |= StatusBit.ENABLED
         if st.moving:
             bits |= StatusBit.MOVING
-        err = 0.0 if self.target is None else self.target - st.pos_deg
+        err = 0.0 if self.target is None else self.target - pos
         if (
             not st.moving
             and self.target is not None
@@ -156,7 +163,7 @@ class _AxisController:
             bits |= StatusBit.FAULT
         if estop:
             bits |= StatusBit.ESTOP
-        return int(bits), st.pos_deg, st.vel_dps, err
+        return int(bits), pos, st.vel_dps, err
 
 
 class SimulatedFixture:
@@ -400,9 +407,12 @@ class SimulatedFixture:
         if bit == ControlBit.HOME:
             ax.homed = False
             ax.rate_mode = False
-            end = ax.model.move_absolute(t, 0.0, self.cfg.home_vel_dps, self.cfg.home_acc_dps2)
-            ax.homing_until = end
-            ax.target, ax.abandoned = 0.0, False
+            index = 360.0 * round(ax.model.state(t).pos_deg / 360.0)
+            end = ax.model.move_absolute(
+                t, index, self.cfg.home_vel_dps, self.cfg.home_acc_dps2
+            )
+            ax.homing_until, ax.homing_zero = end, index
+            ax.target, ax.abandoned = index - ax.zero, False
             ax.settled_at = end + self.cfg.settle_s
             return 0
         return self._start(t, ax, off, new)
@@ -420,7 +430,7 @@ class SimulatedFixture:
         st = ax.model.state(t)
         lim = ax.limits()
         if mode == Mode.RATE:
-            limit = ax.limit_bits(st.pos_deg)
+            limit = ax.limit_bits(st.pos_deg - ax.zero)
             into_pos = vel > 0 and limit & StatusBit.LIMIT_POS
             into_neg = vel < 0 and limit & StatusBit.LIMIT_NEG
             if into_pos or into_neg:
@@ -439,10 +449,10 @@ class SimulatedFixture:
             target = pos
         else:  # relative to the commanded target, so repeated moves do not drift
             standing_at_target = ax.target is not None and not ax.abandoned
-            target = (ax.target if standing_at_target else st.pos_deg) + pos
+            target = (ax.target if standing_at_target else st.pos_deg - ax.zero) + pos
         if lim is not None and not lim[0] <= target <= lim[1]:
             return R.REJECT_OUTSIDE_LIMITS
-        end = ax.model.move_absolute(t, target, vel, acc, dec if dec > 0 else None)
+        end = ax.model.move_absolute(t, target + ax.zero, vel, acc, dec if dec > 0 else None)
         ax.rate_mode = False
         ax.homing_until = None
         ax.target, ax.abandoned = target, False
@@ -455,12 +465,15 @@ class SimulatedFixture:
             if ax.homing_until is not None and t >= ax.homing_until:
                 ax.homing_until = None
                 ax.homed = True
+                ax.zero = ax.homing_zero
+                ax.target = 0.0
             lim = ax.limits()
             if lim is not None and not ax.fault_code:
                 st = ax.model.state(t)
-                if st.moving and st.vel_dps > 0 and st.pos_deg >= lim[1]:
+                pos = st.pos_deg - ax.zero
+                if st.moving and st.vel_dps > 0 and pos >= lim[1]:
                     ax.trip(t, R.FAULT_SOFT_LIMIT_POS)
-                elif st.moving and st.vel_dps < 0 and st.pos_deg <= lim[0]:
+                elif st.moving and st.vel_dps < 0 and pos <= lim[0]:
                     ax.trip(t, R.FAULT_SOFT_LIMIT_NEG)
         timeout_s = self.heartbeat_timeout_ms / 1000.0
         if timeout_s > 0 and t - self._heartbeat_changed_at > timeout_s:
