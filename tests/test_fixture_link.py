@@ -411,3 +411,17 @@ async def test_a_device_that_is_not_this_fixture_is_refused():
             await fx.connect()
     finally:
         await server.shutdown()
+
+
+async def test_command_counter_wraps_without_matching_an_old_echo(sim):
+    # The fixture remembers echoes from long ago: CMD_SEQ 65535 accepted, 1 refused.
+    sim.axes["inner"].cmd_seq_ack = 65535
+    sim.axes["inner"].reject_seq, sim.axes["inner"].reject_code = 1, 1
+    fx = ModbusFixture(client_settings(sim.port))
+    await fx.connect()
+    try:
+        await fx.enable("inner")  # CMD_SEQ 1 would read as refused; 2 is used
+        assert sim.axes["inner"].cmd_seq_ack == 2
+        assert (await fx.status()).inner.enabled
+    finally:
+        await fx.close()
