@@ -1,5 +1,6 @@
-"""schemathesis against the /api/v1 OpenAPI document, on a real uvicorn server on loopback:
-no 5xx, every response (status, content type, headers, body) as documented.
+"""schemathesis against the /api/v1 OpenAPI document of the web station (`create_app`),
+served by uvicorn on loopback: no 5xx, every response (status, content type, headers,
+body) as documented.
 
 Driven through plain hypothesis `@given` (schemathesis' lazy pytest integration does not
 work with the pytest version in use here).
@@ -12,9 +13,11 @@ import schemathesis
 from hypothesis import HealthCheck, given, settings
 from schemathesis import GenerationMode
 
+from app.main import create_app
+from app.settings import AppSettings
 from station.store import open_database
 from station.store.tokens import create_token
-from tests.test_api_support import api_server, store_calibrated_run, store_light_run
+from tests.test_api_support import ServerThread, store_calibrated_run, store_light_run
 
 _SETTINGS = settings(
     max_examples=60,
@@ -26,13 +29,18 @@ _SETTINGS = settings(
 
 @pytest.fixture(scope="module")
 def api(tmp_path_factory):
-    db = open_database(tmp_path_factory.mktemp("schemathesis") / "station.db")
+    path = tmp_path_factory.mktemp("schemathesis") / "station.db"
+    db = open_database(path)
     store_calibrated_run(db, "SIM-0001", seed=2)
     store_light_run(db, "LIGHT-1", "FAIL")
     _, secret = create_token(db, "schemathesis")
-    with api_server(db) as server:
-        yield schemathesis.openapi.from_url(server.url + "/openapi.json"), f"Bearer {secret}"
-    db.close()
+    server = ServerThread(create_app(AppSettings(db_path=path), db=db)).start()
+    try:
+        schema = schemathesis.openapi.from_url(server.url + "/api/v1/openapi.json")
+        yield schema.include(path_regex=r"^/api/v1/"), f"Bearer {secret}"
+    finally:
+        server.stop()
+        db.close()
 
 
 @pytest.mark.parametrize("mode", [GenerationMode.POSITIVE, GenerationMode.NEGATIVE])
