@@ -383,6 +383,22 @@ async def test_slow_responses_time_out(sim):
         sim.response_delay_s = 0.6
         with pytest.raises(FixtureTimeout, match=r"did not answer within 0.2 s"):
             await fx.status()
+        sim.response_delay_s = 0.0
+        await asyncio.sleep(0.8)  # the late answers arrive and are dropped
+        # The heartbeat failed too: that is reported (once, if not already), then it
+        # beats again, so a move is not stopped by the watchdog.
+        reports = 0
+        for _ in range(3):
+            try:
+                await fx.status()
+                break
+            except FixtureTimeout as e:
+                assert "heartbeat to the fixture failed" in str(e)
+                reports += 1
+        assert reports <= 1
+        hb = (await fx.status()).heartbeat
+        await asyncio.sleep(0.1)
+        assert (await fx.status()).heartbeat != hb
     finally:
         sim.response_delay_s = 0.0
         await fx.close()
