@@ -15,7 +15,11 @@ commanded-frame (encoder) angle, zeroed by homing at the nearest whole turn; the
 imperfections are truth the encoder cannot see.
 
 Fault injection for tests and demos: `inject_fault`, `set_estop`, `response_delay_s`,
-`drop_connections`, `stop()` (the controller dies).
+`drop_connections`, `stop()` (the controller dies). Call them on the event loop that runs
+the server (from another thread: `loop.call_soon_threadsafe`).
+
+The heartbeat watchdog counts `time_source()` time: with a simulation faster than real
+time, clients need HEARTBEAT_TIMEOUT_MS about `speed` times their wall-clock period.
 """
 
 from __future__ import annotations
