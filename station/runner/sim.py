@@ -10,9 +10,13 @@ on the IMU sample clock, so the data are those of a real-time run.
 
 from __future__ import annotations
 
+import asyncio
 import math
+import threading
 from dataclasses import dataclass
 from typing import Any
+
+import numpy as np
 
 from station.config import Profile
 from station.fixture.client import ModbusFixture
@@ -34,6 +38,34 @@ from station.srt.earth import Site
 from station.store.db import Database
 
 DEFAULT_SITE = Site(latitude_deg=45.0, height_m=100.0, fixture_heading_deg=30.0)
+
+
+class _Serialised:
+    """The IMU simulator's thread and the fixture simulator's commands, one at a time.
+
+    A fixture command reads the time it takes effect and then changes the axis motion;
+    if the IMU thread computed the next samples in between, those samples would miss the
+    start of the motion (seen as up to a degree of turn lost inside a sequence). The
+    time source therefore takes a lock that is released only when the event-loop step
+    that applies the command is over, and `generate` takes the same lock.
+    """
+
+    def __init__(self, model: PhysicsModel) -> None:
+        self.model = model
+        self.lock = threading.RLock()
+
+    def generate(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        with self.lock:
+            return self.model.generate(n)
+
+    def command_time(self) -> float:
+        try:
+            loop = asyncio.get_running_loop()
+        except RuntimeError:
+            return self.model.command_time()
+        self.lock.acquire()
+        loop.call_soon(self.lock.release)
+        return self.model.command_time()
 
 
 @dataclass
@@ -69,11 +101,12 @@ async def build_sim_station(
     model.clock = clock
     # The watchdog counts fixture (simulated) time: give it about one wall second.
     hb_timeout_ms = heartbeat_timeout_ms or int(min(65535, max(1000, math.ceil(speed * 1000.0))))
-    server = SimulatedFixture(truth_fixture, model.command_time,
+    serial = _Serialised(model)
+    server = SimulatedFixture(truth_fixture, serial.command_time,
                               SimFixtureConfig(heartbeat_timeout_ms=hb_timeout_ms))
     await server.start()
     device = ImuSettings(port="sim", sample_rate_hz=sample_rate_hz)
-    imu_dev = SimulatedImu(model, PtyLink(), device, clock=clock, seed=seed)
+    imu_dev = SimulatedImu(serial, PtyLink(), device, clock=clock, seed=seed)
     path = imu_dev.start()
     reader = SerialImuReader(ImuSettings(port=path, sample_rate_hz=sample_rate_hz))
     fixture = ModbusFixture(FixtureSettings(
