@@ -468,14 +468,14 @@ class CalibrationRun:
         i_cmd = self._recorder.end_index
         await self._guard(f.move_absolute("inner", inner, p.travel_rate_dps, p.travel_acc_dps2))
         await self._guard(f.move_absolute("outer", outer, p.travel_rate_dps, p.travel_acc_dps2))
-        st = await self._guard(f.wait_in_position("both", self.fixture_timeout_s))
-        self._fixture_status(st)
         # The axes turn about perpendicular axes at once: the IMU turns at least by the
         # larger of the two moves.
         angle = max(abs(inner - frm[0]), abs(outer - frm[1]))
         t = max(move_time(inner - frm[0], p.travel_rate_dps, p.travel_acc_dps2),
                 move_time(outer - frm[1], p.travel_rate_dps, p.travel_acc_dps2))
-        await self._wait_motion_seen(i_cmd, angle, t)
+        st, _ = await _both(self._guard(f.wait_in_position("both", self.fixture_timeout_s)),
+                            self._wait_motion_seen(i_cmd, angle, t))
+        self._fixture_status(st)
 
     async def _wait_motion_seen(self, i_from: int, angle_deg: float, move_s: float) -> None:
         """Wait until the IMU data from sample `i_from` show the fixture's turn by (about)
@@ -556,10 +556,13 @@ class CalibrationRun:
                 await self._guard(self.fixture.move_relative(m.axis, m.delta_deg, p.rate_dps,
                                                              p.acc_dps2))
                 mt = move_time(m.delta_deg, p.rate_dps, p.acc_dps2)
-                st = await self._guard(self.fixture.wait_in_position(
-                    m.axis, self.fixture_timeout_s + 3 * mt))
+                # The fixture's "in position" and the motion seen in the IMU data, waited
+                # for together: each alone costs its own link's latency.
+                st, _ = await _both(
+                    self._guard(self.fixture.wait_in_position(m.axis,
+                                                              self.fixture_timeout_s + 3 * mt)),
+                    self._wait_motion_seen(i_cmd, abs(m.delta_deg), mt))
                 self._fixture_status(st)
-                await self._wait_motion_seen(i_cmd, abs(m.delta_deg), mt)
             if tile:
                 self._tile(key, "settling")
             e0 = await self._wait_still("after the rotations")
@@ -750,6 +753,20 @@ class CalibrationRun:
 
 class _RunFailed(Exception):
     """The run cannot produce a result (a sequence failed too often): FAIL."""
+
+
+async def _both(a: Any, b: Any) -> list[Any]:
+    """Await two coroutines concurrently; if one fails, cancel the other and raise."""
+    ta, tb = asyncio.ensure_future(a), asyncio.ensure_future(b)
+    try:
+        return await asyncio.gather(ta, tb)
+    except BaseException:
+        for t in (ta, tb):
+            t.cancel()
+        for t in (ta, tb):
+            with contextlib.suppress(BaseException):
+                await t
+        raise
 
 
 def _outbox(conn: Any, run_id: int, payload: dict[str, Any]) -> None:

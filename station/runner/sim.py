@@ -111,6 +111,9 @@ async def build_sim_station(
     reader = SerialImuReader(ImuSettings(port=path, sample_rate_hz=sample_rate_hz))
     fixture = ModbusFixture(FixtureSettings(
         host="127.0.0.1", port=server.port, heartbeat_period_s=0.1,
+        # Status polling every 10 ms: at speed 50 the default 20 ms is a second of
+        # simulated station time lost at every wait.
+        poll_interval_s=0.01,
         heartbeat_timeout_ms=hb_timeout_ms,
     ))
     truth: dict[str, Any] = {
