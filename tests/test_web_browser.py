@@ -81,7 +81,7 @@ def test_operator_runs_a_unit_to_pass_with_the_keyboard(browser, live):
     page.fill("#serial-input", "")
     page.keyboard.type(SERIAL)
     page.keyboard.press("Enter")
-    page.wait_for_selector("#confirm-serial")
+    page.wait_for_selector("#start:focus")
     assert "close the cover" in page.inner_text("#panel")
     shot(page, "operator-confirm")
     page.keyboard.press("Enter")
@@ -112,6 +112,37 @@ def test_operator_runs_a_unit_to_pass_with_the_keyboard(browser, live):
     page.wait_for_selector("#serial-input")
     audit = live.db.query("SELECT action FROM audit_log WHERE username = 'olga'")
     assert "run.start" in [r["action"] for r in audit]
+    context.close()
+
+
+def test_operator_aborts_with_confirmation(browser, live):
+    context, page = login(browser, live, "olga")
+    page.wait_for_selector("#next-unit:focus")  # the last run's result, until dismissed
+    page.keyboard.press("Enter")
+    page.wait_for_selector("#serial-input:focus")
+    page.keyboard.type("SN-4712")
+    page.keyboard.press("Enter")
+    page.wait_for_selector("#start:focus")  # htmx focuses [autofocus] after the swap
+    page.keyboard.press("Enter")
+    page.wait_for_selector("#abort-open, #errors.flash, #result", timeout=20_000)
+    assert page.query_selector("#abort-open"), page.inner_text("main")
+    page.focus("#abort-open")
+    page.keyboard.press("Enter")
+    page.wait_for_selector("#abort-dialog[open]")
+    shot(page, "operator-abort-confirm")
+    # "No, continue" has the focus: Enter there would keep the run going.
+    assert page.evaluate("document.activeElement.textContent") == "No, continue"
+    page.keyboard.press("Shift+Tab")
+    assert page.evaluate("document.activeElement.id") == "abort-confirm"
+    page.keyboard.press("Enter")
+    page.wait_for_selector("#result", timeout=30_000)
+    assert page.inner_text("#result") == "ABORTED"
+    run = live.db.query_one("SELECT r.status, r.aborted_by FROM runs r JOIN units u"
+                            " ON u.id = r.unit_id WHERE u.serial = 'SN-4712'")
+    assert run["status"] == "aborted" and run["aborted_by"] == "olga"
+    actions = [r["action"] for r in live.db.query(
+        "SELECT action FROM audit_log WHERE username = 'olga'")]
+    assert "run.abort" in actions
     context.close()
 
 

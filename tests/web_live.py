@@ -18,7 +18,7 @@ from station.store import Database
 
 
 def short_profile() -> Profile:
-    """All 17 sequences with 1 s windows and fast moves: about 20 s at speed x20.
+    """All 17 sequences with 1 s windows and fast moves: about 17 s at speed x10.
 
     These tests check the web station, not calibration accuracy, so the sigma and
     residual limits are wide: 1 s windows leave about 3x the noise of the production
@@ -56,7 +56,7 @@ class LiveStation:
         self._thread.join(30)
 
 
-def start_live_station(db: Database, db_path: Path, *, speed: float = 20.0,
+def start_live_station(db: Database, db_path: Path, *, speed: float = 10.0,
                        sample_rate_hz: float = 1000.0) -> LiveStation:
     ready = threading.Event()
     box: dict[str, Any] = {}

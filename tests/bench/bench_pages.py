@@ -102,7 +102,7 @@ def bench_sse(tmp: Path) -> None:
             page.wait_for_url(live.url + "/")
             page.fill("#serial-input", "SN-SSE-1")
             page.keyboard.press("Enter")
-            page.wait_for_selector("#start")
+            page.wait_for_selector("#start:focus")
             page.keyboard.press("Enter")
             page.wait_for_selector("#tiles")
             page.evaluate("""() => { window.__lat = [];
