@@ -53,10 +53,12 @@ def test_table_with_truth_and_coefficients_round_trip(good: Path, tmp_path: Path
     assert r.returncode == 0, r.stderr
     assert "difference from truth" in r.stdout and "kxx" in r.stdout
     # Starting from the solved coefficients gives the same errors of the raw data.
-    a = json.loads(_cli("process", str(good), "--json").stdout)["errors"]
+    # (The weighting is evaluated at the starting point, so the two fixed points may differ
+    # by a small fraction of the noise.)
+    a = json.loads(_cli("process", str(good), "--json").stdout)
     b = json.loads(_cli("process", str(good), "--json", "--coefficients", str(coef)).stdout)
     for n in PARAM_NAMES:
-        assert b["errors"][n] == pytest.approx(a[n], abs=1e-3 * abs(a[n]) + 1e-9)
+        assert b["errors"][n] == pytest.approx(a["errors"][n], abs=0.05 * a["sigma"][n])
 
 
 def _rewrite(src: Path, dst: Path, change) -> Path:

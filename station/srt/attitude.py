@@ -3,48 +3,56 @@
     C_B^BStrt(t_k) = Exp(-(w_IE^BStrt x) (t_k - t_SeqStrt)) C_B^I(t_k),
     C_B^I(t_k) = C_B^I(t_k-1) Exp((phi_k x)),   phi_k = dtheta_k (+ coning correction)
 
-The product over samples is associative, so it is computed as a parallel prefix product of
-unit quaternions (O(N) work in O(log N) vectorised numpy passes), not a Python loop.
-Quaternions are [w, x, y, z] (Hamilton), q_B^A rotating B-frame vectors into frame A.
+The product over samples is associative, so it is computed as a blocked prefix product of
+unit quaternions (about two products per sample in vectorised numpy passes), not a Python
+loop over samples. Quaternion arrays are (4, N): rows w, x, y, z (Hamilton convention,
+q_B^A rotating B-frame vectors into A), one contiguous row per component, because numpy's
+elementwise passes are twice as fast on contiguous rows as on interleaved columns.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+IDENTITY = np.array([1.0, 0.0, 0.0, 0.0])
+
 
 def quat_multiply(p: np.ndarray, q: np.ndarray) -> np.ndarray:
-    """Hamilton product p * q of quaternion arrays of shape (..., 4)."""
-    pw, px, py, pz = p[..., 0], p[..., 1], p[..., 2], p[..., 3]
-    qw, qx, qy, qz = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    return np.stack(
-        [
-            pw * qw - px * qx - py * qy - pz * qz,
-            pw * qx + px * qw + py * qz - pz * qy,
-            pw * qy - px * qz + py * qw + pz * qx,
-            pw * qz + px * qy - py * qx + pz * qw,
-        ],
-        axis=-1,
-    )
+    """Hamilton product p * q of quaternion arrays (4, n) (either may be (4,) or (4, 1))."""
+    pw, px, py, pz = p
+    qw, qx, qy, qz = q
+    return np.array([
+        pw * qw - px * qx - py * qy - pz * qz,
+        pw * qx + px * qw + py * qz - pz * qy,
+        pw * qy - px * qz + py * qw + pz * qx,
+        pw * qz + px * qy - py * qx + pz * qw,
+    ])
 
 
 def quat_from_rotvec(phi: np.ndarray) -> np.ndarray:
-    """Unit quaternions (..., 4) of rotation vectors (..., 3), exact for small angles."""
+    """Unit quaternions (4, N) of rotation vectors (N, 3), exact for small angles."""
     phi = np.asarray(phi, dtype=float)
-    th2 = np.einsum("...i,...i->...", phi, phi)
-    small = th2 < 1e-8
-    th = np.sqrt(th2)
-    safe = np.where(small, 1.0, th)
-    # sin(th/2)/th and cos(th/2), with their Taylor series below 1e-4 rad.
-    s = np.where(small, 0.5 - th2 / 48.0 + th2 * th2 / 3840.0, np.sin(0.5 * safe) / safe)
-    c = np.where(small, 1.0 - th2 / 8.0 + th2 * th2 / 384.0, np.cos(0.5 * safe))
-    return np.concatenate([c[..., None], s[..., None] * phi], axis=-1)
+    th2 = phi[:, 0] ** 2 + phi[:, 1] ** 2 + phi[:, 2] ** 2
+    if th2.size and float(th2.max()) < 1e-6:
+        # Below 1e-3 rad the series to th^4 is exact to rounding: no sin, cos or sqrt.
+        s = 0.5 - th2 / 48.0 + th2 * th2 / 3840.0  # sin(th/2)/th
+        c = 1.0 - th2 / 8.0 + th2 * th2 / 384.0  # cos(th/2)
+    else:
+        th = np.sqrt(th2)
+        small = th2 < 1e-8
+        safe = np.where(small, 1.0, th)
+        s = np.where(small, 0.5 - th2 / 48.0, np.sin(0.5 * safe) / safe)
+        c = np.where(small, 1.0 - th2 / 8.0, np.cos(0.5 * safe))
+    out = np.empty((4, phi.shape[0]))
+    out[0] = c
+    out[1:] = s * phi.T
+    return out
 
 
 def quat_to_matrix(q: np.ndarray) -> np.ndarray:
-    """Rotation matrices (..., 3, 3) of unit quaternions (..., 4)."""
-    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    out = np.empty((*q.shape[:-1], 3, 3))
+    """Rotation matrices (N, 3, 3) of unit quaternions (4, N) (or (3, 3) of a (4,))."""
+    w, x, y, z = q
+    out = np.empty((*np.shape(w), 3, 3))
     out[..., 0, 0] = 1 - 2 * (y * y + z * z)
     out[..., 0, 1] = 2 * (x * y - w * z)
     out[..., 0, 2] = 2 * (x * z + w * y)
@@ -57,25 +65,31 @@ def quat_to_matrix(q: np.ndarray) -> np.ndarray:
     return out
 
 
-def prefix_product(q: np.ndarray) -> np.ndarray:
-    """Ordered prefix products q_0, q_0 q_1, ..., q_0 ... q_n-1 of quaternions (n, 4).
+def prefix_product(q: np.ndarray, block: int = 16) -> np.ndarray:
+    """Ordered prefix products q_0, q_0 q_1, ..., q_0 ... q_n-1 of quaternions (4, n).
 
-    Pairs are combined recursively (the classic work-efficient scan), so the cost is
-    about two quaternion products per element.
+    Blocked scan: the products inside `block`-long blocks run in lock step over all blocks
+    (one vectorised product per position), then each block is premultiplied by the product
+    of all blocks before it (itself a prefix product, recursively).
     """
-    n = q.shape[0]
-    if n <= 1:
-        return q.copy()
-    m = n // 2
-    pairs = quat_multiply(q[0 : 2 * m : 2], q[1 : 2 * m : 2])
-    sp = prefix_product(pairs)  # sp[j] = q_0 ... q_(2j+1)
-    out = np.empty_like(q)
-    out[0] = q[0]
-    out[1 : 2 * m : 2] = sp
-    evens = np.arange(2, n, 2)
-    if evens.size:
-        out[evens] = quat_multiply(sp[(evens // 2) - 1], q[evens])
-    return out
+    n = q.shape[1]
+    if n <= block:
+        out = q.copy()
+        for j in range(1, n):
+            out[:, j] = quat_multiply(out[:, j - 1], q[:, j])
+        return out
+    nb = -(-n // block)
+    padded = np.zeros((4, nb * block))
+    padded[0] = 1.0
+    padded[:, :n] = q
+    # acc[:, j, b] is element j of block b: position-major so each step is contiguous.
+    acc = np.ascontiguousarray(padded.reshape(4, nb, block).transpose(0, 2, 1))
+    for j in range(1, block):
+        acc[:, j] = quat_multiply(acc[:, j - 1], acc[:, j])
+    totals = prefix_product(np.ascontiguousarray(acc[:, -1]), block)  # blocks 0..b
+    for j in range(block):
+        acc[:, j, 1:] = quat_multiply(totals[:, :-1], acc[:, j, 1:])
+    return acc.transpose(0, 2, 1).reshape(4, nb * block)[:, :n]
 
 
 def coning_corrected(dtheta: np.ndarray) -> np.ndarray:
@@ -86,27 +100,51 @@ def coning_corrected(dtheta: np.ndarray) -> np.ndarray:
     return phi
 
 
-def attitude_quaternions(
-    dtheta: np.ndarray, t: np.ndarray, t0: float, w_ie_bstrt: np.ndarray, coning: bool = False
-) -> np.ndarray:
-    """q_B^BStrt at the end of every increment, shape (N, 4) (eq. [2]).
+class Attitude:
+    """C_B^BStrt of one sequence (eq. [2]) from compensated angle increments.
 
-    dtheta : (N, 3) rad, gyro angle increments (already compensated), increment k covering
-        (t[k-1], t[k]]; the attitude is the identity at t0 (the end of the increment before
-        the first one given).
-    t : (N,) s.   w_ie_bstrt : (3,) rad/s, earth rate in the start frame.
+    dtheta : (N, 3) rad, increment k covering (t[k-1], t[k]]; the attitude is the identity
+    at t0, the start of the first increment.  t : (N,) s.  w_ie_bstrt : (3,) rad/s.
+    The inertial product runs over every sample; the earth-rate rotation is applied only
+    where an attitude is asked for.
     """
-    phi = coning_corrected(dtheta) if coning else dtheta
-    q_bi = prefix_product(quat_from_rotvec(phi))
-    q_earth = quat_from_rotvec(-np.outer(t - t0, w_ie_bstrt))
-    return quat_multiply(q_earth, q_bi)
 
+    def __init__(self, dtheta: np.ndarray, t: np.ndarray, t0: float, w_ie_bstrt: np.ndarray,
+                 coning: bool = False) -> None:
+        phi = coning_corrected(dtheta) if coning else dtheta
+        self._q_bi = prefix_product(quat_from_rotvec(phi))
+        self._t = t
+        self._t0 = t0
+        self._w = np.asarray(w_ie_bstrt, dtype=float)
 
-def half_step(q_end: np.ndarray, dtheta: np.ndarray, t: np.ndarray, dt: np.ndarray,
-              w_ie_bstrt: np.ndarray) -> np.ndarray:
-    """Attitude at the middle of each increment, (N, 4), from the end attitude:
-    q_mid = Exp(+w_ie dt/2) q_end Exp(-dtheta/2), used to rotate the velocity increment
-    of that interval into the start frame."""
-    back = quat_from_rotvec(-0.5 * dtheta)
-    fwd = quat_from_rotvec(np.outer(0.5 * dt, w_ie_bstrt))
-    return quat_multiply(fwd, quat_multiply(q_end, back))
+    def _earth(self, tau: np.ndarray) -> np.ndarray:
+        rate = float(np.linalg.norm(self._w))
+        half = -0.5 * rate * tau  # Exp(-(w_ie x) tau)
+        out = np.empty((4, tau.size))
+        out[0] = np.cos(half)
+        out[1:] = (self._w / rate if rate > 0 else np.zeros(3))[:, None] * np.sin(half)
+        return out
+
+    def at_ends(self, idx: np.ndarray) -> np.ndarray:
+        """q_B^BStrt (4, len(idx)) at the end of increments idx."""
+        idx = np.asarray(idx)
+        return quat_multiply(self._earth(self._t[idx] - self._t0), self._q_bi[:, idx])
+
+    def at_middles(self, idx: np.ndarray) -> np.ndarray:
+        """q_B^BStrt (4, len(idx)) at the middle of increments idx: the normalised sum of
+        the attitudes at its ends (the slerp midpoint), used to rotate that increment's
+        velocity into the start frame."""
+        idx = np.asarray(idx)
+        end = self.at_ends(idx)
+        start = self.at_ends(np.maximum(idx - 1, 0))
+        start[:, idx == 0] = IDENTITY[:, None]
+        mid = start + end
+        return mid / np.sqrt((mid * mid).sum(axis=0))
+
+    def matrices_at_middles(self, idx: np.ndarray) -> np.ndarray:
+        """C_B^BStrt (len(idx), 3, 3) at the middle of increments idx."""
+        return quat_to_matrix(self.at_middles(idx))
+
+    def matrix_at_end(self, k: int) -> np.ndarray:
+        """C_B^BStrt (3, 3) at the end of increment k."""
+        return quat_to_matrix(self.at_ends(np.array([k]))[:, 0])

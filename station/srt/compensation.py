@@ -34,18 +34,32 @@ class TriadCoefficients:
 
     def compensate(self, raw: np.ndarray, dt: np.ndarray | float) -> np.ndarray:
         """True increments (N, 3) from raw increments (N, 3) over intervals dt (N,) s."""
-        y = raw - np.multiply.outer(np.asarray(dt, dtype=float), self.bias)
-        x0 = np.linalg.solve(self.matrix, y.T).T
+        if self.is_nominal:
+            return raw
+        y = raw - np.multiply.outer(np.asarray(dt, dtype=float), self.bias) if self.bias.any() \
+            else raw
+        minv_t = np.linalg.inv(self.matrix).T
+        x = y @ minv_t
         if not np.any(self.asym):
-            return x0
-        signs = np.where(x0 >= 0, 1.0, -1.0)
-        code = ((signs > 0) * np.array([1, 2, 4])).sum(axis=1)
-        out = np.empty_like(x0)
-        for c in np.unique(code):
-            s = np.array([1.0 if c & b else -1.0 for b in (1, 2, 4)])
-            sel = code == c
-            out[sel] = np.linalg.solve(self.matrix + np.diag(self.asym * s), y[sel].T).T
-        return out
+            return x
+        # The exact inverse for the signs of the compensated value: with S fixed,
+        # x = M^-1 (y - diag(asym) S x) contracts by rho = |M^-1| max|asym| per pass, so
+        # n passes with rho^n below rounding give the exact inverse.
+        rho = float(np.linalg.norm(minv_t, 2) * np.max(np.abs(self.asym)))
+        if rho >= 0.5:
+            raise ValueError(f"scale-factor asymmetry {np.max(np.abs(self.asym)):.3g} is too "
+                             "large to compensate")
+        passes = int(np.ceil(np.log(1e-17) / np.log(rho))) if rho > 0 else 0
+        s_asym = np.where(x >= 0, 1.0, -1.0) * self.asym
+        for _ in range(passes):
+            x = (y - s_asym * x) @ minv_t
+        return x
+
+    @property
+    def is_nominal(self) -> bool:
+        """True for the identity model (no compensation at all)."""
+        return (not self.bias.any() and not self.asym.any()
+                and bool(np.array_equal(self.matrix, np.eye(3))))
 
     def distort(self, true: np.ndarray, dt: np.ndarray | float) -> np.ndarray:
         """The forward model: raw increments (N, 3) that the triad outputs for `true`."""

@@ -14,11 +14,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from station.srt.attitude import (
-    attitude_quaternions,
-    half_step,
-    quat_to_matrix,
-)
+from station.srt.attitude import Attitude
 from station.srt.earth import Site
 from station.srt.model import horizontal_axes
 from station.srt.params import N_PARAMS, PARAM_NAMES, ErrorMatrices
@@ -34,6 +30,8 @@ MIN_WINDOW_SAMPLES = 10
 #: Floor on the noise of a window's mean gyro rate when it is used to find the azimuth of
 #: the earth-rate frame: what bias drift between the windows may leave, rad/s.
 HEADING_RATE_FLOOR_RADPS = 2e-10
+#: Length of the blocks over which the noise and sensitivity sums evaluate the attitude, s.
+SUM_BLOCK_S = 0.004
 
 
 class MeasurementError(ValueError):
@@ -66,6 +64,26 @@ class MeasureOptions:
 
 
 @dataclass(frozen=True)
+class NoiseModel:
+    """What a sequence's first measurement learned about its noise and sensitivity, reused
+    by later passes of the iteration (they change only at second order between passes).
+
+    cov : (4, 4) measurement covariance before the azimuth term.  h : (4, 24) sensitivity.
+    j_psi : (4,) effect of an azimuth error.  j_z : (3,) its effect on the end-window gyro
+    average, var_z : (3,) that average's noise variance.  sig_gyro, sig_accel : (3,)
+    per-sample noise std (rad, m/s).
+    """
+
+    cov: np.ndarray
+    h: np.ndarray
+    j_psi: np.ndarray
+    j_z: np.ndarray
+    var_z: np.ndarray
+    sig_gyro: np.ndarray
+    sig_accel: np.ndarray
+
+
+@dataclass(frozen=True)
 class SequenceMeasurement:
     """Measurements of one sequence (eq. [1]) with their quality and noise.
 
@@ -92,6 +110,7 @@ class SequenceMeasurement:
     c_end: np.ndarray
     h: np.ndarray
     quality: dict[str, Any] = field(default_factory=dict)
+    noise: NoiseModel | None = field(default=None, repr=False)
 
     def as_dict(self) -> dict[str, Any]:
         return {
@@ -172,6 +191,7 @@ def measure(
     options: MeasureOptions = MeasureOptions(),
     model_floor_mps2: float = 0.0,
     known_noise: tuple[np.ndarray, np.ndarray] | None = None,
+    reuse: SequenceMeasurement | None = None,
 ) -> SequenceMeasurement:
     """Measure one sequence (eq. [1]) from compensated increments.
 
@@ -181,6 +201,8 @@ def measure(
         linear model leaves out; it keeps noise-free data from getting infinite weight.
     known_noise : (gyro, accel) per-sample white-noise std, (3,) rad and (3,) m/s, to use
         instead of the windows' own scatter (test design on synthetic data).
+    reuse : an earlier measurement of the same sequence whose noise model and sensitivity
+        are taken over (the iteration's later passes), so only the measurements are redone.
     """
     g = site.g
     s_idx = window_indices(t, start_window, f"sequence {key}: start")
@@ -190,6 +212,7 @@ def measure(
     k0, k1 = int(s_idx[0]), int(e_idx[-1]) + 1
     tt, dth, dvv = t[k0:k1], dtheta[k0:k1], dv[k0:k1]
     s_loc, e_loc = s_idx - k0, e_idx - k0
+    w_loc = np.concatenate([s_loc, e_loc])
     dt_all = np.diff(np.concatenate([[t[k0 - 1] if k0 > 0 else t[k0] - (t[k0 + 1] - t[k0])], tt]))
     t_start = float(tt[0] - dt_all[0])
     gaps = int(np.sum(dt_all > 1.5 * np.median(dt_all)))
@@ -204,23 +227,21 @@ def measure(
     u_meas = -a_s_body / np.linalg.norm(a_s_body)
     c_ned_b = _align(u_nom, u_meas) @ c_ned_b_nom if options.level else c_ned_b_nom
     w_ie = c_ned_b @ site.earth_rate_ned()  # w_IE^BStrt, eq. [2]
-    if options.gyro_bias == "start_window":
-        bias = dth[s_loc].sum(axis=0) / t_s - w_ie
-    else:
-        bias = np.zeros(3)
+    bias_from_start = options.gyro_bias == "start_window"
+    bias = dth[s_loc].sum(axis=0) / t_s - w_ie if bias_from_start else np.zeros(3)
     dth_c = dth - np.outer(dt_all, bias)
 
     # Attitude, eq. [2], and the specific force of both windows in the start frame.
-    q = attitude_quaternions(dth_c, tt, t_start, w_ie, coning=options.coning)
-    q_mid = half_step(q, dth_c, tt, dt_all, w_ie)
-    c_mid = quat_to_matrix(q_mid)
-    c_end_att = quat_to_matrix(q[e_loc[0]])  # C_BEnd^BStrt at the end window start
+    att = Attitude(dth_c, tt, t_start, w_ie, coning=options.coning)
+    c_w = att.matrices_at_middles(w_loc)  # C_B^BStrt where the windows are
+    c_s, c_e = c_w[: s_loc.size], c_w[s_loc.size :]
+    c_end_att = att.matrix_at_end(int(e_loc[0]))  # C_BEnd^BStrt at the end window start
     w_s = window_weights(s_loc.size, options.averaging)
     w_e = window_weights(e_loc.size, options.averaging)
-    f_s = np.einsum("kij,kj->ki", c_mid[s_loc], dvv[s_loc] / dt_all[s_loc, None])
-    f_e = np.einsum("kij,kj->ki", c_mid[e_loc], dvv[e_loc] / dt_all[e_loc, None])
-    a_s = w_s @ f_s
-    a_e = w_e @ f_e
+    f_s = dvv[s_loc] / dt_all[s_loc, None]
+    f_e = dvv[e_loc] / dt_all[e_loc, None]
+    a_s = weighted_rotate(w_s, c_s, f_s)  # analytic-platform window averages
+    a_e = weighted_rotate(w_e, c_e, f_e)
 
     u = -a_s / np.linalg.norm(a_s) if options.level else u_nom
     diff = a_e - a_s
@@ -234,46 +255,47 @@ def measure(
     u_model = seq.u_down_start()
     h = horizontal_axes(u_model)
     vector = np.array([h[0] @ dA_H, h[1] @ dA_H, down_s, down_e])
-
-    # Noise, from the windows' own scatter.
-    if known_noise is None:
-        sig_g = np.sqrt(0.5 * (_noise_std(dth_c[s_loc]) ** 2 + _noise_std(dth_c[e_loc]) ** 2))
-        sig_a = np.sqrt(0.5 * (_noise_std(dvv[s_loc]) ** 2 + _noise_std(dvv[e_loc]) ** 2))
-    else:
-        sig_g, sig_a = (np.broadcast_to(np.asarray(x, dtype=float), (3,)) for x in known_noise)
     dt_mean = float(np.mean(dt_all))
-    c_all = quat_to_matrix(q)
-    cov = noise_covariance(
-        c_all, s_loc, e_loc, w_s, w_e, dt_all, sig_g, sig_a / dt_mean, u, h, g,
-        options.gyro_bias == "start_window",
-    )
-    cov = cov + np.eye(4) * model_floor_mps2**2
+
+    if reuse is not None and reuse.noise is not None:
+        nm = reuse.noise
+    else:
+        if known_noise is None:  # from the windows' own scatter
+            sig_g = np.sqrt(0.5 * (_noise_std(dth_c[s_loc]) ** 2 + _noise_std(dth_c[e_loc]) ** 2))
+            sig_a = np.sqrt(0.5 * (_noise_std(dvv[s_loc]) ** 2 + _noise_std(dvv[e_loc]) ** 2))
+        else:
+            sig_g, sig_a = (np.broadcast_to(np.asarray(x, dtype=float), (3,)) for x in known_noise)
+        block = max(1, int(SUM_BLOCK_S / dt_mean))
+        ts = TrajectorySums.build(att, dth_c, dvv / dt_all[:, None], s_loc, e_loc, w_s, w_e,
+                                  dt_all, block)
+        cov = noise_covariance(ts, sig_g, sig_a / dt_mean, u, h, g, bias_from_start)
+        cov = cov + np.eye(4) * model_floor_mps2**2
+        var_z = sig_g**2 * (1.0 / s_loc.size + 1.0 / e_loc.size) / dt_mean**2
+        nm = NoiseModel(
+            cov=cov,
+            h=data_sensitivity(ts, u, h, g, bias_from_start),
+            j_psi=heading_sensitivity(ts, u, h, g, w_ie, bias_from_start),
+            j_z=(c_e.mean(axis=0).T - np.eye(3)) @ np.cross(u, w_ie),
+            var_z=var_z + HEADING_RATE_FLOOR_RADPS**2,
+            sig_gyro=np.asarray(sig_g), sig_accel=np.asarray(sig_a),
+        )
+
     # Azimuth of the earth-rate frame (levelling fixes only its tilt): estimated from the
     # end window's gyro average where the rotation makes it visible, else its prior.
-    j_psi = heading_sensitivity(c_all, s_loc, e_loc, w_s, w_e, dt_all, u, h, g, w_ie,
-                                options.gyro_bias == "start_window")
     psi, var_psi = 0.0, options.heading_sigma_rad**2
-    if options.gyro_bias == "start_window" and var_psi > 0:
-        c_e = quat_to_matrix(q[e_loc]).mean(axis=0)
+    if bias_from_start and var_psi > 0:
         w_end = dth_c[e_loc].sum(axis=0) / float(np.sum(dt_all[e_loc]))
-        z = w_end - c_e.T @ w_ie
-        j_z = (c_e.T - np.eye(3)) @ np.cross(u, w_ie)
-        var_z = sig_g**2 * (1.0 / s_loc.size + 1.0 / e_loc.size) / dt_mean**2
-        var_z = var_z + HEADING_RATE_FLOOR_RADPS**2
-        info = float(np.sum(j_z**2 / var_z)) + 1.0 / var_psi
-        psi = float(np.sum(j_z * z / var_z)) / info
+        z = w_end - c_e.mean(axis=0).T @ w_ie
+        info = float(np.sum(nm.j_z**2 / nm.var_z)) + 1.0 / var_psi
+        psi = float(np.sum(nm.j_z * z / nm.var_z)) / info
         var_psi = 1.0 / info
-    vector = vector - psi * j_psi
-    cov = cov + var_psi * np.outer(j_psi, j_psi)
-    h_data = data_sensitivity(
-        c_mid, dth_c, dvv / dt_all[:, None], s_loc, e_loc, w_s, w_e, dt_all, u, h, g,
-        options.gyro_bias == "start_window",
-    )
+    vector = vector - psi * nm.j_psi
+    cov = nm.cov + var_psi * np.outer(nm.j_psi, nm.j_psi)
 
     # Quality figures.
     rate_s = dth_c[s_loc] / dt_all[s_loc, None]
     rate_e = dth_c[e_loc] / dt_all[e_loc, None]
-    c_end_last = quat_to_matrix(q[-1])
+    c_end_last = att.matrix_at_end(int(k1 - k0 - 1))
     drift = np.linalg.norm(np.array([c_end_last[2, 1] - c_end_att[2, 1],
                                      c_end_att[2, 0] - c_end_last[2, 0],
                                      c_end_last[1, 0] - c_end_att[1, 0]])) / 2.0
@@ -282,8 +304,8 @@ def measure(
         "start_window_samples": int(s_loc.size),
         "end_window_samples": int(e_loc.size),
         "sample_interval_s": dt_mean,
-        "gyro_noise_radps": (sig_g / dt_mean).tolist(),
-        "accel_noise_mps2": (sig_a / dt_mean).tolist(),
+        "gyro_noise_radps": (nm.sig_gyro / dt_mean).tolist(),
+        "accel_noise_mps2": (nm.sig_accel / dt_mean).tolist(),
         "start_max_rate_radps": float(np.max(np.linalg.norm(rate_s - rate_s.mean(0), axis=1))),
         "end_max_rate_radps": float(np.max(np.linalg.norm(rate_e - rate_e.mean(0), axis=1))),
         "end_window_rotation_rad": float(drift),
@@ -295,17 +317,93 @@ def measure(
     return SequenceMeasurement(
         key=key, sequence_id=seq.id, dA_H=dA_H, down_start=down_s, down_end=down_e,
         vector=vector, cov=cov, u_down=u_model, gyro_bias=bias, c_end=c_end_att,
-        h=h_data, quality=quality,
+        h=nm.h, quality=quality, noise=nm,
     )
 
 
+@dataclass(frozen=True)
+class TrajectorySums:
+    """Per-sample quantities of one sequence summed over short blocks of samples.
+
+    The noise and sensitivity sums below are integrals over the sequence of smooth
+    functions of the attitude; evaluating the attitude once per block of a few
+    milliseconds (C at the block centre, everything else summed exactly) changes them by
+    (block rotation)^2 / 24, below 1e-6 relative, and makes them 4-8x cheaper at 1-2 kHz.
+
+    c : (M, 3, 3) C_B^BStrt at block centres.  w, w2, wdt : (M,) sums of W_k, W_k^2 and
+    W_k dt_k, with W_k the weight of increment k in (end - start window average) of the
+    attitude error.  w_in_s : (M,) sum of W_k over the start window.  s2, e2 : (M,) sums of
+    the squared window weights.  w_dth, w_adth : (M, 3) sums of W_k dtheta_k and
+    W_k |dtheta_k|.  s_f, s_af, s_1 (e_f, e_af, e_1) : start (end) window sums of w_k f_k,
+    w_k |f_k| and w_k, f being the specific force in B.  t_s : start window length, s;
+    n_s : its sample count; s_sum, s_abs : (3,) its mean rate and mean |rate| of the gyros.
+    """
+
+    c: np.ndarray
+    w: np.ndarray
+    w2: np.ndarray
+    wdt: np.ndarray
+    w_in_s: np.ndarray
+    s2: np.ndarray
+    e2: np.ndarray
+    w_dth: np.ndarray
+    w_adth: np.ndarray
+    s_f: np.ndarray
+    s_af: np.ndarray
+    s_1: np.ndarray
+    e_f: np.ndarray
+    e_af: np.ndarray
+    e_1: np.ndarray
+    t_s: float
+    n_s: int
+    s_sum: np.ndarray
+    s_abs: np.ndarray
+
+    @classmethod
+    def build(
+        cls,
+        att: Attitude,
+        dtheta: np.ndarray,
+        f: np.ndarray,
+        s_loc: np.ndarray,
+        e_loc: np.ndarray,
+        w_s: np.ndarray,
+        w_e: np.ndarray,
+        dt: np.ndarray,
+        block: int,
+    ) -> TrajectorySums:
+        """From the sequence's attitude, its increments dtheta (N, 3),
+        specific force f (N, 3), the window indices and weights and dt (N,)."""
+        n = dtheta.shape[0]
+        big_w = _window_weight_vector(n, s_loc, e_loc, w_s, w_e)
+        m = -(-n // block)
+        bins = np.arange(n) // block
+
+        def binsum(rows: list[np.ndarray], at: np.ndarray | None = None) -> np.ndarray:
+            where = bins if at is None else bins[at]
+            return np.array([np.bincount(where, weights=r, minlength=m) for r in rows])
+
+        abs_dth = np.abs(dtheta)
+        full = binsum([big_w, big_w**2, big_w * dt,
+                       *(big_w * dtheta.T), *(big_w * abs_dth.T)])
+        fs, fas = f[s_loc].T, np.abs(f[s_loc]).T
+        start = binsum([big_w[s_loc], w_s**2, *(w_s * fs), *(w_s * fas), w_s], s_loc)
+        fe, fae = f[e_loc].T, np.abs(f[e_loc]).T
+        end = binsum([w_e**2, *(w_e * fe), *(w_e * fae), w_e], e_loc)
+        centre = np.minimum(np.arange(m) * block + block // 2, n - 1)
+        t_s = float(np.sum(dt[s_loc]))
+        return cls(
+            c=att.matrices_at_middles(centre),
+            w=full[0], w2=full[1], wdt=full[2], w_dth=full[3:6].T, w_adth=full[6:9].T,
+            w_in_s=start[0], s2=start[1], s_f=start[2:5].T, s_af=start[5:8].T, s_1=start[8],
+            e2=end[0], e_f=end[1:4].T, e_af=end[4:7].T, e_1=end[7],
+            t_s=t_s, n_s=int(s_loc.size),
+            s_sum=dtheta[s_loc].sum(axis=0) / t_s, s_abs=abs_dth[s_loc].sum(axis=0) / t_s,
+        )
+
+
 def noise_covariance(
-    c: np.ndarray,
-    s_loc: np.ndarray,
-    e_loc: np.ndarray,
-    w_s: np.ndarray,
-    w_e: np.ndarray,
-    dt: np.ndarray,
+    ts: TrajectorySums,
     sig_gyro: np.ndarray,
     sig_accel: np.ndarray,
     u: np.ndarray,
@@ -315,32 +413,61 @@ def noise_covariance(
 ) -> np.ndarray:
     """Covariance (4, 4) of the measurement vector from white sensor noise.
 
-    c : (N, 3, 3) C_B^BStrt at each increment's end.  s_loc, e_loc : window indices.
-    w_s, w_e : window weights.  dt : (N,) s.  sig_gyro : (3,) rad per increment (angle
-    random walk); sig_accel : (3,) m/s^2 per sample (velocity random walk / sqrt(dt)).
-    The attitude error of the end-minus-start window averages is sum_k M_k n_k with
-    M_k = W_k C_k - [k in start] P / T_S, W_k the weight of increment k in (end average -
-    start average), P = sum_j W_j C_j dt_j (the gyro-bias estimate's leverage).
+    sig_gyro : (3,) rad per increment (angle random walk); sig_accel : (3,) m/s^2 per
+    sample (velocity random walk / sqrt(dt)). The attitude error of the end-minus-start
+    window averages is sum_k M_k n_k with M_k = W_k C_k - [k in start] P / T_S, W_k the
+    weight of increment k in (end average - start average), P = sum_j W_j C_j dt_j (the
+    gyro-bias estimate's leverage).
     """
-    big_w = _window_weight_vector(c.shape[0], s_loc, e_loc, w_s, w_e)
+    c = ts.c
     sg2 = sig_gyro**2
-    # sum_k W_k^2 C_k diag(sg2) C_k^T
-    cs = c * np.sqrt(sg2)[None, None, :]
-    cov_phi = np.einsum("k,kia,kja->ij", big_w**2, cs, cs)
+    cov_phi = weighted_congruence(ts.w2, c, sg2)  # sum_k W_k^2 C_k diag(sg2) C_k^T
     if bias_from_start:
-        t_s = float(np.sum(dt[s_loc]))
-        p = np.einsum("k,kij->ij", big_w * dt, c)
-        cross = np.einsum("k,kia->ia", big_w[s_loc] / t_s, c[s_loc] * sg2[None, None, :])
-        cross = cross @ p.T
-        cov_phi = cov_phi - cross - cross.T + (s_loc.size / t_s**2) * (p * sg2) @ p.T
+        p = weighted_sum(ts.wdt, c)
+        cross = (weighted_sum(ts.w_in_s / ts.t_s, c) * sg2) @ p.T
+        cov_phi = cov_phi - cross - cross.T + (ts.n_s / ts.t_s**2) * (p * sg2) @ p.T
     sa2 = sig_accel**2
-    cov_as = np.einsum("k,kia,kja->ij", w_s**2, c[s_loc] * sa2[None, None, :], c[s_loc])
-    cov_ae = np.einsum("k,kia,kja->ij", w_e**2, c[e_loc] * sa2[None, None, :], c[e_loc])
+    cov_as = weighted_congruence(ts.s2, c, sa2)
+    cov_ae = weighted_congruence(ts.e2, c, sa2)
     proj = np.eye(3) - np.outer(u, u)
     j_s = np.vstack([-(h @ proj), u[None, :], np.zeros((1, 3))])
     j_e = np.vstack([h @ proj, np.zeros((1, 3)), u[None, :]])
     j_phi = np.vstack([g * (h @ skew(u)), np.zeros((2, 3))])
     return j_s @ cov_as @ j_s.T + j_e @ cov_ae @ j_e.T + j_phi @ cov_phi @ j_phi.T
+
+
+def weighted_sum(w: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """sum_k w_k C_k, (3, 3), of w (N,) and C (N, 3, 3), as one matrix product."""
+    return (w @ c.reshape(-1, 9)).reshape(3, 3)
+
+
+def weighted_outer(w: np.ndarray, c: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """T[i, a, b] = sum_k w_k C_k[i, a] x_k[b], (3, 3, 3), as one matrix product."""
+    return ((c.reshape(-1, 9) * w[:, None]).T @ x).reshape(3, 3, 3)
+
+
+def outer_sum(c: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """T[i, a, b] = sum_k C_k[i, a] x_k[b], (3, 3, 3)."""
+    return (c.reshape(-1, 9).T @ x).reshape(3, 3, 3)
+
+
+def diag_sum(c: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """T[i, a] = sum_k C_k[i, a] x_k[a], (3, 3)."""
+    return (c * x[:, None, :]).sum(axis=0)
+
+
+def weighted_rotate(w: np.ndarray, c: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """sum_k w_k C_k x_k, (3,): the weighted average of body vectors in the start frame."""
+    return np.einsum("iaa->i", weighted_outer(w, c, x))
+
+
+def weighted_congruence(w: np.ndarray, c: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """sum_k w_k C_k diag(d) C_k^T, (3, 3), column by column as matrix products."""
+    out = np.zeros((3, 3))
+    for a in range(3):
+        col = c[:, :, a]
+        out += d[a] * ((col * w[:, None]).T @ col)
+    return out
 
 
 def _window_weight_vector(n: int, s_loc: np.ndarray, e_loc: np.ndarray, w_s: np.ndarray,
@@ -355,18 +482,7 @@ def _window_weight_vector(n: int, s_loc: np.ndarray, e_loc: np.ndarray, w_s: np.
 
 
 def data_sensitivity(
-    c: np.ndarray,
-    dtheta: np.ndarray,
-    f: np.ndarray,
-    s_loc: np.ndarray,
-    e_loc: np.ndarray,
-    w_s: np.ndarray,
-    w_e: np.ndarray,
-    dt: np.ndarray,
-    u: np.ndarray,
-    h: np.ndarray,
-    g: float,
-    bias_from_start: bool,
+    ts: TrajectorySums, u: np.ndarray, h: np.ndarray, g: float, bias_from_start: bool
 ) -> np.ndarray:
     """d(measurement vector)/d(parameters), shape (4, 24), about the actual motion.
 
@@ -378,30 +494,18 @@ def data_sensitivity(
     changes each window average by sum w_k C_k L f_k (eq. [4]). With nominal motion this
     reproduces `model.sequence_sensitivity`; with real fixture errors it stays exact to
     first order, which is what lets the iteration converge to the micro-radian level.
-
-    c : (N, 3, 3) C_B^BStrt mid-increment.  dtheta : (N, 3) rad.  f : (N, 3) m/s^2 specific
-    force in B.  Other arguments as in `noise_covariance`.
     """
-    n = c.shape[0]
-    big_w = _window_weight_vector(n, s_loc, e_loc, w_s, w_e)
+    c = ts.c
     # Gyro: phi for E[a, b] = 1 is sum_k W_k C_k[:, a] dtheta_k[b] (less the bias leverage).
-    tg = np.einsum("k,kia,kb->iab", big_w, c, dtheta)
-    tga = np.einsum("k,kia,ka->ia", big_w, c, np.abs(dtheta))
+    tg = outer_sum(c, ts.w_dth)
+    tga = diag_sum(c, ts.w_adth)
     if bias_from_start:
-        t_s = float(np.sum(dt[s_loc]))
-        p = np.einsum("k,kij->ij", big_w * dt, c)
-        s_sum = dtheta[s_loc].sum(axis=0) / t_s
-        s_abs = np.abs(dtheta[s_loc]).sum(axis=0) / t_s
-        tg = tg - np.einsum("ia,b->iab", p, s_sum)
-        tga = tga - p * s_abs[None, :]
+        p = weighted_sum(ts.wdt, c)
+        tg = tg - np.einsum("ia,b->iab", p, ts.s_sum)
+        tga = tga - p * ts.s_abs[None, :]
     # Accelerometer: window averages of C_k[:, a] f_k[b] (and |f|, and 1 for the bias).
-    def wsum(loc: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        cc, ff = c[loc], f[loc]
-        return (np.einsum("k,kia,kb->iab", w, cc, ff),
-                np.einsum("k,kia,ka->ia", w, cc, np.abs(ff)),
-                np.einsum("k,kia->ia", w, cc))
-    vs, vsa, vsb = wsum(s_loc, w_s)
-    ve, vea, veb = wsum(e_loc, w_e)
+    vs, vsa, vsb = outer_sum(c, ts.s_f), diag_sum(c, ts.s_af), weighted_sum(ts.s_1, c)
+    ve, vea, veb = outer_sum(c, ts.e_f), diag_sum(c, ts.e_af), weighted_sum(ts.e_1, c)
 
     proj = h @ (np.eye(3) - np.outer(u, u))  # (2, 3): horizontal components
     gux = g * (h @ skew(u))  # (2, 3): g u x phi, horizontal components
@@ -440,16 +544,7 @@ def data_sensitivity(
 
 
 def heading_sensitivity(
-    c: np.ndarray,
-    s_loc: np.ndarray,
-    e_loc: np.ndarray,
-    w_s: np.ndarray,
-    w_e: np.ndarray,
-    dt: np.ndarray,
-    u: np.ndarray,
-    h: np.ndarray,
-    g: float,
-    w_ie: np.ndarray,
+    ts: TrajectorySums, u: np.ndarray, h: np.ndarray, g: float, w_ie: np.ndarray,
     bias_from_start: bool,
 ) -> np.ndarray:
     """d(measurement vector)/d(azimuth error of C_NED^BStrt), shape (4,), m/s^2 per rad.
@@ -459,10 +554,9 @@ def heading_sensitivity(
     absorbs dw in the start orientation only, so the platform drifts at (I - C(t)) dw;
     otherwise at dw. The measurement sees g u x (end minus start average of the drift).
     """
-    big_w = _window_weight_vector(c.shape[0], s_loc, e_loc, w_s, w_e)
     dw = np.cross(u, w_ie)
-    lever = np.sum(big_w * dt) * np.eye(3)
+    lever = np.sum(ts.wdt) * np.eye(3)
     if bias_from_start:
-        lever = lever - np.einsum("k,kij->ij", big_w * dt, c)
+        lever = lever - weighted_sum(ts.wdt, ts.c)
     phi = lever @ dw
     return np.concatenate([g * (h @ np.cross(u, phi)), [0.0, 0.0]])

@@ -8,12 +8,15 @@ the update is negligible. Arrays in, results out; no I/O.
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable
 from collections.abc import Sequence as SeqType
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from station.srt.compensation import CoefficientSet
 from station.srt.earth import Site
@@ -116,8 +119,13 @@ def measure_sequence(
     site: Site,
     options: ProcessingOptions | None = None,
     coefficients: CoefficientSet | None = None,
+    reuse: SequenceMeasurement | None = None,
 ) -> SequenceMeasurement:
-    """Measurements of one sequence (eq. [1]) after compensation with `coefficients`."""
+    """Measurements of one sequence (eq. [1]) after compensation with `coefficients`.
+
+    reuse : this sequence's measurement from an earlier pass: its noise model and
+        sensitivity are kept and only the measurements are recomputed.
+    """
     options = options or ProcessingOptions()
     dt = np.diff(data.t, prepend=data.t[0] - (data.t[1] - data.t[0]))
     if coefficients is not None:
@@ -126,7 +134,7 @@ def measure_sequence(
         dtheta, dv = data.dtheta, data.dv
     return measure(
         data.key, data.spec, data.t, dtheta, dv, data.start_window_s, data.end_window_s, site,
-        options.measure, options.model_floor_mps2,
+        options.measure, options.model_floor_mps2, reuse=reuse,
     )
 
 
@@ -159,6 +167,20 @@ def process(
         None); the returned errors are always those of the raw data.
     progress : called as progress(fraction done, note) between sequences.
     """
+    # The per-sample products are (N, 3) x (3, 3): BLAS threads only slow them down.
+    workers = max(1, min(len(sequences), os.cpu_count() or 1))
+    with threadpool_limits(limits=1, user_api="blas"), ThreadPoolExecutor(workers) as pool:
+        return _process(sequences, site, options, coefficients, progress, pool)
+
+
+def _process(
+    sequences: SeqType[SequenceData],
+    site: Site,
+    options: ProcessingOptions | None,
+    coefficients: CoefficientSet | None,
+    progress: ProgressFn | None,
+    pool: ThreadPoolExecutor,
+) -> ProcessResult:
     options = options or ProcessingOptions()
     if not sequences:
         raise ValueError("no sequences to process")
@@ -175,9 +197,17 @@ def process(
     sol: Solution | None = None
     meas: list[SequenceMeasurement] = []
     for it in range(1, options.max_iterations + 1):
+        previous = meas
+        # Sequences are independent and numpy releases the GIL in its array loops, so
+        # they are measured on all cores; results keep the order of `sequences`.
+        futures = [
+            pool.submit(measure_sequence, s, site, options, coef,
+                        previous[i] if previous else None)
+            for i, s in enumerate(sequences)
+        ]
         meas = []
-        for s in sequences:
-            meas.append(measure_sequence(s, site, options, coef))
+        for s, fut in zip(sequences, futures, strict=True):
+            meas.append(fut.result())
             done += 1
             if progress:
                 progress(done / total, f"iteration {it}: sequence {s.spec.id}")
@@ -186,7 +216,9 @@ def process(
         coef = coef.updated(sol.x, mean_bias)
         step = float(np.max(np.abs(sol.x / DISPLAY_SCALE)))
         history.append(step)
-        if step < options.tolerance:
+        # The model is linear to first order, so what another pass would still change is
+        # of the order of the square of this step: below the tolerance, stop here.
+        if step < options.tolerance or (step * 1e-6) ** 2 / 1e-6 < 0.1 * options.tolerance:
             converged = True
             break
     assert sol is not None

@@ -50,9 +50,10 @@ class Solution:
         return float(np.sqrt(np.mean(self.residuals**2))) if self.residuals.size else 0.0
 
 
-def free_parameters(h: np.ndarray, tol: float = 1e-9) -> list[int]:
+def free_parameters(h: np.ndarray, tol: float = 1e-3) -> list[int]:
     """Indices of parameters to estimate: all, less a minimal set whose removal makes the
-    columns of h independent (chosen in _FIX_PREFERENCE order)."""
+    columns of h independent (chosen in _FIX_PREFERENCE order). Columns that differ only
+    by what earth rate adds (a relative 1e-4) count as dependent: that is no calibration."""
     free = list(range(N_PARAMS))
     hn = h / np.where(np.linalg.norm(h, axis=0) > 0, np.linalg.norm(h, axis=0), 1.0)
 

@@ -1,0 +1,66 @@
+"""Offline processing speed and memory (issue 2): a 17-sequence recording at 2 kHz.
+
+Target: processing (load, validate, measure, solve, iterate) takes at most 4x a bare
+`numpy.load` of the same file plus a sum over its arrays, and peak memory at most 4x the
+recording's decompressed size. Both are measured in this run, best of a few repetitions.
+Processing measures the sequences on all cores; its CPU time is printed too.
+"""
+
+from __future__ import annotations
+
+import tempfile
+import time
+import tracemalloc
+from pathlib import Path
+
+import numpy as np
+
+from station.commands.process import sequence_data
+from station.recording import load_recording, save_recording
+from station.sim.physics.scenario import ScenarioConfig, simulate_run
+from station.srt.pipeline import process
+
+REPEATS = 3
+
+
+def _baseline(path: Path) -> float:
+    t = time.perf_counter()
+    with np.load(path) as z:
+        total = sum(float(z[k].sum()) for k in z.files if k != "meta")
+    assert np.isfinite(total)
+    return time.perf_counter() - t
+
+
+def _processing(path: Path) -> tuple[float, float, int]:
+    t, c = time.perf_counter(), time.process_time()
+    rec = load_recording(path)
+    res = process(sequence_data(rec), rec.site)
+    return time.perf_counter() - t, time.process_time() - c, res.iterations
+
+
+def main() -> None:
+    with tempfile.TemporaryDirectory() as d:
+        path = Path(d) / "run.npz"
+        rec, _ = simulate_run(ScenarioConfig(grade="navigation", seed=1, sample_rate_hz=2000.0))
+        save_recording(path, rec)
+        n = sum(s.t.size for s in rec.sequences)
+        raw = sum(s.t.nbytes + s.dtheta.nbytes + s.dv.nbytes for s in rec.sequences)
+        del rec
+        base, proc, cpu, iters = [], [], [], 0
+        for _ in range(REPEATS):
+            base.append(_baseline(path))
+            dt, dc, iters = _processing(path)
+            proc.append(dt)
+            cpu.append(dc)
+        tracemalloc.start()
+        _processing(path)
+        _, peak = tracemalloc.get_traced_memory()
+        tracemalloc.stop()
+    b, p = min(base), min(proc)
+    print(f"recording: {n} samples, {raw / 2**20:.1f} MiB decompressed, "
+          f"{path.name} on disk")
+    print(f"baseline (numpy.load + sum):   {b:.3f} s")
+    print(f"processing ({iters} passes):      {p:.3f} s   ratio {p / b:.2f}  (target <= 4)")
+    print(f"  its CPU time (all cores):    {min(cpu):.3f} s   ratio {min(cpu) / b:.2f}")
+    print(f"peak traced memory:            {peak / 2**20:.1f} MiB   ratio {peak / raw:.2f} "
+          "(target <= 4)")
