@@ -6,14 +6,17 @@ engineer's review of that run, role and CSRF refusals. Screenshots go to tests/a
 from __future__ import annotations
 
 import re
+from dataclasses import asdict
 from pathlib import Path
 
 import pytest
 
 from station.recording import load_recording
+from station.runner.sim import DEFAULT_SITE
 from station.store import open_database
+from station.store import runs as store_runs
 from station.store import users as store_users
-from tests.web_live import start_live_station
+from tests.web_live import short_profile, start_live_station
 
 pytestmark = [pytest.mark.browser, pytest.mark.slow]
 
@@ -26,6 +29,7 @@ ARTIFACTS = Path(__file__).parent / "artifacts"
 PASSWORDS = {"olga": "operator-pw", "erik": "engineer-pw", "ada": "admin-pw-1"}
 ROLES = {"olga": "operator", "erik": "engineer", "ada": "admin"}
 SERIAL = "SN-4711"
+INTERRUPTED_SERIAL = "SN-4700"
 
 
 @pytest.fixture(scope="module")
@@ -37,6 +41,15 @@ def live(tmp_path_factory):
     with db.write() as conn:
         for name, pw in PASSWORDS.items():
             store_users.create_user(conn, name, ROLES[name], pw)
+    # A run left 'running' by a "crash": the station finds it interrupted at start.
+    profile = short_profile()
+    with db.write() as conn:
+        store_runs.create_run(conn, store_runs.NewRun(
+            serial=INTERRUPTED_SERIAL, model=None, station_name="sim-station",
+            site=asdict(DEFAULT_SITE), operator="olga", profile_name=profile.name,
+            profile_version=profile.version, profile=profile.as_dict(),
+            profile_sha256=profile.sha256(), sample_rate_hz=1000.0, software_version="test",
+            config_hash="0" * 64))
     station = start_live_station(db, path)
     yield station
     station.close()
@@ -233,4 +246,24 @@ def test_login_page_screenshot_and_wrong_password(browser, live):
     page.keyboard.press("Enter")
     page.wait_for_selector(".flash.error")
     assert re.search("Wrong user name or password", page.inner_text(".flash.error"))
+    context.close()
+
+
+def test_operator_resumes_an_interrupted_run(browser, live):
+    context, page = login(browser, live, "olga")
+    page.goto(live.url + "/?new=1")
+    assert INTERRUPTED_SERIAL in page.inner_text("#panel")
+    shot(page, "operator-interrupted")
+    page.focus("button.resume")
+    page.keyboard.press("Enter")
+    page.wait_for_selector("#abort-open, #errors.flash, #result", timeout=20_000)
+    page.wait_for_selector("#result", timeout=60_000)
+    reasons = page.inner_text("#reasons") if page.query_selector("#reasons") else ""
+    assert page.inner_text("#result") == "PASS", reasons
+    run = live.db.query_one("SELECT r.status, r.resumed_count FROM runs r JOIN units u"
+                            " ON u.id = r.unit_id WHERE u.serial = ?", (INTERRUPTED_SERIAL,))
+    assert run["status"] == "finished" and run["resumed_count"] == 1
+    actions = [r["action"] for r in live.db.query(
+        "SELECT action FROM audit_log WHERE username = 'olga'")]
+    assert "run.resume" in actions
     context.close()
