@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import argparse
-import importlib
+
+from station.commands import sim_fixture, sim_imu
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -11,11 +12,5 @@ def register(sub: argparse._SubParsersAction) -> None:
         "sim", help="run a simulated device (fixture over Modbus, IMU on a serial port)"
     )
     sims = p.add_subparsers(dest="sim_command", metavar="DEVICE", required=True)
-    for name in ("station.commands.sim_fixture", "station.commands.sim_imu"):
-        try:
-            module = importlib.import_module(name)
-        except ModuleNotFoundError as e:
-            if e.name == name:
-                continue
-            raise
-        module.register(sims)
+    sim_fixture.register(sims)
+    sim_imu.register(sims)
