@@ -65,8 +65,9 @@ class Capture:
         i0 = max(0, lo - block.first_index)
         i1 = block.n if hi is None else min(block.n, hi - block.first_index)
         part = _slice(block, i0, i1)
-        if self._next_index is not None and part.first_index != self._next_index:
-            missing = part.first_index - self._next_index
+        expected = self._next_index if self._next_index is not None else self.start_index
+        if part.first_index != expected:
+            missing = part.first_index - expected
             self.gaps.append(Gap(part.first_index, missing, block.crc_errors_before,
                                  block.reconnected_before))
             self.flush(db)

@@ -613,7 +613,9 @@ class CalibrationRun:
             raise SequenceFailed(f"IMU reported invalid sensor status in {c.bad_status} samples")
         idx, t, dth, dv = c.arrays()
         if len(idx) == 0 or idx[0] != w[0] or idx[-1] != e[1] - 1:
-            raise SequenceFailed("IMU data incomplete for the sequence")
+            have = f"samples {idx[0]}..{idx[-1]}" if len(idx) else "no samples"
+            raise SequenceFailed(f"IMU data incomplete for the sequence: expected samples "
+                                 f"{w[0]}..{e[1] - 1}, have {have}")
         quality: dict[str, Any] = {}
         for name, (a, b) in (("start_window", w), ("end_window", e)):
             sl = slice(a - w[0], b - w[0])
