@@ -13,7 +13,7 @@ from collections.abc import Sequence as SeqType
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import stats
+from scipy.special import gammaincc
 
 from station.srt.params import INDEX, N_PARAMS, PARAM_NAMES
 
@@ -117,6 +117,6 @@ def solve(
     wres = wy - a @ xf
     chi2 = float(wres @ wres)
     dof = m - len(free)
-    p = float(stats.chi2.sf(chi2, dof)) if dof > 0 else 1.0
+    p = float(gammaincc(dof / 2.0, chi2 / 2.0)) if dof > 0 else 1.0  # chi-square sf
     fixed = tuple(PARAM_NAMES[j] for j in range(N_PARAMS) if j not in free)
     return Solution(x, cov, fixed, resid, chi2, dof, p, p >= alpha)

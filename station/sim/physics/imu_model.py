@@ -13,7 +13,6 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
-from scipy.signal import lfilter
 
 from station.srt.params import PARAM_NAMES, ErrorMatrices, vector_from_dict
 
@@ -142,6 +141,9 @@ class NoiseStream:
         gyro = self.noise.arw_rad_per_sqrt_s * sq * z[:, 0:3]
         accel = self.noise.vrw_mps_per_sqrt_s * sq * z[:, 3:6]
         # b[k] = phi b[k-1] + drive w[k]: an IIR filter whose state carries across calls.
+        # (Imported here: scipy.signal costs 0.6 s at start-up of every srt-station command.)
+        from scipy.signal import lfilter
+
         gm, _ = lfilter(
             [self._gm_drive], [1.0, -self._phi], z[:, 6:9], axis=0, zi=(self._phi * self._gm)[None]
         )
