@@ -5,6 +5,7 @@ engineer's review of that run, role and CSRF refusals. Screenshots go to tests/a
 
 from __future__ import annotations
 
+import json
 import re
 from dataclasses import asdict
 from pathlib import Path
@@ -266,4 +267,30 @@ def test_operator_resumes_an_interrupted_run(browser, live):
     actions = [r["action"] for r in live.db.query(
         "SELECT action FROM audit_log WHERE username = 'olga'")]
     assert "run.resume" in actions
+    context.close()
+
+
+def test_new_runs_use_the_profile_version_an_admin_saved(browser, live):
+    context, page = login(browser, live, "ada")
+    page.goto(live.url + "/admin/profiles?name=default")
+    body = json.loads(page.input_value('textarea[name="body"]'))
+    body["limits"]["groups"]["gyro_scale"]["max_abs"] = 4000
+    page.fill('textarea[name="body"]', json.dumps(body))
+    page.click("#save-profile")
+    page.wait_for_selector("text=Saved default version 2")
+    assert "v2" in page.inner_text("#active-profile")
+    page.goto(live.url + "/?new=1")
+    page.wait_for_selector("#serial-input:focus")
+    page.keyboard.type("SN-4713")
+    page.keyboard.press("Enter")
+    page.wait_for_selector("#start:focus")
+    page.keyboard.press("Enter")
+    page.wait_for_selector("#abort-open", timeout=20_000)
+    run = live.db.query_one("SELECT r.id, r.profile_version, r.profile FROM runs r JOIN units u"
+                            " ON u.id = r.unit_id WHERE u.serial = 'SN-4713'")
+    assert run["profile_version"] == 2
+    assert json.loads(run["profile"])["limits"]["groups"]["gyro_scale"]["max_abs"] == 4000
+    page.click("#abort-open")
+    page.click("#abort-confirm")
+    page.wait_for_selector("#result", timeout=30_000)
     context.close()

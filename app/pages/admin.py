@@ -156,9 +156,16 @@ def _profiles_page(request: Request, *, edit_name: str = "", body_text: str = ""
                 load_profile(DEFAULT_PROFILE)
             body_text = json.dumps(source.as_dict(), indent=2)
             edit_name = edit_name or source.name
+    station = request.app.state.station
+    active = None
+    if station is not None:
+        newest = max((v["version"] for v in versions
+                      if v["profile_name"] == station.profile.name), default=0)
+        active = {"name": station.profile.name,
+                  "version": max(newest, station.profile.version)}
     return _render(request, "admin_profiles.html", {
         "versions": versions, "names": names, "files": files, "edit_name": edit_name,
-        "body_text": body_text, "message": message, "error": error,
+        "body_text": body_text, "message": message, "error": error, "active": active,
     }, status)
 
 

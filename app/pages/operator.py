@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import re
 from typing import Annotated
 
@@ -11,7 +12,8 @@ from fastapi.responses import Response
 from app.auth import Operator, client_address, database
 from app.errors import Conflict, StationUnavailable
 from app.panel import panel_view
-from station.runner.service import StationBusy
+from station.config import ConfigError, Profile, profile_from_dict
+from station.runner.service import StationBusy, StationService
 from station.store import users as store_users
 from station.store.users import User
 
@@ -26,6 +28,23 @@ def _station(request: Request):  # -> StationService
             "here. Start it with `srt-station serve` on the station computer, or `--sim`."
         )
     return station
+
+
+def current_profile(request: Request, station: StationService) -> Profile | None:
+    """The newest saved version of the station's profile when an admin has saved one newer
+    than the station started with (admin > Profiles); None: the station's own profile."""
+    name = station.profile.name
+    with database(request).read() as conn:
+        row = conn.execute(
+            "SELECT version, body FROM limits_versions WHERE profile_name = ?"
+            " ORDER BY version DESC LIMIT 1", (name,)).fetchone()
+    if row is None or int(row["version"]) <= station.profile.version:
+        return None
+    try:
+        return profile_from_dict(json.loads(row["body"]), f"profile {name} v{row['version']}")
+    except (ConfigError, ValueError) as e:
+        raise Conflict(f"Saved profile {name} version {row['version']} cannot be used: {e}. "
+                       "An admin must save a corrected version.") from e
 
 
 def serial_problem(serial: str, pattern: str) -> str | None:
@@ -80,11 +99,14 @@ async def start(request: Request, user: Operator, serial: Annotated[str, Form()]
     if problem:
         return render_panel(request, 422, fresh=True, serial_value=serial, serial_error=problem)
     station = _station(request)
+    profile = current_profile(request, station)
     try:
-        run_id = await station.start_run(serial, user.name)
+        run_id = await station.start_run(serial, user.name, profile)
     except (StationBusy, ValueError, RuntimeError) as e:  # a run is active, not started, ...
         raise Conflict(f"The run could not start: {e}") from e
-    _audit(request, user, "run.start", f"run:{run_id}", {"serial": serial})
+    used = profile or station.profile
+    _audit(request, user, "run.start", f"run:{run_id}",
+           {"serial": serial, "profile": used.name, "version": used.version})
     return render_panel(request)
 
 
