@@ -76,8 +76,9 @@ def test_optimised_and_naive_runs_reach_the_same_accuracy(tmp_path: Path) -> Non
                     / GROUP_OF[n].display_scale for n in PARAM_NAMES)
         results[name] = (out["duration_s"], worst, out["schedule"])
     (d_opt, w_opt, s_opt), (d_naive, w_naive, s_naive) = results["optimised"], results["naive"]
-    print(f"\nschedule: planned {s_opt['duration_s']:.0f} s vs naive {s_opt['naive_duration_s']:.0f}"
-          f" s; station time {d_opt:.0f} s vs {d_naive:.0f} s; worst error {w_opt:.2f} vs "
+    print(f"\nschedule: planned {s_opt['duration_s']:.0f} s vs naive "
+          f"{s_opt['naive_duration_s']:.0f} s; station time {d_opt:.0f} s vs "
+          f"{d_naive:.0f} s; worst error {w_opt:.2f} vs "
           f"{w_naive:.2f} ppm/urad/ug")
     assert s_opt["duration_s"] <= 0.75 * s_opt["naive_duration_s"]
     assert s_naive["shared_windows"] == 0
