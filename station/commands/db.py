@@ -24,6 +24,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     st.add_argument("--db", default=DEFAULT_DB, help=f"database file (default {DEFAULT_DB})")
     st.add_argument("--json", action="store_true", help="print the result as JSON")
     st.set_defaults(func=_status)
+    ex = cmds.add_parser("export", help="write a stored run's raw data as a recording (.npz)")
+    ex.add_argument("run_id", type=int, help="the run's id")
+    ex.add_argument("--out", required=True, help="recording file to write (.npz)")
+    ex.add_argument("--db", default=DEFAULT_DB, help=f"database file (default {DEFAULT_DB})")
+    ex.set_defaults(func=_export)
+    rp = cmds.add_parser("reprocess", help="solve a stored run again from its raw data")
+    rp.add_argument("run_id", type=int, help="the run's id")
+    rp.add_argument("--db", default=DEFAULT_DB, help=f"database file (default {DEFAULT_DB})")
+    rp.add_argument("--json", action="store_true", help="print the result as JSON")
+    rp.set_defaults(func=_reprocess)
 
 
 def _upgrade(args: argparse.Namespace) -> int:
@@ -60,3 +70,50 @@ def _status(args: argparse.Namespace) -> int:
     else:
         print(f"{args.db}: {st.describe()}")
     return 1 if (st.pending or st.newer_than_code or st.edited) else 0
+
+
+def _open_existing(path: str) -> Database:
+    if not Path(path).exists():
+        raise CommandError(f"database {path} does not exist")
+    from station.store import open_database
+
+    try:
+        return open_database(path, upgrade=False)
+    except SchemaError as e:
+        raise CommandError(str(e)) from e
+
+
+def _export(args: argparse.Namespace) -> int:
+    from station.mes.recording_export import RecordingExportError, recording_from_run
+    from station.recording import save_recording
+
+    with _open_existing(args.db) as db, db.read() as conn:
+        try:
+            rec = recording_from_run(conn, args.run_id)
+        except RecordingExportError as e:
+            raise CommandError(str(e)) from e
+    save_recording(args.out, rec)
+    print(f"run {args.run_id}: {len(rec.sequences)} sequences written to {args.out}")
+    return 0
+
+
+def _reprocess(args: argparse.Namespace) -> int:
+    from station.runner.reprocess import ReprocessError, reprocess_run
+    from station.srt.params import GROUP_OF, PARAM_NAMES
+
+    with _open_existing(args.db) as db:
+        try:
+            result = reprocess_run(db, args.run_id)
+        except (ReprocessError, ValueError) as e:
+            raise CommandError(str(e)) from e
+    if args.json:
+        print(json.dumps(result.as_dict(), default=float))
+        return 0
+    print(f"run {args.run_id} re-processed: {result.iterations} iterations, residual "
+          f"{result.residual_rms_mps2:.3g} m/s^2 RMS")
+    for n in PARAM_NAMES:
+        g = GROUP_OF[n]
+        s = result.sigma[n]
+        sig = "not observable" if s is None else f"+/- {s / g.display_scale:.3f}"
+        print(f"  {n:5s} {result.errors[n] / g.display_scale:12.3f} {sig} {g.display_unit}")
+    return 0
