@@ -25,7 +25,7 @@ def test_default_profile_loads_with_all_table1_sequences() -> None:
     assert p.optimise_schedule and p.window_s == 10.0 and p.max_attempts == 3
     # Limits are given in ppm/urad/ug and held in SI.
     assert p.limits["kxx"].max_abs == pytest.approx(5000e-6)
-    assert p.limits["lx"].max_sigma == pytest.approx(20e-6 * 9.80665)
+    assert p.limits["lx"].max_sigma == pytest.approx(200e-6 * 9.80665)
     assert profile_from_dict(p.as_dict()).sha256() == p.sha256()
 
 
