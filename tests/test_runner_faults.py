@@ -52,9 +52,11 @@ async def run_with_fault(tmp_path: Path, inject, when: str, *, speed: float = 50
         rid = await svc.start_run("SN-FAULT", "tester")
         outcome = await asyncio.wait_for(svc.wait(rid), 90)
     finally:
+        # Judged at the fixture's own time (ahead of the last IMU sample) plus a little:
+        # a stopped axis stands still then, a rotation left running would still turn.
         model = svc.sim.model
-        moving = (model.fixture.inner.state(model.time).moving,
-                  model.fixture.outer.state(model.time).moving)
+        t = model.command_time() + 0.5
+        moving = (model.fixture.inner.state(t).moving, model.fixture.outer.state(t).moving)
         await svc.stop()
         watcher.cancel()
     assert fired.is_set(), "the fault was never injected"
@@ -91,6 +93,8 @@ async def test_imu_corruption_in_a_window_repeats_the_sequence(tmp_path: Path) -
     assert got[0][:3] == ("s0", 1, "failed") and ("s0", 2, "ok") in got and ("s1", 1, "ok") in got
     failed = runs_store.sequence_results(db, outcome.run_id)[0]
     assert "CRC errors" in failed["failure_reason"] and "missing" in failed["failure_reason"]
+    imu_events = db.query("SELECT message FROM events WHERE kind = 'imu'")
+    assert any("CRC errors" in e["message"] for e in imu_events)
     # The broken attempt's data are kept; the good attempt has no gap.
     good = raw_store.read_sequence(db, outcome.run_id, "calibration", "s0", 2)
     assert (good.index[1:] - good.index[:-1] == 1).all() and good.missing == 0
@@ -132,6 +136,15 @@ async def test_heartbeat_loss_aborts(tmp_path: Path) -> None:
     _, db, outcome, moving = await run_with_fault(tmp_path, inject, "rotating", speed=10.0,
                                                   order=("1",))
     assert_aborted(db, outcome, moving, "heartbeat", "heartbeat lost")
+
+
+async def test_imu_silence_aborts(tmp_path: Path) -> None:
+    # The link stalls for longer than the runner's 3 s silence limit.
+    async def inject(svc: StationService) -> None:
+        svc.sim.imu_device.pause(4.0)
+
+    _, db, outcome, moving = await run_with_fault(tmp_path, inject, "rotating")
+    assert_aborted(db, outcome, moving, "imu", "no IMU data")
 
 
 async def test_operator_abort(tmp_path: Path) -> None:

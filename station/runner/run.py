@@ -42,7 +42,7 @@ from station.fixture.errors import (
 )
 from station.fixture.interface import Fixture, FixtureStatus
 from station.fixture.registers import FAULT_ESTOP, FAULT_HEARTBEAT_LOST
-from station.imu.stream import ImuStream
+from station.imu.stream import ImuBlock, ImuStream
 from station.runner import limits as limits_mod
 from station.runner.capture import Capture, ImuLost, Recorder
 from station.runner.checks import stillness
@@ -296,7 +296,8 @@ class CalibrationRun:
             p = self.profile
             keep = self._n(2 * p.window_s + p.still_timeout_s + 30.0)
             self._recorder = Recorder(self.db, self.run_id, self.imu,  # type: ignore[arg-type]
-                                      chunk_samples=self._n(1.0), keep_samples=keep)
+                                      chunk_samples=self._n(1.0), keep_samples=keep,
+                                      on_block=self._imu_health)
             await self._recorder.start()
             outcome = await self._run()
         except RunAborted as e:
@@ -325,6 +326,21 @@ class CalibrationRun:
         self.final = outcome
         self.done.set()
         return outcome
+
+    def _imu_health(self, block: ImuBlock) -> None:
+        """An event for every break in the IMU data (stored, with its sample index)."""
+        if block.missing_before or block.crc_errors_before or block.reconnected_before:
+            what = []
+            if block.missing_before:
+                what.append(f"{block.missing_before} samples missing")
+            if block.crc_errors_before:
+                what.append(f"{block.crc_errors_before} packets with CRC errors")
+            if block.reconnected_before:
+                what.append("link re-opened")
+            self._emit("imu", f"IMU data broken before sample {block.first_index}: "
+                       + ", ".join(what), level="warning", first_index=block.first_index,
+                       missing=block.missing_before, crc_errors=block.crc_errors_before,
+                       reconnected=block.reconnected_before)
 
     def _interrupt(self) -> None:
         if self.run_id is None:
@@ -466,6 +482,8 @@ class CalibrationRun:
         f = self.fixture
         assert self._recorder is not None
         i_cmd = self._recorder.end_index
+        self._emit("fixture", f"move to inner {inner:g}, outer {outer:g} deg", inner_deg=inner,
+                   outer_deg=outer)
         await self._guard(f.move_absolute("inner", inner, p.travel_rate_dps, p.travel_acc_dps2))
         await self._guard(f.move_absolute("outer", outer, p.travel_rate_dps, p.travel_acc_dps2))
         # The axes turn about perpendicular axes at once: the IMU turns at least by the
