@@ -15,6 +15,7 @@ from fastapi.staticfiles import StaticFiles
 
 from app.errors import install_error_handlers
 from app.ratelimit import LoginLimiter
+from app.security_headers import SecurityHeaders
 from app.settings import AppSettings
 from app.templating import Templates
 from station.store import Database, open_database
@@ -46,7 +47,9 @@ def create_app(
     app = FastAPI(
         title="SRT calibration station",
         lifespan=lifespan,
-        docs_url="/api/v1/docs",
+        # FastAPI's interactive docs load Swagger UI from a CDN, which the station never
+        # does: the OpenAPI document itself is served, for the MES and for tools.
+        docs_url=None,
         redoc_url=None,
         openapi_url="/api/v1/openapi.json",
     )
@@ -58,6 +61,7 @@ def create_app(
     app.state.login_limiter = LoginLimiter(settings.login_max_failures, settings.login_window_s)
 
     install_error_handlers(app, templates)
+    app.add_middleware(SecurityHeaders)
     app.mount("/static", StaticFiles(directory=settings.static_dir), name="static")
 
     from app.pages import admin, live, login, operator, runs, trends, units

@@ -234,3 +234,11 @@ def test_api_tokens_page_creates_and_revokes(client, db):
     assert api.status_code == 401
     audit = client.get("/admin/audit").text
     assert "token.create" in audit and "token.revoke" in audit
+
+
+def test_pages_carry_security_headers(client):
+    r = client.get("/login")
+    assert r.headers["x-frame-options"] == "DENY"
+    assert r.headers["x-content-type-options"] == "nosniff"
+    assert "script-src 'self'" in r.headers["content-security-policy"]
+    assert "frame-ancestors 'none'" in r.headers["content-security-policy"]

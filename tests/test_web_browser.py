@@ -70,6 +70,9 @@ def browser():
 def login(browser, live, name: str):
     context = browser.new_context(viewport={"width": 1400, "height": 900}, accept_downloads=True)
     page = context.new_page()
+    # Script errors and CSP refusals show as console errors; the pages must have none.
+    page.console_errors = []  # type: ignore[attr-defined]
+    page.on("console", lambda m: m.type == "error" and page.console_errors.append(m.text))
     page.goto(live.url + "/")
     assert "/login" in page.url
     page.fill("#username", name)
@@ -124,6 +127,8 @@ def test_operator_runs_a_unit_to_pass_with_the_keyboard(browser, live):
     # The next unit: Enter on the focused button brings back the serial field.
     page.keyboard.press("Enter")
     page.wait_for_selector("#serial-input")
+    # 422 answers (the refused serial) are logged by Chromium as failed loads; nothing else.
+    assert [e for e in page.console_errors if "422" not in e] == []
     audit = live.db.query("SELECT action FROM audit_log WHERE username = 'olga'")
     assert "run.start" in [r["action"] for r in audit]
     context.close()
@@ -210,6 +215,7 @@ def test_engineer_reviews_the_run(browser, live, tmp_path):
     page.goto(live.url + f"/trends?param=kxx&serial={SERIAL}")
     page.wait_for_selector(".chart canvas")
     shot(page, "engineer-trends")
+    assert page.console_errors == []
     context.close()
 
 

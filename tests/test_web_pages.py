@@ -11,6 +11,7 @@ from fastapi.testclient import TestClient
 
 from app.main import create_app
 from app.settings import AppSettings
+from station.config import load_profile
 from station.recording import recording_from_bytes
 from station.store import open_database
 from station.store import users as store_users
@@ -98,7 +99,9 @@ def test_run_detail_shows_coefficients_with_sigma_limit_and_verdict(engineer, st
     # name, group, value (ppm), sigma (ppm), limit |value|, limit sigma, unit, verdict
     assert float(cells[2]) == pytest.approx(errors["kxx"] / 1e-6, rel=1e-4)
     assert float(cells[3]) == pytest.approx(sigma["kxx"] / 1e-6, rel=1e-2)
-    assert float(cells[4]) == 5000 and float(cells[5]) == 20
+    limit = load_profile().limits["kxx"]  # the profile the seeded run used
+    assert float(cells[4]) == pytest.approx(limit.max_abs / 1e-6)
+    assert float(cells[5]) == pytest.approx(limit.max_sigma / 1e-6)
     assert cells[6] == "ppm" and cells[7] in ("PASS", "FAIL")
     assert table.count("<tr") == 25  # header + 24 parameters
     assert 'id="sequences"' in r.text and 'id="events"' in r.text
