@@ -22,6 +22,7 @@ from typing import Any
 
 from station.cli import CommandError
 from station.config import ConfigError, load_profile, load_station_config
+from station.fixture.errors import FixtureError
 from station.progress import Progress
 from station.runner.run import RunOutcome
 from station.runner.service import StationService
@@ -84,7 +85,10 @@ async def _main(args: argparse.Namespace) -> int:
 
     service = await _build(args, cfg, db, profile, grade, seed)
     try:
-        await service.start()
+        try:
+            await service.start()
+        except FixtureError as e:
+            raise CommandError(f"cannot start the station: {e}") from e
         if resume_id is not None:
             run_id = await service.resume(resume_id, args.operator)
         else:

@@ -1,0 +1,50 @@
+"""`srt-station calibrate` argument and configuration errors: one line, no traceback."""
+
+from __future__ import annotations
+
+import socket
+from pathlib import Path
+
+import pytest
+
+from station.cli import main
+from station.config import REPO_ROOT
+
+
+def test_needs_sim_or_config(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["calibrate", "--serial", "X"]) == 2
+    assert "give --sim for the simulator, or --config" in capsys.readouterr().err
+
+
+def test_resume_without_interrupted_run(tmp_path: Path, capsys: pytest.CaptureFixture[str]
+                                        ) -> None:
+    assert main(["calibrate", "--sim", "--resume", "--db", str(tmp_path / "s.db")]) == 2
+    assert "no interrupted run" in capsys.readouterr().err
+
+
+def test_bad_profile_is_named(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    bad = tmp_path / "p.toml"
+    bad.write_text("[profile]\nname = 'x'\n")
+    assert main(["calibrate", "--sim", "--serial", "X", "--db", str(tmp_path / "s.db"),
+                 "--profile", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert "Config 'profile.version' is missing, and has no default." in err
+    assert "Traceback" not in err
+
+
+def test_unreachable_fixture_is_one_line(tmp_path: Path,
+                                         capsys: pytest.CaptureFixture[str]) -> None:
+    with socket.socket() as s:  # a port nobody listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    cfg = tmp_path / "station.toml"
+    cfg.write_text((REPO_ROOT / "station.example.toml").read_text()
+                   .replace("port = 502", f"port = {port}")
+                   .replace('port = "/dev/ttyUSB0"', f'port = "{tmp_path / "no-imu"}"')
+                   .replace('database = "var/station.db"', 'database = "s.db"')
+                   .replace('profile = "profiles/default.toml"',
+                            f'profile = "{REPO_ROOT / "profiles" / "default.toml"}"'))
+    assert main(["calibrate", "--config", str(cfg), "--serial", "X"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("srt-station calibrate: cannot start the station:")
+    assert "\n" not in err
