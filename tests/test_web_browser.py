@@ -165,6 +165,31 @@ def test_operator_aborts_with_confirmation(browser, live):
     context.close()
 
 
+def test_estop_aborts_the_run_and_the_panel_says_what_to_do(browser, live):
+    context, page = login(browser, live, "olga")
+    page.goto(live.url + "/?new=1")
+    page.wait_for_selector("#serial-input:focus")
+    page.keyboard.type("SN-4714")
+    page.keyboard.press("Enter")
+    page.wait_for_selector("#start:focus")
+    page.keyboard.press("Enter")
+    page.wait_for_selector('#tiles .tile[data-state="done"]', timeout=30_000)
+    fixture = live.station.sim.fixture_server
+    live.loop.call_soon_threadsafe(fixture.set_estop, True)
+    try:
+        page.wait_for_selector("#result", timeout=30_000)
+        assert page.inner_text("#result") == "ABORTED"
+        assert page.inner_text("#reasons").strip()
+        assert "Check the fixture" in page.inner_text(".instructions")
+        shot(page, "operator-estop")
+        run = live.db.query_one("SELECT r.aborted_by FROM runs r JOIN units u"
+                                " ON u.id = r.unit_id WHERE u.serial = 'SN-4714'")
+        assert run["aborted_by"] == "estop"
+    finally:
+        live.loop.call_soon_threadsafe(fixture.set_estop, False)
+    context.close()
+
+
 def test_operator_cannot_reach_engineer_or_admin_pages(browser, live):
     context, page = login(browser, live, "olga")
     for path in ("/units", "/trends", "/admin/users", "/admin/audit"):
