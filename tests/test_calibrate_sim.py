@@ -22,6 +22,9 @@ from station.srt.params import GROUP_OF, PARAM_NAMES
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(300)]
 
 CLI = [sys.executable, "-m", "station.cli", "calibrate", "--sim", "--speed", "50"]
+# The acceptance run uses the simulated IMU's default 1000 Hz; the resume test 200 Hz,
+# which is a fifth of the CPU on a shared machine and the same accuracy.
+LOW_RATE = ["--rate", "200"]
 # ppm / micro-radian / micro-g: the accuracy target for a navigation-grade unit;
 # the solver's sigma for this unit and profile is 0.4-2 of these units.
 TOLERANCE = 5.0
@@ -67,8 +70,8 @@ def test_navigation_unit_all_sequences_passes_within_tolerance(tmp_path: Path) -
 
 def test_sigkill_mid_run_then_resume_reuses_completed_sequences(tmp_path: Path) -> None:
     db = tmp_path / "station.db"
-    proc = subprocess.Popen([*CLI, "--serial", "NAV-K", "--seed", "1", "--db", str(db),
-                             "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    proc = subprocess.Popen([*CLI, *LOW_RATE, "--serial", "NAV-K", "--seed", "1", "--db",
+                             str(db), "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     done_before = 0
     try:
         deadline = time.monotonic() + 120
@@ -100,7 +103,7 @@ def test_sigkill_mid_run_then_resume_reuses_completed_sequences(tmp_path: Path) 
     assert len(ok_before) >= 6
     con.close()
 
-    rc, out = run_cli("--resume", "--db", str(db))
+    rc, out = run_cli(*LOW_RATE, "--resume", "--db", str(db))
     assert rc == 0 and out["outcome"] == "PASS", out["reasons"]
     assert out["resumed"] is True and out["serial"] == "NAV-K"
     assert out["sequences_reused"] == len(ok_before)

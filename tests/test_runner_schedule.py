@@ -67,7 +67,8 @@ def test_optimised_and_naive_runs_reach_the_same_accuracy(tmp_path: Path) -> Non
     results = {}
     for name, extra in (("optimised", []), ("naive", ["--profile", str(naive_profile)])):
         p = subprocess.run(
-            [sys.executable, "-m", "station.cli", "calibrate", "--sim", "--serial", "SCH-1",
+            [sys.executable, "-m", "station.cli", "calibrate", "--sim", "--rate", "200",
+             "--serial", "SCH-1",
              "--seed", "2", "--db", str(tmp_path / f"{name}.db"), "--json", *extra],
             capture_output=True, text=True, timeout=240)
         out = json.loads(p.stdout)

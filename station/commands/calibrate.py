@@ -42,8 +42,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=1, help="simulated unit and noise seed")
     p.add_argument("--speed", type=float, default=50.0,
                    help="simulated time per wall second (default 50)")
-    p.add_argument("--rate", type=float, default=200.0,
-                   help="simulated IMU sample rate, Hz (default 200)")
+    p.add_argument("--rate", type=float, default=1000.0,
+                   help="simulated IMU sample rate, Hz (default 1000, the KVH's usual rate)")
     p.add_argument("--db", help="database file (default: the config's, or var/station.db)")
     p.add_argument("--profile", help="product profile TOML (default profiles/default.toml)")
     p.add_argument("--config", help="station config TOML (required without --sim)")

@@ -48,6 +48,7 @@ from station.runner.capture import Capture, ImuLost, Recorder
 from station.runner.checks import stillness
 from station.runner.events import Event, EventBus
 from station.runner.schedule import PlannedSequence, Schedule, Timing, move_time, plan
+from station.srt.compensation import CoefficientSet
 from station.srt.earth import Site
 from station.srt.measurements import MeasureOptions
 from station.srt.pipeline import ProcessingOptions, SequenceData, measure_sequence, process
@@ -228,6 +229,11 @@ class CalibrationRun:
         r = self.request
         assert r is not None
         p = r.profile
+        # The unit's current coefficients (nominal for a new unit), recorded with the run:
+        # the raw data are stored uncompensated, so processing does not depend on them.
+        current = runs_store.current_coefficients(self.db, r.serial)
+        coefficients_in = (current["values"] if current is not None
+                           else _jsonable(CoefficientSet.nominal().as_dict()))
         with self.db.write() as conn:
             self.run_id = runs_store.create_run(conn, runs_store.NewRun(
                 serial=r.serial, model=r.model or p.model, station_name=r.station_name,
@@ -235,7 +241,7 @@ class CalibrationRun:
                 profile_version=p.version, profile=p.as_dict(), profile_sha256=p.sha256(),
                 sample_rate_hz=float(self.imu.sample_rate_hz), software_version=__version__,
                 config_hash=config_hash(p.body, r.station_config or {}),
-                sim_truth=r.sim_truth,
+                sim_truth=r.sim_truth, coefficients_in=coefficients_in,
             ))
         self.profile = p
         self.site = r.site
