@@ -43,8 +43,10 @@ async def serve_station(
         await station.start()
     try:
         app = create_app(settings, station=station, db=db)
+        # An operator panel's event stream never ends by itself while a run goes on:
+        # without a graceful-shutdown timeout Ctrl-C would wait for the run to finish.
         config = uvicorn.Config(app, host=host, port=port, log_level=log_level,
-                                lifespan="on", access_log=False)
+                                lifespan="on", access_log=False, timeout_graceful_shutdown=3)
         server = uvicorn.Server(config)
 
         async def watch() -> None:

@@ -68,10 +68,12 @@
         title: spec.title, width: width, height: 260,
         scales: { x: { time: false } },
         axes: [{ label: spec.x_label }, { label: spec.y_label || "" }],
-        series: [{ label: spec.x_label }].concat(spec.series.map((s) => ({
-          label: s.label, stroke: s.color, width: 1, points: { show: !!s.points },
-          paths: s.points ? () => null : undefined,
-        }))),
+        series: [{ label: spec.x_label }].concat(spec.series.map((s) => {
+          const one = { label: s.label, stroke: s.color, width: 1, points: { show: !!s.points } };
+          if (s.bars) { one.paths = uPlot.paths.bars({ size: [0.9] }); one.fill = s.color + "88"; }
+          else if (s.points) one.paths = () => null;
+          return one;
+        })),
       };
       new uPlot(opts, spec.data, el);
       el.dataset.drawn = "1";

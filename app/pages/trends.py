@@ -83,7 +83,7 @@ def trends(
         hist_chart = {
             "title": f"{param} across {len(values)} units (latest solved set, {g.display_unit})",
             "x_label": g.display_unit, "y_label": "units",
-            "series": [{"label": "units", "color": "#9467bd", "points": True}],
+            "series": [{"label": "units", "color": "#9467bd", "bars": True}],
             "data": [centers, counts.tolist()],
         }
         if std > 0:
