@@ -300,7 +300,9 @@ class CalibrationRun:
         try:
             self.prepare()
             p = self.profile
-            keep = self._n(2 * p.window_s + p.still_timeout_s + 30.0)
+            # Enough for a shared window and for data arriving in bursts of minutes when
+            # a simulator runs fast on a loaded machine (about 30 MB at 1 kHz).
+            keep = self._n(2 * p.window_s + p.still_timeout_s + 240.0)
             self._recorder = Recorder(self.db, self.run_id, self.imu,  # type: ignore[arg-type]
                                       chunk_samples=self._n(1.0), keep_samples=keep,
                                       on_block=self._imu_health)
