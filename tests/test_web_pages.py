@@ -214,3 +214,15 @@ def test_missing_pages_are_404_pages(engineer):
     assert engineer.get("/runs/99999").status_code == 404
     r = engineer.get("/no/such/page")
     assert r.status_code == 404 and "There is no page" in r.text
+
+
+def test_compare_two_runs_side_by_side(engineer, station_db):
+    _, db, run_id = station_db
+    other = db.query_one("SELECT r.id FROM runs r JOIN units u ON u.id = r.unit_id"
+                         " WHERE u.serial = 'SN-0002'")["id"]
+    r = engineer.get("/compare", params={"run": [run_id, other]})
+    assert r.status_code == 200
+    row = re.search(r"<td>lxx</td>(.*?)</tr>", r.text, re.S).group(1)
+    a, sa, b, sb, diff, _z = (float(v) for v in re.findall(r'class="num">([-0-9.e+]+)<', row))
+    assert diff == pytest.approx(b - a, rel=1e-3, abs=1e-3)
+    assert engineer.get("/compare", params={"run": [run_id]}).status_code == 400

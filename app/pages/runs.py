@@ -6,7 +6,7 @@ import asyncio
 import json
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Form, Request
+from fastapi import APIRouter, Form, Query, Request
 from fastapi.responses import Response
 
 from app import queries
@@ -203,3 +203,34 @@ async def reprocess(
         "pairs": pairs, "new": new, "original": original, "options": options,
         "gravity": g, "run": run,
     })
+
+
+def _solved_rows(run: dict[str, Any]) -> list:
+    limits, _ = limits_of(run["profile"])
+    solved = [c for c in run["coefficient_sets"] if c["kind"] == "solved"]
+    result = run["result"] or {}
+    errors = solved[-1]["errors"] if solved else result.get("errors")
+    sigma = solved[-1]["sigma"] if solved else result.get("sigma")
+    return coefficient_rows(errors, sigma, limits) if errors else []
+
+
+@router.get("/compare")
+def compare(
+    request: Request, user: Engineer, run: Annotated[list[int], Query()] = [],  # noqa: B006
+) -> Response:
+    """Two runs' coefficients side by side, with the difference in units of its sigma."""
+    if len(run) != 2:
+        raise BadRequest("Choose exactly two runs to compare (tick two in a unit's history).")
+    a, b = (_load_run(request, rid) for rid in run)
+    rows_a, rows_b = _solved_rows(a), _solved_rows(b)
+    if not rows_a or not rows_b:
+        missing = a["id"] if not rows_a else b["id"]
+        raise Conflict(f"Run {missing} has no coefficients to compare.")
+    pairs = []
+    for ra, rb in zip(rows_a, rows_b, strict=True):
+        diff = None if ra.value is None or rb.value is None else rb.value - ra.value
+        s2 = (ra.sigma or 0.0) ** 2 + (rb.sigma or 0.0) ** 2
+        z = None if diff is None or s2 <= 0 else diff / s2 ** 0.5
+        pairs.append({"a": ra, "b": rb, "diff": diff, "z": z})
+    return request.app.state.templates.render(request, "compare.html", {
+        "a": a, "b": b, "pairs": pairs})
