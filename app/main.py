@@ -59,6 +59,8 @@ def create_app(
     app.state.station = station
     app.state.templates = templates
     app.state.login_limiter = LoginLimiter(settings.login_max_failures, settings.login_window_s)
+    app.state.address_limiter = LoginLimiter(settings.login_max_failures_per_address,
+                                             settings.login_window_s)
 
     install_error_handlers(app, templates)
     app.add_middleware(SecurityHeaders)

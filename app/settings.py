@@ -16,9 +16,12 @@ DEFAULT_SERIAL_PATTERN = r"[A-Z0-9][A-Z0-9-]{2,31}"
 class AppSettings:
     """What the web app is built from; `create_app(settings)` reads nothing else.
 
-    `db_path` is the station's SQLite file. Sessions expire `session_ttl_s` after the last
-    login; `login_max_failures` failed logins within `login_window_s` (per user name and per
-    client address) block further attempts until the window has passed.
+    `db_path` is the station's SQLite file. Sessions expire `session_ttl_s` after the
+    login. `login_max_failures` failed logins for one user name within `login_window_s`
+    block that name until the window has passed; `login_max_failures_per_address` do the
+    same for a client address. The address limit is higher because the people at one
+    station share its address (loopback), and one fumbling operator must not lock out
+    the shift.
     """
 
     db_path: Path
@@ -26,6 +29,7 @@ class AppSettings:
     session_ttl_s: float = 8 * 3600.0
     cookie_secure: bool = False  # loopback http by default; set True behind TLS
     login_max_failures: int = 5
+    login_max_failures_per_address: int = 20
     login_window_s: float = 300.0
     serial_pattern: str = DEFAULT_SERIAL_PATTERN
     templates_dir: Path = field(default=ROOT / "templates")

@@ -122,6 +122,15 @@ def test_login_rate_limited_after_repeated_failures(tmp_path, db):
         assert r.status_code == 429
         assert int(r.headers["Retry-After"]) > 0
         assert "Too many failed logins" in r.text
+        # Someone else at the same station can still log in.
+        assert login(c, "erik").status_code == 303
+
+
+def test_login_rate_limited_per_address_across_names(tmp_path, db):
+    with make_client(tmp_path, db, login_max_failures_per_address=4) as c:
+        for name in ("a1", "a2", "a3", "a4"):
+            assert login(c, name, "wrong").status_code == 401
+        assert login(c, "erik").status_code == 429
 
 
 def test_session_expires(tmp_path, db):

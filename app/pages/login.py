@@ -65,10 +65,10 @@ def login(
     settings = request.app.state.settings
     if not same_token(csrf_token, request.cookies.get(LOGIN_CSRF_COOKIE, "")):
         raise CsrfError("The login form expired; reload the page and log in again.")
-    limiter = request.app.state.login_limiter
+    by_name, by_address = request.app.state.login_limiter, request.app.state.address_limiter
     address = client_address(request)
-    keys = (f"user:{username.strip()}", f"ip:{address}")
-    wait = limiter.retry_after(*keys)
+    name_key, address_key = f"user:{username.strip()}", f"ip:{address}"
+    wait = max(by_name.retry_after(name_key), by_address.retry_after(address_key))
     if wait > 0:
         raise RateLimited(
             f"Too many failed logins; wait {wait:.0f} s before trying again.", wait
@@ -77,14 +77,15 @@ def login(
     with db.read() as conn:
         user = store_users.authenticate(conn, username.strip(), password)
     if user is None:
-        limiter.failed(*keys)
+        by_name.failed(name_key)
+        by_address.failed(address_key)
         with db.write() as conn:
             store_users.audit(conn, username.strip() or None, "login.failed", ip=address)
         return _login_page(
             request, next_=safe_next(next), username=username,
             error="Wrong user name or password (or the account is disabled).", status=401,
         )
-    limiter.succeeded(*keys)
+    by_name.succeeded(name_key)
     with db.write() as conn:
         token, _ = store_users.create_session(conn, user.id, settings.session_ttl_s)
         store_users.record_login(conn, user.id)
