@@ -575,20 +575,23 @@ class CalibrationRun:
             if tile:
                 self._tile(key, "rotating", attempt=attempt)
             self._progress(f"sequence {seq.id}: rotating {seq.describe()}")
+            # Rotations follow one another as soon as the fixture reports each done; the
+            # IMU data must then show the whole turn before the end window is looked for
+            # (the data arrive later than the fixture's status, on another link).
+            i_first = rec.end_index
+            total_deg = total_s = 0.0
             for m in fixture_moves(seq):
                 self._emit("fixture", f"rotate {m.axis} by {m.delta_deg:+g} deg at "
                            f"{p.rate_dps:g} deg/s", axis=m.axis, delta_deg=m.delta_deg)
-                i_cmd = rec.end_index
                 await self._guard(self.fixture.move_relative(m.axis, m.delta_deg, p.rate_dps,
                                                              p.acc_dps2))
                 mt = move_time(m.delta_deg, p.rate_dps, p.acc_dps2)
-                # The fixture's "in position" and the motion seen in the IMU data, waited
-                # for together: each alone costs its own link's latency.
-                st, _ = await _both(
-                    self._guard(self.fixture.wait_in_position(m.axis,
-                                                              self.fixture_timeout_s + 3 * mt)),
-                    self._wait_motion_seen(i_cmd, abs(m.delta_deg), mt))
+                total_deg += abs(m.delta_deg)
+                total_s += mt
+                st = await self._guard(self.fixture.wait_in_position(
+                    m.axis, self.fixture_timeout_s + 3 * mt))
                 self._fixture_status(st)
+            await self._wait_motion_seen(i_first, total_deg, total_s)
             if tile:
                 self._tile(key, "settling")
             e0 = await self._wait_still("after the rotations")
