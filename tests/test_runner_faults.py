@@ -153,3 +153,34 @@ async def test_operator_abort(tmp_path: Path) -> None:
 
     _, db, outcome, moving = await run_with_fault(tmp_path, inject, "rotating")
     assert_aborted(db, outcome, moving, "alice", "upside down")
+
+
+async def test_sequence_failing_every_attempt_fails_the_run(tmp_path: Path) -> None:
+    db = open_database(tmp_path / "station.db")
+    svc = await build_sim_station(db, short_profile(), "navigation", 1, 50.0,
+                                  sample_rate_hz=200.0)
+    await svc.start()
+
+    async def corrupt_every_window_of_s0() -> None:
+        async for e in svc.subscribe():
+            if (e.kind == "sequence" and e.data.get("key") == "s0"
+                    and e.data.get("state") == "averaging"):
+                svc.sim.imu_device.corrupt(3)
+
+    watcher = asyncio.create_task(corrupt_every_window_of_s0())
+    try:
+        rid = await svc.start_run("SN-BAD", "tester")
+        outcome = await asyncio.wait_for(svc.wait(rid), 90)
+        snap = svc.snapshot()
+    finally:
+        await svc.stop()
+        watcher.cancel()
+    assert outcome.outcome == "FAIL"
+    assert "failed 3 times" in outcome.reasons[0] and "CRC" in outcome.reasons[0]
+    assert [a for a in attempts(db, rid) if a[0] == "s0"] == [
+        ("s0", 1, "failed"), ("s0", 2, "failed"), ("s0", 3, "failed")]
+    assert snap["tiles"][0]["state"] == "failed" and snap["outcome"] == "FAIL"
+    run = runs_store.get_run(db, rid)
+    assert (run["status"], run["outcome"]) == ("finished", "FAIL")
+    # A FAIL is a result: it goes to the MES like a PASS.
+    assert db.query_one("SELECT COUNT(*) FROM outbox WHERE run_id = ?", (rid,))[0] == 1

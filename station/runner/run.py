@@ -313,6 +313,8 @@ class CalibrationRun:
         except _RunFailed as e:
             await self._safe_stop()
             outcome = await self.fail_run(str(e))
+        except SequenceFailed as e:  # a fixture fault outside a sequence (homing, ...)
+            outcome = await self._finish_aborted("fixture", str(e))
         except asyncio.CancelledError:
             if self._abort is not None:
                 task = asyncio.current_task()
@@ -438,6 +440,8 @@ class CalibrationRun:
             while True:
                 attempt = attempts + 1
                 if attempt > p.max_attempts:
+                    if phase == "calibration":
+                        self._tile(key, "failed", attempt=attempts, reason=last_reason)
                     raise _RunFailed(
                         f"sequence {item.sequence.id} ({key}) failed {p.max_attempts} times; "
                         f"last: {last_reason}"
@@ -753,7 +757,7 @@ class CalibrationRun:
                    level="info" if outcome == "PASS" else "error", outcome=outcome,
                    reasons=reasons)
         if outcome == "ABORTED":
-            self.instructions = ["Check the fixture and the IMU; the run can be started again."]
+            self.instructions = [*reasons, "When that is done, start the run again."]
         return RunOutcome(self.run_id, self.serial, outcome, reasons,  # type: ignore[arg-type]
                           self.result, self.duration_s, self.resumed, self.sequences_reused)
 
