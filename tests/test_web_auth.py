@@ -7,7 +7,9 @@ tests in test_web_browser.py repeat the main paths through uvicorn and Chromium.
 from __future__ import annotations
 
 import re
+import shutil
 import time
+from pathlib import Path
 
 import pytest
 from fastapi.testclient import TestClient
@@ -21,12 +23,22 @@ PASSWORDS = {"olga": "operator-pw", "erik": "engineer-pw", "ada": "admin-pw-1"}
 ROLES = {"olga": "operator", "erik": "engineer", "ada": "admin"}
 
 
-@pytest.fixture
-def db(tmp_path):
-    database = open_database(tmp_path / "station.db")
-    with database.write() as conn:
+@pytest.fixture(scope="module")
+def template_db(tmp_path_factory) -> Path:
+    """A database with the three users, made once: argon2 hashing takes a quarter of a
+    second per password here, so each test copies this file instead of hashing again."""
+    path = tmp_path_factory.mktemp("template") / "station.db"
+    with open_database(path) as database, database.write() as conn:
         for name, pw in PASSWORDS.items():
             store_users.create_user(conn, name, ROLES[name], pw)
+    return path
+
+
+@pytest.fixture
+def db(tmp_path, template_db):
+    target = tmp_path / "station.db"
+    shutil.copyfile(template_db, target)
+    database = open_database(target)
     yield database
     database.close()
 
