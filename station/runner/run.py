@@ -757,7 +757,8 @@ class CalibrationRun:
                    level="info" if outcome == "PASS" else "error", outcome=outcome,
                    reasons=reasons)
         if outcome == "ABORTED":
-            self.instructions = [*reasons, "When that is done, start the run again."]
+            self.instructions = [f"Check the fixture and the IMU: {'; '.join(reasons)}",
+                                 "Then start the run again."]
         return RunOutcome(self.run_id, self.serial, outcome, reasons,  # type: ignore[arg-type]
                           self.result, self.duration_s, self.resumed, self.sequences_reused)
 
