@@ -37,6 +37,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _upgrade(args: argparse.Namespace) -> int:
+    Path(args.db).parent.mkdir(parents=True, exist_ok=True)  # upgrade creates the database
     try:
         with Database(args.db) as db:
             applied = db.migrate()
