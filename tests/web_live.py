@@ -62,7 +62,7 @@ def start_live_station(db: Database, db_path: Path, *, speed: float = 10.0,
     box: dict[str, Any] = {}
     errors: list[BaseException] = []
 
-    def on_ready(server, station) -> None:  # type: ignore[no-untyped-def]
+    def on_ready(server: Any, station: Any) -> None:
         box["port"] = bound_port(server)
         box["station"] = station
         ready.set()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import sqlite3
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -57,14 +58,15 @@ def create_user(
     return _users_page(request, message=f"Created {new.role} {new.name}.")
 
 
-def _target(conn, user_id: int) -> store_users.User:  # type: ignore[no-untyped-def]
+def _target(conn: sqlite3.Connection, user_id: int) -> store_users.User:
     target = store_users.get_user(conn, user_id)
     if target is None:
         raise NotFound(f"There is no user {user_id}.")
     return target
 
 
-def _would_lock_out(conn, target: store_users.User, *, role: str | None = None,  # type: ignore[no-untyped-def]
+def _would_lock_out(conn: sqlite3.Connection, target: store_users.User, *,
+                    role: str | None = None,
                     disable: bool = False) -> bool:
     """Whether the change leaves the station without an enabled admin."""
     if target.role != "admin" or target.disabled:
@@ -124,7 +126,7 @@ def reset_password(request: Request, user: Admin, user_id: int,
 # -- profiles and limits --------------------------------------------------------------
 
 
-def profile_versions(conn) -> list[dict]:  # type: ignore[no-untyped-def]
+def profile_versions(conn: sqlite3.Connection) -> list[dict]:
     return [dict(r) for r in conn.execute(
         "SELECT id, profile_name, version, sha256, created_by, created_at, body"
         " FROM limits_versions ORDER BY profile_name, version DESC")]

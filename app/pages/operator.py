@@ -20,7 +20,7 @@ from station.store.users import User
 router = APIRouter(include_in_schema=False)
 
 
-def _station(request: Request):  # -> StationService
+def _station(request: Request) -> StationService:
     station = request.app.state.station
     if station is None:
         raise StationUnavailable(

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import sqlite3
+
 import numpy as np
 from fastapi import APIRouter, Request
 from fastapi.responses import Response
@@ -17,7 +19,7 @@ N_BINS = 30
 OUTLIER_Z = 3.0
 
 
-def unit_series(conn, unit_id: int, param: str) -> list[dict]:  # type: ignore[no-untyped-def]
+def unit_series(conn: sqlite3.Connection, unit_id: int, param: str) -> list[dict]:
     path = f"$.{param}"
     return [dict(r) for r in conn.execute(
         "SELECT cs.run_id, r.started_at, r.outcome, json_extract(cs.errors, ?) AS value,"
@@ -27,7 +29,7 @@ def unit_series(conn, unit_id: int, param: str) -> list[dict]:  # type: ignore[n
         (path, path, unit_id))]
 
 
-def latest_per_unit(conn, param: str) -> list[dict]:  # type: ignore[no-untyped-def]
+def latest_per_unit(conn: sqlite3.Connection, param: str) -> list[dict]:
     return [dict(r) for r in conn.execute(
         "SELECT cs.unit_id, u.serial, cs.run_id, json_extract(cs.errors, ?) AS value"
         " FROM coefficient_sets cs JOIN units u ON u.id = cs.unit_id"

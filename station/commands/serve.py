@@ -12,6 +12,7 @@ import asyncio
 import os
 import secrets
 from pathlib import Path
+from typing import Any
 
 from station.cli import CommandError
 from station.store import Database, SchemaError, open_database
@@ -92,7 +93,7 @@ def _serve(args: argparse.Namespace) -> int:
     station_name = config.station_name if config else "sim-station"
     settings = AppSettings(db_path=db_path, station_name=station_name)
 
-    async def make_station():  # -> StationService
+    async def make_station() -> Any:  # StationService, imported only when serving
         if args.sim:
             from station.runner.sim import build_sim_station
 
@@ -108,7 +109,7 @@ def _serve(args: argparse.Namespace) -> int:
                               station_name=station_name, site=config.site, profile=profile,
                               station_config=config.body)
 
-    def ready(server, station) -> None:  # type: ignore[no-untyped-def]
+    def ready(server: Any, station: Any) -> None:
         url = f"http://{host}:{bound_port(server)}/"
         mode = f"simulated {args.grade} unit, speed x{args.speed:g}" if args.sim else "hardware"
         print(f"SRT station at {url} ({mode}; database {db_path})", flush=True)

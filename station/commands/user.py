@@ -8,10 +8,11 @@ from __future__ import annotations
 
 import argparse
 import getpass
+import sqlite3
 import sys
 
 from station.cli import CommandError
-from station.store import SchemaError, open_database
+from station.store import Database, SchemaError, open_database
 from station.store import users as store_users
 
 DEFAULT_DB = "var/station.db"
@@ -61,7 +62,7 @@ def read_password(prompt: str = "Password: ") -> str:
     return line.rstrip("\r\n")
 
 
-def _open(path: str):  # -> Database
+def _open(path: str) -> Database:
     try:
         return open_database(path)
     except SchemaError as e:
@@ -93,7 +94,7 @@ def _list(args: argparse.Namespace) -> int:
     return 0
 
 
-def _find(conn, name: str) -> store_users.User:  # type: ignore[no-untyped-def]
+def _find(conn: sqlite3.Connection, name: str) -> store_users.User:
     user = store_users.get_user_by_name(conn, name)
     if user is None:
         raise CommandError(f"no user named {name!r}; see `srt-station user list`")
