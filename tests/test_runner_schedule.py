@@ -87,3 +87,20 @@ def test_optimised_and_naive_runs_reach_the_same_accuracy(tmp_path: Path) -> Non
     # only the planned durations carry the 25 %; the measured ones must still agree.
     assert d_opt < d_naive
     assert w_opt < 5.0 and w_naive < 5.0
+
+
+def test_item_durations_add_up_to_the_schedule() -> None:
+    p = load_profile()
+    for optimise in (True, False):
+        s = plan(p.sequences, Timing.from_profile(p), optimise=optimise)
+        assert sum(i.duration_s for i in s.items) == pytest.approx(s.duration_s)
+        # A sequence that shares its start window costs no move, settle or start window.
+        t = Timing.from_profile(p)
+        for i in s.items:
+            if i.shares_start_window:
+                assert i.duration_s == pytest.approx(
+                    move_time_total(i.sequence, t) + t.settle_s + t.window_s)
+
+
+def move_time_total(seq, t: Timing) -> float:
+    return sum(move_time(r.angle_deg, t.rate_dps, t.acc_dps2) for r in seq.rotations)

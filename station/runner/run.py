@@ -431,7 +431,6 @@ class CalibrationRun:
         # PlannedSequence keys are s<i> of `todo`; map them to the run's keys.
         real_key = {f"s{i}": k for i, (k, _) in enumerate(todo)}
         self._planned_left = sched.duration_s
-        per_item = sched.duration_s / max(1, len(sched.items))
         prev: tuple[Capture, tuple[int, int], tuple[float, float]] | None = None
         for item in sched.items:
             key = real_key[item.key]
@@ -459,7 +458,7 @@ class CalibrationRun:
                     if phase == "calibration":
                         self._tile(key, "repeated", attempt=attempt, reason=str(e))
                     await self._recover_fixture()
-            self._planned_left = max(0.0, self._planned_left - per_item)
+            self._planned_left = max(0.0, self._planned_left - item.duration_s)
 
     async def _recover_fixture(self) -> None:
         """After a fixture fault: stop, reset, enable again (an e-stop aborts instead)."""

@@ -65,6 +65,7 @@ class PlannedSequence:
     start_inner_deg: float
     start_outer_deg: float
     shares_start_window: bool
+    duration_s: float = 0.0  # estimated station time of this item (move ... end window)
 
     @property
     def end_angles(self) -> tuple[float, float]:
@@ -148,6 +149,7 @@ def _evaluate(order: SeqType[int], seqs: SeqType[Sequence], timing: Timing, *,
     plan = []
     prev_end: tuple[float, float] | None = None
     for i in order:
+        before = total
         s = seqs[i]
         rot_t, end_delta = _sequence_figures(s, timing)
         start = (s.inner_deg, s.outer_deg)
@@ -160,7 +162,7 @@ def _evaluate(order: SeqType[int], seqs: SeqType[Sequence], timing: Timing, *,
             total += _travel(pos, target, timing) + timing.settle_s + timing.still_s
             total += timing.window_s
         total += rot_t + timing.settle_s + timing.window_s
-        plan.append((i, target, shared))
+        plan.append((i, target, shared, total - before))
         end = (target[0] + end_delta[0], target[1] + end_delta[1])
         pos = prev_end = end
     return total, plan
@@ -191,8 +193,8 @@ def plan(seqs: SeqType[Sequence], timing: Timing, *, optimise: bool = True,
     else:
         total, items = _evaluate(range(n), seqs, timing, wrap=False, share=False, home=home)
     planned = tuple(
-        PlannedSequence(f"s{i}", seqs[i], pos, target[0], target[1], shared)
-        for pos, (i, target, shared) in enumerate(items)
+        PlannedSequence(f"s{i}", seqs[i], pos, target[0], target[1], shared, item_s)
+        for pos, (i, target, shared, item_s) in enumerate(items)
     )
     return Schedule(planned, total, naive, sum(1 for p in planned if p.shares_start_window))
 
