@@ -163,6 +163,10 @@ def _report(args: argparse.Namespace, o: RunOutcome, service: StationService,
               + (f" (resumed, {o.sequences_reused} sequences reused)" if o.resumed else ""))
         for reason in o.reasons:
             print(f"  - {reason}")
+        if "schedule" in out:
+            sc = out["schedule"]
+            print(f"schedule: {sc['duration_s']:.0f} s planned against {sc['naive_duration_s']:.0f}"
+                  f" s naive ({sc['shared_windows']} shared windows)")
         print(f"station time {o.duration_s:.0f} s; database {db_path}")
     sys.stdout.flush()
     return EXIT[o.outcome]
