@@ -223,6 +223,7 @@ def test_compare_two_runs_side_by_side(engineer, station_db):
     r = engineer.get("/compare", params={"run": [run_id, other]})
     assert r.status_code == 200
     row = re.search(r"<td>lxx</td>(.*?)</tr>", r.text, re.S).group(1)
-    a, sa, b, sb, diff, _z = (float(v) for v in re.findall(r'class="num">([-0-9.e+]+)<', row))
+    a, sa, b, sb, diff, z = (float(v) for v in re.findall(r'class="num">([-0-9.e+]+)<', row))
     assert diff == pytest.approx(b - a, rel=1e-3, abs=1e-3)
+    assert z == pytest.approx(diff / (sa**2 + sb**2) ** 0.5, rel=1e-2)
     assert engineer.get("/compare", params={"run": [run_id]}).status_code == 400
