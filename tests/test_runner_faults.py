@@ -84,20 +84,30 @@ def assert_aborted(db: Database, outcome, moving, by: str, words: str) -> None:
 
 
 async def test_imu_corruption_in_a_window_repeats_the_sequence(tmp_path: Path) -> None:
+    # Injected when sequence s0 starts rotating: the burst reaches the station's data a
+    # little later (the simulator runs ahead of the data it has sent), inside s0's
+    # capture unless the machine is very loaded, when it may hit the next sequence.
     async def inject(svc: StationService) -> None:
         svc.sim.imu_device.corrupt(5)
 
-    _, db, outcome, _ = await run_with_fault(tmp_path, inject, "averaging")
+    _, db, outcome, _ = await run_with_fault(tmp_path, inject, "rotating")
     assert outcome.outcome != "ABORTED"
-    got = attempts(db, outcome.run_id)
-    assert got[0][:3] == ("s0", 1, "failed") and ("s0", 2, "ok") in got and ("s1", 1, "ok") in got
-    failed = runs_store.sequence_results(db, outcome.run_id)[0]
-    assert "CRC errors" in failed["failure_reason"] and "missing" in failed["failure_reason"]
+    rows = runs_store.sequence_results(db, outcome.run_id)
+    failed = [r for r in rows if r["status"] == "failed"]
+    assert len(failed) == 1, [(r["seq_key"], r["failure_reason"]) for r in rows]
+    bad = failed[0]
+    assert "CRC errors" in bad["failure_reason"] and "missing" in bad["failure_reason"]
+    # Repeated, and every sequence ends with a good attempt.
+    assert (bad["seq_key"], bad["attempt"] + 1, "ok") in attempts(db, outcome.run_id)
+    assert {r["seq_key"] for r in rows if r["status"] == "ok"} == {"s0", "s1"}
     imu_events = db.query("SELECT message FROM events WHERE kind = 'imu'")
     assert any("CRC errors" in e["message"] for e in imu_events)
     # The broken attempt's data are kept; the good attempt has no gap.
-    good = raw_store.read_sequence(db, outcome.run_id, "calibration", "s0", 2)
+    good = raw_store.read_sequence(db, outcome.run_id, "calibration", bad["seq_key"],
+                                   bad["attempt"] + 1)
     assert (good.index[1:] - good.index[:-1] == 1).all() and good.missing == 0
+    assert raw_store.read_sequence(db, outcome.run_id, "calibration", bad["seq_key"],
+                                   bad["attempt"]).n > 0
 
 
 async def test_fixture_fault_is_reset_and_the_sequence_repeated(tmp_path: Path) -> None:
@@ -133,8 +143,8 @@ async def test_heartbeat_loss_aborts(tmp_path: Path) -> None:
     async def inject(svc: StationService) -> None:
         await svc.fixture.stop_heartbeat()
 
-    _, db, outcome, moving = await run_with_fault(tmp_path, inject, "rotating", speed=10.0,
-                                                  order=("1",))
+    # (If the trip came only after the rotation, the move to sequence 2 would find it.)
+    _, db, outcome, moving = await run_with_fault(tmp_path, inject, "rotating", speed=10.0)
     assert_aborted(db, outcome, moving, "heartbeat", "heartbeat lost")
 
 
