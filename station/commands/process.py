@@ -42,8 +42,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--averaging", choices=("mean", "average_of_averages"), default="mean")
     p.add_argument("--down-form", choices=("norm", "projection"), default="norm",
                    help="down measurement: g - |a| (default) or u_Dwn . a + g")
-    p.add_argument("--gyro-bias", choices=("start_window", "none"), default="start_window",
-                   help="estimate each sequence's gyro bias from its start window (default)")
+    p.add_argument("--gyro-bias", choices=("auto", "run", "start_window", "none"),
+                   default="auto",
+                   help="one gyro bias for the run when the start windows agree, else one per "
+                   "sequence (auto, default); always one (run); per sequence (start_window); "
+                   "trust the coefficients (none)")
+    p.add_argument("--heading", choices=("orientation", "sequence"), default="orientation",
+                   help="solve the azimuth of the earth-rate frame once per start orientation "
+                   "(default) or per sequence")
     p.add_argument("--no-level", action="store_true",
                    help="do not level the earth-rate frame with the start window")
     p.add_argument("--coning", action="store_true", help="apply the coning correction")
@@ -75,11 +81,13 @@ def options_from_args(args: argparse.Namespace) -> ProcessingOptions:
         raise CommandError("--iterations must be at least 1")
     return ProcessingOptions(
         measure=MeasureOptions(
-            averaging=args.averaging, down_form=args.down_form, gyro_bias=args.gyro_bias,
+            averaging=args.averaging, down_form=args.down_form,
             level=not args.no_level, coning=args.coning,
         ),
         max_iterations=args.iterations,
         sensitivity=args.sensitivity,
+        gyro_bias=args.gyro_bias,
+        heading=args.heading,
     )
 
 
@@ -130,6 +138,8 @@ def run(args: argparse.Namespace) -> int:
     b = result.gyro_bias_radps
     print(f"gyro bias (mean of sequences): {np.rad2deg(b['bx']) * 3600:+.4f} "
           f"{np.rad2deg(b['by']) * 3600:+.4f} {np.rad2deg(b['bz']) * 3600:+.4f} deg/h")
+    how = {"run": "one for the whole run", "start_window": "one per sequence"}
+    print(f"gyro bias: {how.get(result.gyro_bias_mode, 'from the coefficients')}")
     verdict = "consistent" if result.consistent else "INCONSISTENT with the model"
     print(f"iterations {result.iterations} ({'converged' if result.converged else 'not converged'}"
           f"), residual rms {result.residual_rms_mps2:.3e} m/s^2, chi2 {result.chi2:.1f} on "

@@ -18,12 +18,12 @@ from station.srt.attitude import Attitude
 from station.srt.earth import Site
 from station.srt.model import horizontal_axes
 from station.srt.params import N_PARAMS, PARAM_NAMES, ErrorMatrices
-from station.srt.rotation import skew
+from station.srt.rotation import axis_angle, skew
 from station.srt.sequences import Sequence
 
 Averaging = Literal["mean", "average_of_averages"]
 DownForm = Literal["norm", "projection"]
-GyroBiasMode = Literal["start_window", "none"]
+GyroBiasMode = Literal["start_window", "given", "none"]
 
 #: Fewest samples a window may hold.
 MIN_WINDOW_SAMPLES = 10
@@ -45,7 +45,8 @@ class MeasureOptions:
     averaging : plain mean, or average of averages (two cascaded half-window means).
     down_form : "norm" (g - |a|, insensitive to tilt) or "projection" (u_Dwn . a + g).
     gyro_bias : "start_window" estimates the gyro bias of each sequence from its start
-        window (gyro average minus earth rate in the levelled frame); "none" trusts the
+        window (gyro average minus earth rate in the levelled frame); "given" removes the
+        bias passed to `measure` (one estimate for the whole run); "none" trusts the
         compensation coefficients.
     level : level the earth-rate frame C_NED^BStrt with the start window's specific force.
     coning : add the two-sample coning correction to the angle increments.
@@ -53,6 +54,9 @@ class MeasureOptions:
         (fixture heading, IMU mounting, axis angle errors; levelling removes only the
         tilt). Its effect on each sequence is added to the measurement covariance, which
         is the same as estimating a per-sequence azimuth error with that prior.
+    heading : "sequence" estimates and removes that azimuth error here, sequence by
+        sequence; "solver" leaves it to the solver, which shares one azimuth among the
+        sequences that start in the same orientation (`SequenceMeasurement.heading_z`).
     """
 
     averaging: Averaging = "mean"
@@ -61,6 +65,7 @@ class MeasureOptions:
     level: bool = True
     coning: bool = False
     heading_sigma_rad: float = 3e-3
+    heading: Literal["sequence", "solver"] = "sequence"
 
 
 @dataclass(frozen=True)
@@ -71,7 +76,8 @@ class NoiseModel:
     cov : (4, 4) measurement covariance before the azimuth term.  h : (4, 24) sensitivity.
     j_psi : (4,) effect of an azimuth error.  j_z : (3,) its effect on the end-window gyro
     average, var_z : (3,) that average's noise variance.  sig_gyro, sig_accel : (3,)
-    per-sample noise std (rad, m/s).
+    per-sample noise std (rad, m/s).  j_bias : (4, 3) effect of a gyro bias error that
+    the start window did not absorb (used when one bias serves the whole run).
     """
 
     cov: np.ndarray
@@ -81,6 +87,7 @@ class NoiseModel:
     var_z: np.ndarray
     sig_gyro: np.ndarray
     sig_accel: np.ndarray
+    j_bias: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -111,6 +118,7 @@ class SequenceMeasurement:
     h: np.ndarray
     quality: dict[str, Any] = field(default_factory=dict)
     noise: NoiseModel | None = field(default=None, repr=False)
+    heading_z: np.ndarray | None = field(default=None, repr=False)  # (3,) rad/s, see NoiseModel
 
     def as_dict(self) -> dict[str, Any]:
         return {
@@ -179,6 +187,43 @@ def _noise_std(x: np.ndarray) -> np.ndarray:
     return np.std(np.diff(x, axis=0), axis=0, ddof=1) / np.sqrt(2.0)
 
 
+def start_window_bias(
+    key: str,
+    seq: Sequence,
+    t: np.ndarray,
+    dtheta: np.ndarray,
+    dv: np.ndarray,
+    start_window: tuple[float, float],
+    site: Site,
+    options: MeasureOptions = MeasureOptions(),
+) -> tuple[np.ndarray, np.ndarray]:
+    """The gyro bias a sequence's start window shows, and its noise variance, (3,) each:
+    gyro average minus earth rate in the levelled frame (rad/s, (rad/s)^2). Cheap: no
+    attitude is integrated. Used to decide whether one bias serves the whole run."""
+    s_idx = window_indices(t, start_window, f"sequence {key}: start")
+    k0 = int(s_idx[0])
+    dt = np.diff(t[max(k0 - 1, 0) : s_idx[-1] + 1])
+    dt_s = float(np.median(dt)) if dt.size else float(np.median(np.diff(t)))
+    t_s = dt_s * s_idx.size
+    a_s_body = dv[s_idx].sum(axis=0) / t_s
+    w_ie = _earth_rate_bstrt(seq, site, a_s_body, options)
+    bias = dtheta[s_idx].sum(axis=0) / t_s - w_ie
+    var = _noise_std(dtheta[s_idx]) ** 2 / s_idx.size / dt_s**2
+    return bias, var
+
+
+def _earth_rate_bstrt(seq: Sequence, site: Site, a_s_body: np.ndarray,
+                      options: MeasureOptions) -> np.ndarray:
+    """w_IE^BStrt of eq. [2] with C_NED^BStrt from the fixture, levelled with the start
+    window's specific force a_s_body (3,) when options.level."""
+    c_ned_b_nom = (site.c_f_ned() @ seq.c_b_f_start()).T
+    if options.level:
+        u_nom = c_ned_b_nom @ np.array([0.0, 0.0, 1.0])
+        u_meas = -a_s_body / np.linalg.norm(a_s_body)
+        c_ned_b_nom = _align(u_nom, u_meas) @ c_ned_b_nom
+    return c_ned_b_nom @ site.earth_rate_ned()
+
+
 def measure(
     key: str,
     seq: Sequence,
@@ -192,6 +237,8 @@ def measure(
     model_floor_mps2: float = 0.0,
     known_noise: tuple[np.ndarray, np.ndarray] | None = None,
     reuse: SequenceMeasurement | None = None,
+    given_bias: np.ndarray | None = None,
+    azimuth_rad: float = 0.0,
 ) -> SequenceMeasurement:
     """Measure one sequence (eq. [1]) from compensated increments.
 
@@ -203,6 +250,8 @@ def measure(
         instead of the windows' own scatter (test design on synthetic data).
     reuse : an earlier measurement of the same sequence whose noise model and sensitivity
         are taken over (the iteration's later passes), so only the measurements are redone.
+    given_bias : (3,) rad/s, the gyro bias to remove with gyro_bias="given".
+    azimuth_rad : azimuth correction of the earth-rate frame (about down) found so far.
     """
     g = site.g
     s_idx = window_indices(t, start_window, f"sequence {key}: start")
@@ -225,10 +274,19 @@ def measure(
     c_ned_b_nom = (site.c_f_ned() @ seq.c_b_f_start()).T  # C_NED^BStrt from the fixture
     u_nom = c_ned_b_nom @ np.array([0.0, 0.0, 1.0])
     u_meas = -a_s_body / np.linalg.norm(a_s_body)
-    c_ned_b = _align(u_nom, u_meas) @ c_ned_b_nom if options.level else c_ned_b_nom
-    w_ie = c_ned_b @ site.earth_rate_ned()  # w_IE^BStrt, eq. [2]
+    w_ie = _earth_rate_bstrt(seq, site, a_s_body, options)  # w_IE^BStrt, eq. [2]
+    if azimuth_rad:
+        w_ie = axis_angle(u_meas if options.level else u_nom, azimuth_rad) @ w_ie
     bias_from_start = options.gyro_bias == "start_window"
-    bias = dth[s_loc].sum(axis=0) / t_s - w_ie if bias_from_start else np.zeros(3)
+    start_bias = dth[s_loc].sum(axis=0) / t_s - w_ie  # what the start window shows
+    if bias_from_start:
+        bias = start_bias
+    elif options.gyro_bias == "given":
+        if given_bias is None:
+            raise ValueError("gyro_bias='given' needs the bias to remove")
+        bias = np.asarray(given_bias, dtype=float)
+    else:
+        bias = np.zeros(3)
     dth_c = dth - np.outer(dt_all, bias)
 
     # Attitude, eq. [2], and the specific force of both windows in the start frame.
@@ -278,19 +336,26 @@ def measure(
             j_z=(c_e.mean(axis=0).T - np.eye(3)) @ np.cross(u, w_ie),
             var_z=var_z + HEADING_RATE_FLOOR_RADPS**2,
             sig_gyro=np.asarray(sig_g), sig_accel=np.asarray(sig_a),
+            j_bias=np.vstack([g * (h @ skew(u)) @ weighted_sum(ts.wdt, ts.c), np.zeros((2, 3))]),
         )
 
     # Azimuth of the earth-rate frame (levelling fixes only its tilt): estimated from the
     # end window's gyro average where the rotation makes it visible, else its prior.
     psi, var_psi = 0.0, options.heading_sigma_rad**2
-    if bias_from_start and var_psi > 0:
-        w_end = dth_c[e_loc].sum(axis=0) / float(np.sum(dt_all[e_loc]))
+    z = np.zeros(3)
+    if options.gyro_bias != "none" and var_psi > 0:
+        # The end window's rate less the start window's bias shows the earth-rate error.
+        w_end = dth[e_loc].sum(axis=0) / float(np.sum(dt_all[e_loc])) - start_bias
         z = w_end - c_e.mean(axis=0).T @ w_ie
-        info = float(np.sum(nm.j_z**2 / nm.var_z)) + 1.0 / var_psi
-        psi = float(np.sum(nm.j_z * z / nm.var_z)) / info
-        var_psi = 1.0 / info
-    vector = vector - psi * nm.j_psi
-    cov = nm.cov + var_psi * np.outer(nm.j_psi, nm.j_psi)
+        if options.heading == "sequence":
+            info = float(np.sum(nm.j_z**2 / nm.var_z)) + 1.0 / var_psi
+            psi = float(np.sum(nm.j_z * z / nm.var_z)) / info
+            var_psi = 1.0 / info
+    if options.heading == "sequence":
+        vector = vector - psi * nm.j_psi
+        cov = nm.cov + var_psi * np.outer(nm.j_psi, nm.j_psi)
+    else:
+        cov = nm.cov
 
     # Quality figures.
     rate_s = dth_c[s_loc] / dt_all[s_loc, None]
@@ -312,12 +377,13 @@ def measure(
         "tilt_from_nominal_rad": float(np.arccos(np.clip(u_nom @ u_meas, -1.0, 1.0))),
         "gravity_residual_mps2": float(np.linalg.norm(a_s) - g),
         "heading_error_rad": psi,
+        "start_window_gyro_bias_radps": start_bias.tolist(),
         "heading_sigma_rad": float(np.sqrt(var_psi)),
     }
     return SequenceMeasurement(
         key=key, sequence_id=seq.id, dA_H=dA_H, down_start=down_s, down_end=down_e,
         vector=vector, cov=cov, u_down=u_model, gyro_bias=bias, c_end=c_end_att,
-        h=nm.h, quality=quality, noise=nm,
+        h=nm.h, quality=quality, noise=nm, heading_z=z,
     )
 
 

@@ -40,6 +40,7 @@ class Solution:
     dof: int
     p_value: float
     consistent: bool
+    nuisance: np.ndarray | None = None  # estimated nuisance unknowns, when there were any
 
     @property
     def sigma(self) -> np.ndarray:
@@ -75,11 +76,24 @@ def free_parameters(h: np.ndarray, tol: float = 1e-3) -> list[int]:
 
 
 def solve(
-    h: np.ndarray, y: np.ndarray, r_blocks: SeqType[np.ndarray], alpha: float = 1e-3
+    h: np.ndarray,
+    y: np.ndarray,
+    r_blocks: SeqType[np.ndarray],
+    alpha: float = 1e-3,
+    nuisance: np.ndarray | None = None,
+    nuisance_prior: np.ndarray | None = None,
+    nuisance_rows: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
 ) -> Solution:
     """Weighted least squares of y (m,) = h (m, 24) x with block-diagonal noise r_blocks.
 
     Each block is the (k, k) covariance of consecutive measurements (4 per sequence).
+    nuisance : (m, q) sensitivity of y to q further unknowns (e.g. the residual of a gyro
+        bias shared by all sequences), estimated with the parameters under the prior
+        covariance nuisance_prior (q, q) and left out of the result: the parameters'
+        covariance is then the marginal one, which includes what those unknowns cost.
+    nuisance_rows : (a (k, q), z (k,), var (k,)): further measurements z = a nu of the
+        nuisance unknowns alone, with independent noise variances (e.g. gyro window
+        averages that see an azimuth error of the earth-rate frame).
     """
     h = np.asarray(h, dtype=float)
     y = np.asarray(y, dtype=float)
@@ -87,6 +101,9 @@ def solve(
     sizes = [b.shape[0] for b in r_blocks]
     if sum(sizes) != m or h.shape != (m, N_PARAMS):
         raise SolveError(f"shape mismatch: {m} measurements, H {h.shape}, noise {sum(sizes)}")
+    if nuisance is not None:
+        return _solve_with_nuisance(h, y, r_blocks, alpha, nuisance, nuisance_prior,
+                                    nuisance_rows)
     # Whiten with the Cholesky factor of each block: L^-1 y, L^-1 H.
     wy = np.empty(m)
     wh = np.empty_like(h)
@@ -120,3 +137,62 @@ def solve(
     p = float(gammaincc(dof / 2.0, chi2 / 2.0)) if dof > 0 else 1.0  # chi-square sf
     fixed = tuple(PARAM_NAMES[j] for j in range(N_PARAMS) if j not in free)
     return Solution(x, cov, fixed, resid, chi2, dof, p, p >= alpha)
+
+
+def _solve_with_nuisance(
+    h: np.ndarray,
+    y: np.ndarray,
+    r_blocks: SeqType[np.ndarray],
+    alpha: float,
+    nuisance: np.ndarray,
+    prior: np.ndarray | None,
+    rows: tuple[np.ndarray, np.ndarray, np.ndarray] | None,
+) -> Solution:
+    """`solve` with q extra unknowns: they become extra columns, and their prior zero-mean
+    pseudo-measurements (and any measurements of them alone) extra rows, of one augmented
+    least-squares problem."""
+    q = nuisance.shape[1]
+    if prior is None or prior.shape != (q, q):
+        raise SolveError("the nuisance unknowns need a (q, q) prior covariance")
+    m = y.size
+    a_rows, z_rows, var_rows = rows if rows is not None else (
+        np.zeros((0, q)), np.zeros(0), np.zeros(0))
+    k = z_rows.size
+    free = free_parameters(h)
+    ha = np.zeros((m + q + k, len(free) + q))
+    ha[:m, : len(free)] = h[:, free]
+    ha[:m, len(free) :] = nuisance
+    ha[m : m + q, len(free) :] = np.eye(q)
+    ha[m + q :, len(free) :] = a_rows
+    ya = np.concatenate([y, np.zeros(q), z_rows])
+    blocks = [*r_blocks, prior, *(np.array([[v]]) for v in var_rows)]
+    wy = np.empty(m + q + k)
+    wh = np.empty_like(ha)
+    i = 0
+    for b in blocks:
+        nb = b.shape[0]
+        try:
+            ll = np.linalg.cholesky(b)
+        except np.linalg.LinAlgError:
+            raise SolveError("a measurement noise covariance is not positive definite; "
+                             "the window data are constant or corrupt") from None
+        wy[i : i + nb] = np.linalg.solve(ll, ya[i : i + nb])
+        wh[i : i + nb] = np.linalg.solve(ll, ha[i : i + nb])
+        i += nb
+    if m < len(free):
+        raise SolveError(f"{m} measurements cannot determine {len(free)} parameters")
+    qq, rr = np.linalg.qr(wh)
+    xa = np.linalg.solve(rr, qq.T @ wy)
+    rinv = np.linalg.inv(rr)
+    cova = rinv @ rinv.T
+    x = np.zeros(N_PARAMS)
+    x[free] = xa[: len(free)]
+    cov = np.zeros((N_PARAMS, N_PARAMS))
+    cov[np.ix_(free, free)] = cova[: len(free), : len(free)]
+    resid = y - h @ x - nuisance @ xa[len(free) :]
+    wres = wy - wh @ xa
+    chi2 = float(wres @ wres)
+    dof = m + k - len(free)
+    p = float(gammaincc(dof / 2.0, chi2 / 2.0)) if dof > 0 else 1.0
+    fixed = tuple(PARAM_NAMES[j] for j in range(N_PARAMS) if j not in free)
+    return Solution(x, cov, fixed, resid, chi2, dof, p, p >= alpha, xa[len(free) :])
