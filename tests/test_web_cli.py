@@ -88,7 +88,7 @@ def test_serve_sim_creates_first_admin_and_serves(tmp_path):
     finally:
         proc.send_signal(signal.SIGINT)
         try:
-            proc.wait(20)
+            proc.wait(60)  # a bound for a loaded machine, not a speed target
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait()

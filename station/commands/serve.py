@@ -122,9 +122,16 @@ def _serve(args: argparse.Namespace) -> int:
             print(f"warning: listening on {host}, reachable from the network", flush=True)
         print("Stop with Ctrl-C.", flush=True)
 
+    async def main() -> None:
+        # Results go to the MES from the outbox while the station serves ([mes] url).
+        from station.mes.push import outbox_push
+
+        async with outbox_push(db, config.mes_url if config else None):
+            await serve_station(settings, db, make_station, host=host, port=port,
+                                on_ready=ready)
+
     try:
-        asyncio.run(serve_station(settings, db, make_station, host=host, port=port,
-                                  on_ready=ready))
+        asyncio.run(main())
     except OSError as e:
         raise CommandError(f"cannot serve on {host}:{port}: {e}") from e
     finally:

@@ -728,7 +728,6 @@ class CalibrationRun:
         outcome = "FAIL" if reasons else "PASS"
         unit = runs_store.unit_by_serial(self.db, self.serial)
         assert unit is not None and self.result is not None
-        payload = self._payload(outcome, reasons)
         with self.db.write() as conn:
             runs_store.add_coefficient_set(
                 conn, unit_id=int(unit["id"]), run_id=self.run_id, kind="solved",
@@ -736,17 +735,8 @@ class CalibrationRun:
                 sigma=_jsonable(result.sigma), passed=not reasons)
             runs_store.finish_run(conn, self.run_id, outcome=outcome, reasons=reasons,  # type: ignore[arg-type]
                                   duration_s=self.duration_s, result=self.result)
-            _outbox(conn, self.run_id, payload)  # type: ignore[arg-type]
+            _outbox(conn, self.run_id)  # type: ignore[arg-type]
         return self._end(outcome, reasons)
-
-    def _payload(self, outcome: str, reasons: list[str]) -> dict[str, Any]:
-        r = self.result or {}
-        return {"schema": "srt-station/run-result/1", "run_id": self.run_id,
-                "serial": self.serial, "outcome": outcome, "reasons": reasons,
-                "profile": {"name": self.profile.name, "version": self.profile.version},
-                "software_version": __version__, "duration_s": self.duration_s,
-                "errors": r.get("errors"), "sigma": r.get("sigma"),
-                "coefficients": r.get("coefficients")}
 
     def _end(self, outcome: str, reasons: list[str]) -> RunOutcome:
         self.outcome = outcome
@@ -782,7 +772,7 @@ class CalibrationRun:
         with self.db.write() as conn:
             runs_store.finish_run(conn, self.run_id, outcome="FAIL", reasons=[reason],  # type: ignore[arg-type]
                                   duration_s=self.duration_s, result=self.result)
-            _outbox(conn, self.run_id, self._payload("FAIL", [reason]))  # type: ignore[arg-type]
+            _outbox(conn, self.run_id)  # type: ignore[arg-type]
         return self._end("FAIL", [reason])
 
 
@@ -804,7 +794,14 @@ async def _both(a: Any, b: Any) -> list[Any]:
         raise
 
 
-def _outbox(conn: Any, run_id: int, payload: dict[str, Any]) -> None:
+def _outbox(conn: Any, run_id: int) -> None:
+    """Queue the run's full record (the same as GET /api/v1/runs/{id}) for the MES, in the
+    transaction that finishes the run, so a finished run is never left undelivered."""
+    from station.mes.records import run_record
+
+    payload = run_record(conn, run_id)
+    if payload is None:
+        raise RuntimeError(f"run {run_id} vanished while it was being finished")
     conn.execute(
         "INSERT INTO outbox (run_id, payload, idempotency_key) VALUES (?, ?, ?)",
         (run_id, json.dumps(payload, allow_nan=False),
