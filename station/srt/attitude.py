@@ -135,9 +135,16 @@ class Attitude:
         the attitudes at its ends (the slerp midpoint), used to rotate that increment's
         velocity into the start frame."""
         idx = np.asarray(idx)
-        end = self.at_ends(idx)
-        start = self.at_ends(np.maximum(idx - 1, 0))
-        start[:, idx == 0] = IDENTITY[:, None]
+        if idx.size and idx[-1] - idx[0] + 1 == idx.size:  # a contiguous window
+            lo = int(idx[0])
+            ends = self.at_ends(np.arange(max(lo - 1, 0), int(idx[-1]) + 1))
+            if lo == 0:
+                ends = np.hstack([IDENTITY[:, None], ends])
+            start, end = ends[:, :-1], ends[:, 1:]
+        else:
+            end = self.at_ends(idx)
+            start = self.at_ends(np.maximum(idx - 1, 0))
+            start[:, idx == 0] = IDENTITY[:, None]
         mid = start + end
         return mid / np.sqrt((mid * mid).sum(axis=0))
 

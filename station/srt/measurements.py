@@ -88,6 +88,8 @@ class NoiseModel:
     sig_gyro: np.ndarray
     sig_accel: np.ndarray
     j_bias: np.ndarray
+    s_idx: np.ndarray  # the windows' sample indices in the data
+    e_idx: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -254,19 +256,23 @@ def measure(
     azimuth_rad : azimuth correction of the earth-rate frame (about down) found so far.
     """
     g = site.g
-    s_idx = window_indices(t, start_window, f"sequence {key}: start")
-    e_idx = window_indices(t, end_window, f"sequence {key}: end")
-    if e_idx[0] <= s_idx[-1]:
-        raise MeasurementError(f"sequence {key}: the end window must begin after the start window")
+    if reuse is not None and reuse.noise is not None:  # same data, same windows
+        s_idx, e_idx = reuse.noise.s_idx, reuse.noise.e_idx
+    else:
+        s_idx = window_indices(t, start_window, f"sequence {key}: start")
+        e_idx = window_indices(t, end_window, f"sequence {key}: end")
+        if e_idx[0] <= s_idx[-1]:
+            raise MeasurementError(
+                f"sequence {key}: the end window must begin after the start window")
     k0, k1 = int(s_idx[0]), int(e_idx[-1]) + 1
     tt, dth, dvv = t[k0:k1], dtheta[k0:k1], dv[k0:k1]
     s_loc, e_loc = s_idx - k0, e_idx - k0
-    w_loc = np.concatenate([s_loc, e_loc])
     dt_all = np.diff(np.concatenate([[t[k0 - 1] if k0 > 0 else t[k0] - (t[k0 + 1] - t[k0])], tt]))
     t_start = float(tt[0] - dt_all[0])
-    gaps = int(np.sum(dt_all > 1.5 * np.median(dt_all)))
-    if gaps:
-        raise MeasurementError(f"sequence {key}: {gaps} gap(s) in the sample times")
+    if reuse is None:
+        gaps = int(np.sum(dt_all > 1.5 * np.median(dt_all)))
+        if gaps:
+            raise MeasurementError(f"sequence {key}: {gaps} gap(s) in the sample times")
 
     # Start window: levelled down direction and gyro bias.
     t_s = float(np.sum(dt_all[s_loc]))
@@ -291,8 +297,8 @@ def measure(
 
     # Attitude, eq. [2], and the specific force of both windows in the start frame.
     att = Attitude(dth_c, tt, t_start, w_ie, coning=options.coning)
-    c_w = att.matrices_at_middles(w_loc)  # C_B^BStrt where the windows are
-    c_s, c_e = c_w[: s_loc.size], c_w[s_loc.size :]
+    c_s = att.matrices_at_middles(s_loc)  # C_B^BStrt where the windows are
+    c_e = att.matrices_at_middles(e_loc)
     c_end_att = att.matrix_at_end(int(e_loc[0]))  # C_BEnd^BStrt at the end window start
     w_s = window_weights(s_loc.size, options.averaging)
     w_e = window_weights(e_loc.size, options.averaging)
@@ -337,6 +343,7 @@ def measure(
             var_z=var_z + HEADING_RATE_FLOOR_RADPS**2,
             sig_gyro=np.asarray(sig_g), sig_accel=np.asarray(sig_a),
             j_bias=np.vstack([g * (h @ skew(u)) @ weighted_sum(ts.wdt, ts.c), np.zeros((2, 3))]),
+            s_idx=s_idx, e_idx=e_idx,
         )
 
     # Azimuth of the earth-rate frame (levelling fixes only its tilt): estimated from the

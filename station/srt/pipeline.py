@@ -25,6 +25,7 @@ from station.srt.measurements import (
     SequenceMeasurement,
     measure,
     start_window_bias,
+    window_indices,
 )
 from station.srt.model import sequence_sensitivity
 from station.srt.params import DISPLAY_SCALE, PARAM_NAMES
@@ -185,21 +186,31 @@ class BiasSurvey:
     p_value: float
 
 
+def _start_bias(s: SequenceData, site: Site, options: ProcessingOptions,
+                coefficients: CoefficientSet | None) -> tuple[np.ndarray, np.ndarray]:
+    # Only the start window is needed: compensate just that stretch of the data.
+    idx = window_indices(s.t, s.start_window_s, f"sequence {s.key}: start")
+    lo, hi = max(int(idx[0]) - 1, 0), int(idx[-1]) + 1
+    part = replace(s, t=s.t[lo:hi], dtheta=s.dtheta[lo:hi], dv=s.dv[lo:hi])
+    dtheta, dv = _compensated(part, coefficients)
+    return start_window_bias(s.key, s.spec, part.t, dtheta, dv, s.start_window_s, site,
+                             options.measure)
+
+
 def survey_gyro_bias(
     sequences: SeqType[SequenceData], site: Site, options: ProcessingOptions,
-    coefficients: CoefficientSet | None,
+    coefficients: CoefficientSet | None, pool: ThreadPoolExecutor | None = None,
 ) -> BiasSurvey:
     """Whether the start windows agree with one constant gyro bias, and its value."""
     from scipy.special import gammaincc
 
-    est, var = [], []
-    for s in sequences:
-        dtheta, dv = _compensated(s, coefficients)
-        b, v = start_window_bias(s.key, s.spec, s.t, dtheta, dv, s.start_window_s, site,
-                                 options.measure)
-        est.append(b)
-        var.append(np.maximum(v, 1e-40))
-    b, v = np.array(est), np.array(var)
+    if pool is None:
+        found = [_start_bias(s, site, options, coefficients) for s in sequences]
+    else:
+        found = list(pool.map(lambda s: _start_bias(s, site, options, coefficients),
+                              sequences))
+    b = np.array([f[0] for f in found])
+    v = np.maximum(np.array([f[1] for f in found]), 1e-40)
     wsum = np.sum(1.0 / v, axis=0)
     mean = np.sum(b / v, axis=0) / wsum
     chi2 = float(np.sum((b - mean) ** 2 / v))
@@ -348,7 +359,7 @@ def _process(
     for it in range(1, options.max_iterations + 1):
         given = None
         if options.gyro_bias in ("auto", "run"):
-            survey = survey_gyro_bias(sequences, site, options, coef)
+            survey = survey_gyro_bias(sequences, site, options, coef, pool)
             if mode is None:
                 agree = survey.p_value >= options.bias_consistency_p
                 mode = "run" if options.gyro_bias == "run" or agree else "start_window"
