@@ -101,45 +101,12 @@ def solve(
     sizes = [b.shape[0] for b in r_blocks]
     if sum(sizes) != m or h.shape != (m, N_PARAMS):
         raise SolveError(f"shape mismatch: {m} measurements, H {h.shape}, noise {sum(sizes)}")
-    if nuisance is not None:
-        return _solve_with_nuisance(h, y, r_blocks, alpha, nuisance, nuisance_prior,
-                                    nuisance_rows)
-    # Whiten with the Cholesky factor of each block: L^-1 y, L^-1 H.
-    wy = np.empty(m)
-    wh = np.empty_like(h)
-    i = 0
-    for b in r_blocks:
-        k = b.shape[0]
-        try:
-            ll = np.linalg.cholesky(b)
-        except np.linalg.LinAlgError:
-            raise SolveError("a measurement noise covariance is not positive definite; "
-                             "the window data are constant or corrupt") from None
-        wy[i : i + k] = np.linalg.solve(ll, y[i : i + k])
-        wh[i : i + k] = np.linalg.solve(ll, h[i : i + k])
-        i += k
-    free = free_parameters(h)
-    if m < len(free):
-        raise SolveError(f"{m} measurements cannot determine {len(free)} parameters")
-    a = wh[:, free]
-    q, rr = np.linalg.qr(a)
-    xf = np.linalg.solve(rr, q.T @ wy)
-    rinv = np.linalg.inv(rr)
-    covf = rinv @ rinv.T
-    x = np.zeros(N_PARAMS)
-    x[free] = xf
-    cov = np.zeros((N_PARAMS, N_PARAMS))
-    cov[np.ix_(free, free)] = covf
-    resid = y - h @ x
-    wres = wy - a @ xf
-    chi2 = float(wres @ wres)
-    dof = m - len(free)
-    p = float(gammaincc(dof / 2.0, chi2 / 2.0)) if dof > 0 else 1.0  # chi-square sf
-    fixed = tuple(PARAM_NAMES[j] for j in range(N_PARAMS) if j not in free)
-    return Solution(x, cov, fixed, resid, chi2, dof, p, p >= alpha)
+    if nuisance is None:  # no nuisance unknowns: the same problem with q = 0
+        nuisance, nuisance_prior = np.zeros((m, 0)), np.zeros((0, 0))
+    return _solve_augmented(h, y, r_blocks, alpha, nuisance, nuisance_prior, nuisance_rows)
 
 
-def _solve_with_nuisance(
+def _solve_augmented(
     h: np.ndarray,
     y: np.ndarray,
     r_blocks: SeqType[np.ndarray],
@@ -148,7 +115,7 @@ def _solve_with_nuisance(
     prior: np.ndarray | None,
     rows: tuple[np.ndarray, np.ndarray, np.ndarray] | None,
 ) -> Solution:
-    """`solve` with q extra unknowns: they become extra columns, and their prior zero-mean
+    """`solve` with q >= 0 extra unknowns: they become extra columns, and their prior zero-mean
     pseudo-measurements (and any measurements of them alone) extra rows, of one augmented
     least-squares problem."""
     q = nuisance.shape[1]
@@ -165,7 +132,7 @@ def _solve_with_nuisance(
     ha[m : m + q, len(free) :] = np.eye(q)
     ha[m + q :, len(free) :] = a_rows
     ya = np.concatenate([y, np.zeros(q), z_rows])
-    blocks = [*r_blocks, prior, *(np.array([[v]]) for v in var_rows)]
+    blocks = [*r_blocks, *([prior] if q else []), *(np.array([[v]]) for v in var_rows)]
     wy = np.empty(m + q + k)
     wh = np.empty_like(ha)
     i = 0
@@ -193,6 +160,7 @@ def _solve_with_nuisance(
     wres = wy - wh @ xa
     chi2 = float(wres @ wres)
     dof = m + k - len(free)
-    p = float(gammaincc(dof / 2.0, chi2 / 2.0)) if dof > 0 else 1.0
+    p = float(gammaincc(dof / 2.0, chi2 / 2.0)) if dof > 0 else 1.0  # chi-square sf
     fixed = tuple(PARAM_NAMES[j] for j in range(N_PARAMS) if j not in free)
-    return Solution(x, cov, fixed, resid, chi2, dof, p, p >= alpha, xa[len(free) :])
+    return Solution(x, cov, fixed, resid, chi2, dof, p, p >= alpha,
+                    xa[len(free) :] if q else None)
