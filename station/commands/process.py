@@ -42,11 +42,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--averaging", choices=("mean", "average_of_averages"), default="mean")
     p.add_argument("--down-form", choices=("norm", "projection"), default="norm",
                    help="down measurement: g - |a| (default) or u_Dwn . a + g")
-    p.add_argument("--gyro-bias", choices=("auto", "run", "start_window", "none"),
-                   default="auto",
-                   help="one gyro bias for the run when the start windows agree, else one per "
-                   "sequence (auto, default); always one (run); per sequence (start_window); "
-                   "trust the coefficients (none)")
+    p.add_argument("--gyro-bias", choices=("start_window", "none"), default="start_window",
+                   help="estimate each sequence's gyro bias from its start window (default), "
+                   "or trust the coefficients")
     p.add_argument("--heading", choices=("orientation", "sequence"), default="orientation",
                    help="solve the azimuth of the earth-rate frame once per start orientation "
                    "(default) or per sequence")
@@ -138,8 +136,6 @@ def run(args: argparse.Namespace) -> int:
     b = result.gyro_bias_radps
     print(f"gyro bias (mean of sequences): {np.rad2deg(b['bx']) * 3600:+.4f} "
           f"{np.rad2deg(b['by']) * 3600:+.4f} {np.rad2deg(b['bz']) * 3600:+.4f} deg/h")
-    how = {"run": "one for the whole run", "start_window": "one per sequence"}
-    print(f"gyro bias: {how.get(result.gyro_bias_mode, 'from the coefficients')}")
     verdict = "consistent" if result.consistent else "INCONSISTENT with the model"
     print(f"iterations {result.iterations} ({'converged' if result.converged else 'not converged'}"
           f"), residual rms {result.residual_rms_mps2:.3e} m/s^2, chi2 {result.chi2:.1f} on "

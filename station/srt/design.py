@@ -16,7 +16,7 @@ import numpy as np
 from station.srt.earth import Site
 from station.srt.measurements import MeasureOptions, measure
 from station.srt.params import PARAM_NAMES
-from station.srt.pipeline import BiasSurvey, HeadingModel, orientation_key, solve_measurements
+from station.srt.pipeline import HeadingModel, orientation_key, solve_measurements
 from station.srt.rotation import axis_angle
 from station.srt.sequences import Sequence
 
@@ -132,7 +132,7 @@ def predicted_sigma(
     options: MeasureOptions | None = None,
 ) -> DesignResult:
     """Predicted one-sigma uncertainty of each parameter for `plan` at `noise`."""
-    options = replace(options or MeasureOptions(), gyro_bias="given", heading="solver")
+    options = replace(options or MeasureOptions(), heading="solver")
     g = site.g
     dt = 1.0 / plan.sample_rate_hz
     known = (np.full(3, noise.arw_rad_per_sqrt_s * np.sqrt(dt)),
@@ -140,18 +140,13 @@ def predicted_sigma(
     meas = []
     for seq in plan.sequences:
         t, dth, dv, sw, ew = nominal_data(seq, plan, g)
-        meas.append(measure(seq.id, seq, t, dth, dv, sw, ew, site, options, 1e-9, known,
-                            given_bias=np.zeros(3)))
+        meas.append(measure(seq.id, seq, t, dth, dv, sw, ew, site, options, 1e-9, known))
     meas = meas * plan.repeats
     specs = list(plan.sequences) * plan.repeats
-    # As processing does for a unit whose start windows agree on one gyro bias: that bias
-    # from all start windows, and one azimuth of the earth-rate frame per orientation.
-    n_s = round(plan.window_s * plan.sample_rate_hz)
-    var_b = (noise.arw_rad_per_sqrt_s * np.sqrt(dt)) ** 2 / n_s / dt**2 / len(meas)
-    survey = BiasSurvey(np.zeros(3), np.eye(3) * max(var_b, 1e-40), np.zeros(3), 0.0, 0, 1.0)
+    # As processing does: one azimuth of the earth-rate frame per start orientation.
     heading = HeadingModel(tuple(orientation_key(s) for s in specs), options.heading_sigma_rad,
                            gyro=True)
-    sol = solve_measurements(meas, specs, g, 1e-3, "data", survey, heading)
+    sol = solve_measurements(meas, specs, g, 1e-3, "data", heading)
     sigma = {n: (None if n in sol.fixed else float(s))
              for n, s in zip(PARAM_NAMES, sol.sigma, strict=True)}
     duration = plan.repeats * sum(sequence_duration(s, plan) + plan.move_s for s in plan.sequences)

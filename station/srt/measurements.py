@@ -23,7 +23,7 @@ from station.srt.sequences import Sequence
 
 Averaging = Literal["mean", "average_of_averages"]
 DownForm = Literal["norm", "projection"]
-GyroBiasMode = Literal["start_window", "given", "none"]
+GyroBiasMode = Literal["start_window", "none"]
 
 #: Fewest samples a window may hold.
 MIN_WINDOW_SAMPLES = 10
@@ -45,8 +45,7 @@ class MeasureOptions:
     averaging : plain mean, or average of averages (two cascaded half-window means).
     down_form : "norm" (g - |a|, insensitive to tilt) or "projection" (u_Dwn . a + g).
     gyro_bias : "start_window" estimates the gyro bias of each sequence from its start
-        window (gyro average minus earth rate in the levelled frame); "given" removes the
-        bias passed to `measure` (one estimate for the whole run); "none" trusts the
+        window (gyro average minus earth rate in the levelled frame); "none" trusts the
         compensation coefficients.
     level : level the earth-rate frame C_NED^BStrt with the start window's specific force.
     coning : add the two-sample coning correction to the angle increments.
@@ -76,8 +75,7 @@ class NoiseModel:
     cov : (4, 4) measurement covariance before the azimuth term.  h : (4, 24) sensitivity.
     j_psi : (4,) effect of an azimuth error.  j_z : (3,) its effect on the end-window gyro
     average, var_z : (3,) that average's noise variance.  sig_gyro, sig_accel : (3,)
-    per-sample noise std (rad, m/s).  j_bias : (4, 3) effect of a gyro bias error that
-    the start window did not absorb (used when one bias serves the whole run).
+    per-sample noise std (rad, m/s).
     """
 
     cov: np.ndarray
@@ -87,7 +85,6 @@ class NoiseModel:
     var_z: np.ndarray
     sig_gyro: np.ndarray
     sig_accel: np.ndarray
-    j_bias: np.ndarray
     s_idx: np.ndarray  # the windows' sample indices in the data
     e_idx: np.ndarray
 
@@ -189,31 +186,6 @@ def _noise_std(x: np.ndarray) -> np.ndarray:
     return np.std(np.diff(x, axis=0), axis=0, ddof=1) / np.sqrt(2.0)
 
 
-def start_window_bias(
-    key: str,
-    seq: Sequence,
-    t: np.ndarray,
-    dtheta: np.ndarray,
-    dv: np.ndarray,
-    start_window: tuple[float, float],
-    site: Site,
-    options: MeasureOptions = MeasureOptions(),
-) -> tuple[np.ndarray, np.ndarray]:
-    """The gyro bias a sequence's start window shows, and its noise variance, (3,) each:
-    gyro average minus earth rate in the levelled frame (rad/s, (rad/s)^2). Cheap: no
-    attitude is integrated. Used to decide whether one bias serves the whole run."""
-    s_idx = window_indices(t, start_window, f"sequence {key}: start")
-    k0 = int(s_idx[0])
-    dt = np.diff(t[max(k0 - 1, 0) : s_idx[-1] + 1])
-    dt_s = float(np.median(dt)) if dt.size else float(np.median(np.diff(t)))
-    t_s = dt_s * s_idx.size
-    a_s_body = dv[s_idx].sum(axis=0) / t_s
-    w_ie = _earth_rate_bstrt(seq, site, a_s_body, options)
-    bias = dtheta[s_idx].sum(axis=0) / t_s - w_ie
-    var = _noise_std(dtheta[s_idx]) ** 2 / s_idx.size / dt_s**2
-    return bias, var
-
-
 def _earth_rate_bstrt(seq: Sequence, site: Site, a_s_body: np.ndarray,
                       options: MeasureOptions) -> np.ndarray:
     """w_IE^BStrt of eq. [2] with C_NED^BStrt from the fixture, levelled with the start
@@ -239,7 +211,6 @@ def measure(
     model_floor_mps2: float = 0.0,
     known_noise: tuple[np.ndarray, np.ndarray] | None = None,
     reuse: SequenceMeasurement | None = None,
-    given_bias: np.ndarray | None = None,
     azimuth_rad: float = 0.0,
 ) -> SequenceMeasurement:
     """Measure one sequence (eq. [1]) from compensated increments.
@@ -252,7 +223,6 @@ def measure(
         instead of the windows' own scatter (test design on synthetic data).
     reuse : an earlier measurement of the same sequence whose noise model and sensitivity
         are taken over (the iteration's later passes), so only the measurements are redone.
-    given_bias : (3,) rad/s, the gyro bias to remove with gyro_bias="given".
     azimuth_rad : azimuth correction of the earth-rate frame (about down) found so far.
     """
     g = site.g
@@ -285,14 +255,7 @@ def measure(
         w_ie = axis_angle(u_meas if options.level else u_nom, azimuth_rad) @ w_ie
     bias_from_start = options.gyro_bias == "start_window"
     start_bias = dth[s_loc].sum(axis=0) / t_s - w_ie  # what the start window shows
-    if bias_from_start:
-        bias = start_bias
-    elif options.gyro_bias == "given":
-        if given_bias is None:
-            raise ValueError("gyro_bias='given' needs the bias to remove")
-        bias = np.asarray(given_bias, dtype=float)
-    else:
-        bias = np.zeros(3)
+    bias = start_bias if bias_from_start else np.zeros(3)
     dth_c = dth - np.outer(dt_all, bias)
 
     # Attitude, eq. [2], and the specific force of both windows in the start frame.
@@ -342,7 +305,6 @@ def measure(
             j_z=(c_e.mean(axis=0).T - np.eye(3)) @ np.cross(u, w_ie),
             var_z=var_z + HEADING_RATE_FLOOR_RADPS**2,
             sig_gyro=np.asarray(sig_g), sig_accel=np.asarray(sig_a),
-            j_bias=np.vstack([g * (h @ skew(u)) @ weighted_sum(ts.wdt, ts.c), np.zeros((2, 3))]),
             s_idx=s_idx, e_idx=e_idx,
         )
 

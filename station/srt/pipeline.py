@@ -24,8 +24,6 @@ from station.srt.measurements import (
     MeasureOptions,
     SequenceMeasurement,
     measure,
-    start_window_bias,
-    window_indices,
 )
 from station.srt.model import sequence_sensitivity
 from station.srt.params import DISPLAY_SCALE, PARAM_NAMES
@@ -63,12 +61,7 @@ class ProcessingOptions:
     model_floor_mps2 : floor on every measurement's noise (what the model leaves out).
     alpha : significance level of the residual chi-square check.
     gyro_bias : "start_window" estimates each sequence's gyro bias from its own start
-        window; "run" uses one bias for the whole run, the weighted mean of what the start
-        windows show, and solves for its residual with the parameters (its noise then
-        spreads over all sequences instead of costing each one the full lever arm, which
-        halves the sigma of a navigation-grade unit); "auto" (default) takes "run" when the
-        start windows agree with one constant bias (chi-square p >= bias_consistency_p)
-        and "start_window" when the bias drifts; "none" trusts the coefficients.
+        window; "none" trusts the coefficients.
     heading : "orientation" solves for one azimuth error of the earth-rate frame per start
         orientation of the fixture (sequences starting at the same angles share the
         fixture heading, mounting and axis angle errors), from all their gyro windows and
@@ -84,8 +77,7 @@ class ProcessingOptions:
     model_floor_mps2: float = 2e-7
     alpha: float = 1e-3
     sensitivity: Literal["data", "nominal"] = "data"
-    gyro_bias: Literal["auto", "start_window", "run", "none"] = "auto"
-    bias_consistency_p: float = 0.01
+    gyro_bias: Literal["start_window", "none"] = "start_window"
     heading: Literal["orientation", "sequence"] = "orientation"
 
 
@@ -113,7 +105,6 @@ class ProcessResult:
     coefficients: CoefficientSet
     update_history: tuple[float, ...]
     gyro_bias_mode: str = "start_window"
-    bias_survey_p: float | None = None
 
     def as_dict(self) -> dict[str, Any]:
         """The INTERFACES.md section 2 object (plus extra fields)."""
@@ -130,7 +121,6 @@ class ProcessResult:
             "consistent": self.consistent,
             "unobservable": list(self.fixed),
             "gyro_bias_mode": self.gyro_bias_mode,
-            "gyro_bias_consistency_p": self.bias_survey_p,
             "sequences": [
                 {**m.as_dict(), "residual_mps2": self.residuals[m.key]} for m in self.measurements
             ],
@@ -144,7 +134,6 @@ def measure_sequence(
     options: ProcessingOptions | None = None,
     coefficients: CoefficientSet | None = None,
     reuse: SequenceMeasurement | None = None,
-    given_bias: np.ndarray | None = None,
     azimuth_rad: float = 0.0,
 ) -> SequenceMeasurement:
     """Measurements of one sequence (eq. [1]) after compensation with `coefficients`.
@@ -156,8 +145,7 @@ def measure_sequence(
     dtheta, dv = _compensated(data, coefficients)
     return measure(
         data.key, data.spec, data.t, dtheta, dv, data.start_window_s, data.end_window_s, site,
-        options.measure, options.model_floor_mps2, reuse=reuse, given_bias=given_bias,
-        azimuth_rad=azimuth_rad,
+        options.measure, options.model_floor_mps2, reuse=reuse, azimuth_rad=azimuth_rad,
     )
 
 
@@ -169,75 +157,18 @@ def _compensated(data: SequenceData, coefficients: CoefficientSet | None
     return coefficients.apply(data.dtheta, data.dv, dt)
 
 
-@dataclass(frozen=True)
-class BiasSurvey:
-    """One gyro bias for the run from the start windows (compensated frame).
-
-    bias : (3,) rad/s weighted mean.  cov : (3, 3) its covariance.  drift_var : (3,)
-    (rad/s)^2, scatter beyond the noise (a bias that wanders between sequences).
-    chi2, dof, p_value : agreement of the start windows with one constant bias.
-    """
-
-    bias: np.ndarray
-    cov: np.ndarray
-    drift_var: np.ndarray
-    chi2: float
-    dof: int
-    p_value: float
-
-
-def _start_bias(s: SequenceData, site: Site, options: ProcessingOptions,
-                coefficients: CoefficientSet | None) -> tuple[np.ndarray, np.ndarray]:
-    # Only the start window is needed: compensate just that stretch of the data.
-    idx = window_indices(s.t, s.start_window_s, f"sequence {s.key}: start")
-    lo, hi = max(int(idx[0]) - 1, 0), int(idx[-1]) + 1
-    part = replace(s, t=s.t[lo:hi], dtheta=s.dtheta[lo:hi], dv=s.dv[lo:hi])
-    dtheta, dv = _compensated(part, coefficients)
-    return start_window_bias(s.key, s.spec, part.t, dtheta, dv, s.start_window_s, site,
-                             options.measure)
-
-
-def survey_gyro_bias(
-    sequences: SeqType[SequenceData], site: Site, options: ProcessingOptions,
-    coefficients: CoefficientSet | None, pool: ThreadPoolExecutor | None = None,
-) -> BiasSurvey:
-    """Whether the start windows agree with one constant gyro bias, and its value."""
-    from scipy.special import gammaincc
-
-    if pool is None:
-        found = [_start_bias(s, site, options, coefficients) for s in sequences]
-    else:
-        found = list(pool.map(lambda s: _start_bias(s, site, options, coefficients),
-                              sequences))
-    b = np.array([f[0] for f in found])
-    v = np.maximum(np.array([f[1] for f in found]), 1e-40)
-    wsum = np.sum(1.0 / v, axis=0)
-    mean = np.sum(b / v, axis=0) / wsum
-    chi2 = float(np.sum((b - mean) ** 2 / v))
-    n = len(sequences)
-    dof = 3 * (n - 1)
-    p = float(gammaincc(dof / 2.0, chi2 / 2.0)) if dof > 0 else 1.0
-    ratio = chi2 / dof if dof > 0 else 1.0
-    drift = np.maximum(0.0, ratio - 1.0) * np.mean(v, axis=0)
-    cov = np.diag(1.0 / wsum + drift / n)
-    return BiasSurvey(mean, cov, drift, chi2, dof, p)
-
-
 def solve_measurements(
     measurements: SeqType[SequenceMeasurement],
     specs: SeqType[Sequence],
     g: float,
     alpha: float,
     sensitivity: str = "data",
-    survey: BiasSurvey | None = None,
     heading: HeadingModel | None = None,
 ) -> Solution:
     """Weighted least squares of the residual errors over the given measurements.
 
-    With a bias survey (one gyro bias for the run), the residual of that bias is solved
-    for too, under the survey's covariance, and any drift the start windows showed
-    widens each sequence's noise. With a heading model, the azimuth errors of the
-    earth-rate frame are solved for too, one per start orientation.
+    With a heading model, the azimuth errors of the earth-rate frame are solved for too,
+    one per start orientation.
     """
     if sensitivity == "data":
         h = np.vstack([m.h for m in measurements])
@@ -245,49 +176,26 @@ def solve_measurements(
         h = np.vstack([sequence_sensitivity(s, g) for s in specs])
     y = np.concatenate([m.vector for m in measurements])
     blocks = [m.cov for m in measurements]
-    if survey is None and heading is None:
+    if heading is None:
         return solve(h, y, blocks, alpha)
     if any(m.noise is None for m in measurements):
         raise ValueError("a measurement has no noise model")
-    n = len(measurements)
-    cols: list[np.ndarray] = []  # nuisance columns, (4 n, q_i) each
-    priors: list[np.ndarray] = []
-    if survey is not None:
-        j_b = [m.noise.j_bias for m in measurements]  # type: ignore[union-attr]
-        blocks = [b + jb @ np.diag(survey.drift_var) @ jb.T
-                  for b, jb in zip(blocks, j_b, strict=True)]
-        cols.append(np.vstack(j_b))
-        priors.append(survey.cov)
-    rows = None
-    if heading is not None:
-        groups = sorted(set(heading.groups))
-        col = np.zeros((4 * n, len(groups)))
-        a, z, var = [], [], []
-        for i, (m, key) in enumerate(zip(measurements, heading.groups, strict=True)):
-            gi = groups.index(key)
-            col[4 * i : 4 * i + 4, gi] = m.noise.j_psi  # type: ignore[union-attr]
-            if heading.gyro and m.heading_z is not None:
-                for r in range(3):
-                    row = np.zeros(len(groups))
-                    row[gi] = m.noise.j_z[r]  # type: ignore[union-attr]
-                    a.append(row)
-                    z.append(m.heading_z[r])
-                    var.append(m.noise.var_z[r])  # type: ignore[union-attr]
-        cols.append(col)
-        priors.append(np.eye(len(groups)) * heading.sigma_rad**2)
-        q_before = sum(c.shape[1] for c in cols[:-1])
-        if a:
-            a_full = np.zeros((len(a), q_before + len(groups)))
-            a_full[:, q_before:] = np.array(a)
-            rows = (a_full, np.array(z), np.array(var))
-    q = sum(c.shape[1] for c in cols)
-    prior = np.zeros((q, q))
-    i = 0
-    for p in priors:
-        prior[i : i + p.shape[0], i : i + p.shape[0]] = p
-        i += p.shape[0]
-    return solve(h, y, blocks, alpha, nuisance=np.hstack(cols), nuisance_prior=prior,
-                 nuisance_rows=rows)
+    groups = sorted(set(heading.groups))
+    col = np.zeros((4 * len(measurements), len(groups)))  # one azimuth per orientation
+    a, z, var = [], [], []
+    for i, (m, key) in enumerate(zip(measurements, heading.groups, strict=True)):
+        gi = groups.index(key)
+        col[4 * i : 4 * i + 4, gi] = m.noise.j_psi  # type: ignore[union-attr]
+        if heading.gyro and m.heading_z is not None:  # what the gyro windows say of it
+            for r in range(3):
+                row = np.zeros(len(groups))
+                row[gi] = m.noise.j_z[r]  # type: ignore[union-attr]
+                a.append(row)
+                z.append(m.heading_z[r])
+                var.append(m.noise.var_z[r])  # type: ignore[union-attr]
+    rows = (np.array(a), np.array(z), np.array(var)) if a else None
+    prior = np.eye(len(groups)) * heading.sigma_rad**2
+    return solve(h, y, blocks, alpha, nuisance=col, nuisance_prior=prior, nuisance_rows=rows)
 
 
 @dataclass(frozen=True)
@@ -348,33 +256,22 @@ def _process(
     converged = False
     sol: Solution | None = None
     meas: list[SequenceMeasurement] = []
-    mode: str | None = None  # gyro-bias handling, decided in the first pass and kept
-    survey: BiasSurvey | None = None
     heading = None
     azimuth: dict[str, float] = {}  # azimuth corrections of the earth-rate frame so far
     if options.heading == "orientation" and options.measure.heading_sigma_rad > 0:
         heading = HeadingModel(tuple(orientation_key(s.spec) for s in sequences),
                                options.measure.heading_sigma_rad,
                                gyro=options.gyro_bias != "none")
+    pass_options = replace(options, measure=replace(
+        options.measure, gyro_bias=options.gyro_bias,
+        heading="solver" if heading is not None else "sequence"))
     for it in range(1, options.max_iterations + 1):
-        given = None
-        if options.gyro_bias in ("auto", "run"):
-            survey = survey_gyro_bias(sequences, site, options, coef, pool)
-            if mode is None:
-                agree = survey.p_value >= options.bias_consistency_p
-                mode = "run" if options.gyro_bias == "run" or agree else "start_window"
-            given = survey.bias if mode == "run" else None
-        elif mode is None:
-            mode = options.gyro_bias
-        pass_options = replace(options, measure=replace(
-            options.measure, gyro_bias="given" if mode == "run" else mode,
-            heading="solver" if heading is not None else "sequence"))
         previous = meas
         # Sequences are independent and numpy releases the GIL in its array loops, so
         # they are measured on all cores; results keep the order of `sequences`.
         futures = [
             pool.submit(measure_sequence, s, site, pass_options, coef,
-                        previous[i] if previous else None, given,
+                        previous[i] if previous else None,
                         azimuth.get(heading.groups[i], 0.0) if heading else 0.0)
             for i, s in enumerate(sequences)
         ]
@@ -384,18 +281,11 @@ def _process(
             done += 1
             if progress:
                 progress(done / total, f"iteration {it}: sequence {s.spec.id}")
-        run_survey = survey if mode == "run" else None
-        sol = solve_measurements(meas, specs, g, options.alpha, options.sensitivity,
-                                 run_survey, heading)
-        if run_survey is not None:
-            assert sol.nuisance is not None
-            d_bias = run_survey.bias + sol.nuisance[:3]
-        else:
-            d_bias = np.mean([m.gyro_bias for m in meas], axis=0)
+        sol = solve_measurements(meas, specs, g, options.alpha, options.sensitivity, heading)
+        d_bias = np.mean([m.gyro_bias for m in meas], axis=0)
         if heading is not None:  # the next pass linearises about the azimuths found
             assert sol.nuisance is not None
-            found = sol.nuisance[3 if run_survey is not None else 0 :]
-            for key, d_psi in zip(sorted(set(heading.groups)), found, strict=True):
+            for key, d_psi in zip(sorted(set(heading.groups)), sol.nuisance, strict=True):
                 azimuth[key] = azimuth.get(key, 0.0) + float(d_psi)
         coef = coef.updated(sol.x, d_bias)
         step = float(np.max(np.abs(sol.x / DISPLAY_SCALE)))
@@ -432,6 +322,5 @@ def _process(
         residuals=residuals,
         coefficients=coef,
         update_history=tuple(history),
-        gyro_bias_mode=mode or options.gyro_bias,
-        bias_survey_p=survey.p_value if survey is not None else None,
+        gyro_bias_mode=options.gyro_bias,
     )
