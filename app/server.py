@@ -9,7 +9,9 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-from collections.abc import Awaitable, Callable
+import signal
+import threading
+from collections.abc import Awaitable, Callable, Generator
 
 import uvicorn
 
@@ -38,6 +40,7 @@ async def serve_station(
     bound port is in `server.servers[0].sockets[0]`). Setting `should_exit` stops the
     server, as does SIGINT/SIGTERM.
     """
+    server: _Server | None = None
     station = await make_station()
     if station is not None:
         await station.start()
@@ -47,7 +50,7 @@ async def serve_station(
         # without a graceful-shutdown timeout Ctrl-C would wait for the run to finish.
         config = uvicorn.Config(app, host=host, port=port, log_level=log_level,
                                 lifespan="on", access_log=False, timeout_graceful_shutdown=3)
-        server = uvicorn.Server(config)
+        server = _Server(config)
 
         async def watch() -> None:
             while not server.started:
@@ -68,7 +71,41 @@ async def serve_station(
     finally:
         if station is not None:
             await station.stop()
+    # Ctrl-C: everything is stopped in order; now say so (the CLI exits with 130).
+    if server is not None and server.interrupted:
+        raise KeyboardInterrupt
 
 
 def bound_port(server: uvicorn.Server) -> int:
     return int(server.servers[0].sockets[0].getsockname()[1])
+
+
+class _Server(uvicorn.Server):
+    """uvicorn's server, but SIGINT/SIGTERM only ask it to stop.
+
+    uvicorn restores the previous handlers after serving and raises the signal again;
+    under asyncio.run that cancels the main task in the middle of stopping the station,
+    and a half-stopped simulator then kept the process from exiting (seen 1 in 8 Ctrl-C).
+    Here the signal is only noted; serve_station stops the station in order and then
+    raises KeyboardInterrupt itself."""
+
+    interrupted = False
+
+    @contextlib.contextmanager
+    def capture_signals(self) -> Generator[None, None, None]:
+        if threading.current_thread() is not threading.main_thread():
+            yield
+            return
+
+        def on_signal(sig: int, frame: object) -> None:
+            self.interrupted = True
+            if self.should_exit and sig == signal.SIGINT:
+                self.force_exit = True  # a second Ctrl-C: do not wait for connections
+            self.should_exit = True
+
+        previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            yield
+        finally:
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)

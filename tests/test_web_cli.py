@@ -87,12 +87,13 @@ def test_serve_sim_creates_first_admin_and_serves(tmp_path):
             assert r.status_code == 200 and "Scan or type the serial number" in r.text
     finally:
         proc.send_signal(signal.SIGINT)
+        # communicate() drains both pipes: a server blocked writing to a full stderr pipe
+        # could never exit (what made this test hang now and then).
         try:
-            proc.wait(60)  # a bound for a loaded machine, not a speed target
+            _, stderr = proc.communicate(timeout=60)  # a bound, not a speed target
         except subprocess.TimeoutExpired:
             proc.kill()
-            proc.wait()
-    stderr = proc.stderr.read()
+            _, stderr = proc.communicate()
     # Ctrl-C: the server shuts down, the station stops, the exit code says "interrupted".
     assert proc.returncode == 130, stderr
     assert "Traceback" not in stderr

@@ -11,6 +11,7 @@ import argparse
 import asyncio
 import os
 import secrets
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -126,9 +127,12 @@ def _serve(args: argparse.Namespace) -> int:
         # Results go to the MES from the outbox while the station serves ([mes] url).
         from station.mes.push import outbox_push
 
-        async with outbox_push(db, config.mes_url if config else None):
-            await serve_station(settings, db, make_station, host=host, port=port,
-                                on_ready=ready)
+        try:
+            async with outbox_push(db, config.mes_url if config else None):
+                await serve_station(settings, db, make_station, host=host, port=port,
+                                    on_ready=ready)
+        finally:
+            _exit_watchdog(SHUTDOWN_LIMIT_S)
 
     try:
         asyncio.run(main())
@@ -137,3 +141,27 @@ def _serve(args: argparse.Namespace) -> int:
     finally:
         db.close()
     return 0
+
+
+#: Longest the process may take to exit once the server has stopped, s.
+SHUTDOWN_LIMIT_S = 20.0
+
+
+def _exit_watchdog(limit_s: float) -> None:
+    """Make sure Ctrl-C ends the station: if the process still runs `limit_s` after the
+    server stopped (a device thread or executor job that does not finish), print every
+    thread's stack to stderr, so the cause can be found, and exit with 130. Nothing is
+    lost by exiting: every raw-data chunk and result is committed to SQLite as it comes."""
+    import faulthandler
+    import threading
+
+    def watch() -> None:
+        if not done.wait(limit_s):
+            print(f"srt-station serve: shutdown took more than {limit_s:g} s; thread stacks:",
+                  file=sys.stderr, flush=True)
+            faulthandler.dump_traceback(file=sys.stderr, all_threads=True)
+            sys.stderr.flush()
+            os._exit(130)
+
+    done = threading.Event()
+    threading.Thread(target=watch, name="exit-watchdog", daemon=True).start()

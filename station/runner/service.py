@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import logging
 from collections.abc import AsyncIterator, Awaitable, Callable
 from typing import Any
 
@@ -47,6 +48,8 @@ from station.runner.run import CalibrationRun, RunOutcome, RunRequest
 from station.srt.earth import Site
 from station.store import runs as runs_store
 from station.store.db import Database
+
+log = logging.getLogger(__name__)
 
 
 class StationBusy(Exception):
@@ -99,15 +102,20 @@ class StationService:
             self._task.cancel()
             with contextlib.suppress(asyncio.CancelledError, Exception):
                 await self._task
+        # Each step is bounded: a link that does not answer must not keep the station from
+        # stopping (everything measured is already committed to the database).
         with contextlib.suppress(Exception):
             await asyncio.wait_for(self.fixture.stop(), 5.0)
         with contextlib.suppress(Exception):
-            await self.fixture.close()
+            await asyncio.wait_for(self.fixture.close(), 5.0)
         with contextlib.suppress(Exception):
-            await self.imu.stop()
+            await asyncio.wait_for(self.imu.stop(), 5.0)
         self.bus.close()
         if self._on_stop is not None:
-            await self._on_stop()
+            try:
+                await asyncio.wait_for(self._on_stop(), 15.0)
+            except TimeoutError:
+                log.warning("the simulated devices did not stop within 15 s")
         self._started = False
 
     async def __aenter__(self) -> StationService:
