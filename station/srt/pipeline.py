@@ -290,11 +290,16 @@ def _process(
         coef = coef.updated(sol.x, d_bias)
         step = float(np.max(np.abs(sol.x / DISPLAY_SCALE)))
         history.append(step)
-        # The model is linear to first order, so what another pass would still change is
-        # of the order of the square of this step: below the tolerance, stop here.
-        if step < options.tolerance or (step * 1e-6) ** 2 / 1e-6 < 0.1 * options.tolerance:
+        # The passes converge geometrically; from the last two steps, what further passes
+        # would still change all together is step * r / (1 - r), r = step / previous.
+        if step < options.tolerance:
             converged = True
             break
+        if len(history) >= 2 and history[-2] > 0:
+            r = step / history[-2]
+            if r < 0.5 and step * r / (1.0 - r) < options.tolerance:
+                converged = True
+                break
     assert sol is not None
     if progress:
         progress(1.0, "done")
