@@ -19,10 +19,11 @@ run: setup
 	@mkdir -p var
 	$(STATION) serve --sim --db var/station.db
 
-# Offline demo: simulate one unit, process the recording, compare with the truth.
+# Offline demo: simulate one navigation-grade unit (noise on), process the recording,
+# compare with the truth.
 demo: setup
 	@mkdir -p var
-	$(STATION) simulate --out var/demo.npz --grade tactical --noise off --seed 1 --truth-out var/demo-truth.json
+	$(STATION) simulate --out var/demo.npz --grade navigation --seed 1 --truth-out var/demo-truth.json
 	$(STATION) process var/demo.npz --truth var/demo-truth.json
 
 # Debian's Chromium for the browser tests (a test tool's own browser download does not work here).
