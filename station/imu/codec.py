@@ -8,6 +8,7 @@ station.imu.settings for the conversion to SI increments).
 
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -133,3 +134,41 @@ def decode_one(codec: Codec, packet: bytes | bytearray | memoryview) -> ImuSampl
     if not codec.valid_rows(rows)[0]:
         raise ValueError(f"{codec.name} packet fails its CRC-32/MPEG-2 check")
     return codec.decode_batch(rows).sample(0)
+
+
+class CrcPacketCodec(ABC):
+    """What every codec here shares: a fixed header, then `crc_span` bytes covered by a
+    big-endian CRC-32/MPEG-2 that follows them, computed over `crc_length` bytes (the span
+    and any zero padding the device adds). Subclasses set name, packet_size, header,
+    crc_span, crc_length and implement encode_batch, decode_batch and status_ok."""
+
+    name: str
+    packet_size: int
+    header: bytes
+    crc_span: int
+    crc_length: int
+
+    def __init__(self) -> None:
+        from station.imu.crc import FixedLengthCrc
+
+        self._crc = FixedLengthCrc(self.crc_length)
+
+    @abstractmethod
+    def encode_batch(self, batch: SampleBatch) -> bytes: ...
+
+    @abstractmethod
+    def decode_batch(self, packets: np.ndarray) -> SampleBatch: ...
+
+    def encode(self, sample: ImuSample) -> bytes:
+        return self.encode_batch(batch_of(sample))
+
+    def header_rows(self, packets: np.ndarray) -> np.ndarray:
+        return header_match(packets, self.header)
+
+    def valid_rows(self, packets: np.ndarray) -> np.ndarray:
+        end = self.crc_span
+        crc = packets[:, end : end + 4].copy().view(">u4")[:, 0]
+        return self.header_rows(packets) & (self._crc.of_rows(packets[:, :end]) == crc)
+
+    def decode(self, packet: bytes) -> ImuSample:
+        return decode_one(self, packet)  # type: ignore[arg-type]

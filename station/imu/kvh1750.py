@@ -10,8 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from station.imu.codec import ImuSample, SampleBatch, batch_of, decode_one, header_match
-from station.imu.crc import FixedLengthCrc
+from station.imu.codec import CrcPacketCodec, SampleBatch
 
 HEADER = bytes.fromhex("fe81ff55")
 PACKET_DTYPE = np.dtype(
@@ -28,18 +27,17 @@ PACKET_DTYPE = np.dtype(
 assert PACKET_DTYPE.itemsize == 36
 
 
-class Kvh1750Codec:
+class Kvh1750Codec(CrcPacketCodec):
     """KVH 1750/1775 format A; accel fields are in g units (see ImuSettings.accel_unit)."""
 
     name = "kvh1750"
     packet_size = 36
     header = HEADER
+    crc_span = 32
+    crc_length = 32
     counter_modulus = 128
     all_ok_status = 0x77
     native_accel_unit = "g"
-
-    def __init__(self) -> None:
-        self._crc = FixedLengthCrc(32)
 
     def encode_batch(self, batch: SampleBatch) -> bytes:
         n = len(batch)
@@ -55,16 +53,6 @@ class Kvh1750Codec:
         out["crc"] = self._crc.of_rows(rows[:, :32])
         return out.tobytes()
 
-    def encode(self, sample: ImuSample) -> bytes:
-        return self.encode_batch(batch_of(sample))
-
-    def header_rows(self, packets: np.ndarray) -> np.ndarray:
-        return header_match(packets, HEADER)
-
-    def valid_rows(self, packets: np.ndarray) -> np.ndarray:
-        crc = packets[:, 32:36].copy().view(">u4")[:, 0]
-        return self.header_rows(packets) & (self._crc.of_rows(packets[:, :32]) == crc)
-
     def decode_batch(self, packets: np.ndarray) -> SampleBatch:
         rec = np.ascontiguousarray(packets).view(PACKET_DTYPE)[:, 0]
         return SampleBatch(
@@ -74,9 +62,6 @@ class Kvh1750Codec:
             accel=rec["accel"].astype(np.float64),
             temperature=rec["temperature"].astype(np.float64),
         )
-
-    def decode(self, packet: bytes) -> ImuSample:
-        return decode_one(self, packet)
 
     def status_ok(self, status: np.ndarray) -> np.ndarray:
         return (np.asarray(status) & 0x77) == 0x77

@@ -36,8 +36,7 @@ import math
 
 import numpy as np
 
-from station.imu.codec import ImuSample, SampleBatch, batch_of, decode_one, header_match
-from station.imu.crc import FixedLengthCrc
+from station.imu.codec import CrcPacketCodec, SampleBatch
 
 IDENTIFIER = 0x93
 HEADER = bytes([IDENTIFIER])
@@ -72,12 +71,14 @@ def _put_int24(out: np.ndarray, starts: tuple[int, ...], values: np.ndarray) -> 
         out[:, s + 2] = v[:, k] & 0xFF
 
 
-class Stim300Codec:
+class Stim300Codec(CrcPacketCodec):
     """STIM300 datagram 0x93 with the given output types and accelerometer range."""
 
     name = "stim300"
     packet_size = 38
     header = HEADER
+    crc_span = 34
+    crc_length = 36
     counter_modulus = 256
     all_ok_status = 0
 
@@ -101,7 +102,7 @@ class Stim300Codec:
         acc_g, inc_mps = ACCEL_LSB[accel_range_g]
         self.accel_lsb = inc_mps if accel_output == "increment" else acc_g
         self.native_accel_unit = "mps2" if accel_output == "increment" else "g"
-        self._crc = FixedLengthCrc(36)
+        super().__init__()
 
     def encode_batch(self, batch: SampleBatch) -> bytes:
         n = len(batch)
@@ -121,16 +122,6 @@ class Stim300Codec:
         out[:, 34:38] = crc.astype(">u4").view(np.uint8).reshape(n, 4)
         return out.tobytes()
 
-    def encode(self, sample: ImuSample) -> bytes:
-        return self.encode_batch(batch_of(sample))
-
-    def header_rows(self, packets: np.ndarray) -> np.ndarray:
-        return header_match(packets, HEADER)
-
-    def valid_rows(self, packets: np.ndarray) -> np.ndarray:
-        crc = packets[:, 34:38].copy().view(">u4")[:, 0]
-        return self.header_rows(packets) & (self._crc.of_rows(packets[:, :34]) == crc)
-
     def decode_batch(self, packets: np.ndarray) -> SampleBatch:
         status = (
             packets[:, 10].astype(np.int64)
@@ -144,9 +135,6 @@ class Stim300Codec:
             accel=_int24(packets, _ACCEL_COLS) * self.accel_lsb,
             temperature=np.full(len(packets), np.nan),
         )
-
-    def decode(self, packet: bytes) -> ImuSample:
-        return decode_one(self, packet)
 
     def status_ok(self, status: np.ndarray) -> np.ndarray:
         # Gyro and accelerometer status must be clean; the inclinometers are not used.
