@@ -68,9 +68,12 @@ def test_slow_rates_and_long_windows_still_recover() -> None:
 
 @pytest.mark.parametrize("grade", ["tactical", "mems"])
 def test_reported_sigma_is_honest(grade: str) -> None:
-    """Over 20 seeds, rms(error / sigma) per group lies in [0.7, 1.5]."""
+    """Over 30 seeds, rms(error / sigma) per group lies in [0.7, 1.5].
+
+    30 rather than 20: a group's rms over 3 correlated parameters and 20 seeds has a
+    standard error of 0.1-0.15, so an honest sigma would leave [0.7, 1.5] too often."""
     ratios = []
-    for seed in range(20):
+    for seed in range(30):
         cfg = ScenarioConfig(grade=grade, seed=1000 + seed, noise=True, sample_rate_hz=100.0)
         rec, truth = simulate_run(cfg)
         res = process(_data(rec), rec.site, ProcessingOptions(max_iterations=4))

@@ -8,6 +8,11 @@ value. After an SRT on compensated data finds residual errors dE, dA, db:
     M_new = M_old (I + dE),   asym_new = asym_old + diag(M_old) dA,   b_new = b_old + M_old db
 
 (the dropped cross terms vanish as the iteration converges, so the fixed point is exact).
+
+The optional gyro g-sensitivity G (docs/srt-math-extensions.md eq. [15]) adds G dv to the
+raw angle increments, dv being the true velocity increment; compensation removes
+G dv_c with dv_c the compensated accelerometer increment, and the update is
+G_new = G_old + M_old dG [16], like the bias.
 """
 
 from __future__ import annotations
@@ -18,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from station.srt.params import PARAM_NAMES, ErrorMatrices, dict_from_vector
+from station.srt.params import ALL_NAMES, PARAM_NAMES, ErrorMatrices, dict_from_vector
 
 _AX = "xyz"
 
@@ -105,10 +110,18 @@ class TriadCoefficients:
 
 @dataclass(frozen=True)
 class CoefficientSet:
-    """The compensation of one IMU: gyro and accelerometer triads."""
+    """The compensation of one IMU: gyro and accelerometer triads, and the gyro
+    g-sensitivity `g_sensitivity` (3, 3), rad/s per m/s^2 (zero: none) [15]."""
 
     gyro: TriadCoefficients = field(default_factory=TriadCoefficients)
     accel: TriadCoefficients = field(default_factory=TriadCoefficients)
+    g_sensitivity: np.ndarray = field(default_factory=lambda: np.zeros((3, 3)))
+
+    def __post_init__(self) -> None:
+        g = np.asarray(self.g_sensitivity, dtype=float)
+        if g.shape != (3, 3):
+            raise ValueError("g_sensitivity must be a 3x3 matrix")
+        object.__setattr__(self, "g_sensitivity", g)
 
     @classmethod
     def nominal(cls) -> CoefficientSet:
@@ -117,7 +130,8 @@ class CoefficientSet:
     @classmethod
     def from_errors(cls, errors: Mapping[str, float],
                     gyro_bias_radps: np.ndarray | None = None) -> CoefficientSet:
-        """Coefficients whose compensation removes the given (24-parameter) errors."""
+        """Coefficients whose compensation removes the given errors: the 24 SRT parameters
+        and, when named, the g-sensitivities gxx ... gzz."""
         em = ErrorMatrices.from_dict(errors)
         return cls(
             gyro=TriadCoefficients(np.eye(3) + em.k_lin + em.k_mis, np.diag(em.k_asym).copy(),
@@ -125,26 +139,47 @@ class CoefficientSet:
                                    else np.asarray(gyro_bias_radps, dtype=float)),
             accel=TriadCoefficients(np.eye(3) + em.l_lin + em.l_mis, np.diag(em.l_asym).copy(),
                                     em.l_bias.copy()),
+            g_sensitivity=em.g_sens.copy(),
         )
+
+    @property
+    def has_g_sensitivity(self) -> bool:
+        return bool(np.any(self.g_sensitivity))
 
     def apply(self, dtheta: np.ndarray, dv: np.ndarray,
               dt: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
-        """Compensated (dtheta, dv), each (N, 3), from raw increments."""
-        return self.gyro.compensate(dtheta, dt), self.accel.compensate(dv, dt)
+        """Compensated (dtheta, dv), each (N, 3), from raw increments: the accelerometers
+        first, then the gyros less G times the compensated velocity increment [15]."""
+        dv_c = self.accel.compensate(dv, dt)
+        if self.has_g_sensitivity:
+            dtheta = dtheta - dv_c @ self.g_sensitivity.T
+        return self.gyro.compensate(dtheta, dt), dv_c
+
+    def distort(self, dtheta: np.ndarray, dv: np.ndarray,
+                dt: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
+        """The forward model, inverse of `apply`: raw (dtheta, dv) that an IMU with these
+        errors outputs for true increments, each (N, 3)."""
+        raw_theta = self.gyro.distort(dtheta, dt)
+        if self.has_g_sensitivity:
+            raw_theta = raw_theta + dv @ self.g_sensitivity.T
+        return raw_theta, self.accel.distort(dv, dt)
 
     def updated(self, d_errors: np.ndarray, d_gyro_bias: np.ndarray) -> CoefficientSet:
-        """The set after an SRT on data compensated with this set found `d_errors` (24,)
-        and a residual gyro bias `d_gyro_bias` (3,) (SRT-MATH.md section 8)."""
+        """The set after an SRT on data compensated with this set found `d_errors` (24,) or
+        (33,) with the g-sensitivities, and a residual gyro bias `d_gyro_bias` (3,)
+        (docs/srt-math.md section 8; G as in [16])."""
         em = ErrorMatrices.from_vector(d_errors)
         return CoefficientSet(
             gyro=self.gyro.updated(em.k_lin + em.k_mis, np.diag(em.k_asym),
                                    np.asarray(d_gyro_bias, dtype=float), symmetric=True),
             accel=self.accel.updated(em.l_lin + em.l_mis, np.diag(em.l_asym), em.l_bias,
                                      symmetric=False),
+            g_sensitivity=self.g_sensitivity + self.gyro.matrix @ em.g_sens,
         )
 
-    def error_vector(self) -> np.ndarray:
-        """The 24 SRT parameters this set compensates, shape (24,), PARAM_NAMES order."""
+    def error_vector(self, g_sensitivity: bool = False) -> np.ndarray:
+        """The 24 SRT parameters this set compensates, shape (24,), PARAM_NAMES order; with
+        g_sensitivity the 33 of ALL_NAMES (G row-major after them)."""
         mg, ma = self.gyro.matrix, self.accel.matrix
         p: dict[str, float] = {}
         for i, a in enumerate(_AX):
@@ -156,25 +191,40 @@ class CoefficientSet:
             for j, b in enumerate(_AX):
                 if i != j:
                     p[f"m{a}{b}"] = ma[i, j]
+                p[f"g{a}{b}"] = self.g_sensitivity[i, j]
         for a, b in ("xy", "yz", "zx"):
             i, j = _AX.index(a), _AX.index(b)
             p[f"n{a}{b}"] = mg[i, j] + mg[j, i]  # k_ij = k_ji = nu_ij / 2 [10]
-        return np.array([p[n] for n in PARAM_NAMES])
+        return np.array([p[n] for n in (ALL_NAMES if g_sensitivity else PARAM_NAMES)])
 
-    def errors(self) -> dict[str, float]:
-        return dict_from_vector(self.error_vector())
+    def errors(self, g_sensitivity: bool = False) -> dict[str, float]:
+        return dict_from_vector(self.error_vector(g_sensitivity))
 
     @property
     def gyro_bias(self) -> np.ndarray:
         return self.gyro.bias
 
     def as_dict(self) -> dict[str, Any]:
-        return {"format": "srt-coefficients", "version": 1,
-                "gyro": self.gyro.as_dict(), "accel": self.accel.as_dict()}
+        """The JSON coefficient set; "g_sensitivity" (3x3, rad/s per m/s^2) only when the set
+        has one, so that sets without it read as before."""
+        d: dict[str, Any] = {"format": "srt-coefficients", "version": 1,
+                             "gyro": self.gyro.as_dict(), "accel": self.accel.as_dict()}
+        if self.has_g_sensitivity:
+            d["g_sensitivity"] = self.g_sensitivity.tolist()
+        return d
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> CoefficientSet:
         if not isinstance(d, Mapping) or "gyro" not in d or "accel" not in d:
             raise ValueError("coefficients must be an object with 'gyro' and 'accel' triads")
+        g = np.zeros((3, 3))
+        if "g_sensitivity" in d:
+            try:
+                g = np.array(d["g_sensitivity"], dtype=float)
+            except (TypeError, ValueError):
+                g = np.zeros(0)
+            if g.shape != (3, 3) or not np.all(np.isfinite(g)):
+                raise ValueError("coefficients: 'g_sensitivity' must be a 3x3 matrix of finite "
+                                 "numbers (rad/s per m/s^2)")
         return cls(TriadCoefficients.from_dict(d["gyro"], "gyro"),
-                   TriadCoefficients.from_dict(d["accel"], "accel"))
+                   TriadCoefficients.from_dict(d["accel"], "accel"), g)

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from station.srt.rotation import skew
+from station.srt.rotation import axis_angle, skew
 from station.srt.sequences import Sequence
 
 #: F_Meas of eq. [14] for a plain mean or an average of averages.
@@ -88,3 +88,47 @@ def gyro_bias_effect(
     u = seq.u_down_start() if u_down is None else np.asarray(u_down, dtype=float)
     b = np.asarray(bias_radps, dtype=float)
     return g * np.cross(u, attitude_error_matrix(seq, timing) @ b)
+
+
+#: Gauss-Legendre nodes per quarter turn for the g-sensitivity integrals (exact to rounding
+#: for the trigonometric integrands of a constant-rate turn).
+_GL_PER_QUARTER = 12
+
+
+def g_sensitivity_tensor(
+    seq: Sequence, timing: SequenceTiming, g: float = 9.80665, u_down: np.ndarray | None = None
+) -> np.ndarray:
+    """T, shape (3, 3, 3), s m/s^2: the end-minus-start window average of the attitude error
+    per unit g-sensitivity on the nominal motion, so that dphi = sum_ab G_ab T[:, a, b]
+    (docs/srt-math-extensions.md eq. [17]).
+
+    A gyro g-sensitivity G adds G f^B to the rate, f^B = -g C^T u_Dwn the specific force in
+    B; the start window's bias estimate absorbs G f^B there, so the attitude error grows at
+    -g C G (C^T - I) u_Dwn: nothing in the start window, over each turn the integral of
+    that at constant rate, over each dwell its constant value, and F_Meas T_Meas of it in
+    the end window (as eqs. [12]-[13] for a bias).
+    """
+    n = len(seq.rotations)
+    if len(timing.rates_rps) != n or len(timing.dwells_s) != n:
+        raise ValueError(f"sequence {seq.id}: timing needs one rate and one dwell per rotation")
+    u = seq.u_down_start() if u_down is None else np.asarray(u_down, dtype=float)
+    frames = seq.rotation_frames()
+
+    def rate_error(c: np.ndarray) -> np.ndarray:
+        # -g C[:, a] ((C^T - I) u)[b] for every (a, b): (..., 3, 3, 3)
+        w = np.einsum("...ji,j->...i", c, u) - u
+        return -g * np.einsum("...ia,...b->...iab", c, w)
+
+    t = np.zeros((3, 3, 3))
+    for i, r in enumerate(seq.rotations):
+        rate = timing.rates_rps[i]
+        if rate <= 0:
+            raise ValueError(f"sequence {seq.id}: rotation {i + 1} rate must be positive")
+        nodes = _GL_PER_QUARTER * max(1, int(np.ceil(abs(r.theta) / (np.pi / 2) - 1e-9)))
+        x, wq = np.polynomial.legendre.leggauss(nodes)
+        s = 0.5 * r.theta * (x + 1.0)  # turn angle at the nodes
+        c = frames[i] @ axis_angle(np.tile(r.u, (nodes, 1)), s)
+        t_rot = abs(r.theta) / rate
+        t += 0.5 * t_rot * np.einsum("k,kiab->iab", wq, rate_error(c))
+        t += timing.dwells_s[i] * rate_error(frames[i + 1])
+    return t + timing.f_meas * timing.t_meas_s * rate_error(frames[-1])

@@ -2,9 +2,12 @@
 
 From the (compensated) increments of one sequence this module finds the start and end
 windows, levels the earth-rate frame with the start window's own accelerometer average,
-estimates the sequence's gyro bias from the start window, integrates the attitude (eq. [2]),
-averages the specific force over both windows in the start frame (the analytic platform),
-and forms dA_H and the two down measurements with their noise covariance.
+estimates the sequence's gyro bias from the start window (and, in the drift model, lets it
+change linearly to the end window, docs/srt-math-extensions.md eq. [18]), integrates the
+attitude (eq. [2]), averages the specific force over both windows in the start frame (the
+analytic platform), and forms dA_H and the two down measurements with their noise
+covariance, jointly with the end window's gyro average (the "gyro rows" that see the
+azimuth of the earth-rate frame, the bias change and the g-sensitivity).
 """
 
 from __future__ import annotations
@@ -15,15 +18,16 @@ from typing import Any, Literal
 import numpy as np
 
 from station.srt.attitude import Attitude
+from station.srt.drift import drift_model
 from station.srt.earth import Site
 from station.srt.model import horizontal_axes
-from station.srt.params import N_PARAMS, PARAM_NAMES, ErrorMatrices
+from station.srt.params import ALL_NAMES, N_PARAMS, PARAM_NAMES, ErrorMatrices
 from station.srt.rotation import axis_angle, skew
 from station.srt.sequences import Sequence
 
 Averaging = Literal["mean", "average_of_averages"]
 DownForm = Literal["norm", "projection"]
-GyroBiasMode = Literal["start_window", "none"]
+GyroBiasMode = Literal["drift", "start_window", "none"]
 
 #: Fewest samples a window may hold.
 MIN_WINDOW_SAMPLES = 10
@@ -45,8 +49,10 @@ class MeasureOptions:
     averaging : plain mean, or average of averages (two cascaded half-window means).
     down_form : "norm" (g - |a|, insensitive to tilt) or "projection" (u_Dwn . a + g).
     gyro_bias : "start_window" estimates the gyro bias of each sequence from its start
-        window (gyro average minus earth rate in the levelled frame); "none" trusts the
-        compensation coefficients.
+        window (gyro average minus earth rate in the levelled frame); "drift" does the same
+        and lets the bias change linearly from the start to the end window by `bias_change`
+        of `measure` (found by the solver, eq. [18]); "none" trusts the compensation
+        coefficients.
     level : level the earth-rate frame C_NED^BStrt with the start window's specific force.
     coning : add the two-sample coning correction to the angle increments.
     heading_sigma_rad : uncertainty of the azimuth of the earth-rate frame C_NED^BStrt
@@ -56,6 +62,7 @@ class MeasureOptions:
     heading : "sequence" estimates and removes that azimuth error here, sequence by
         sequence; "solver" leaves it to the solver, which shares one azimuth among the
         sequences that start in the same orientation (`SequenceMeasurement.heading_z`).
+    g_sensitivity : the sensitivity includes the 9 gyro g-sensitivities (eq. [15]).
     """
 
     averaging: Averaging = "mean"
@@ -65,6 +72,13 @@ class MeasureOptions:
     coning: bool = False
     heading_sigma_rad: float = 3e-3
     heading: Literal["sequence", "solver"] = "sequence"
+    g_sensitivity: bool = False
+
+    def __post_init__(self) -> None:
+        if self.gyro_bias == "drift" and self.heading == "sequence":
+            raise ValueError("the gyro-bias drift model needs the azimuth of the earth-rate "
+                             "frame solved with the parameters (heading 'solver'): the end "
+                             "window's gyro average cannot give both")
 
 
 @dataclass(frozen=True)
@@ -72,10 +86,19 @@ class NoiseModel:
     """What a sequence's first measurement learned about its noise and sensitivity, reused
     by later passes of the iteration (they change only at second order between passes).
 
-    cov : (4, 4) measurement covariance before the azimuth term.  h : (4, 24) sensitivity.
+    cov : (4, 4) measurement covariance before the azimuth term.  h : (4, n) sensitivity
+    to the n = 24 parameters (33 with the g-sensitivities, eq. [15]).
     j_psi : (4,) effect of an azimuth error.  j_z : (3,) its effect on the end-window gyro
     average, var_z : (3,) that average's noise variance.  sig_gyro, sig_accel : (3,)
     per-sample noise std (rad, m/s).
+    cross : (4, 3) covariance of the white noise of the measurement vector with that of the
+        gyro rows (the same samples feed both).
+    df : (3,) end minus start window mean specific force in B, m/s^2: the gyro rows see
+        G df (eq. [17]).
+    j_db : (4, 3) effect of a linear bias change from the start to the end window, per
+        rad/s of change (eq. [18]).  drift_cov : (4, 4) covariance of what a random-walk
+        bias of unit intensity (1 rad^2/s^3 per axis) leaves after that linear model
+        (eq. [19]).  span_s : time between the centres of the two windows, s.
     """
 
     cov: np.ndarray
@@ -87,6 +110,13 @@ class NoiseModel:
     sig_accel: np.ndarray
     s_idx: np.ndarray  # the windows' sample indices in the data
     e_idx: np.ndarray
+    cross: np.ndarray = field(default_factory=lambda: np.zeros((4, 3)))
+    df: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    j_db: np.ndarray = field(default_factory=lambda: np.zeros((4, 3)))
+    drift_cov: np.ndarray = field(default_factory=lambda: np.zeros((4, 4)))
+    span_s: float = 0.0
+    a_z: np.ndarray | None = None  # (3, n) sensitivity of the gyro rows to the parameters
+    z_db: np.ndarray = field(default_factory=lambda: np.eye(3))  # (3, 3) ... to the change
 
 
 @dataclass(frozen=True)
@@ -99,8 +129,8 @@ class SequenceMeasurement:
     u_down : (3,) nominal down in B_Strt.  gyro_bias : (3,) rad/s, estimated from the start
         window (in the compensated frame; zero when not estimated).
     c_end : (3, 3) C_BEnd^BStrt from the gyros.
-    h : (4, 24) the model of eqs. [3]-[5] linearised about this sequence's actual motion
-        (`data_sensitivity`).
+    h : (4, n) the model of eqs. [3]-[5] linearised about this sequence's actual motion
+        (`data_sensitivity`), n = 24 or 33 with the g-sensitivities.
     quality : window noise, stillness and counts (JSON-ready).
     """
 
@@ -118,6 +148,7 @@ class SequenceMeasurement:
     quality: dict[str, Any] = field(default_factory=dict)
     noise: NoiseModel | None = field(default=None, repr=False)
     heading_z: np.ndarray | None = field(default=None, repr=False)  # (3,) rad/s, see NoiseModel
+    bias_change: np.ndarray = field(default_factory=lambda: np.zeros(3))  # (3,) rad/s [18]
 
     def as_dict(self) -> dict[str, Any]:
         return {
@@ -186,7 +217,7 @@ def _noise_std(x: np.ndarray) -> np.ndarray:
     return np.std(np.diff(x, axis=0), axis=0, ddof=1) / np.sqrt(2.0)
 
 
-def _earth_rate_bstrt(seq: Sequence, site: Site, a_s_body: np.ndarray,
+def earth_rate_bstrt(seq: Sequence, site: Site, a_s_body: np.ndarray,
                       options: MeasureOptions) -> np.ndarray:
     """w_IE^BStrt of eq. [2] with C_NED^BStrt from the fixture, levelled with the start
     window's specific force a_s_body (3,) when options.level."""
@@ -212,6 +243,7 @@ def measure(
     known_noise: tuple[np.ndarray, np.ndarray] | None = None,
     reuse: SequenceMeasurement | None = None,
     azimuth_rad: float = 0.0,
+    bias_change: np.ndarray | None = None,
 ) -> SequenceMeasurement:
     """Measure one sequence (eq. [1]) from compensated increments.
 
@@ -224,6 +256,8 @@ def measure(
     reuse : an earlier measurement of the same sequence whose noise model and sensitivity
         are taken over (the iteration's later passes), so only the measurements are redone.
     azimuth_rad : azimuth correction of the earth-rate frame (about down) found so far.
+    bias_change : (3,) rad/s, the change of the gyro bias from the start to the end window
+        found so far (gyro_bias "drift", eq. [18]); the bias is removed as a linear ramp.
     """
     g = site.g
     if reuse is not None and reuse.noise is not None:  # same data, same windows
@@ -250,21 +284,30 @@ def measure(
     c_ned_b_nom = (site.c_f_ned() @ seq.c_b_f_start()).T  # C_NED^BStrt from the fixture
     u_nom = c_ned_b_nom @ np.array([0.0, 0.0, 1.0])
     u_meas = -a_s_body / np.linalg.norm(a_s_body)
-    w_ie = _earth_rate_bstrt(seq, site, a_s_body, options)  # w_IE^BStrt, eq. [2]
+    w_ie = earth_rate_bstrt(seq, site, a_s_body, options)  # w_IE^BStrt, eq. [2]
     if azimuth_rad:
         w_ie = axis_angle(u_meas if options.level else u_nom, azimuth_rad) @ w_ie
-    bias_from_start = options.gyro_bias == "start_window"
+    bias_from_start = options.gyro_bias != "none"
     start_bias = dth[s_loc].sum(axis=0) / t_s - w_ie  # what the start window shows
     bias = start_bias if bias_from_start else np.zeros(3)
+    w_s = window_weights(s_loc.size, options.averaging)
+    w_e = window_weights(e_loc.size, options.averaging)
+    # The linear bias ramp of the drift model [18]: 0 at the start window's centre, 1 at the
+    # end window's (the centres weighted as the windows are averaged).
+    t_mid = tt - 0.5 * dt_all
+    t_sc, t_ec = float(w_s @ t_mid[s_loc]), float(w_e @ t_mid[e_loc])
+    lam = (t_mid - t_sc) / (t_ec - t_sc)
+    d_bias = (np.zeros(3) if bias_change is None or options.gyro_bias != "drift"
+              else np.asarray(bias_change, dtype=float))
     dth_c = dth - np.outer(dt_all, bias)
+    if d_bias.any():
+        dth_c = dth_c - np.outer(dt_all * lam, d_bias)
 
     # Attitude, eq. [2], and the specific force of both windows in the start frame.
     att = Attitude(dth_c, tt, t_start, w_ie, coning=options.coning)
     c_s = att.matrices_at_middles(s_loc)  # C_B^BStrt where the windows are
     c_e = att.matrices_at_middles(e_loc)
     c_end_att = att.matrix_at_end(int(e_loc[0]))  # C_BEnd^BStrt at the end window start
-    w_s = window_weights(s_loc.size, options.averaging)
-    w_e = window_weights(e_loc.size, options.averaging)
     f_s = dvv[s_loc] / dt_all[s_loc, None]
     f_e = dvv[e_loc] / dt_all[e_loc, None]
     a_s = weighted_rotate(w_s, c_s, f_s)  # analytic-platform window averages
@@ -294,18 +337,40 @@ def measure(
             sig_g, sig_a = (np.broadcast_to(np.asarray(x, dtype=float), (3,)) for x in known_noise)
         block = max(1, int(SUM_BLOCK_S / dt_mean))
         ts = TrajectorySums.build(att, dth_c, dvv / dt_all[:, None], s_loc, e_loc, w_s, w_e,
-                                  dt_all, block)
+                                  dt_all, block, lam=lam, t_mid=t_mid, dtheta_abs=dth)
         cov = noise_covariance(ts, sig_g, sig_a / dt_mean, u, h, g, bias_from_start)
         cov = cov + np.eye(4) * model_floor_mps2**2
         var_z = sig_g**2 * (1.0 / s_loc.size + 1.0 / e_loc.size) / dt_mean**2
+        j_db, drift_cov = drift_model(ts, u, h, g)
+        df = dvv[e_loc].sum(axis=0) / float(np.sum(dt_all[e_loc])) - a_s_body
+        phi = attitude_sensitivity(ts, bias_from_start, options.g_sensitivity)
+        accel_sums = accel_window_sensitivity(ts)
+        h_data = data_sensitivity(ts, u, h, g, bias_from_start, options.g_sensitivity, phi,
+                                  accel_sums)
+        j_z = ((c_e.mean(axis=0).T - np.eye(3)) @ np.cross(u, w_ie)
+               + c_e.mean(axis=0).T @ np.cross(heading_attitude(ts, u, w_ie, bias_from_start),
+                                               w_ie))
+        a_z = gyro_row_sensitivity(phi, c_e.mean(axis=0), w_ie, df, ts.e_abs - ts.s_abs)
+        if options.level:  # accelerometer errors tilt the levelled earth-rate frame
+            t_vec, t_z = levelling_sensitivity(accel_sums[0], ts, u, h, g, w_ie,
+                                               c_e.mean(axis=0), bias_from_start,
+                                               h_data.shape[1])
+            h_data, a_z = h_data + t_vec, a_z + t_z
         nm = NoiseModel(
             cov=cov,
-            h=data_sensitivity(ts, u, h, g, bias_from_start),
+            h=h_data,
             j_psi=heading_sensitivity(ts, u, h, g, w_ie, bias_from_start),
-            j_z=(c_e.mean(axis=0).T - np.eye(3)) @ np.cross(u, w_ie),
+            # The gyro rows see an azimuth error directly and through the attitude error
+            # it leaves by the end window (C_End^T (phi x w_IE), see gyro_row_sensitivity).
+            j_z=j_z,
             var_z=var_z + HEADING_RATE_FLOOR_RADPS**2,
             sig_gyro=np.asarray(sig_g), sig_accel=np.asarray(sig_a),
             s_idx=s_idx, e_idx=e_idx,
+            cross=gyro_row_cross_covariance(ts, sig_g, u, h, g, bias_from_start, dt_mean),
+            df=df, j_db=j_db, drift_cov=drift_cov, span_s=t_ec - t_sc,
+            a_z=a_z,
+            z_db=np.eye(3) - c_e.mean(axis=0).T @ skew(w_ie) @ (ts.w_ldt @ ts.c.reshape(-1, 9)
+                                                                 ).reshape(3, 3),
         )
 
     # Azimuth of the earth-rate frame (levelling fixes only its tilt): estimated from the
@@ -313,9 +378,10 @@ def measure(
     psi, var_psi = 0.0, options.heading_sigma_rad**2
     z = np.zeros(3)
     if options.gyro_bias != "none" and var_psi > 0:
-        # The end window's rate less the start window's bias shows the earth-rate error.
+        # The end window's rate less the start window's bias shows the earth-rate error,
+        # the bias change and the g-sensitivity (eq. [17]); less the change found so far.
         w_end = dth[e_loc].sum(axis=0) / float(np.sum(dt_all[e_loc])) - start_bias
-        z = w_end - c_e.mean(axis=0).T @ w_ie
+        z = w_end - c_e.mean(axis=0).T @ w_ie - d_bias
         if options.heading == "sequence":
             info = float(np.sum(nm.j_z**2 / nm.var_z)) + 1.0 / var_psi
             psi = float(np.sum(nm.j_z * z / nm.var_z)) / info
@@ -348,11 +414,12 @@ def measure(
         "heading_error_rad": psi,
         "start_window_gyro_bias_radps": start_bias.tolist(),
         "heading_sigma_rad": float(np.sqrt(var_psi)),
+        "gyro_bias_change_radps": d_bias.tolist(),
     }
     return SequenceMeasurement(
         key=key, sequence_id=seq.id, dA_H=dA_H, down_start=down_s, down_end=down_e,
         vector=vector, cov=cov, u_down=u_model, gyro_bias=bias, c_end=c_end_att,
-        h=nm.h, quality=quality, noise=nm, heading_z=z,
+        h=nm.h, quality=quality, noise=nm, heading_z=z, bias_change=d_bias,
     )
 
 
@@ -372,6 +439,12 @@ class TrajectorySums:
     W_k |dtheta_k|.  s_f, s_af, s_1 (e_f, e_af, e_1) : start (end) window sums of w_k f_k,
     w_k |f_k| and w_k, f being the specific force in B.  t_s : start window length, s;
     n_s : its sample count; s_sum, s_abs : (3,) its mean rate and mean |rate| of the gyros.
+    w_dv : (M, 3) sums of W_k dv_k (dv = f dt).  s_fmean : (3,) the start window's mean
+    specific force, m/s^2.  w_ldt : (M,) sums of W_k lambda_k dt_k, lambda the bias ramp of
+    eq. [18].  w_in_e : (M,) sums of W_k over the end window.  t : (M,) mean time of each
+    block, s.  n_e : the end window's sample count.  e_abs : (3,) the end window's mean
+    |rate| of the gyros (s_abs likewise for the start window), from the increments whose
+    signs the asymmetry compensation sees.
     """
 
     c: np.ndarray
@@ -393,6 +466,13 @@ class TrajectorySums:
     n_s: int
     s_sum: np.ndarray
     s_abs: np.ndarray
+    w_dv: np.ndarray
+    s_fmean: np.ndarray
+    w_ldt: np.ndarray
+    w_in_e: np.ndarray
+    t: np.ndarray
+    n_e: int
+    e_abs: np.ndarray
 
     @classmethod
     def build(
@@ -406,25 +486,39 @@ class TrajectorySums:
         w_e: np.ndarray,
         dt: np.ndarray,
         block: int,
+        lam: np.ndarray | None = None,
+        t_mid: np.ndarray | None = None,
+        dtheta_abs: np.ndarray | None = None,
     ) -> TrajectorySums:
         """From the sequence's attitude, its increments dtheta (N, 3),
-        specific force f (N, 3), the window indices and weights and dt (N,)."""
+        specific force f (N, 3), the window indices and weights and dt (N,); lam (N,) is
+        the bias ramp of eq. [18] and t_mid (N,) the middle time of each increment, s
+        (both default to a ramp and times built from dt). dtheta_abs (N, 3): the
+        increments whose signs the asymmetry compensation sees (the compensated data
+        before the sequence's own bias is removed; default dtheta)."""
         n = dtheta.shape[0]
         big_w = _window_weight_vector(n, s_loc, e_loc, w_s, w_e)
         m = -(-n // block)
         bins = np.arange(n) // block
+        if t_mid is None:
+            t_mid = np.cumsum(dt) - 0.5 * dt
+        if lam is None:
+            t_sc, t_ec = float(w_s @ t_mid[s_loc]), float(w_e @ t_mid[e_loc])
+            lam = (t_mid - t_sc) / (t_ec - t_sc)
 
         def binsum(rows: list[np.ndarray], at: np.ndarray | None = None) -> np.ndarray:
             where = bins if at is None else bins[at]
             return np.array([np.bincount(where, weights=r, minlength=m) for r in rows])
 
-        abs_dth = np.abs(dtheta)
-        full = binsum([big_w, big_w**2, big_w * dt,
-                       *(big_w * dtheta.T), *(big_w * abs_dth.T)])
+        abs_dth = np.abs(dtheta if dtheta_abs is None else dtheta_abs)
+        wdt = big_w * dt
+        full = binsum([big_w, big_w**2, wdt,
+                       *(big_w * dtheta.T), *(big_w * abs_dth.T), *(wdt * f.T), wdt * lam,
+                       t_mid, np.ones(n)])
         fs, fas = f[s_loc].T, np.abs(f[s_loc]).T
         start = binsum([big_w[s_loc], w_s**2, *(w_s * fs), *(w_s * fas), w_s], s_loc)
         fe, fae = f[e_loc].T, np.abs(f[e_loc]).T
-        end = binsum([w_e**2, *(w_e * fe), *(w_e * fae), w_e], e_loc)
+        end = binsum([w_e**2, *(w_e * fe), *(w_e * fae), w_e, big_w[e_loc]], e_loc)
         centre = np.minimum(np.arange(m) * block + block // 2, n - 1)
         t_s = float(np.sum(dt[s_loc]))
         return cls(
@@ -434,6 +528,9 @@ class TrajectorySums:
             e2=end[0], e_f=end[1:4].T, e_af=end[4:7].T, e_1=end[7],
             t_s=t_s, n_s=int(s_loc.size),
             s_sum=dtheta[s_loc].sum(axis=0) / t_s, s_abs=abs_dth[s_loc].sum(axis=0) / t_s,
+            w_dv=full[9:12].T, s_fmean=(f[s_loc] * dt[s_loc, None]).sum(axis=0) / t_s,
+            w_ldt=full[12], w_in_e=end[8], t=full[13] / full[14], n_e=int(e_loc.size),
+            e_abs=abs_dth[e_loc].sum(axis=0) / float(np.sum(dt[e_loc])),
         )
 
 
@@ -469,6 +566,27 @@ def noise_covariance(
     j_e = np.vstack([h @ proj, np.zeros((1, 3)), u[None, :]])
     j_phi = np.vstack([g * (h @ skew(u)), np.zeros((2, 3))])
     return j_s @ cov_as @ j_s.T + j_e @ cov_ae @ j_e.T + j_phi @ cov_phi @ j_phi.T
+
+
+def gyro_row_cross_covariance(
+    ts: TrajectorySums, sig_gyro: np.ndarray, u: np.ndarray, h: np.ndarray, g: float,
+    bias_from_start: bool, dt: float,
+) -> np.ndarray:
+    """Covariance (4, 3) of the measurement vector's white noise with that of the gyro rows
+    z = (end-window mean rate) - (start-window mean rate), which share their samples.
+
+    The attitude noise is sum_k M_k n_k (see `noise_covariance`) and z = sum_k c_k n_k with
+    c_k = 1 / T_E in the end window and -1 / T_S in the start window, so the covariance is
+    sum_k M_k diag(sig^2) c_k.
+    """
+    c = ts.c
+    sg2 = np.asarray(sig_gyro, dtype=float) ** 2
+    t_e = ts.n_e * dt
+    m = weighted_sum(ts.w_in_e, c) / t_e - weighted_sum(ts.w_in_s, c) / ts.t_s
+    if bias_from_start:
+        m = m + (ts.n_s / ts.t_s**2) * weighted_sum(ts.wdt, c)
+    j_phi = np.vstack([g * (h @ skew(u)), np.zeros((2, 3))])
+    return j_phi @ (m * sg2)
 
 
 def weighted_sum(w: np.ndarray, c: np.ndarray) -> np.ndarray:
@@ -517,9 +635,12 @@ def _window_weight_vector(n: int, s_loc: np.ndarray, e_loc: np.ndarray, w_s: np.
 
 
 def data_sensitivity(
-    ts: TrajectorySums, u: np.ndarray, h: np.ndarray, g: float, bias_from_start: bool
+    ts: TrajectorySums, u: np.ndarray, h: np.ndarray, g: float, bias_from_start: bool,
+    g_sensitivity: bool = False, phi: np.ndarray | None = None,
+    accel: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> np.ndarray:
-    """d(measurement vector)/d(parameters), shape (4, 24), about the actual motion.
+    """d(measurement vector)/d(parameters), shape (4, 24), about the actual motion (4, 33)
+    with g_sensitivity: the 9 gyro g-sensitivities after the 24, eq. [15].
 
     The same first-order model as eqs. [3]-[5], but evaluated on the measured trajectory
     instead of the nominal one: a residual gyro error E acting on increment k tilts the
@@ -529,52 +650,108 @@ def data_sensitivity(
     changes each window average by sum w_k C_k L f_k (eq. [4]). With nominal motion this
     reproduces `model.sequence_sensitivity`; with real fixture errors it stays exact to
     first order, which is what lets the iteration converge to the micro-radian level.
+    A residual g-sensitivity G acts on increment k as G dv_k, less what the start-window
+    bias absorbs (G times that window's mean specific force), eq. [15].
+    phi, accel : `attitude_sensitivity` and `accel_window_sensitivity` when already known.
     """
+    if phi is None:
+        phi = attitude_sensitivity(ts, bias_from_start, g_sensitivity)
+    da_s, da_e = accel if accel is not None else accel_window_sensitivity(ts)
+    proj = h @ (np.eye(3) - np.outer(u, u))  # (2, 3): horizontal components
+    gux = g * (h @ skew(u))  # (2, 3): g u x phi, horizontal components
+    out = np.zeros((4, phi.shape[1]))
+    out[:2] = gux @ phi
+    out[:2, :N_PARAMS] += proj @ (da_e - da_s)
+    out[2, :N_PARAMS] += u @ da_s
+    out[3, :N_PARAMS] += u @ da_e
+    return out
+
+
+def _unit_errors() -> tuple[ErrorMatrices, ...]:
+    return tuple(ErrorMatrices.from_vector(np.eye(N_PARAMS)[j]) for j in range(N_PARAMS))
+
+
+#: The error matrices of each of the 24 parameters at unit value, PARAM_NAMES order.
+UNIT_ERRORS: tuple[ErrorMatrices, ...] = _unit_errors()
+
+
+def accel_window_sensitivity(ts: TrajectorySums) -> tuple[np.ndarray, np.ndarray]:
+    """(da_s, da_e), each (3, 24): the change of the start and end window averages of the
+    specific force in B_Strt per unit of each parameter, eq. [4] about the actual motion
+    (window averages of C_k L f_k, of C_k diag(asym) |f_k| and of C_k l_bias); zero for
+    the gyro parameters."""
+    c = ts.c
+    vs, vsa, vsb = outer_sum(c, ts.s_f), diag_sum(c, ts.s_af), weighted_sum(ts.s_1, c)
+    ve, vea, veb = outer_sum(c, ts.e_f), diag_sum(c, ts.e_af), weighted_sum(ts.e_1, c)
+    da_s, da_e = np.zeros((3, N_PARAMS)), np.zeros((3, N_PARAMS))
+    for j, (name, em) in enumerate(zip(PARAM_NAMES, UNIT_ERRORS, strict=True)):
+        if name in ("lx", "ly", "lz"):
+            da_s[:, j], da_e[:, j] = vsb @ em.l_bias, veb @ em.l_bias
+        elif name[0] == "l" and len(name) == 4:
+            asym = np.diag(em.l_asym)
+            da_s[:, j], da_e[:, j] = vsa @ asym, vea @ asym
+        elif name[0] in "lm":
+            e = em.l_lin + em.l_mis
+            da_s[:, j] = np.einsum("ab,iab->i", e, vs)
+            da_e[:, j] = np.einsum("ab,iab->i", e, ve)
+    return da_s, da_e
+
+
+def attitude_sensitivity(ts: TrajectorySums, bias_from_start: bool,
+                         g_sensitivity: bool = False) -> np.ndarray:
+    """d(phi)/d(parameters), shape (3, 24) or (3, 33): the end-minus-start window average
+    of the attitude error in B_Strt per unit of each gyro parameter (eq. [3] in sampled
+    form, less what the start-window bias absorbs; eq. [15] for G). Accelerometer columns
+    are zero."""
     c = ts.c
     # Gyro: phi for E[a, b] = 1 is sum_k W_k C_k[:, a] dtheta_k[b] (less the bias leverage).
     tg = outer_sum(c, ts.w_dth)
     tga = diag_sum(c, ts.w_adth)
+    p = weighted_sum(ts.wdt, c)
     if bias_from_start:
-        p = weighted_sum(ts.wdt, c)
         tg = tg - np.einsum("ia,b->iab", p, ts.s_sum)
         tga = tga - p * ts.s_abs[None, :]
-    # Accelerometer: window averages of C_k[:, a] f_k[b] (and |f|, and 1 for the bias).
-    vs, vsa, vsb = outer_sum(c, ts.s_f), diag_sum(c, ts.s_af), weighted_sum(ts.s_1, c)
-    ve, vea, veb = outer_sum(c, ts.e_f), diag_sum(c, ts.e_af), weighted_sum(ts.e_1, c)
-
-    proj = h @ (np.eye(3) - np.outer(u, u))  # (2, 3): horizontal components
-    gux = g * (h @ skew(u))  # (2, 3): g u x phi, horizontal components
-    out = np.zeros((4, N_PARAMS))
-
-    def gyro_col(e: np.ndarray, asym: np.ndarray | None = None) -> np.ndarray:
-        phi = np.einsum("ab,iab->i", e, tg) if asym is None else tga @ asym
-        return np.concatenate([gux @ phi, [0.0, 0.0]])
-
-    def accel_col(e: np.ndarray | None = None, asym: np.ndarray | None = None,
-                  bias: np.ndarray | None = None) -> np.ndarray:
-        if e is not None:
-            da_s, da_e = np.einsum("ab,iab->i", e, vs), np.einsum("ab,iab->i", e, ve)
-        elif asym is not None:
-            da_s, da_e = vsa @ asym, vea @ asym
+    out = np.zeros((3, len(ALL_NAMES) if g_sensitivity else N_PARAMS))
+    if g_sensitivity:  # eq. [15]: phi for G[a, b] = 1 is sum_k W_k C_k[:, a] dv_k[b]
+        tgs = outer_sum(c, ts.w_dv)
+        if bias_from_start:
+            tgs = tgs - np.einsum("ia,b->iab", p, ts.s_fmean)
+        out[:, N_PARAMS:] = tgs.reshape(3, 9)
+    for j, (name, em) in enumerate(zip(PARAM_NAMES, UNIT_ERRORS, strict=True)):
+        if name[0] not in "kn":
+            continue
+        if name[0] == "k" and len(name) == 4:
+            out[:, j] = tga @ np.diag(em.k_asym)
         else:
-            da_s, da_e = vsb @ bias, veb @ bias
-        return np.concatenate([proj @ (da_e - da_s), [u @ da_s, u @ da_e]])
+            out[:, j] = np.einsum("ab,iab->i", em.k_lin + em.k_mis, tg)
+    return out
 
-    for j, name in enumerate(PARAM_NAMES):
-        unit = np.zeros(N_PARAMS)
-        unit[j] = 1.0
-        em = ErrorMatrices.from_vector(unit)
-        if name[0] == "k":
-            out[:, j] = (gyro_col(em.k_lin) if len(name) == 3
-                         else gyro_col(em.k_lin, np.diag(em.k_asym)))
-        elif name[0] == "n":
-            out[:, j] = gyro_col(em.k_mis)
-        elif name in ("lx", "ly", "lz"):
-            out[:, j] = accel_col(bias=em.l_bias)
-        elif name[0] == "l" and len(name) == 4:
-            out[:, j] = accel_col(asym=np.diag(em.l_asym))
-        else:
-            out[:, j] = accel_col(e=em.l_lin + em.l_mis)
+
+def gyro_row_sensitivity(phi: np.ndarray, c_e_mean: np.ndarray, w_ie: np.ndarray,
+                         df: np.ndarray, d_abs: np.ndarray | None = None) -> np.ndarray:
+    """d(z)/d(parameters), shape (3, n) for phi (3, n): how the gyro rows z = end-window
+    mean rate - start-window bias - C_End^T w_IE (all in B) see the residual errors.
+
+    A gyro error E (and asymmetry A) acts on the earth rate the unit senses at rest in each
+    window: E (w_End - w_Strt) + A d_abs, w_End = C_End^T w_IE and d_abs (3,) the end
+    minus start window mean of |rate| the asymmetry compensation sees (default
+    |w_End| - |w_Strt|); a g-
+    sensitivity G adds G (f_End - f_Strt) = G df (eq. [17]); and the attitude error phi
+    the errors leave by the end window (the computed C_B^BStrt is (I + (phi x)) times the
+    true one) turns the earth rate the processing removes there: C_End^T (phi x w_IE).
+    """
+    n = phi.shape[1]
+    w_s = np.asarray(w_ie, dtype=float)
+    w_e = c_e_mean.T @ w_s
+    out = -c_e_mean.T @ skew(w_s) @ phi
+    for j, (name, em) in enumerate(zip(PARAM_NAMES, UNIT_ERRORS, strict=True)):
+        if name[0] not in "kn":
+            continue
+        out[:, j] += ((em.k_lin + em.k_mis) @ (w_e - w_s)
+                      + np.diag(em.k_asym) * (np.abs(w_e) - np.abs(w_s) if d_abs is None
+                                              else d_abs))
+    if n > N_PARAMS:
+        out[:, N_PARAMS:] += np.kron(np.eye(3), np.asarray(df)[None, :])
     return out
 
 
@@ -589,9 +766,43 @@ def heading_sensitivity(
     absorbs dw in the start orientation only, so the platform drifts at (I - C(t)) dw;
     otherwise at dw. The measurement sees g u x (end minus start average of the drift).
     """
+    phi = heading_attitude(ts, u, w_ie, bias_from_start)
+    return np.concatenate([g * (h @ np.cross(u, phi)), [0.0, 0.0]])
+
+
+def levelling_sensitivity(
+    da_s: np.ndarray, ts: TrajectorySums, u: np.ndarray, h: np.ndarray, g: float,
+    w_ie: np.ndarray, c_e_mean: np.ndarray, bias_from_start: bool, n: int,
+) -> tuple[np.ndarray, np.ndarray]:
+    """What the accelerometer errors do through the levelling, shapes (4, n) and (3, n).
+
+    da_s : (3, 24) the start window's specific-force change per parameter
+    (`accel_window_sensitivity`). The start window's specific force levels the earth-rate
+    frame: an accelerometer error da there turns down by du = -(I - u u^T) da / g, i.e. the
+    frame by u x du, and the earth rate the processing removes by dw = (u x du) x w_IE.
+    That acts on the platform and on the gyro rows like an azimuth error
+    (`heading_sensitivity`), about a horizontal axis instead of down.
+    """
+    lever = np.sum(ts.wdt) * np.eye(3)
+    if bias_from_start:
+        lever = lever - weighted_sum(ts.wdt, ts.c)
+    du = -((np.eye(3) - np.outer(u, u)) @ da_s) / g  # (3, 24)
+    dw = np.cross(np.cross(u, du.T), w_ie)  # (24, 3): the removed earth rate is off by +dw
+    phi = dw @ lever.T  # (24, 3)
+    out_v, out_z = np.zeros((4, n)), np.zeros((3, n))
+    # Opposite to an azimuth correction that changes the removed rate by +dw.
+    out_v[:2, :N_PARAMS] = -g * (h @ np.cross(u, phi).T)
+    out_z[:, :N_PARAMS] = -((c_e_mean.T - np.eye(3)) @ dw.T
+                            + c_e_mean.T @ np.cross(phi, w_ie).T)
+    return out_v, out_z
+
+
+def heading_attitude(ts: TrajectorySums, u: np.ndarray, w_ie: np.ndarray,
+                     bias_from_start: bool) -> np.ndarray:
+    """The end-minus-start window average of the attitude error, (3,) rad, per rad of
+    azimuth error (see `heading_sensitivity`)."""
     dw = np.cross(u, w_ie)
     lever = np.sum(ts.wdt) * np.eye(3)
     if bias_from_start:
         lever = lever - weighted_sum(ts.wdt, ts.c)
-    phi = lever @ dw
-    return np.concatenate([g * (h @ np.cross(u, phi)), [0.0, 0.0]])
+    return lever @ dw

@@ -102,7 +102,9 @@ def predict(
     errors : {parameter name: value}, SI units (SRT-MATH.md section 5); missing are zero.
     g : plumb-bob gravity, m/s^2.
     """
-    return predict_matrices(seq, ErrorMatrices.from_dict(errors), g)
+    # The g-sensitivities are not part of this timing-free model (their effect depends on
+    # how long each turn takes): vector_from_dict rejects their names here.
+    return predict_matrices(seq, ErrorMatrices.from_vector(vector_from_dict(errors)), g)
 
 
 def measurement_vector(m: Measurement, u_down: np.ndarray) -> np.ndarray:

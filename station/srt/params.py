@@ -1,14 +1,17 @@
-"""The 24 SRT error parameters: names, groups, units and their error matrices.
+"""The 24 SRT error parameters and the optional gyro g-sensitivity: names, groups, units
+and their error matrices.
 
-SRT-MATH.md section 5, equations [6]-[11]. B is the MARS frame, so the gyro
+docs/srt-math.md section 5, equations [6]-[11]. B is the MARS frame, so the gyro
 misalignment matrix is symmetric: k_ij = k_ji = nu_ij / 2 [10]; the accelerometer
-misalignments relative to MARS are l_ij = mu_ij [11].
+misalignments relative to MARS are l_ij = mu_ij [11]. The gyro g-sensitivity G (9
+parameters `gxx` ... `gzz`, row = gyro axis, column = specific-force axis, rad/s per m/s^2)
+adds G f to the gyro output (docs/srt-math-extensions.md eq. [15]).
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -27,6 +30,16 @@ PARAM_NAMES: tuple[str, ...] = (
 
 N_PARAMS = len(PARAM_NAMES)
 INDEX: dict[str, int] = {name: i for i, name in enumerate(PARAM_NAMES)}
+
+#: The gyro g-sensitivity matrix G, row-major: g<gyro axis><specific-force axis> [15].
+G_NAMES: tuple[str, ...] = ("gxx", "gxy", "gxz", "gyx", "gyy", "gyz", "gzx", "gzy", "gzz")
+#: The 24 SRT parameters followed by the 9 g-sensitivities: the estimated vector when the
+#: g-sensitivity group is switched on (its first 24 entries are always PARAM_NAMES).
+ALL_NAMES: tuple[str, ...] = PARAM_NAMES + G_NAMES
+ALL_INDEX: dict[str, int] = {name: i for i, name in enumerate(ALL_NAMES)}
+
+#: rad/s per m/s^2 of one deg/h/g: (pi / 180) / 3600 / G0.
+DEG_H_G = np.pi / 180.0 / 3600.0 / G0
 
 
 @dataclass(frozen=True)
@@ -53,36 +66,54 @@ GROUPS: tuple[ParamGroup, ...] = (
     ParamGroup("accel_bias", "accel bias", ("lx", "ly", "lz"), "m/s^2", "ug", 1e-6 * G0),
 )  # fmt: skip
 
-GROUP_OF: dict[str, ParamGroup] = {n: g for g in GROUPS for n in g.names}
+#: The optional gyro g-sensitivity group (not among GROUPS, which are the 24 of Table 1).
+GSENS_GROUP = ParamGroup("gyro_gsens", "gyro g-sensitivity", G_NAMES, "rad/s/(m/s^2)",
+                         "deg/h/g", DEG_H_G)
+ALL_GROUPS: tuple[ParamGroup, ...] = (*GROUPS, GSENS_GROUP)
+
+GROUP_OF: dict[str, ParamGroup] = {n: g for g in ALL_GROUPS for n in g.names}
 
 #: Per-parameter scale that turns an SI value into ppm / micro-radian / micro-g.
 DISPLAY_SCALE = np.array([GROUP_OF[n].display_scale for n in PARAM_NAMES])
+#: The same for ALL_NAMES (g-sensitivities in deg/h/g).
+ALL_DISPLAY_SCALE = np.array([GROUP_OF[n].display_scale for n in ALL_NAMES])
+
+
+def names_for(g_sensitivity: bool) -> tuple[str, ...]:
+    """The estimated parameter names: PARAM_NAMES, plus G_NAMES when g_sensitivity."""
+    return ALL_NAMES if g_sensitivity else PARAM_NAMES
 
 _AXES = "xyz"
 
 
-def vector_from_dict(errors: Mapping[str, float] | None) -> np.ndarray:
-    """Parameter vector, shape (24,), in PARAM_NAMES order; missing names are zero.
+def vector_from_dict(errors: Mapping[str, float] | None,
+                     names: tuple[str, ...] = PARAM_NAMES) -> np.ndarray:
+    """Parameter vector, shape (len(names),), in `names` order (default the 24
+    PARAM_NAMES; ALL_NAMES adds the g-sensitivities); missing names are zero.
 
     Raises ValueError naming any unknown parameter.
     """
-    x = np.zeros(N_PARAMS)
+    x = np.zeros(len(names))
     if not errors:
         return x
-    unknown = [k for k in errors if k not in INDEX]
+    index = {n: i for i, n in enumerate(names)}
+    unknown = [k for k in errors if k not in index]
     if unknown:
         raise ValueError(
             f"unknown SRT parameter(s) {', '.join(sorted(unknown))}; "
-            f"known names are {' '.join(PARAM_NAMES)}"
+            f"known names are {' '.join(names)}"
         )
     for name, value in errors.items():
-        x[INDEX[name]] = float(value)
+        x[index[name]] = float(value)
     return x
 
 
 def dict_from_vector(x: np.ndarray) -> dict[str, float]:
-    """Inverse of vector_from_dict: {name: float} in PARAM_NAMES order."""
-    return {name: float(v) for name, v in zip(PARAM_NAMES, np.asarray(x, dtype=float), strict=True)}
+    """Inverse of vector_from_dict: {name: float} in PARAM_NAMES order (ALL_NAMES order for
+    a vector of 33)."""
+    x = np.asarray(x, dtype=float)
+    names = ALL_NAMES if x.size == len(ALL_NAMES) else PARAM_NAMES
+    return {name: float(v) for name, v in zip(names, x, strict=True)}
 
 
 @dataclass(frozen=True)
@@ -100,11 +131,16 @@ class ErrorMatrices:
     l_asym: np.ndarray  # (3, 3) diagonal
     l_mis: np.ndarray  # (3, 3) zero diagonal, l_ij = mu_ij
     l_bias: np.ndarray  # (3,) m/s^2
+    g_sens: np.ndarray = field(default_factory=lambda: np.zeros((3, 3)))  # (3, 3) [15]
 
     @classmethod
     def from_vector(cls, x: np.ndarray) -> ErrorMatrices:
+        """From a vector of the 24 PARAM_NAMES, or of the 33 ALL_NAMES (with G)."""
         x = np.asarray(x, dtype=float)
-        p = {name: x[i] for i, name in enumerate(PARAM_NAMES)}
+        if x.size not in (N_PARAMS, len(ALL_NAMES)):
+            raise ValueError(f"a parameter vector has {N_PARAMS} or {len(ALL_NAMES)} "
+                             f"entries, not {x.size}")
+        p = {name: x[i] for i, name in enumerate(ALL_NAMES[: x.size])}
         k_mis = np.zeros((3, 3))
         for a, b in ("xy", "yz", "zx"):
             i, j = _AXES.index(a), _AXES.index(b)
@@ -122,8 +158,11 @@ class ErrorMatrices:
             l_asym=np.diag([p["lxxx"], p["lyyy"], p["lzzz"]]),
             l_mis=l_mis,
             l_bias=np.array([p["lx"], p["ly"], p["lz"]]),
+            g_sens=(x[N_PARAMS:].reshape(3, 3).copy() if x.size > N_PARAMS
+                    else np.zeros((3, 3))),
         )
 
     @classmethod
     def from_dict(cls, errors: Mapping[str, float] | None) -> ErrorMatrices:
-        return cls.from_vector(vector_from_dict(errors))
+        """From {name: value}; g-sensitivity names are accepted too."""
+        return cls.from_vector(vector_from_dict(errors, ALL_NAMES))

@@ -9,7 +9,7 @@ the update is negligible. Arrays in, results out; no I/O.
 from __future__ import annotations
 
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from collections.abc import Sequence as SeqType
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
@@ -20,15 +20,34 @@ from threadpoolctl import threadpool_limits
 
 from station.srt.compensation import CoefficientSet
 from station.srt.earth import Site
+from station.srt.gyro_bias import SequenceTiming
 from station.srt.measurements import (
     MeasureOptions,
     SequenceMeasurement,
+    earth_rate_bstrt,
     measure,
+    window_indices,
 )
-from station.srt.model import sequence_sensitivity
-from station.srt.params import DISPLAY_SCALE, PARAM_NAMES
+from station.srt.noise import NoiseFigures, noise_figures
+from station.srt.observability import (
+    OBSERVABILITY_TOL,
+    Observability,
+    held_prior_sigma,
+    structural,
+)
+from station.srt.params import ALL_NAMES, GROUP_OF, names_for
 from station.srt.sequences import Sequence
-from station.srt.solver import Solution, solve
+from station.srt.solver import Solution
+from station.srt.system import (
+    FIRST_PASS_DRIFT_Q,
+    HeadingModel,
+    RunModel,
+    drift_from_gyro_rows,
+    next_linearisation,
+    orientation_key,
+    solve_measurements,
+    variance_components,
+)
 
 ProgressFn = Callable[[float, str], None]
 
@@ -57,11 +76,14 @@ class ProcessingOptions:
     """Settings of the computation.
 
     max_iterations : re-processing passes at most (1 = the linear method alone).
-    tolerance : stop when the largest update is below this many ppm / urad / ug.
+    tolerance : stop when the largest update is below this many ppm / urad / ug (deg/h/g).
     model_floor_mps2 : floor on every measurement's noise (what the model leaves out).
     alpha : significance level of the residual chi-square check.
-    gyro_bias : "start_window" estimates each sequence's gyro bias from its own start
-        window; "none" trusts the coefficients.
+    gyro_bias : "drift" estimates each sequence's gyro bias from its start window and lets
+        it change linearly to the end window, the change solved with the parameters under
+        a random-walk prior whose intensity comes from the run's own bias changes
+        (docs/srt-math-extensions.md eqs. [18]-[20]); "start_window" keeps the start
+        window's bias for the whole sequence; "none" trusts the coefficients.
     heading : "orientation" solves for one azimuth error of the earth-rate frame per start
         orientation of the fixture (sequences starting at the same angles share the
         fixture heading, mounting and axis angle errors), from all their gyro windows and
@@ -69,6 +91,11 @@ class ProcessingOptions:
     sensitivity : "data" linearises eqs. [3]-[5] about each sequence's measured motion
         (`measurements.data_sensitivity`); "nominal" uses the seed's model on the nominal
         Table 1 geometry (`model.sequence_sensitivity`), the plain linear method.
+    g_sensitivity : also estimate the 9 gyro g-sensitivities (eq. [15]).
+    held_prior_sigma : prior one-sigma (SI) of parameters the sequences cannot separate,
+        by name; missing names take `observability.DEFAULT_HELD_PRIOR_DISPLAY` [21].
+    birge : scale the sigmas by the Birge ratio when the chi-square check fails [22].
+    observability_tol : relative singular-value tolerance of the structural decision.
     """
 
     measure: MeasureOptions = field(default_factory=MeasureOptions)
@@ -77,16 +104,44 @@ class ProcessingOptions:
     model_floor_mps2: float = 2e-7
     alpha: float = 1e-3
     sensitivity: Literal["data", "nominal"] = "data"
-    gyro_bias: Literal["start_window", "none"] = "start_window"
+    gyro_bias: Literal["drift", "start_window", "none"] = "drift"
     heading: Literal["orientation", "sequence"] = "orientation"
+    g_sensitivity: bool = False
+    held_prior_sigma: Mapping[str, float] | None = None
+    birge: bool = True
+    observability_tol: float = OBSERVABILITY_TOL
+
+    def __post_init__(self) -> None:
+        if self.max_iterations < 1:
+            raise ValueError("max_iterations must be at least 1")
+        if self.gyro_bias == "drift" and (self.heading != "orientation"
+                                          or self.measure.heading_sigma_rad <= 0):
+            raise ValueError("gyro bias 'drift' needs the azimuth solved per orientation "
+                             "(heading 'orientation'); use gyro bias 'start_window' with "
+                             "heading 'sequence'")
+        if self.g_sensitivity and self.sensitivity == "nominal":
+            raise ValueError("the g-sensitivities need the data sensitivity (the nominal "
+                             "model has no time line)")
+        if self.held_prior_sigma:
+            unknown = sorted(set(self.held_prior_sigma) - set(ALL_NAMES))
+            if unknown:
+                raise ValueError(f"unknown parameter(s) in held_prior_sigma: "
+                                 f"{', '.join(unknown)}")
 
 
 @dataclass(frozen=True)
 class ProcessResult:
     """Outcome of processing one run.
 
-    errors / sigma : {name: value} of the 24 parameters, SI, errors of the raw data.
+    errors / sigma : {name: value} of the 24 parameters (33 with the g-sensitivities), SI,
+        errors of the raw data; sigma None for a parameter held at the input coefficients
+        (named in `fixed`, reported as `unobservable`).
     coefficients : the compensation that removes them (with the mean gyro bias).
+    stop_reason : why the iteration stopped, in words.
+    sigma_scale : the factor the sigmas' noise part was scaled by (Birge ratio, or 1).
+    observability : the structural decision (held parameters, confounded combinations).
+    noise : the unit's noise figures from the stationary windows (None if not computed).
+    gyro_drift_q : random-walk intensity of the gyro bias found in the run, rad^2/s^3.
     """
 
     errors: dict[str, float]
@@ -105,22 +160,46 @@ class ProcessResult:
     coefficients: CoefficientSet
     update_history: tuple[float, ...]
     gyro_bias_mode: str = "start_window"
+    stop_reason: str = ""
+    sigma_scale: float = 1.0
+    birge_ratio: float = 1.0
+    observability: Observability | None = None
+    noise: NoiseFigures | None = None
+    gyro_drift_q: float = 0.0
+    g_sensitivity: bool = False
+    held_prior_sigma: dict[str, float] = field(default_factory=dict)
 
     def as_dict(self) -> dict[str, Any]:
-        """The INTERFACES.md section 2 object (plus extra fields)."""
+        """The docs/formats.md `process --json` object (plus extra fields)."""
+        confounded = ([c.as_dict() for c in self.observability.confounded]
+                      if self.observability is not None else [])
         return {
             "errors": self.errors,
             "sigma": self.sigma,
             "gyro_bias_radps": self.gyro_bias_radps,
             "iterations": self.iterations,
             "converged": self.converged,
+            "stop_reason": self.stop_reason,
             "residual_rms_mps2": self.residual_rms_mps2,
             "chi2": self.chi2,
             "dof": self.dof,
             "p_value": self.p_value,
             "consistent": self.consistent,
+            "birge_ratio": self.birge_ratio,
+            "sigma_scale": self.sigma_scale,
             "unobservable": list(self.fixed),
+            "confounded": confounded,
+            "held_prior_sigma": self.held_prior_sigma,
+            "observability": (self.observability.as_dict()
+                              if self.observability is not None else None),
+            "g_sensitivity": self.g_sensitivity,
             "gyro_bias_mode": self.gyro_bias_mode,
+            "gyro_drift": {
+                "intensity_rad2ps3": self.gyro_drift_q,
+                "rate_random_walk_deg_h_rt_h": float(np.sqrt(self.gyro_drift_q)
+                                                     * 180.0 / np.pi * 3600.0 * 60.0),
+            },
+            "noise": self.noise.as_dict() if self.noise is not None else None,
             "sequences": [
                 {**m.as_dict(), "residual_mps2": self.residuals[m.key]} for m in self.measurements
             ],
@@ -135,18 +214,29 @@ def measure_sequence(
     coefficients: CoefficientSet | None = None,
     reuse: SequenceMeasurement | None = None,
     azimuth_rad: float = 0.0,
+    bias_change: np.ndarray | None = None,
 ) -> SequenceMeasurement:
     """Measurements of one sequence (eq. [1]) after compensation with `coefficients`.
 
     reuse : this sequence's measurement from an earlier pass: its noise model and
         sensitivity are kept and only the measurements are recomputed.
+    bias_change : (3,) rad/s, the gyro-bias change over the sequence found so far [18].
     """
     options = options or ProcessingOptions()
     dtheta, dv = _compensated(data, coefficients)
     return measure(
         data.key, data.spec, data.t, dtheta, dv, data.start_window_s, data.end_window_s, site,
-        options.measure, options.model_floor_mps2, reuse=reuse, azimuth_rad=azimuth_rad,
+        _measure_options(options), options.model_floor_mps2, reuse=reuse,
+        azimuth_rad=azimuth_rad, bias_change=bias_change,
     )
+
+
+def _measure_options(options: ProcessingOptions) -> MeasureOptions:
+    """The per-sequence options that follow from the run-level ones."""
+    heading = ("solver" if options.heading == "orientation"
+               and options.measure.heading_sigma_rad > 0 else "sequence")
+    return replace(options.measure, gyro_bias=options.gyro_bias, heading=heading,
+                   g_sensitivity=options.g_sensitivity)
 
 
 def _compensated(data: SequenceData, coefficients: CoefficientSet | None
@@ -157,62 +247,10 @@ def _compensated(data: SequenceData, coefficients: CoefficientSet | None
     return coefficients.apply(data.dtheta, data.dv, dt)
 
 
-def solve_measurements(
-    measurements: SeqType[SequenceMeasurement],
-    specs: SeqType[Sequence],
-    g: float,
-    alpha: float,
-    sensitivity: str = "data",
-    heading: HeadingModel | None = None,
-) -> Solution:
-    """Weighted least squares of the residual errors over the given measurements.
-
-    With a heading model, the azimuth errors of the earth-rate frame are solved for too,
-    one per start orientation.
-    """
-    if sensitivity == "data":
-        h = np.vstack([m.h for m in measurements])
-    else:
-        h = np.vstack([sequence_sensitivity(s, g) for s in specs])
-    y = np.concatenate([m.vector for m in measurements])
-    blocks = [m.cov for m in measurements]
-    if heading is None:
-        return solve(h, y, blocks, alpha)
-    if any(m.noise is None for m in measurements):
-        raise ValueError("a measurement has no noise model")
-    groups = sorted(set(heading.groups))
-    col = np.zeros((4 * len(measurements), len(groups)))  # one azimuth per orientation
-    a, z, var = [], [], []
-    for i, (m, key) in enumerate(zip(measurements, heading.groups, strict=True)):
-        gi = groups.index(key)
-        col[4 * i : 4 * i + 4, gi] = m.noise.j_psi  # type: ignore[union-attr]
-        if heading.gyro and m.heading_z is not None:  # what the gyro windows say of it
-            for r in range(3):
-                row = np.zeros(len(groups))
-                row[gi] = m.noise.j_z[r]  # type: ignore[union-attr]
-                a.append(row)
-                z.append(m.heading_z[r])
-                var.append(m.noise.var_z[r])  # type: ignore[union-attr]
-    rows = (np.array(a), np.array(z), np.array(var)) if a else None
-    prior = np.eye(len(groups)) * heading.sigma_rad**2
-    return solve(h, y, blocks, alpha, nuisance=col, nuisance_prior=prior, nuisance_rows=rows)
-
-
-@dataclass(frozen=True)
-class HeadingModel:
-    """Azimuth errors of the earth-rate frame solved with the parameters: `groups` names
-    the start orientation of each sequence (one unknown per distinct name), with prior
-    sigma `sigma_rad`; `gyro` adds each sequence's gyro window measurement of it."""
-
-    groups: tuple[str, ...]
-    sigma_rad: float
-    gyro: bool
-
-
-def orientation_key(spec: Sequence) -> str:
-    """Sequences with equal start angles modulo 360 deg share their start orientation."""
-    return f"{spec.inner_deg % 360.0:.3f}/{spec.outer_deg % 360.0:.3f}"
-
+#: Largest update (ppm, urad, ug) after which a pass may keep the previous pass's noise
+#: model and sensitivities: after a larger one they are evaluated again about the new
+#: coefficients (the signs the asymmetry sees and the levelling depend on them).
+RELINEARISE_ABOVE = 3000.0
 
 def process(
     sequences: SeqType[SequenceData],
@@ -250,29 +288,41 @@ def _process(
     coef = coefficients or CoefficientSet.nominal()
     g = site.g
     specs = [s.spec for s in sequences]
+    if options.gyro_bias != "none":
+        # Start from the run's mean gyro bias, so that the first pass already sees the
+        # signs of the rates the later passes see (the asymmetry acts on them).
+        coef = coef.updated(np.zeros(len(names_for(options.g_sensitivity))),
+                            _mean_start_bias(sequences, site, options, coef))
+    names = names_for(options.g_sensitivity)
+    scale = np.array([GROUP_OF[n].display_scale for n in names])
+    # What the sequences can determine, decided once on the nominal design [21].
+    obs = structural(specs, g, options.g_sensitivity, [sequence_timing(s) for s in sequences],
+                     options.observability_tol)
+    prior_sigma = held_prior_sigma(options.held_prior_sigma, names)
     history: list[float] = []
     total = options.max_iterations * len(sequences)
     done = 0
     converged = False
+    stop_reason = ""
     sol: Solution | None = None
     meas: list[SequenceMeasurement] = []
     heading = None
-    azimuth: dict[str, float] = {}  # azimuth corrections of the earth-rate frame so far
     if options.heading == "orientation" and options.measure.heading_sigma_rad > 0:
         heading = HeadingModel(tuple(orientation_key(s.spec) for s in sequences),
                                options.measure.heading_sigma_rad,
                                gyro=options.gyro_bias != "none")
-    pass_options = replace(options, measure=replace(
-        options.measure, gyro_bias=options.gyro_bias,
-        heading="solver" if heading is not None else "sequence"))
+    drift = options.gyro_bias == "drift"
+    run = RunModel(names, tuple(obs.free_index), prior_sigma**2, options.birge, drift, 0.0,
+                   {}, tuple(np.zeros(3) for _ in sequences))
     for it in range(1, options.max_iterations + 1):
         previous = meas
         # Sequences are independent and numpy releases the GIL in its array loops, so
         # they are measured on all cores; results keep the order of `sequences`.
         futures = [
-            pool.submit(measure_sequence, s, site, pass_options, coef,
-                        previous[i] if previous else None,
-                        azimuth.get(heading.groups[i], 0.0) if heading else 0.0)
+            pool.submit(measure_sequence, s, site, options, coef,
+                        previous[i] if previous and history[-1] < RELINEARISE_ABOVE else None,
+                        run.azimuth.get(heading.groups[i], 0.0) if heading else 0.0,
+                        run.bias_change[i])
             for i, s in enumerate(sequences)
         ]
         meas = []
@@ -281,43 +331,82 @@ def _process(
             done += 1
             if progress:
                 progress(done / total, f"iteration {it}: sequence {s.spec.id}")
-        sol = solve_measurements(meas, specs, g, options.alpha, options.sensitivity, heading)
-        d_bias = np.mean([m.gyro_bias for m in meas], axis=0)
-        if heading is not None:  # the next pass linearises about the azimuths found
-            assert sol.nuisance is not None
-            for key, d_psi in zip(sorted(set(heading.groups)), sol.nuisance, strict=True):
-                azimuth[key] = azimuth.get(key, 0.0) + float(d_psi)
-        coef = coef.updated(sol.x, d_bias)
-        step = float(np.max(np.abs(sol.x / DISPLAY_SCALE)))
+        # The drift intensity from what a drift-free fit leaves unexplained [20]. Not in the
+        # first pass, whose linearisation error (percent-level errors of a new unit) would
+        # pass for drift: that pass allows a generous drift instead, so that a drift the
+        # data have is not forced into the azimuths.
+        if drift and it == 1:
+            run = replace(run, drift_q=FIRST_PASS_DRIFT_Q)
+        elif drift:
+            run = replace(run, drift_q=drift_from_gyro_rows(
+                solve_measurements(meas, specs, g, options.alpha, options.sensitivity, heading,
+                                   replace(run, drift_q=0.0)), run, heading, meas))
+        sol = solve_measurements(meas, specs, g, options.alpha, options.sensitivity, heading,
+                                 run)
+        if options.birge:  # scatter beyond the noise model: extra variance [22]
+            for _ in range(2):
+                comp = variance_components(sol, run, heading, meas, options.alpha)
+                if comp == run:
+                    break
+                run = comp
+                sol = solve_measurements(meas, specs, g, options.alpha, options.sensitivity,
+                                         heading, run)
+        step = float(np.max(np.abs(sol.x / scale)))
+        if not np.isfinite(step):
+            stop_reason = f"pass {it} gave a non-finite update: stopped before applying it"
+            break
+        if len(history) >= 2 and step > 1.5 * history[-1] and step > options.tolerance:
+            stop_reason = (f"diverging: the update grew from {history[-1]:.3g} to "
+                           f"{step:.3g} (ppm, urad, ug) at pass {it}; stopped before "
+                           "applying it")
+            break
+        new_coef = coef.updated(sol.x, np.mean([m.gyro_bias for m in meas], axis=0))
+        problem = _implausible(new_coef)
+        if problem:
+            stop_reason = f"diverging: pass {it} would make {problem}; stopped before applying it"
+            break
+        coef = new_coef
         history.append(step)
+        run = next_linearisation(run, sol, heading)
         # The passes converge geometrically; from the last two steps, what further passes
         # would still change all together is step * r / (1 - r), r = step / previous.
         if step < options.tolerance:
             converged = True
+            stop_reason = (f"converged: the last update, {step:.3g}, is below the tolerance "
+                           f"{options.tolerance:g} (ppm, urad, ug)")
             break
         if len(history) >= 2 and history[-2] > 0:
             r = step / history[-2]
             if r < 0.5 and step * r / (1.0 - r) < options.tolerance:
                 converged = True
+                stop_reason = (f"converged: the updates shrink by {r:.2g} per pass, so "
+                               f"further passes would change less than {options.tolerance:g}")
                 break
     assert sol is not None
+    if not stop_reason:
+        stop_reason = (f"not converged: {options.max_iterations} pass(es), the last update "
+                       f"{history[-1]:.3g} is above the tolerance {options.tolerance:g} "
+                       "(ppm, urad, ug): allow more iterations")
     if progress:
         progress(1.0, "done")
     sigma = {
         n: (None if n in sol.fixed else float(s))
-        for n, s in zip(PARAM_NAMES, sol.sigma, strict=True)
+        for n, s in zip(names, sol.sigma, strict=True)
     }
     bias = coef.gyro_bias
-    residuals = {}
-    for i, m in enumerate(meas):
-        residuals[m.key] = [float(v) for v in sol.residuals[4 * i : 4 * i + 4]]
+    residuals, srt_rows, r0 = {}, [], 0
+    for m in meas:
+        residuals[m.key] = [float(v) for v in sol.residuals[r0 : r0 + 4]]
+        srt_rows.extend(residuals[m.key])
+        r0 += 4 + (3 if heading is not None and heading.gyro and m.heading_z is not None else 0)
+    noise = _noise_figures(sequences, meas)
     return ProcessResult(
-        errors=coef.errors(),
+        errors=coef.errors(options.g_sensitivity),
         sigma=sigma,
         gyro_bias_radps={"bx": float(bias[0]), "by": float(bias[1]), "bz": float(bias[2])},
         iterations=len(history),
         converged=converged,
-        residual_rms_mps2=sol.residual_rms,
+        residual_rms_mps2=float(np.sqrt(np.mean(np.square(srt_rows)))),
         chi2=sol.chi2,
         dof=sol.dof,
         p_value=sol.p_value,
@@ -328,4 +417,75 @@ def _process(
         coefficients=coef,
         update_history=tuple(history),
         gyro_bias_mode=options.gyro_bias,
+        stop_reason=stop_reason,
+        sigma_scale=sol.sigma_scale,
+        birge_ratio=sol.birge_ratio,
+        observability=obs,
+        noise=noise,
+        gyro_drift_q=run.drift_q,
+        g_sensitivity=options.g_sensitivity,
+        held_prior_sigma={n: float(prior_sigma[names.index(n)]) for n in sol.fixed},
     )
+
+
+def _implausible(coef: CoefficientSet) -> str:
+    """Why a coefficient set cannot be a sensor's (empty if it can): scale factors or
+    misalignments beyond 20 %, or an asymmetry too large to compensate."""
+    for what, t in (("gyro", coef.gyro), ("accelerometer", coef.accel)):
+        e = t.matrix - np.eye(3)
+        if not np.all(np.isfinite(e)) or np.max(np.abs(e)) > 0.2:
+            return f"a {what} scale factor or misalignment of {np.max(np.abs(e)):.3g}"
+        if np.max(np.abs(t.asym)) * np.linalg.norm(np.linalg.inv(t.matrix), 2) >= 0.5:
+            return f"a {what} asymmetry of {np.max(np.abs(t.asym)):.3g}"
+    return ""
+
+
+def _mean_start_bias(sequences: SeqType[SequenceData], site: Site, options: ProcessingOptions,
+                     coef: CoefficientSet) -> np.ndarray:
+    """The mean over the sequences of what each start window shows of the gyro bias (its
+    mean rate less the earth rate in the levelled frame), (3,) rad/s, after `coef`."""
+    out = []
+    for s in sequences:
+        idx = window_indices(s.t, s.start_window_s, f"sequence {s.key}: start")
+        k0 = max(int(idx[0]) - 1, 0)
+        sl = slice(k0, int(idx[-1]) + 1)
+        dt = np.diff(s.t[sl], prepend=s.t[sl][0] - (s.t[1] - s.t[0]))
+        dth, dv = coef.apply(s.dtheta[sl], s.dv[sl], dt)
+        w = idx - k0
+        t_s = float(np.sum(dt[w]))
+        a_s = dv[w].sum(axis=0) / t_s
+        w_ie = earth_rate_bstrt(s.spec, site, a_s, options.measure)
+        out.append(dth[w].sum(axis=0) / t_s - w_ie)
+    return np.mean(out, axis=0)
+
+
+def sequence_timing(data: SequenceData) -> SequenceTiming:
+    """The constant-rate time line of a recorded sequence for the nominal design: its rate,
+    window length and the time between the windows not spent turning, as dwell."""
+    rate = np.deg2rad(data.rate_dps if data.rate_dps > 0 else 30.0)
+    window = data.start_window_s[1] - data.start_window_s[0]
+    turning = sum(abs(r.theta) for r in data.spec.rotations) / rate
+    between = data.end_window_s[0] - data.start_window_s[1]
+    n = len(data.spec.rotations)
+    dwell = max(0.0, between - turning) / n
+    return SequenceTiming((float(rate),) * n, (float(dwell),) * n, float(window))
+
+
+def _noise_figures(sequences: SeqType[SequenceData], meas: SeqType[SequenceMeasurement]
+                   ) -> NoiseFigures | None:
+    """Noise figures from the raw data of every stationary window of the run."""
+    gyro, accel = [], []
+    dts = []
+    for s, m in zip(sequences, meas, strict=True):
+        if m.noise is None:
+            continue
+        for idx in (m.noise.s_idx, m.noise.e_idx):
+            gyro.append(s.dtheta[idx])
+            accel.append(s.dv[idx])
+        dts.append(float(np.median(np.diff(s.t))))
+    if not gyro:
+        return None
+    try:
+        return noise_figures(gyro, accel, float(np.median(dts)))
+    except ValueError:
+        return None

@@ -13,7 +13,14 @@ from typing import Protocol
 import numpy as np
 
 from station.sim.physics.fixture_model import FixtureTruth
-from station.sim.physics.imu_model import ImuErrors, NoiseModel, NoiseStream, apply_errors
+from station.sim.physics.imu_model import (
+    ImuErrors,
+    NoiseModel,
+    NoiseStream,
+    Quantization,
+    Quantizer,
+    apply_errors,
+)
 from station.sim.physics.kinematics import c_b_i, true_increments
 from station.srt.earth import Site
 
@@ -37,6 +44,7 @@ class PhysicsModel:
         sample_rate_hz: float,
         seed: int,
         t0: float = 0.0,
+        quantization: Quantization | None = None,
     ) -> None:
         rate = float(sample_rate_hz)
         if not (np.isfinite(rate) and rate > 0):
@@ -64,6 +72,9 @@ class PhysicsModel:
         self._reserved_until = self.t0
         self._matrices = unit.matrices()
         self._noise = NoiseStream(noise, rate, seed) if noise is not None else None
+        self.quantization = quantization
+        q = quantization or Quantization()
+        self._quant = (Quantizer(q.gyro_rad), Quantizer(q.accel_mps))
 
     @property
     def dt(self) -> float:
@@ -102,17 +113,33 @@ class PhysicsModel:
             times = self.t0 + k / self.sample_rate_hz
             self._reserved_until = float(times[-1])
         dtheta_true, dv_true = true_increments(self.site, self.fixture, times)
-        bias: np.ndarray = self.unit.gyro_bias_radps
+        gyro_bias: np.ndarray = self.unit.gyro_bias_radps
+        accel_bias: np.ndarray | None = None
         if self._noise is not None:
-            gyro_noise, accel_noise, gm = self._noise.take(n)
-            bias = bias + gm
-        dtheta, dv = apply_errors(self._matrices, bias, dtheta_true, dv_true, self.dt)
+            noise = self._noise.draw(n)
+            gyro_bias = gyro_bias + noise.gyro_bias_radps
+            accel_bias = noise.accel_bias_mps2
+        if self.unit.thermal is not None:
+            # The bias ramp at each increment's middle, time counted from t0.
+            g_t, a_t = self.unit.thermal.biases(0.5 * (times[:-1] + times[1:]) - self.t0)
+            gyro_bias = gyro_bias + g_t
+            accel_bias = a_t if accel_bias is None else accel_bias + a_t
+        dtheta, dv = apply_errors(self._matrices, gyro_bias, dtheta_true, dv_true, self.dt,
+                                  accel_bias)
         if self._noise is not None:
-            dtheta += gyro_noise
-            dv += accel_noise
+            dtheta += noise.gyro_rad
+            dv += noise.accel_mps
+        dtheta, dv = self._quant[0](dtheta), self._quant[1](dv)
         with self._lock:
             self.count += n
         return times[1:], dtheta, dv
+
+    def temperature_c(self, t: np.ndarray) -> np.ndarray:
+        """The unit's temperature at times t, degC (25 without a thermal model)."""
+        t = np.asarray(t, dtype=float)
+        if self.unit.thermal is None:
+            return np.full(t.shape, 25.0)
+        return self.unit.thermal.temperature_c(t - self.t0)
 
     def c_b_i(self, t: np.ndarray) -> np.ndarray:
         """True attitude C_B^I(t), shape (N, 3, 3) (I = E at t = 0)."""

@@ -10,7 +10,7 @@ exactly at its start window's beginning, where the attitude integration starts (
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -18,9 +18,10 @@ import numpy as np
 from station.recording import MIN_WINDOW_S, MIN_WINDOW_SAMPLES, Recording, SequenceRecord
 from station.sim.physics.fixture_model import FixtureImperfections, FixtureTruth
 from station.sim.physics.grades import grade, random_unit
-from station.sim.physics.imu_model import ImuErrors, NoiseModel
+from station.sim.physics.imu_model import ImuErrors, NoiseModel, Quantization
 from station.sim.physics.model import PhysicsModel
 from station.srt.earth import Site
+from station.srt.params import G_NAMES, vector_from_dict
 from station.srt.sequences import SEQUENCES, TABLE1_ORDER, Sequence, fixture_moves
 
 _CHUNK = 50_000  # samples per generate() call: bounds memory of the (N, 3, 3) temporaries
@@ -34,6 +35,16 @@ class ScenarioConfig:
     gyro_bias_radps : (3,) rad/s; None draws it from the grade (with `errors` given: zero).
     noise : True for the grade's noise, False for none, or an explicit NoiseModel.
     imperfections : explicit fixture errors; None draws them with `fixture_error_rad`.
+    g_sensitivity : gyro g-sensitivity G: False/None for none, True for the grade's size,
+        a number for that size in deg/h/g (each element drawn N(0, size)), or explicit SI
+        values by name (gxx ... gzz, rad/s per m/s^2).
+    accel_drift : add the grade's Gauss-Markov accelerometer bias drift to the noise (with
+        noise=False: the drift alone).
+    quantization : quantise the outputs with the residual carried: True for the grade's
+        resolution, or an explicit Quantization.
+    temperature_ramp_c : warm-up of the unit during the run, degC (time constant
+        `temperature_time_constant_s`), acting through the grade's bias temperature
+        coefficients; 0 for none.
     """
 
     grade: str = "navigation"
@@ -51,6 +62,19 @@ class ScenarioConfig:
     errors: Mapping[str, float] | None = None
     gyro_bias_radps: tuple[float, float, float] | None = None
     imperfections: FixtureImperfections | None = None
+    g_sensitivity: bool | float | Mapping[str, float] | None = None
+    accel_drift: bool = False
+    quantization: bool | Quantization = False
+    temperature_ramp_c: float = 0.0
+    temperature_time_constant_s: float = 600.0
+
+    @classmethod
+    def realistic(cls, grade_name: str = "tactical", seed: int = 0, **kw: Any) -> ScenarioConfig:
+        """Every effect of the grade at once: white noise, gyro and accelerometer drift,
+        g-sensitivity and quantisation (options in `kw` override)."""
+        opts: dict[str, Any] = {"noise": True, "g_sensitivity": True, "accel_drift": True,
+                                "quantization": True, **kw}
+        return cls(grade=grade_name, seed=seed, **opts)
 
     def __post_init__(self) -> None:
         grade(self.grade)  # validates the name
@@ -66,6 +90,17 @@ class ScenarioConfig:
             raise ValueError(f"fixture_error_rad must be >= 0, got {self.fixture_error_rad!r}")
         if not self.sequences:
             raise ValueError("at least one sequence is needed")
+        if not np.isfinite(self.temperature_ramp_c):
+            raise ValueError(f"temperature_ramp_c must be finite, got {self.temperature_ramp_c!r}")
+        gs = self.g_sensitivity
+        if isinstance(gs, Mapping):
+            unknown = sorted(set(gs) - set(G_NAMES))
+            if unknown:
+                raise ValueError(f"unknown g-sensitivity name(s) {', '.join(unknown)}: use "
+                                 + " ".join(G_NAMES))
+        elif gs is not None and not isinstance(gs, bool) and not (
+                np.isfinite(float(gs)) and float(gs) >= 0):
+            raise ValueError(f"g_sensitivity size must be >= 0 deg/h/g, got {gs!r}")
         if self.window_s < MIN_WINDOW_S or self.window_s * self.sample_rate_hz < MIN_WINDOW_SAMPLES:
             raise ValueError(
                 f"window_s {self.window_s} is too short: a recording needs windows of at least "
@@ -86,18 +121,40 @@ class ScenarioConfig:
         return tuple(out)
 
     def unit(self) -> ImuErrors:
+        g = grade(self.grade)
+        gs = self.g_sensitivity
+        size = 0.0 if gs is None or gs is False or isinstance(gs, Mapping) else (
+            g.g_sensitivity_deg_h_g if gs is True else float(gs))
+        # The grade's draws of G are unit-free normals times its size: rescale to `size`.
+        drawn = random_unit(self.grade, self.seed, g_sensitivity=True,
+                            temperature_ramp_c=self.temperature_ramp_c,
+                            temperature_time_constant_s=self.temperature_time_constant_s)
+        scale = size / g.g_sensitivity_deg_h_g if g.g_sensitivity_deg_h_g else 0.0
+        g_matrix = drawn.g_sensitivity * scale
+        if isinstance(gs, Mapping):
+            g_matrix = vector_from_dict(gs, G_NAMES).reshape(3, 3)
         if self.errors is None:
-            drawn = random_unit(self.grade, self.seed)
-            if self.gyro_bias_radps is None:
-                return drawn
-            return ImuErrors(drawn.errors, np.asarray(self.gyro_bias_radps))
+            bias = (drawn.gyro_bias_radps if self.gyro_bias_radps is None
+                    else np.asarray(self.gyro_bias_radps))
+            return ImuErrors(drawn.errors, bias, g_matrix, drawn.thermal)
         bias = np.zeros(3) if self.gyro_bias_radps is None else np.asarray(self.gyro_bias_radps)
-        return ImuErrors(dict(self.errors), bias)
+        return ImuErrors(dict(self.errors), bias, g_matrix, drawn.thermal)
 
     def noise_model(self) -> NoiseModel | None:
-        if isinstance(self.noise, NoiseModel):
-            return self.noise
-        return grade(self.grade).noise if self.noise else None
+        g = grade(self.grade)
+        base = self.noise if isinstance(self.noise, NoiseModel) else (
+            g.noise if self.noise else None)
+        if not self.accel_drift:
+            return base
+        if base is None:
+            base = NoiseModel(0.0, 0.0, 0.0, g.noise.bias_corr_time_s)
+        return replace(base, accel_bias_instability_mps2=g.accel_bias_instability_mps2,
+                       accel_bias_corr_time_s=g.accel_bias_corr_time_s)
+
+    def quantization_model(self) -> Quantization | None:
+        if isinstance(self.quantization, Quantization):
+            return self.quantization
+        return grade(self.grade).quantization if self.quantization else None
 
     def fixture_imperfections(self) -> FixtureImperfections:
         if self.imperfections is not None:
@@ -137,8 +194,10 @@ def simulate_run(
     noise = config.noise_model()
     imperfections = config.fixture_imperfections()
     fixture = FixtureTruth.for_site(config.site, imperfections)
+    quantization = config.quantization_model()
     model = PhysicsModel(
-        config.site, unit, noise, fixture, config.sample_rate_hz, config.seed
+        config.site, unit, noise, fixture, config.sample_rate_hz, config.seed,
+        quantization=quantization,
     )
     v, a = config.rate_dps, config.accel_dps2
     records = []
@@ -188,6 +247,7 @@ def simulate_run(
             "seed": int(config.seed),
             "fixture_imperfections": imperfections.as_dict(),
             "noise": noise.as_dict() if noise is not None else None,
+            "quantization": quantization.as_dict() if quantization is not None else None,
             "site": {
                 "latitude_deg": config.site.latitude_deg,
                 "height_m": config.site.height_m,
