@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from station.srt.earth import Site
-from station.srt.params import GROUP_OF, GROUPS, PARAM_NAMES
+from station.srt.params import ALL_GROUPS, ALL_NAMES, GROUP_OF
 from station.srt.sequences import SEQUENCES, Sequence, SequenceError
 
 _MISSING = object()
@@ -175,12 +175,13 @@ class Profile:
     still_accel_mps2: float  # max std of specific force per axis to count as still
     still_timeout_s: float  # give up waiting for stillness after this (IMU clock)
     max_attempts: int  # per sequence, including the first
-    iterations: int  # solver iterations (SRT-MATH.md section 8)
+    iterations: int  # solver iterations (docs/srt-math.md section 8)
     limits: dict[str, Limit]  # by parameter name
     residual_rms_max_mps2: float | None
     verification: bool
     verification_max_abs: dict[str, float]  # by parameter name, SI
     body: dict[str, Any] = field(default_factory=dict, compare=False)  # as loaded
+    processing: ProcessingSettings = field(default_factory=lambda: ProcessingSettings())
 
     def as_dict(self) -> dict[str, Any]:
         """The profile as loaded (a JSON-able dict that `profile_from_dict` accepts)."""
@@ -192,13 +193,47 @@ class Profile:
     def sequence_keys(self) -> list[str]:
         return [f"s{i}" for i in range(len(self.sequences))]
 
+    def processing_options(self) -> Any:
+        """The station.srt.pipeline.ProcessingOptions this profile asks for: its averaging,
+        iterations and [processing] settings."""
+        from station.srt.measurements import MeasureOptions
+        from station.srt.pipeline import ProcessingOptions
+
+        pr = self.processing
+        return ProcessingOptions(
+            measure=MeasureOptions(averaging=self.averaging),  # type: ignore[arg-type]
+            max_iterations=self.iterations, g_sensitivity=pr.g_sensitivity,
+            gyro_bias=pr.gyro_bias,  # type: ignore[arg-type]
+            held_prior_sigma=dict(pr.held_prior_sigma), birge=pr.birge,
+        )
+
+
+@dataclass(frozen=True)
+class ProcessingSettings:
+    """The profile's [processing] choices of the computation (docs/srt-math-extensions.md).
+
+    g_sensitivity : estimate the gyro g-sensitivity group (gxx ... gzz).
+    gyro_bias : "drift" (bias modelled over each sequence from both windows) or
+        "start_window" (the start window's bias for the whole sequence).
+    birge : widen the sigmas when the scatter exceeds the noise model.
+    held_prior_sigma : prior one-sigma (SI) of each parameter the sequences cannot
+        separate, by name: [processing.held_prior] in display units per group; by default
+        a unit that passes the profile's max_abs limit, uniform within +/- max_abs, i.e.
+        max_abs / sqrt(3) (the computation's own default where the profile sets none).
+    """
+
+    g_sensitivity: bool = False
+    gyro_bias: str = "drift"
+    birge: bool = True
+    held_prior_sigma: dict[str, float] = field(default_factory=dict)
+
 
 def _group_limits(t: _Table, what: str) -> dict[str, dict[str, float]]:
     """{param: {"max_abs": SI, "max_sigma": SI}} from [X.groups.G] and [X.params.P] tables,
     both in display units (ppm, urad, ug), the parameter tables overriding their group's."""
-    out: dict[str, dict[str, float]] = {n: {} for n in PARAM_NAMES}
+    out: dict[str, dict[str, float]] = {n: {} for n in ALL_NAMES}
     groups = t.table("groups")
-    known_groups = {g.key: g for g in GROUPS}
+    known_groups = {g.key: g for g in ALL_GROUPS}
     for gkey in groups.data:
         if gkey not in known_groups:
             raise groups.error(gkey, "a parameter group: " + ", ".join(known_groups))
@@ -215,7 +250,7 @@ def _group_limits(t: _Table, what: str) -> dict[str, dict[str, float]]:
     params = t.table("params")
     for pname in params.data:
         if pname not in GROUP_OF:
-            raise params.error(pname, "an SRT parameter name: " + " ".join(PARAM_NAMES))
+            raise params.error(pname, "an SRT parameter name: " + " ".join(ALL_NAMES))
         pt = params.table(pname)
         for k in ("max_abs", "max_sigma"):
             if k in pt.data:
@@ -293,6 +328,17 @@ def profile_from_dict(data: Mapping[str, Any], source: str = "profile") -> Profi
 
     pr = root.table("processing")
     iterations = pr.integer("iterations", 3, min=1)
+    g_sensitivity = pr.boolean("g_sensitivity", False)
+    gyro_bias = pr.choice("gyro_bias", ("drift", "start_window"), "drift")
+    birge = pr.boolean("birge", True)
+    hp = pr.table("held_prior")
+    held_display: dict[str, float] = {}
+    known = {g.key: g for g in ALL_GROUPS}
+    for gkey in hp.data:
+        if gkey not in known:
+            raise hp.error(gkey, "a parameter group: " + ", ".join(known))
+        held_display[gkey] = hp.number(gkey, positive=True)
+    hp.finish()
     pr.finish()
 
     li = root.table("limits")
@@ -301,6 +347,13 @@ def profile_from_dict(data: Mapping[str, Any], source: str = "profile") -> Profi
     lim = _group_limits(li, "limits")
     li.finish()
     limits = {n: Limit(v.get("max_abs"), v.get("max_sigma")) for n, v in lim.items()}
+    held_prior: dict[str, float] = {}
+    for g in ALL_GROUPS:
+        for n in g.names:
+            if g.key in held_display:
+                held_prior[n] = held_display[g.key] * g.display_scale
+            elif limits[n].max_abs is not None:  # uniform within +/- max_abs
+                held_prior[n] = float(limits[n].max_abs) / 3.0**0.5
 
     ve = root.table("verification")
     verification = ve.boolean("enabled", False)
@@ -323,6 +376,7 @@ def profile_from_dict(data: Mapping[str, Any], source: str = "profile") -> Profi
         limits=limits, residual_rms_max_mps2=residual, verification=verification,
         verification_max_abs={n: v["max_abs"] for n, v in vlim.items() if "max_abs" in v},
         body=json.loads(json.dumps(dict(data))),
+        processing=ProcessingSettings(g_sensitivity, gyro_bias, birge, held_prior),
     )
 
 

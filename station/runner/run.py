@@ -50,7 +50,6 @@ from station.runner.events import Event, EventBus
 from station.runner.schedule import PlannedSequence, Schedule, Timing, move_time, plan
 from station.srt.compensation import CoefficientSet
 from station.srt.earth import Site
-from station.srt.measurements import MeasureOptions
 from station.srt.pipeline import ProcessingOptions, SequenceData, measure_sequence, process
 from station.srt.sequences import Sequence, fixture_moves
 from station.srt.solver import SolveError
@@ -669,8 +668,7 @@ class CalibrationRun:
         return md, quality, windows
 
     def _options(self) -> ProcessingOptions:
-        return ProcessingOptions(measure=MeasureOptions(averaging=self.profile.averaging),  # type: ignore[arg-type]
-                                 max_iterations=self.profile.iterations)
+        return self.profile.processing_options()  # averaging, iterations, [processing]
 
     # -- end of run -------------------------------------------------------------------
 

@@ -16,6 +16,7 @@ from dataclasses import dataclass, field, replace
 from typing import Any, Literal
 
 import numpy as np
+from scipy.special import gammaincc
 from threadpoolctl import threadpool_limits
 
 from station.srt.compensation import CoefficientSet
@@ -43,6 +44,7 @@ from station.srt.system import (
     HeadingModel,
     RunModel,
     drift_from_gyro_rows,
+    model_chi2,
     next_linearisation,
     orientation_key,
     solve_measurements,
@@ -138,7 +140,12 @@ class ProcessResult:
         (named in `fixed`, reported as `unobservable`).
     coefficients : the compensation that removes them (with the mean gyro bias).
     stop_reason : why the iteration stopped, in words.
-    sigma_scale : the factor the sigmas' noise part was scaled by (Birge ratio, or 1).
+    chi2, dof, p_value, consistent : the chi-square test of the fit against the stated
+        noise model (white noise of the windows and the drift model).
+    birge_ratio : sqrt(chi2 / dof).
+    sigma_scale : by how much the sigmas grew beyond what the noise model alone gives
+        (geometric mean over the estimated parameters; 1 when the fit is consistent).
+    sigma_noise_model : the sigmas from the noise model alone, before that widening.
     observability : the structural decision (held parameters, confounded combinations).
     noise : the unit's noise figures from the stationary windows (None if not computed).
     gyro_drift_q : random-walk intensity of the gyro bias found in the run, rad^2/s^3.
@@ -168,6 +175,7 @@ class ProcessResult:
     gyro_drift_q: float = 0.0
     g_sensitivity: bool = False
     held_prior_sigma: dict[str, float] = field(default_factory=dict)
+    sigma_noise_model: dict[str, float | None] = field(default_factory=dict)
 
     def as_dict(self) -> dict[str, Any]:
         """The docs/formats.md `process --json` object (plus extra fields)."""
@@ -187,6 +195,7 @@ class ProcessResult:
             "consistent": self.consistent,
             "birge_ratio": self.birge_ratio,
             "sigma_scale": self.sigma_scale,
+            "sigma_noise_model": self.sigma_noise_model,
             "unobservable": list(self.fixed),
             "confounded": confounded,
             "held_prior_sigma": self.held_prior_sigma,
@@ -393,6 +402,20 @@ def _process(
         n: (None if n in sol.fixed else float(s))
         for n, s in zip(names, sol.sigma, strict=True)
     }
+    # The test of the data against the stated noise model, and by how much the sigmas grew
+    # beyond what that model alone gives (extra variance and Birge scaling, eq. [22]).
+    chi2 = model_chi2(sol, run, heading, meas)
+    p_value = float(gammaincc(sol.dof / 2.0, chi2 / 2.0)) if sol.dof > 0 else 1.0
+    plain = sol
+    if run.srt_extra_var or run.z_extra_var or sol.sigma_scale != 1.0:
+        plain = solve_measurements(meas, specs, g, options.alpha, options.sensitivity, heading,
+                                   replace(run, srt_extra_var=0.0, z_extra_var=0.0,
+                                           birge=False))
+    sigma_model = {n: (None if n in plain.fixed else float(v))
+                   for n, v in zip(names, plain.sigma, strict=True)}
+    ratios = [sigma[n] / sigma_model[n] for n in names
+              if sigma[n] is not None and sigma_model[n]]  # type: ignore[operator]
+    sigma_scale = float(np.exp(np.mean(np.log(ratios)))) if ratios else 1.0
     bias = coef.gyro_bias
     residuals, srt_rows, r0 = {}, [], 0
     for m in meas:
@@ -407,10 +430,10 @@ def _process(
         iterations=len(history),
         converged=converged,
         residual_rms_mps2=float(np.sqrt(np.mean(np.square(srt_rows)))),
-        chi2=sol.chi2,
+        chi2=chi2,
         dof=sol.dof,
-        p_value=sol.p_value,
-        consistent=sol.consistent,
+        p_value=p_value,
+        consistent=p_value >= options.alpha,
         fixed=sol.fixed,
         measurements=tuple(meas),
         residuals=residuals,
@@ -418,8 +441,9 @@ def _process(
         update_history=tuple(history),
         gyro_bias_mode=options.gyro_bias,
         stop_reason=stop_reason,
-        sigma_scale=sol.sigma_scale,
-        birge_ratio=sol.birge_ratio,
+        sigma_scale=sigma_scale,
+        birge_ratio=float(np.sqrt(chi2 / sol.dof)) if sol.dof > 0 else 1.0,
+        sigma_noise_model=sigma_model,
         observability=obs,
         noise=noise,
         gyro_drift_q=run.drift_q,

@@ -21,7 +21,7 @@ from scipy.special import gammaincc
 from station.srt.drift import drift_intensity
 from station.srt.measurements import SequenceMeasurement
 from station.srt.model import sequence_sensitivity
-from station.srt.params import PARAM_NAMES
+from station.srt.params import N_PARAMS, PARAM_NAMES
 from station.srt.sequences import Sequence
 from station.srt.solver import RowBlock, Solution, free_parameters, solve_blocks
 
@@ -113,9 +113,13 @@ def solve_measurements(
         if heading is None or not heading.gyro or m.heading_z is None:
             blocks.append(RowBlock(a4, b4, m.vector, cov4))
             continue
+        # The gyro rows see the g-sensitivities (G df, eq. [17]); what they see of the 24
+        # parameters (earth-rate-level effects, `measurements.gyro_row_sensitivity`) is
+        # left out: it is 1e-4 of what the SRT rows see, and would calibrate the unit from
+        # the earth rate whenever something the model lacks has weighed the SRT rows down.
         a3 = np.zeros((3, n_p))
-        if run is not None and nm.a_z is not None:  # type: ignore[union-attr]
-            a3 = nm.a_z[:, :n_p]  # type: ignore[union-attr]  # incl. G df, eq. [17]
+        if n_p > N_PARAMS and nm.a_z is not None:  # type: ignore[union-attr]
+            a3[:, N_PARAMS:] = nm.a_z[:, N_PARAMS:n_p]  # type: ignore[union-attr]
         b3 = np.zeros((3, q))
         b3[:, groups.index(heading.groups[i])] = nm.j_z  # type: ignore[union-attr]
         if drift:
@@ -238,3 +242,31 @@ def variance_components(sol: Solution, run: RunModel, heading: HeadingModel | No
             abs(v_z - run.z_extra_var) <= 0.05 * max(v_z, run.z_extra_var, 1e-300):
         return run
     return replace(run, srt_extra_var=v_s, z_extra_var=v_z)
+
+
+def model_chi2(sol: Solution, run: RunModel, heading: HeadingModel | None,
+               meas: SeqType[SequenceMeasurement]) -> float:
+    """chi^2 of a solution against the noise model alone: its residuals weighed without the
+    extra variances of eq. [22] (the solution's own chi^2 less what the extra variances
+    took away), so that it tests the data against the stated noise."""
+    if run.srt_extra_var == 0.0 and run.z_extra_var == 0.0:
+        return sol.chi2
+    out, r0 = sol.chi2, 0
+    for m in meas:
+        nm = m.noise
+        cov = m.cov + (run.drift_q * nm.drift_cov if run.drift else 0.0)  # type: ignore[union-attr]
+        rows = 4
+        if heading is not None and heading.gyro and m.heading_z is not None:
+            rows = 7
+            full = np.zeros((7, 7))
+            full[:4, :4] = cov
+            full[:4, 4:] = nm.cross  # type: ignore[union-attr]
+            full[4:, :4] = nm.cross.T  # type: ignore[union-attr]
+            full[4:, 4:] = np.diag(nm.var_z)  # type: ignore[union-attr]
+            cov = full
+        extra = np.diag([run.srt_extra_var] * 4 + [run.z_extra_var] * (rows - 4))
+        r = sol.residuals[r0 : r0 + rows]
+        out += float(r @ np.linalg.solve(cov, r)) - float(r @ np.linalg.solve(cov + extra, r))
+        r0 += rows
+    return out
+
