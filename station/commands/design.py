@@ -13,7 +13,9 @@ from station.sim.physics.grades import GRADES, grade
 from station.srt.design import DesignResult, NoiseSpec, TestPlan, predicted_sigma
 from station.srt.earth import Site
 from station.srt.measurements import MeasureOptions
-from station.srt.params import GROUP_OF, GROUPS
+from station.srt.observability import held_prior_sigma
+from station.srt.params import ALL_GROUPS, GROUP_OF
+from station.srt.report import observability_lines
 from station.srt.sequences import SEQUENCES, TABLE1_ORDER, SequenceError
 
 
@@ -39,6 +41,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--repeats", type=int, default=1, help="times the set is run")
     p.add_argument("--averaging", choices=("mean", "average_of_averages"), default="mean")
     p.add_argument("--latitude", type=float, default=45.0)
+    p.add_argument("--g-sensitivity", action="store_true",
+                   help="the plan also estimates the gyro g-sensitivities (gxx ... gzz)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=run)
 
@@ -66,8 +70,12 @@ def _plan(args: argparse.Namespace) -> TestPlan:
 
 
 def _as_json(r: DesignResult) -> dict:
+    obs = r.observability
     return {"sigma": r.sigma, "duration_s": r.duration_s, "sequences": r.n_sequences,
-            "unobservable": list(r.unobservable)}
+            "unobservable": list(r.unobservable),
+            "confounded": [c.as_dict() for c in obs.confounded] if obs is not None else [],
+            "held_prior_sigma": {n: float(v) for n, v in zip(
+                r.unobservable, held_prior_sigma(None, r.unobservable), strict=True)}}
 
 
 def run(args: argparse.Namespace) -> int:
@@ -75,8 +83,9 @@ def run(args: argparse.Namespace) -> int:
     plan = _plan(args)
     site = Site(args.latitude)
     opts = MeasureOptions(averaging=args.averaging)
-    result = predicted_sigma(plan, noise, site, opts)
-    base = predicted_sigma(TestPlan(tuple(SEQUENCES[s] for s in TABLE1_ORDER)), noise, site)
+    result = predicted_sigma(plan, noise, site, opts, g_sensitivity=args.g_sensitivity)
+    base = predicted_sigma(TestPlan(tuple(SEQUENCES[s] for s in TABLE1_ORDER)), noise, site,
+                           g_sensitivity=args.g_sensitivity)
     if args.json:
         json.dump({"plan": _as_json(result), "baseline": _as_json(base),
                    "noise": {"arw_rad_per_sqrt_s": noise.arw_rad_per_sqrt_s,
@@ -88,7 +97,9 @@ def run(args: argparse.Namespace) -> int:
     print(f"plan: {result.n_sequences} sequences, about {result.duration_s / 60:.1f} min; "
           f"baseline (Table 1, 10 s windows): {base.duration_s / 60:.1f} min")
     print(f"{'param':<6} {'sigma':>10} {'baseline':>10} {'ratio':>7}  unit")
-    for group in GROUPS:
+    for group in ALL_GROUPS:
+        if group.names[0] not in result.sigma:
+            continue
         print(f"-- {group.title}")
         for name in group.names:
             s, b = result.sigma[name], base.sigma[name]
@@ -97,6 +108,8 @@ def run(args: argparse.Namespace) -> int:
             bs = "         -" if b is None else f"{b / scale:10.3f}"
             ratio = "      -" if s is None or not b else f"{s / b:7.2f}"
             print(f"{name:<6} {ss} {bs} {ratio}  {group.display_unit}")
-    if result.unobservable:
-        print("not observable with these sequences: " + ", ".join(result.unobservable))
+    prior = dict(zip(result.unobservable, held_prior_sigma(None, result.unobservable),
+                     strict=True))
+    for line in observability_lines(result.observability, prior):
+        print(line)
     return 0

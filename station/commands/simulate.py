@@ -11,7 +11,7 @@ from pathlib import Path
 from station.cli import CommandError
 from station.progress import Progress
 from station.recording import save_recording
-from station.sim.physics import GRADES, ScenarioConfig, simulate_run
+from station.sim.physics import GRADES, NoiseModel, ScenarioConfig, simulate_run
 from station.srt.earth import Site
 from station.srt.sequences import SEQUENCES, TABLE1_ORDER
 
@@ -36,7 +36,22 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--sample-rate", type=float, default=1000.0, help="IMU rate, Hz (default 1000)")
     p.add_argument("--window-s", type=float, default=10.0, help="averaging window (default 10)")
     p.add_argument("--settle-s", type=float, default=2.0, help="settling time (default 2)")
-    p.add_argument("--noise", choices=("on", "off"), default="on", help="sensor noise (default on)")
+    p.add_argument("--noise", choices=("on", "off", "drift"), default="on",
+                   help="sensor noise: on (white noise and the grade's gyro drift, default), "
+                   "off, or drift (the gyro drift alone, no white noise)")
+    p.add_argument("--g-sensitivity", metavar="DEG_H_G", default=None,
+                   help="gyro g-sensitivity: 'grade' for the grade's typical size, or a size "
+                   "in deg/h/g (each of the 9 elements drawn with it)")
+    p.add_argument("--accel-drift", action="store_true",
+                   help="add the grade's Gauss-Markov accelerometer bias drift")
+    p.add_argument("--quantization", action="store_true",
+                   help="quantise the outputs to the grade's resolution (residual carried)")
+    p.add_argument("--temperature-ramp", type=float, default=0.0, metavar="DEGC",
+                   help="warm-up of the unit during the run, degC (bias ramps with the "
+                   "grade's temperature coefficients; default 0: none)")
+    p.add_argument("--realistic", action="store_true",
+                   help="every effect of the grade at once: noise, gyro and accelerometer "
+                   "drift, g-sensitivity, quantisation")
     p.add_argument("--fixture-error-mrad", type=float, default=1.0,
                    help="size of fixture tilts, angle errors and mounting (default 1.0)")
     p.add_argument("--latitude", type=float, default=45.0, help="site latitude, deg (default 45)")
@@ -71,6 +86,24 @@ def run(args: argparse.Namespace) -> int:
     for opt in ("heading", "height"):
         if not math.isfinite(getattr(args, opt)):
             raise CommandError(f"--{opt} must be a finite number")
+    gs: float | bool | None = None
+    if args.g_sensitivity is not None:
+        if args.g_sensitivity == "grade":
+            gs = True
+        else:
+            try:
+                gs = float(args.g_sensitivity)
+            except ValueError:
+                raise CommandError(f"--g-sensitivity {args.g_sensitivity!r}: give 'grade' or "
+                                   "a size in deg/h/g") from None
+            if not (math.isfinite(gs) and gs >= 0):
+                raise CommandError("--g-sensitivity must be a size >= 0 in deg/h/g")
+    elif args.realistic:
+        gs = True
+    noise: bool | NoiseModel = args.noise == "on"
+    if args.noise == "drift":
+        g = GRADES[args.grade]
+        noise = NoiseModel(0.0, 0.0, g.noise.gyro_bias_instability_radps, g.noise.bias_corr_time_s)
     try:
         config = ScenarioConfig(
             grade=args.grade,
@@ -81,7 +114,11 @@ def run(args: argparse.Namespace) -> int:
             sample_rate_hz=args.sample_rate,
             window_s=args.window_s,
             settle_s=args.settle_s,
-            noise=args.noise == "on",
+            noise=noise,
+            g_sensitivity=gs,
+            accel_drift=args.accel_drift or args.realistic,
+            quantization=args.quantization or args.realistic,
+            temperature_ramp_c=args.temperature_ramp,
             fixture_error_rad=args.fixture_error_mrad * 1e-3,
             site=Site(args.latitude, args.height, args.heading, args.gravity),
             serial=args.serial,
@@ -109,6 +146,9 @@ def run(args: argparse.Namespace) -> int:
         "grade": args.grade,
         "seed": args.seed,
         "noise": args.noise,
+        "effects": {"g_sensitivity": gs is not None and gs is not False,
+                    "accel_drift": config.accel_drift, "quantization": bool(config.quantization),
+                    "temperature_ramp_c": config.temperature_ramp_c},
         "sequences": [s.spec.id for s in rec.sequences],
         "samples": samples,
         "duration_s": samples / rec.sample_rate_hz,

@@ -8,17 +8,20 @@ engineer can shorten a test and see what it costs before running it.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from collections.abc import Sequence as SeqType
 from dataclasses import dataclass, replace
 
 import numpy as np
 
 from station.srt.earth import Site
+from station.srt.gyro_bias import SequenceTiming
 from station.srt.measurements import MeasureOptions, measure
-from station.srt.params import PARAM_NAMES
-from station.srt.pipeline import HeadingModel, orientation_key, solve_measurements
+from station.srt.observability import Observability, held_prior_sigma, structural
+from station.srt.params import names_for
 from station.srt.rotation import axis_angle
 from station.srt.sequences import Sequence
+from station.srt.system import HeadingModel, RunModel, orientation_key, solve_measurements
 
 
 @dataclass(frozen=True)
@@ -112,10 +115,15 @@ def nominal_data(seq: Sequence, plan: TestPlan, g: float
 
 @dataclass(frozen=True)
 class DesignResult:
+    """Predicted sigma (SI, None where held), duration, and what the plan cannot separate:
+    `unobservable` the held parameters, `observability` the structural decision with the
+    confounded combinations (the same function as processing uses)."""
+
     sigma: dict[str, float | None]
     duration_s: float
     n_sequences: int
     unobservable: tuple[str, ...]
+    observability: Observability | None = None
 
 
 def sequence_duration(seq: Sequence, plan: TestPlan) -> float:
@@ -125,14 +133,29 @@ def sequence_duration(seq: Sequence, plan: TestPlan) -> float:
     return 2 * plan.window_s + rot + plan.settle_s * len(seq.rotations)
 
 
+def plan_timing(seq: Sequence, plan: TestPlan) -> SequenceTiming:
+    """The constant-rate time line of a planned sequence (for the structural decision)."""
+    return SequenceTiming.uniform(seq, float(np.deg2rad(plan.rate_dps)), plan.window_s,
+                                  plan.settle_s)
+
+
 def predicted_sigma(
     plan: TestPlan,
     noise: NoiseSpec,
     site: Site,
     options: MeasureOptions | None = None,
+    g_sensitivity: bool = False,
+    held_prior: Mapping[str, float] | None = None,
 ) -> DesignResult:
-    """Predicted one-sigma uncertainty of each parameter for `plan` at `noise`."""
-    options = replace(options or MeasureOptions(), heading="solver")
+    """Predicted one-sigma uncertainty of each parameter for `plan` at `noise`.
+
+    The parameters the plan cannot separate are decided as processing decides them
+    (`observability.structural`) and held; their prior (`held_prior` SI by name, default
+    `observability.DEFAULT_HELD_PRIOR_DISPLAY`) enters the sigma of what they are
+    confounded with, as in processing (eq. [21]).
+    """
+    options = replace(options or MeasureOptions(), heading="solver",
+                      g_sensitivity=g_sensitivity)
     g = site.g
     dt = 1.0 / plan.sample_rate_hz
     known = (np.full(3, noise.arw_rad_per_sqrt_s * np.sqrt(dt)),
@@ -143,14 +166,19 @@ def predicted_sigma(
         meas.append(measure(seq.id, seq, t, dth, dv, sw, ew, site, options, 1e-9, known))
     meas = meas * plan.repeats
     specs = list(plan.sequences) * plan.repeats
+    obs = structural(specs, g, g_sensitivity, [plan_timing(s, plan) for s in specs])
+    names = names_for(g_sensitivity)
+    run = RunModel(names, tuple(obs.free_index), held_prior_sigma(held_prior, names) ** 2,
+                   birge=False, drift=False, drift_q=0.0, azimuth={},
+                   bias_change=tuple(np.zeros(3) for _ in specs))
     # As processing does: one azimuth of the earth-rate frame per start orientation.
     heading = HeadingModel(tuple(orientation_key(s) for s in specs), options.heading_sigma_rad,
                            gyro=True)
-    sol = solve_measurements(meas, specs, g, 1e-3, "data", heading)
+    sol = solve_measurements(meas, specs, g, 1e-3, "data", heading, run)
     sigma = {n: (None if n in sol.fixed else float(s))
-             for n, s in zip(PARAM_NAMES, sol.sigma, strict=True)}
+             for n, s in zip(names, sol.sigma, strict=True)}
     duration = plan.repeats * sum(sequence_duration(s, plan) + plan.move_s for s in plan.sequences)
-    return DesignResult(sigma, duration, len(plan.sequences) * plan.repeats, sol.fixed)
+    return DesignResult(sigma, duration, len(plan.sequences) * plan.repeats, sol.fixed, obs)
 
 
 def compare_plans(plans: SeqType[TestPlan], noise: NoiseSpec, site: Site) -> list[DesignResult]:
