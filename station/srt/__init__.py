@@ -8,6 +8,7 @@ from station.srt.compensation import CoefficientSet, TriadCoefficients
 from station.srt.earth import Site, normal_gravity
 from station.srt.gyro_bias import SequenceTiming, gyro_bias_effect
 from station.srt.model import Measurement, observability, predict, sensitivity
+from station.srt.observability import Observability, structural
 from station.srt.params import PARAM_NAMES
 from station.srt.pipeline import (
     ProcessingOptions,
@@ -24,6 +25,7 @@ __all__ = [
     "TABLE1_ORDER",
     "CoefficientSet",
     "Measurement",
+    "Observability",
     "ProcessResult",
     "ProcessingOptions",
     "Rotation",
@@ -40,4 +42,5 @@ __all__ = [
     "predict",
     "process",
     "sensitivity",
+    "structural",
 ]

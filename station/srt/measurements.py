@@ -18,7 +18,7 @@ from typing import Any, Literal
 import numpy as np
 
 from station.srt.attitude import Attitude
-from station.srt.drift import drift_model
+from station.srt.drift import DriftGrid, DriftShape, drift_shape, drift_terms
 from station.srt.earth import Site
 from station.srt.model import horizontal_axes
 from station.srt.params import ALL_NAMES, N_PARAMS, PARAM_NAMES, ErrorMatrices
@@ -95,10 +95,9 @@ class NoiseModel:
         gyro rows (the same samples feed both).
     df : (3,) end minus start window mean specific force in B, m/s^2: the gyro rows see
         G df (eq. [17]).
-    j_db : (4, 3) effect of a linear bias change from the start to the end window, per
-        rad/s of change (eq. [18]).  drift_cov : (4, 4) covariance of what a random-walk
-        bias of unit intensity (1 rad^2/s^3 per axis) leaves after that linear model
-        (eq. [19]).  span_s : time between the centres of the two windows, s.
+    drift_grid : the time bins of the drift model (eq. [18]); drift_a : (M, 3, 3) the sum
+        of W_k C_k dt_k over each bin.  span_s : time between the centres of the two
+        windows, s.
     """
 
     cov: np.ndarray
@@ -112,11 +111,10 @@ class NoiseModel:
     e_idx: np.ndarray
     cross: np.ndarray = field(default_factory=lambda: np.zeros((4, 3)))
     df: np.ndarray = field(default_factory=lambda: np.zeros(3))
-    j_db: np.ndarray = field(default_factory=lambda: np.zeros((4, 3)))
-    drift_cov: np.ndarray = field(default_factory=lambda: np.zeros((4, 4)))
     span_s: float = 0.0
     a_z: np.ndarray | None = None  # (3, n) sensitivity of the gyro rows to the parameters
-    z_db: np.ndarray = field(default_factory=lambda: np.eye(3))  # (3, 3) ... to the change
+    drift_grid: DriftGrid | None = None
+    drift_a: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -149,6 +147,11 @@ class SequenceMeasurement:
     noise: NoiseModel | None = field(default=None, repr=False)
     heading_z: np.ndarray | None = field(default=None, repr=False)  # (3,) rad/s, see NoiseModel
     bias_change: np.ndarray = field(default_factory=lambda: np.zeros(3))  # (3,) rad/s [18]
+    # The drift model at the intensity this measurement used, eqs. [18]-[19]: the vector's
+    # and the gyro rows' sensitivity to the bias change, the covariance of what it leaves.
+    j_db: np.ndarray = field(default_factory=lambda: np.zeros((4, 3)), repr=False)
+    z_db: np.ndarray = field(default_factory=lambda: np.eye(3), repr=False)
+    drift_cov: np.ndarray = field(default_factory=lambda: np.zeros((4, 4)), repr=False)
 
     def as_dict(self) -> dict[str, Any]:
         return {
@@ -244,6 +247,7 @@ def measure(
     reuse: SequenceMeasurement | None = None,
     azimuth_rad: float = 0.0,
     bias_change: np.ndarray | None = None,
+    drift_q: float = 0.0,
 ) -> SequenceMeasurement:
     """Measure one sequence (eq. [1]) from compensated increments.
 
@@ -257,7 +261,9 @@ def measure(
         are taken over (the iteration's later passes), so only the measurements are redone.
     azimuth_rad : azimuth correction of the earth-rate frame (about down) found so far.
     bias_change : (3,) rad/s, the change of the gyro bias from the start to the end window
-        found so far (gyro_bias "drift", eq. [18]); the bias is removed as a linear ramp.
+        found so far (gyro_bias "drift", eq. [18]).
+    drift_q : the random-walk intensity of the gyro bias, rad^2/s^3 (gyro_bias "drift"):
+        the bias is removed as its conditional mean given both windows, eq. [18].
     """
     g = site.g
     if reuse is not None and reuse.noise is not None:  # same data, same windows
@@ -292,16 +298,29 @@ def measure(
     bias = start_bias if bias_from_start else np.zeros(3)
     w_s = window_weights(s_loc.size, options.averaging)
     w_e = window_weights(e_loc.size, options.averaging)
-    # The linear bias ramp of the drift model [18]: 0 at the start window's centre, 1 at the
-    # end window's (the centres weighted as the windows are averaged).
     t_mid = tt - 0.5 * dt_all
     t_sc, t_ec = float(w_s @ t_mid[s_loc]), float(w_e @ t_mid[e_loc])
-    lam = (t_mid - t_sc) / (t_ec - t_sc)
-    d_bias = (np.zeros(3) if bias_change is None or options.gyro_bias != "drift"
+    dt_mean = float(np.mean(dt_all))
+    if reuse is not None and reuse.noise is not None:
+        sig_g = reuse.noise.sig_gyro
+    elif known_noise is None:  # from the windows' own scatter
+        sig_g = np.sqrt(0.5 * (_noise_std(dth[s_loc]) ** 2 + _noise_std(dth[e_loc]) ** 2))
+    else:
+        sig_g = np.broadcast_to(np.asarray(known_noise[0], dtype=float), (3,))
+    drift = options.gyro_bias == "drift"
+    d_bias = (np.zeros(3) if bias_change is None or not drift
               else np.asarray(bias_change, dtype=float))
     dth_c = dth - np.outer(dt_all, bias)
-    if d_bias.any():
-        dth_c = dth_c - np.outer(dt_all * lam, d_bias)
+    grid: DriftGrid | None = None
+    shape: DriftShape | None = None
+    if drift:  # the bias over the sequence given both windows, eq. [18]
+        grid = (reuse.noise.drift_grid if reuse is not None and reuse.noise is not None
+                else None) or DriftGrid.build(t_mid, dt_all, dth, s_loc.size, e_loc.size,
+                                              w_s, w_e, (np.asarray(sig_g) / dt_mean) ** 2)
+        shape = drift_shape(grid, drift_q)
+        ramp = shape.mu * d_bias + shape.s0  # (M, 3) rad/s
+        if np.max(np.abs(ramp)) * (tt[-1] - tt[0]) > 1e-13:  # else below rounding
+            dth_c = dth_c - dt_all[:, None] * grid.per_increment(ramp)
 
     # Attitude, eq. [2], and the specific force of both windows in the start frame.
     att = Attitude(dth_c, tt, t_start, w_ie, coning=options.coning)
@@ -325,23 +344,25 @@ def measure(
     u_model = seq.u_down_start()
     h = horizontal_axes(u_model)
     vector = np.array([h[0] @ dA_H, h[1] @ dA_H, down_s, down_e])
-    dt_mean = float(np.mean(dt_all))
 
     if reuse is not None and reuse.noise is not None:
         nm = reuse.noise
     else:
         if known_noise is None:  # from the windows' own scatter
-            sig_g = np.sqrt(0.5 * (_noise_std(dth_c[s_loc]) ** 2 + _noise_std(dth_c[e_loc]) ** 2))
             sig_a = np.sqrt(0.5 * (_noise_std(dvv[s_loc]) ** 2 + _noise_std(dvv[e_loc]) ** 2))
         else:
-            sig_g, sig_a = (np.broadcast_to(np.asarray(x, dtype=float), (3,)) for x in known_noise)
+            sig_a = np.broadcast_to(np.asarray(known_noise[1], dtype=float), (3,))
         block = max(1, int(SUM_BLOCK_S / dt_mean))
         ts = TrajectorySums.build(att, dth_c, dvv / dt_all[:, None], s_loc, e_loc, w_s, w_e,
-                                  dt_all, block, lam=lam, t_mid=t_mid, dtheta_abs=dth)
+                                  dt_all, block, dtheta_abs=dth)
         cov = noise_covariance(ts, sig_g, sig_a / dt_mean, u, h, g, bias_from_start)
         cov = cov + np.eye(4) * model_floor_mps2**2
         var_z = sig_g**2 * (1.0 / s_loc.size + 1.0 / e_loc.size) / dt_mean**2
-        j_db, drift_cov = drift_model(ts, u, h, g)
+        drift_a = None
+        if grid is not None:  # sum of W_k C_k dt_k over each drift bin
+            drift_a = _bin_sums(grid.bin_of, np.arange(tt.size) // block, ts.c,
+                                _window_weight_vector(tt.size, s_loc, e_loc, w_s, w_e) * dt_all,
+                                grid.t.size)
         df = dvv[e_loc].sum(axis=0) / float(np.sum(dt_all[e_loc])) - a_s_body
         phi = attitude_sensitivity(ts, bias_from_start, options.g_sensitivity)
         accel_sums = accel_window_sensitivity(ts)
@@ -367,10 +388,7 @@ def measure(
             sig_gyro=np.asarray(sig_g), sig_accel=np.asarray(sig_a),
             s_idx=s_idx, e_idx=e_idx,
             cross=gyro_row_cross_covariance(ts, sig_g, u, h, g, bias_from_start, dt_mean),
-            df=df, j_db=j_db, drift_cov=drift_cov, span_s=t_ec - t_sc,
-            a_z=a_z,
-            z_db=np.eye(3) - c_e.mean(axis=0).T @ skew(w_ie) @ (ts.w_ldt @ ts.c.reshape(-1, 9)
-                                                                 ).reshape(3, 3),
+            df=df, span_s=t_ec - t_sc, a_z=a_z, drift_grid=grid, drift_a=drift_a,
         )
 
     # Azimuth of the earth-rate frame (levelling fixes only its tilt): estimated from the
@@ -416,10 +434,14 @@ def measure(
         "heading_sigma_rad": float(np.sqrt(var_psi)),
         "gyro_bias_change_radps": d_bias.tolist(),
     }
+    j_db, z_db, drift_cov = np.zeros((4, 3)), np.eye(3), np.zeros((4, 4))
+    if shape is not None and nm.drift_a is not None:
+        j_db, z_db, drift_cov = drift_terms(shape, nm.drift_a, u, h, g, c_e.mean(axis=0), w_ie)
     return SequenceMeasurement(
         key=key, sequence_id=seq.id, dA_H=dA_H, down_start=down_s, down_end=down_e,
         vector=vector, cov=cov, u_down=u_model, gyro_bias=bias, c_end=c_end_att,
         h=nm.h, quality=quality, noise=nm, heading_z=z, bias_change=d_bias,
+        j_db=j_db, z_db=z_db, drift_cov=drift_cov,
     )
 
 
@@ -440,9 +462,8 @@ class TrajectorySums:
     w_k |f_k| and w_k, f being the specific force in B.  t_s : start window length, s;
     n_s : its sample count; s_sum, s_abs : (3,) its mean rate and mean |rate| of the gyros.
     w_dv : (M, 3) sums of W_k dv_k (dv = f dt).  s_fmean : (3,) the start window's mean
-    specific force, m/s^2.  w_ldt : (M,) sums of W_k lambda_k dt_k, lambda the bias ramp of
-    eq. [18].  w_in_e : (M,) sums of W_k over the end window.  t : (M,) mean time of each
-    block, s.  n_e : the end window's sample count.  e_abs : (3,) the end window's mean
+    specific force, m/s^2.  w_in_e : (M,) sums of W_k over the end window.  n_e : the end
+    window's sample count.  e_abs : (3,) the end window's mean
     |rate| of the gyros (s_abs likewise for the start window), from the increments whose
     signs the asymmetry compensation sees.
     """
@@ -468,9 +489,7 @@ class TrajectorySums:
     s_abs: np.ndarray
     w_dv: np.ndarray
     s_fmean: np.ndarray
-    w_ldt: np.ndarray
     w_in_e: np.ndarray
-    t: np.ndarray
     n_e: int
     e_abs: np.ndarray
 
@@ -486,25 +505,17 @@ class TrajectorySums:
         w_e: np.ndarray,
         dt: np.ndarray,
         block: int,
-        lam: np.ndarray | None = None,
-        t_mid: np.ndarray | None = None,
         dtheta_abs: np.ndarray | None = None,
     ) -> TrajectorySums:
         """From the sequence's attitude, its increments dtheta (N, 3),
-        specific force f (N, 3), the window indices and weights and dt (N,); lam (N,) is
-        the bias ramp of eq. [18] and t_mid (N,) the middle time of each increment, s
-        (both default to a ramp and times built from dt). dtheta_abs (N, 3): the
+        specific force f (N, 3), the window indices and weights and dt (N,). dtheta_abs
+        (N, 3): the
         increments whose signs the asymmetry compensation sees (the compensated data
         before the sequence's own bias is removed; default dtheta)."""
         n = dtheta.shape[0]
         big_w = _window_weight_vector(n, s_loc, e_loc, w_s, w_e)
         m = -(-n // block)
         bins = np.arange(n) // block
-        if t_mid is None:
-            t_mid = np.cumsum(dt) - 0.5 * dt
-        if lam is None:
-            t_sc, t_ec = float(w_s @ t_mid[s_loc]), float(w_e @ t_mid[e_loc])
-            lam = (t_mid - t_sc) / (t_ec - t_sc)
 
         def binsum(rows: list[np.ndarray], at: np.ndarray | None = None) -> np.ndarray:
             where = bins if at is None else bins[at]
@@ -513,8 +524,7 @@ class TrajectorySums:
         abs_dth = np.abs(dtheta if dtheta_abs is None else dtheta_abs)
         wdt = big_w * dt
         full = binsum([big_w, big_w**2, wdt,
-                       *(big_w * dtheta.T), *(big_w * abs_dth.T), *(wdt * f.T), wdt * lam,
-                       t_mid, np.ones(n)])
+                       *(big_w * dtheta.T), *(big_w * abs_dth.T), *(wdt * f.T)])
         fs, fas = f[s_loc].T, np.abs(f[s_loc]).T
         start = binsum([big_w[s_loc], w_s**2, *(w_s * fs), *(w_s * fas), w_s], s_loc)
         fe, fae = f[e_loc].T, np.abs(f[e_loc]).T
@@ -529,7 +539,7 @@ class TrajectorySums:
             t_s=t_s, n_s=int(s_loc.size),
             s_sum=dtheta[s_loc].sum(axis=0) / t_s, s_abs=abs_dth[s_loc].sum(axis=0) / t_s,
             w_dv=full[9:12].T, s_fmean=(f[s_loc] * dt[s_loc, None]).sum(axis=0) / t_s,
-            w_ldt=full[12], w_in_e=end[8], t=full[13] / full[14], n_e=int(e_loc.size),
+            w_in_e=end[8], n_e=int(e_loc.size),
             e_abs=abs_dth[e_loc].sum(axis=0) / float(np.sum(dt[e_loc])),
         )
 
@@ -621,6 +631,19 @@ def weighted_congruence(w: np.ndarray, c: np.ndarray, d: np.ndarray) -> np.ndarr
         col = c[:, :, a]
         out += d[a] * ((col * w[:, None]).T @ col)
     return out
+
+
+def _bin_sums(bin_of: np.ndarray, block_of: np.ndarray, c: np.ndarray, w: np.ndarray,
+              m: int) -> np.ndarray:
+    """sum_k w_k C[block_of[k]] over the increments of each bin, (m, 3, 3): both partitions
+    are runs of consecutive increments, so the sums go over their (few) common pieces."""
+    change = np.concatenate([[True], (np.diff(bin_of) != 0) | (np.diff(block_of) != 0)])
+    piece = np.cumsum(change) - 1
+    first = np.nonzero(change)[0]
+    wp = np.bincount(piece, weights=w)
+    cw = c[block_of[first]].reshape(-1, 9) * wp[:, None]
+    return np.array([np.bincount(bin_of[first], weights=cw[:, i], minlength=m)
+                     for i in range(9)]).T.reshape(-1, 3, 3)
 
 
 def _window_weight_vector(n: int, s_loc: np.ndarray, e_loc: np.ndarray, w_s: np.ndarray,

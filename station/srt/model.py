@@ -2,20 +2,24 @@
 
 `predict` gives the measurements a sequence would show for given sensor errors; because
 the model is linear in the 24 parameters, `sensitivity` builds the measurement-to-parameter
-matrix column by column, and `observability` tells which parameters a set of sequences
-cannot separate.
+matrix column by column, and `sequence_observability` tells which parameters a set of
+sequences cannot separate (station.srt.observability, docs/srt-math-extensions.md [21]).
 """
 
 from __future__ import annotations
 
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from station.srt.params import N_PARAMS, PARAM_NAMES, ErrorMatrices, vector_from_dict
 from station.srt.rotation import skew
 from station.srt.sequences import Sequence
+
+if TYPE_CHECKING:
+    from station.srt.observability import Observability
 
 #: Names of the four measurements a sequence yields, in the order of `measurement_vector`.
 MEASUREMENT_NAMES = ("dA_H_1", "dA_H_2", "down_start", "down_end")
@@ -133,61 +137,22 @@ def sensitivity(sequences: Iterable[Sequence], g: float) -> np.ndarray:
     return np.vstack([sequence_sensitivity(s, g) for s in sequences])
 
 
-@dataclass(frozen=True)
-class Observability:
-    """What a set of sequences can determine.
+def observability(h: np.ndarray, tol: float | None = None) -> Observability:
+    """Observability of the 24 parameters from a sensitivity matrix `h`, shape (m, 24):
+    `observability.decide` (the structural decision processing makes), kept here for
+    callers of the first version."""
+    from station.srt.observability import OBSERVABILITY_TOL, decide
 
-    rank : rank of the sensitivity matrix (24 means every parameter is determined).
-    unobservable : names of parameters that take part in a combination the sequences
-        cannot see (a null-space direction of the sensitivity matrix).
-    null_space : shape (24 - rank, 24), orthonormal null-space directions.
-    condition : condition number of the column-normalised matrix on its observable part.
-    """
-
-    rank: int
-    n_measurements: int
-    unobservable: tuple[str, ...]
-    null_space: np.ndarray
-    condition: float
-
-    @property
-    def complete(self) -> bool:
-        return self.rank == N_PARAMS
-
-    def describe(self) -> str:
-        if self.complete:
-            return (
-                f"all {N_PARAMS} parameters observable from {self.n_measurements} measurements "
-                f"(condition {self.condition:.3g})"
-            )
-        return (
-            f"rank {self.rank} of {N_PARAMS}: cannot separate "
-            + ", ".join(self.unobservable)
-        )
-
-
-def observability(h: np.ndarray, tol: float = 1e-9) -> Observability:
-    """Observability of the parameters from a sensitivity matrix `h`, shape (m, 24)."""
-    h = np.asarray(h, dtype=float)
-    norms = np.linalg.norm(h, axis=0)
-    scale = np.where(norms > 0, norms, 1.0)
-    hn = h / scale
-    _, s, vt = np.linalg.svd(hn, full_matrices=True)
-    smax = s[0] if s.size else 0.0
-    rank = int(np.sum(s > tol * max(smax, 1e-300))) if s.size else 0
-    null = vt[rank:]
-    # A parameter is unobservable if it takes part in a null-space direction (or its
-    # column is zero).
-    weight = np.sqrt(np.sum(null**2, axis=0)) if null.size else np.zeros(N_PARAMS)
-    unobs = tuple(n for n, w, c in zip(PARAM_NAMES, weight, norms, strict=True)
-                  if w > 1e-6 or c == 0)
-    cond = float(s[0] / s[rank - 1]) if rank > 0 else float("inf")
-    return Observability(rank, h.shape[0], unobs, null, cond)
+    return decide(np.asarray(h, dtype=float), PARAM_NAMES,
+                  OBSERVABILITY_TOL if tol is None else tol)
 
 
 def sequence_observability(sequences: Iterable[Sequence], g: float = 9.80665) -> Observability:
-    """Observability report for a chosen set of sequences (e.g. Table 1 without 1a-3a)."""
-    return observability(sensitivity(list(sequences), g))
+    """Observability report for a chosen set of sequences (e.g. Table 1 without 1a-3a):
+    `observability.structural`, the function processing and test design use."""
+    from station.srt.observability import structural
+
+    return structural(list(sequences), g)
 
 
 def predict_vector(seq: Sequence, x: np.ndarray, g: float) -> np.ndarray:

@@ -30,6 +30,8 @@ from scipy.optimize import nnls
 
 from station.srt.params import G0
 
+#: Shortest cluster of the Allan deviation, s (shorter ones add work, not figures).
+MIN_CLUSTER_S = 0.005
 #: sqrt(2 ln 2 / pi): the flat floor of the Allan deviation per unit bias instability.
 BI_FACTOR = float(np.sqrt(2.0 * np.log(2.0) / np.pi))
 _AXES = "xyz"
@@ -88,7 +90,7 @@ def cluster_sizes(n_min: int, n_max: int, per_decade: int = 8) -> np.ndarray:
 
 
 def allan_deviation(segments: SeqType[np.ndarray], dt: float,
-                    per_decade: int = 8) -> AllanCurve:
+                    per_decade: int = 6) -> AllanCurve:
     """Pooled overlapping Allan deviation of increments.
 
     segments : stationary windows, each (N_i, 3) increments (angle rad or velocity m/s)
@@ -97,17 +99,22 @@ def allan_deviation(segments: SeqType[np.ndarray], dt: float,
     segs = [np.asarray(s, dtype=float) for s in segments if np.asarray(s).shape[0] >= 3]
     if not segs:
         raise ValueError("no stationary window long enough for an Allan deviation")
-    n_max = max(s.shape[0] for s in segs)
+    # The shortest cluster is MIN_CLUSTER_S (or one sample): the integrated output is read
+    # every `f` samples, which leaves every longer cluster's estimate as it was.
+    f = max(1, int(MIN_CLUSTER_S / dt))
+    thetas = [np.vstack([np.zeros((1, 3)), np.cumsum(s - s.mean(axis=0), axis=0)])[::f]
+              for s in segs]
+    dt = dt * f
+    n_max = max(th.shape[0] - 1 for th in thetas)
     ms = cluster_sizes(1, n_max, per_decade)
     sums = np.zeros((ms.size, 3))
     counts = np.zeros(ms.size)
     pairs = np.zeros(ms.size)
-    thetas = [np.vstack([np.zeros((1, 3)), np.cumsum(s - s.mean(axis=0), axis=0)]) for s in segs]
     for i, m in enumerate(ms):
         # Cluster pairs start every `step` samples: fully overlapping for short clusters,
-        # a quarter cluster apart for long ones (the same estimate for a fraction of the
+        # a third of a cluster apart for long ones (the same estimate for a fraction of the
         # work: neighbouring pairs that overlap by more are nearly the same pair).
-        step = max(1, m // 4)
+        step = max(1, m // 3)
         for th in thetas:
             n = th.shape[0] - 1
             if n < 2 * m:

@@ -20,7 +20,8 @@ from scipy.special import gammaincc
 from threadpoolctl import threadpool_limits
 
 from station.srt.compensation import CoefficientSet
-from station.srt.earth import Site
+from station.srt.drift import drift_intensity
+from station.srt.earth import EARTH_RATE, Site
 from station.srt.gyro_bias import SequenceTiming
 from station.srt.measurements import (
     MeasureOptions,
@@ -40,7 +41,6 @@ from station.srt.params import ALL_NAMES, GROUP_OF, names_for
 from station.srt.sequences import Sequence
 from station.srt.solver import Solution
 from station.srt.system import (
-    FIRST_PASS_DRIFT_Q,
     HeadingModel,
     RunModel,
     drift_from_gyro_rows,
@@ -224,19 +224,21 @@ def measure_sequence(
     reuse: SequenceMeasurement | None = None,
     azimuth_rad: float = 0.0,
     bias_change: np.ndarray | None = None,
+    drift_q: float = 0.0,
 ) -> SequenceMeasurement:
     """Measurements of one sequence (eq. [1]) after compensation with `coefficients`.
 
     reuse : this sequence's measurement from an earlier pass: its noise model and
         sensitivity are kept and only the measurements are recomputed.
-    bias_change : (3,) rad/s, the gyro-bias change over the sequence found so far [18].
+    bias_change : (3,) rad/s, the gyro-bias change over the sequence found so far, and
+        drift_q the gyro bias's random-walk intensity, rad^2/s^3 [18].
     """
     options = options or ProcessingOptions()
     dtheta, dv = _compensated(data, coefficients)
     return measure(
         data.key, data.spec, data.t, dtheta, dv, data.start_window_s, data.end_window_s, site,
         _measure_options(options), options.model_floor_mps2, reuse=reuse,
-        azimuth_rad=azimuth_rad, bias_change=bias_change,
+        azimuth_rad=azimuth_rad, bias_change=bias_change, drift_q=drift_q,
     )
 
 
@@ -300,8 +302,9 @@ def _process(
     if options.gyro_bias != "none":
         # Start from the run's mean gyro bias, so that the first pass already sees the
         # signs of the rates the later passes see (the asymmetry acts on them).
+        first = _first_look(sequences, site, options, coef)
         coef = coef.updated(np.zeros(len(names_for(options.g_sensitivity))),
-                            _mean_start_bias(sequences, site, options, coef))
+                            first.start_bias.mean(axis=0))
     names = names_for(options.g_sensitivity)
     scale = np.array([GROUP_OF[n].display_scale for n in names])
     # What the sequences can determine, decided once on the nominal design [21].
@@ -309,6 +312,7 @@ def _process(
                      options.observability_tol)
     prior_sigma = held_prior_sigma(options.held_prior_sigma, names)
     history: list[float] = []
+    unsettled = False
     total = options.max_iterations * len(sequences)
     done = 0
     converged = False
@@ -321,7 +325,12 @@ def _process(
                                options.measure.heading_sigma_rad,
                                gyro=options.gyro_bias != "none")
     drift = options.gyro_bias == "drift"
-    run = RunModel(names, tuple(obs.free_index), prior_sigma**2, options.birge, drift, 0.0,
+    # The first pass takes the drift the windows show on the nominal geometry, so that a
+    # drift the data have is not forced into the azimuths; later passes the run's own
+    # intensity after the fit [20].
+    q_used = (first.first_drift(options.measure.heading_sigma_rad, EARTH_RATE)
+              if drift else 0.0)
+    run = RunModel(names, tuple(obs.free_index), prior_sigma**2, options.birge, drift, q_used,
                    {}, tuple(np.zeros(3) for _ in sequences))
     for it in range(1, options.max_iterations + 1):
         previous = meas
@@ -331,7 +340,7 @@ def _process(
             pool.submit(measure_sequence, s, site, options, coef,
                         previous[i] if previous and history[-1] < RELINEARISE_ABOVE else None,
                         run.azimuth.get(heading.groups[i], 0.0) if heading else 0.0,
-                        run.bias_change[i])
+                        run.bias_change[i], run.drift_q)
             for i, s in enumerate(sequences)
         ]
         meas = []
@@ -340,16 +349,6 @@ def _process(
             done += 1
             if progress:
                 progress(done / total, f"iteration {it}: sequence {s.spec.id}")
-        # The drift intensity from what a drift-free fit leaves unexplained [20]. Not in the
-        # first pass, whose linearisation error (percent-level errors of a new unit) would
-        # pass for drift: that pass allows a generous drift instead, so that a drift the
-        # data have is not forced into the azimuths.
-        if drift and it == 1:
-            run = replace(run, drift_q=FIRST_PASS_DRIFT_Q)
-        elif drift:
-            run = replace(run, drift_q=drift_from_gyro_rows(
-                solve_measurements(meas, specs, g, options.alpha, options.sensitivity, heading,
-                                   replace(run, drift_q=0.0)), run, heading, meas))
         sol = solve_measurements(meas, specs, g, options.alpha, options.sensitivity, heading,
                                  run)
         if options.birge:  # scatter beyond the noise model: extra variance [22]
@@ -364,7 +363,7 @@ def _process(
         if not np.isfinite(step):
             stop_reason = f"pass {it} gave a non-finite update: stopped before applying it"
             break
-        if len(history) >= 2 and step > 1.5 * history[-1] and step > options.tolerance:
+        if len(history) >= 2 and step > 1.5 * history[-1] and step > 10 * options.tolerance:
             stop_reason = (f"diverging: the update grew from {history[-1]:.3g} to "
                            f"{step:.3g} (ppm, urad, ug) at pass {it}; stopped before "
                            "applying it")
@@ -376,7 +375,21 @@ def _process(
             break
         coef = new_coef
         history.append(step)
+        q_used = run.drift_q
+        settled = True
+        if drift:  # the drift intensity of the next pass: what a drift-free fit leaves [20]
+            q_next = drift_from_gyro_rows(
+                solve_measurements(meas, specs, g, options.alpha, options.sensitivity,
+                                   heading, replace(run, drift_q=0.0, srt_extra_var=0.0,
+                                                    z_extra_var=0.0)), run, heading, meas)
+            settled = _same_intensity(q_used, q_next, max(m.noise.span_s for m in meas))  # type: ignore[union-attr]
+            run = replace(run, drift_q=q_next)
         run = next_linearisation(run, sol, heading)
+        if not settled:  # the weights change: another pass, whatever the update
+            stop_reason = ""
+            unsettled = True
+            continue
+        unsettled = False
         # The passes converge geometrically; from the last two steps, what further passes
         # would still change all together is step * r / (1 - r), r = step / previous.
         if step < options.tolerance:
@@ -392,7 +405,11 @@ def _process(
                                f"further passes would change less than {options.tolerance:g}")
                 break
     assert sol is not None
-    if not stop_reason:
+    if not stop_reason and unsettled:
+        stop_reason = (f"not converged: after {options.max_iterations} pass(es) the gyro drift "
+                       f"intensity still changes (last update {history[-1]:.3g} ppm, urad, "
+                       "ug): allow more iterations")
+    elif not stop_reason:
         stop_reason = (f"not converged: {options.max_iterations} pass(es), the last update "
                        f"{history[-1]:.3g} is above the tolerance {options.tolerance:g} "
                        "(ppm, urad, ug): allow more iterations")
@@ -446,10 +463,23 @@ def _process(
         sigma_noise_model=sigma_model,
         observability=obs,
         noise=noise,
-        gyro_drift_q=run.drift_q,
+        gyro_drift_q=q_used,
         g_sensitivity=options.g_sensitivity,
         held_prior_sigma={n: float(prior_sigma[names.index(n)]) for n in sol.fixed},
     )
+
+
+#: A bias change over a sequence below this is no drift for any grade (navigation-grade
+#: bias instability is 0.0035 deg/h): 0.001 deg/h, rad/s.
+DRIFT_NEGLIGIBLE_RADPS = 5e-9
+
+
+def _same_intensity(q: float, q_next: float, span_s: float) -> bool:
+    """Whether two drift intensities weigh the data alike: within 20 %, or both too small
+    to matter (a bias change over the longest sequence below DRIFT_NEGLIGIBLE_RADPS)."""
+    if max(q, q_next) * span_s <= DRIFT_NEGLIGIBLE_RADPS**2:
+        return True
+    return abs(q - q_next) <= 0.2 * max(q, q_next)
 
 
 def _implausible(coef: CoefficientSet) -> str:
@@ -464,23 +494,49 @@ def _implausible(coef: CoefficientSet) -> str:
     return ""
 
 
-def _mean_start_bias(sequences: SeqType[SequenceData], site: Site, options: ProcessingOptions,
-                     coef: CoefficientSet) -> np.ndarray:
-    """The mean over the sequences of what each start window shows of the gyro bias (its
-    mean rate less the earth rate in the levelled frame), (3,) rad/s, after `coef`."""
-    out = []
+@dataclass(frozen=True)
+class _Windows:
+    """What the stationary windows of a run show before the first pass (after the input
+    coefficients): each sequence's start-window gyro bias, and its end window's apparent
+    bias change on the nominal geometry with its white-noise variance and time span."""
+
+    start_bias: np.ndarray  # (n, 3) rad/s
+    change: np.ndarray  # (n, 3) rad/s
+    var: np.ndarray  # (n, 3) (rad/s)^2
+    span_s: np.ndarray  # (n,)
+
+    def first_drift(self, heading_sigma_rad: float, w_ie: float) -> float:
+        """The random-walk intensity for the first pass, eq. [20] on the nominal geometry:
+        what the windows show of the bias changes, less their white noise and what an
+        azimuth error within its prior (and the fixture's milliradian) could explain."""
+        explain = (2.0 * w_ie * (heading_sigma_rad + 1e-3)) ** 2  # per axis, (rad/s)^2
+        return drift_intensity(list(self.change), list(self.var + explain), list(self.span_s))
+
+
+def _first_look(sequences: SeqType[SequenceData], site: Site, options: ProcessingOptions,
+                coef: CoefficientSet) -> _Windows:
+    """The start and end windows of every sequence after `coef`: their mean rates less the
+    earth rate in the levelled start frame (the end window's turned by the nominal C_End)."""
+    sb, ch, var, span = [], [], [], []
     for s in sequences:
-        idx = window_indices(s.t, s.start_window_s, f"sequence {s.key}: start")
-        k0 = max(int(idx[0]) - 1, 0)
-        sl = slice(k0, int(idx[-1]) + 1)
-        dt = np.diff(s.t[sl], prepend=s.t[sl][0] - (s.t[1] - s.t[0]))
-        dth, dv = coef.apply(s.dtheta[sl], s.dv[sl], dt)
-        w = idx - k0
-        t_s = float(np.sum(dt[w]))
-        a_s = dv[w].sum(axis=0) / t_s
-        w_ie = earth_rate_bstrt(s.spec, site, a_s, options.measure)
-        out.append(dth[w].sum(axis=0) / t_s - w_ie)
-    return np.mean(out, axis=0)
+        means, noise, centre = [], [], []
+        for window, what in ((s.start_window_s, "start"), (s.end_window_s, "end")):
+            idx = window_indices(s.t, window, f"sequence {s.key}: {what}")
+            k0 = max(int(idx[0]) - 1, 0)
+            sl = slice(k0, int(idx[-1]) + 1)
+            dt = np.diff(s.t[sl], prepend=s.t[sl][0] - (s.t[1] - s.t[0]))
+            dth, dv = coef.apply(s.dtheta[sl], s.dv[sl], dt)
+            w = idx - k0
+            t_w = float(np.sum(dt[w]))
+            means.append((dth[w].sum(axis=0) / t_w, dv[w].sum(axis=0) / t_w))
+            noise.append(np.var(np.diff(dth[w], axis=0), axis=0) / 2.0 / t_w**2 * w.size)
+            centre.append(float(np.mean(s.t[idx])))
+        w_ie = earth_rate_bstrt(s.spec, site, means[0][1], options.measure)
+        sb.append(means[0][0] - w_ie)
+        ch.append(means[1][0] - means[0][0] - (s.spec.c_end_start().T - np.eye(3)) @ w_ie)
+        var.append(noise[0] + noise[1])
+        span.append(centre[1] - centre[0])
+    return _Windows(np.array(sb), np.array(ch), np.array(var), np.array(span))
 
 
 def sequence_timing(data: SequenceData) -> SequenceTiming:

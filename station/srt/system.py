@@ -107,8 +107,9 @@ def solve_measurements(
         if heading is not None:
             b4[:, groups.index(heading.groups[i])] = nm.j_psi  # type: ignore[union-attr]
         if drift:
-            b4[:, n_psi + 3 * i : n_psi + 3 * i + 3] = nm.j_db  # type: ignore[union-attr]
-            cov4 = cov4 + run.drift_q * nm.drift_cov  # type: ignore[union-attr]  # [19]
+            b4[:, n_psi + 3 * i : n_psi + 3 * i + 3] = m.j_db
+            if run.drift_q > 0:  # (a drift-free fit, q = 0, leaves it out)
+                cov4 = cov4 + m.drift_cov  # [19]
         cov4 = cov4 + v_s * np.eye(4)  # the extra variance the scatter shows [22]
         if heading is None or not heading.gyro or m.heading_z is None:
             blocks.append(RowBlock(a4, b4, m.vector, cov4))
@@ -123,7 +124,7 @@ def solve_measurements(
         b3 = np.zeros((3, q))
         b3[:, groups.index(heading.groups[i])] = nm.j_z  # type: ignore[union-attr]
         if drift:
-            b3[:, n_psi + 3 * i : n_psi + 3 * i + 3] = nm.z_db  # type: ignore[union-attr]
+            b3[:, n_psi + 3 * i : n_psi + 3 * i + 3] = m.z_db
         cov = np.zeros((7, 7))
         cov[:4, :4] = cov4
         cov[:4, 4:] = nm.cross  # type: ignore[union-attr]
@@ -174,7 +175,10 @@ def drift_from_gyro_rows(sol0: Solution, run: RunModel, heading: HeadingModel | 
     for m in meas:
         rows = 7 if heading is not None and heading.gyro and m.heading_z is not None else 4
         if rows == 7:
-            unexplained.append(sol0.residuals[r0 + 4 : r0 + 7])
+            r = sol0.residuals[r0 + 4 : r0 + 7]
+            if m.noise is not None and m.noise.a_z is not None:  # what the update does to
+                r = r - m.noise.a_z[:, :N_PARAMS] @ sol0.x[:N_PARAMS]  # the earth rate seen
+            unexplained.append(r)
         r0 += rows
     if not unexplained:
         return 0.0
@@ -192,7 +196,7 @@ def _row_blocks(run: RunModel, heading: HeadingModel | None,
     rows and of the gyro rows of a solution."""
     srt, gyro, r0 = [], [], 0
     for m in meas:
-        cov4 = m.cov + (run.drift_q * m.noise.drift_cov if run.drift else 0.0)  # type: ignore[union-attr]
+        cov4 = m.cov + (m.drift_cov if run.drift and run.drift_q > 0 else 0.0)
         srt.append((sol.residuals[r0 : r0 + 4], cov4))
         r0 += 4
         if heading is not None and heading.gyro and m.heading_z is not None:
@@ -254,7 +258,7 @@ def model_chi2(sol: Solution, run: RunModel, heading: HeadingModel | None,
     out, r0 = sol.chi2, 0
     for m in meas:
         nm = m.noise
-        cov = m.cov + (run.drift_q * nm.drift_cov if run.drift else 0.0)  # type: ignore[union-attr]
+        cov = m.cov + (m.drift_cov if run.drift and run.drift_q > 0 else 0.0)
         rows = 4
         if heading is not None and heading.gyro and m.heading_z is not None:
             rows = 7
