@@ -124,3 +124,62 @@ def test_not_a_zip_and_missing_file(tmp_path: Path) -> None:
     z.write_bytes(buf.getvalue())
     r = _cli("process", str(z))
     assert r.returncode != 0 and "meta" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_json_carries_the_fit_test_noise_figures_and_observability(good: Path) -> None:
+    out = json.loads(_cli("process", str(good), "--json").stdout)
+    assert out["converged"] is True and out["stop_reason"].startswith("converged")
+    assert isinstance(out["consistent"], bool) and out["dof"] > 0
+    assert 0.0 <= out["p_value"] <= 1.0 and out["sigma_scale"] >= 1.0 - 1e-9
+    assert out["birge_ratio"] == pytest.approx((out["chi2"] / out["dof"]) ** 0.5)
+    assert out["unobservable"] == [] and out["confounded"] == []
+    noise = out["noise"]
+    for key in ("arw_deg_rt_h", "vrw_mps_rt_h", "gyro_bias_instability_deg_h",
+                "accel_bias_instability_ug"):
+        assert set(noise[key]) == {"x", "y", "z"}
+        assert all(v > 0 for v in noise[key].values())
+    truth = json.loads((good.parent / "truth.json").read_text())["noise"]
+    for v in noise["arw_deg_rt_h"].values():  # the tactical grade's 0.125 deg/sqrt(h)
+        assert v == pytest.approx(truth["arw_rad_per_sqrt_s"] * 180 / 3.141592653589793 * 60,
+                                  rel=0.15)
+
+
+def test_not_converged_prints_the_result_and_exits_non_zero(good: Path) -> None:
+    r = _cli("process", str(good), "--json", "--iterations", "1")
+    assert r.returncode == 3
+    out = json.loads(r.stdout)  # the result is still there, marked
+    assert out["converged"] is False and out["stop_reason"].startswith("not converged")
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and "not converged" in lines[0] and "Traceback" not in r.stderr
+
+
+def test_g_sensitivity_from_the_option_and_from_the_profile(good: Path, tmp_path: Path) -> None:
+    g_names = {"gxx", "gxy", "gxz", "gyx", "gyy", "gyz", "gzx", "gzy", "gzz"}
+    out = json.loads(_cli("process", str(good), "--json", "--g-sensitivity").stdout)
+    assert g_names <= set(out["errors"]) and all(out["sigma"][n] > 0 for n in g_names)
+    assert out["g_sensitivity"] is True
+    assert "g_sensitivity" in out["coefficients"] or all(out["errors"][n] == 0 for n in g_names)
+    profile = tmp_path / "p.toml"
+    body = (Path(__file__).resolve().parents[1] / "profiles" / "default.toml").read_text()
+    profile.write_text(body.replace("[processing]\niterations = 3",
+                                    "[processing]\niterations = 3\ng_sensitivity = true"))
+    r = _cli("process", str(good), "--json", "--profile", str(profile))
+    assert r.returncode == 0, r.stderr
+    assert g_names <= set(json.loads(r.stdout)["errors"])
+
+
+def test_subset_recording_names_what_it_cannot_see(tmp_path: Path) -> None:
+    cfg = ScenarioConfig(grade="tactical", seed=3, noise=False, sample_rate_hz=50.0,
+                         sequences=("1", "2", "3"))
+    rec, _ = simulate_run(cfg)
+    save_recording(tmp_path / "s.npz", rec)
+    r = _cli("process", str(tmp_path / "s.npz"), "--json")
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    assert {"kxxx", "kyyy", "kzzz"} <= set(out["unobservable"])
+    assert all(out["sigma"][n] is None for n in out["unobservable"])
+    combos = {c["combination"] for c in out["confounded"]}
+    assert "kxx + kxxx" in combos
+    assert set(out["held_prior_sigma"]) == set(out["unobservable"])
+    table = _cli("process", str(tmp_path / "s.npz")).stdout
+    assert "only kxx + kxxx is seen" in table and "held at the input coefficients" in table

@@ -48,6 +48,8 @@ def test_noise_free_tactical_within_2_units(seed: int) -> None:
     assert np.max(np.abs(diff)) < 2.0, dict(zip(PARAM_NAMES, diff.round(3), strict=True))
     assert np.sqrt(np.mean(diff**2)) < 0.6
     assert res.converged and res.consistent
+    # The ideal case stays where it was before issue 10 (worst 0.003-0.01) or better.
+    assert np.max(np.abs(diff)) < 0.01
 
 
 @pytest.mark.parametrize("seed", [4, 5])

@@ -14,9 +14,9 @@ walk), bias instability B, rate random walk K:
     sigma^2(tau) = 3 Q^2 / tau^2 + N^2 / tau + (2 ln 2 / pi) B^2 + K^2 tau / 3
 
 weighted by the estimate's own uncertainty. N is the random walk (the -1/2 slope line read
-at tau = 1 s) and B the flat floor; with windows shorter than the correlation times the
-floor is not reached and B is an upper bound: the minimum of the measured curve divided by
-sqrt(2 ln 2 / pi) (`bias_instability_bound`). Pure functions on arrays.
+at tau = 1 s); the bias instability B is the minimum of the measured curve divided by
+sqrt(2 ln 2 / pi), a floor when the curve turns up within the data and an upper bound when
+the windows are too short to reach it (`bias_instability_bound`). Pure functions on arrays.
 """
 
 from __future__ import annotations
@@ -32,6 +32,8 @@ from station.srt.params import G0
 
 #: Shortest cluster of the Allan deviation, s (shorter ones add work, not figures).
 MIN_CLUSTER_S = 0.005
+#: Fewest (roughly independent) cluster pairs behind a point of the curve.
+MIN_PAIRS = 3.0
 #: sqrt(2 ln 2 / pi): the flat floor of the Allan deviation per unit bias instability.
 BI_FACTOR = float(np.sqrt(2.0 * np.log(2.0) / np.pi))
 _AXES = "xyz"
@@ -62,14 +64,12 @@ class AllanCurve:
         return self.fit[1].copy()
 
     def bias_instability_bound(self) -> tuple[np.ndarray, bool]:
-        """(B (3,), reached): B from the fit's floor when the measured curve turns up
-        within the data, else the upper bound min(adev) / 0.664 (reached False)."""
+        """(B (3,), reached): the minimum of the curve over sqrt(2 ln 2 / pi) [26], and
+        whether the curve turns up within the data on every axis (a floor); if not, the
+        windows are too short to reach it and B is an upper bound."""
         i_min = np.argmin(self.adev, axis=0)
         reached = bool(np.all(i_min < self.tau.size - 1)) and self.tau.size > 2
-        bound = np.min(self.adev, axis=0) / BI_FACTOR
-        if reached:
-            return np.minimum(self.fit[2], bound), True
-        return bound, False
+        return np.min(self.adev, axis=0) / BI_FACTOR, reached
 
     def as_dict(self) -> dict[str, Any]:
         return {"tau_s": self.tau.tolist(),
@@ -123,7 +123,9 @@ def allan_deviation(segments: SeqType[np.ndarray], dt: float,
             sums[i] += np.sum(d * d, axis=0)
             counts[i] += d.shape[0]
             pairs[i] += n / m - 1.0
-    ok = counts > 0
+    ok = pairs >= MIN_PAIRS  # a point from fewer cluster pairs is too noisy to read
+    if not np.any(ok):
+        ok = counts > 0
     ms, sums, counts, pairs = ms[ok], sums[ok], counts[ok], pairs[ok]
     tau = ms * dt
     avar = sums / (2.0 * tau[:, None] ** 2 * counts[:, None])
