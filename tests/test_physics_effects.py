@@ -44,7 +44,7 @@ def test_g_sensitivity_adds_g_times_the_velocity_increment() -> None:
             m = _model(unit)
             m.fixture.outer.move_absolute(0.0, outer, 1e6, 1e9)
             m.generate(100)  # arrive
-            t, dth, dv = m.generate(500)
+            _, dth, dv = m.generate(500)
             rates.append((dth.sum(0) / 5.0, dv.sum(0) / 5.0))
         out[label] = rates
     for k in range(2):
@@ -107,7 +107,7 @@ def test_grade_presets_and_the_truth_record_the_effects(tmp_path: Path) -> None:
     assert GRADES["tactical"].g_sensitivity_deg_h_g == 1.0  # docs/srt-math.md section 11
     cfg = ScenarioConfig.realistic("mems", 4, sample_rate_hz=50.0, sequences=("7",),
                                    temperature_ramp_c=5.0)
-    rec, truth = simulate_run(cfg)
+    _, truth = simulate_run(cfg)
     assert set(truth["g_sensitivity"]) == set(G_NAMES)
     gs = np.array(list(truth["g_sensitivity_deg_h_g"].values()))
     assert 1.0 < np.std(gs) < 40.0  # the grade's 10 deg/h/g
@@ -115,7 +115,7 @@ def test_grade_presets_and_the_truth_record_the_effects(tmp_path: Path) -> None:
     assert truth["quantization"] == GRADES["mems"].quantization.as_dict()
     assert truth["thermal"]["end_c"] == pytest.approx(30.0)
     # Without the options the unit and its noise are what they were.
-    plain, plain_truth = simulate_run(ScenarioConfig(grade="mems", seed=4, sample_rate_hz=50.0,
+    _, plain_truth = simulate_run(ScenarioConfig(grade="mems", seed=4, sample_rate_hz=50.0,
                                                      sequences=("7",)))
     assert "g_sensitivity" not in plain_truth and plain_truth["quantization"] is None
     assert plain_truth["errors"] == truth["errors"]

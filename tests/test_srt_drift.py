@@ -71,7 +71,7 @@ def test_the_drift_covariance_is_what_a_random_walk_leaves() -> None:
     base = measure("s", seq, t, dth, dv, sw, ew, site, opts, 0.0, known, drift_q=q)
     rng = np.random.default_rng(7)
     dt = t[1] - t[0]
-    n_s = int(round((sw[1] - sw[0]) / dt))
+    n_s = round((sw[1] - sw[0]) / dt)
     diffs, model = [], None
     for _ in range(300):
         b = np.cumsum(rng.normal(0.0, np.sqrt(q * dt), (t.size, 3)), axis=0)

@@ -82,7 +82,7 @@ def true_increments(seq_id: str, t0: float) -> tuple[np.ndarray, ...]:
     dth, dv = [], []
     q = q0
     for rate, dur in segments:
-        n = int(round(dur / DT))
+        n = round(dur / DT)
         k = np.arange(n + 1)
         if rate is None:
             qs = np.repeat(q[None], n + 1, axis=0)
