@@ -149,7 +149,8 @@ class Observability:
     def as_dict(self) -> dict[str, Any]:
         return {"rank": self.rank, "parameters": len(self.names), "held": list(self.held),
                 "confounded": [c.as_dict() for c in self.confounded],
-                "tolerance": self.tol, "condition": self.condition}
+                "tolerance": self.tol,
+                "condition": self.condition if np.isfinite(self.condition) else None}
 
 
 def nominal_timing(seq: Sequence, rate_dps: float = 30.0, window_s: float = 10.0,
