@@ -50,6 +50,7 @@ def test_noise_free_tactical_within_2_units(seed: int) -> None:
     assert res.converged and res.consistent
     # The ideal case stays where it was before issue 10 (worst 0.003-0.01) or better.
     assert np.max(np.abs(diff)) < 0.01
+    assert res.warnings == ()
 
 
 @pytest.mark.parametrize("seed", [4, 5])

@@ -50,6 +50,7 @@ def test_unmodelled_g_sensitivity_says_the_fit_is_inconsistent_and_widens_sigma(
     assert res.birge_ratio > 1.0
     assert float(np.sqrt(np.mean((err / sig) ** 2))) <= 1.6
     assert all(res.sigma_noise_model[n] <= res.sigma[n] for n in names)
+    assert any("g-sensitivity the model lacks" in w for w in res.warnings)
 
 
 @pytest.mark.parametrize(("gs", "size", "bias", "limit"), [

@@ -187,6 +187,8 @@ def _print_table(args: argparse.Namespace, rec: Recording, data: list[SequenceDa
                      result.birge_ratio, result.sigma_scale))
     for line in observability_lines(result.observability, result.held_prior_sigma):
         print(line)
+    for w in result.warnings:
+        print(f"warning: {w}")
     print(noise_table(result.noise))
     if truth is not None:
         names = list(result.errors)

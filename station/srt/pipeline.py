@@ -37,7 +37,7 @@ from station.srt.observability import (
     held_prior_sigma,
     structural,
 )
-from station.srt.params import ALL_NAMES, GROUP_OF, names_for
+from station.srt.params import ALL_NAMES, DEG_H_G, GROUP_OF, names_for
 from station.srt.sequences import Sequence
 from station.srt.solver import Solution
 from station.srt.system import (
@@ -146,6 +146,7 @@ class ProcessResult:
     sigma_scale : by how much the sigmas grew beyond what the noise model alone gives
         (geometric mean over the estimated parameters; 1 when the fit is consistent).
     sigma_noise_model : the sigmas from the noise model alone, before that widening.
+    warnings : what the data show that the chosen model leaves out, in words.
     observability : the structural decision (held parameters, confounded combinations).
     noise : the unit's noise figures from the stationary windows (None if not computed).
     gyro_drift_q : random-walk intensity of the gyro bias found in the run, rad^2/s^3.
@@ -176,6 +177,7 @@ class ProcessResult:
     g_sensitivity: bool = False
     held_prior_sigma: dict[str, float] = field(default_factory=dict)
     sigma_noise_model: dict[str, float | None] = field(default_factory=dict)
+    warnings: tuple[str, ...] = ()
 
     def as_dict(self) -> dict[str, Any]:
         """The docs/formats.md `process --json` object (plus extra fields)."""
@@ -196,6 +198,7 @@ class ProcessResult:
             "birge_ratio": self.birge_ratio,
             "sigma_scale": self.sigma_scale,
             "sigma_noise_model": self.sigma_noise_model,
+            "warnings": list(self.warnings),
             "unobservable": list(self.fixed),
             "confounded": confounded,
             "held_prior_sigma": self.held_prior_sigma,
@@ -440,6 +443,11 @@ def _process(
         srt_rows.extend(residuals[m.key])
         r0 += 4 + (3 if heading is not None and heading.gyro and m.heading_z is not None else 0)
     noise = _noise_figures(sequences, meas)
+    warnings = []
+    if not options.g_sensitivity and heading is not None and heading.gyro:
+        hint = _g_sensitivity_evidence(meas, run.drift_q, options.alpha)
+        if hint:
+            warnings.append(hint)
     return ProcessResult(
         errors=coef.errors(options.g_sensitivity),
         sigma=sigma,
@@ -461,6 +469,7 @@ def _process(
         sigma_scale=sigma_scale,
         birge_ratio=float(np.sqrt(chi2 / sol.dof)) if sol.dof > 0 else 1.0,
         sigma_noise_model=sigma_model,
+        warnings=tuple(warnings),
         observability=obs,
         noise=noise,
         gyro_drift_q=q_used,
@@ -469,9 +478,45 @@ def _process(
     )
 
 
+#: Smallest g-sensitivity worth a warning when it is not estimated, deg/h/g (a
+#: navigation-grade gyro's is about 0.005).
+G_SENSITIVITY_NOTICE_DEG_H_G = 0.01
+
 #: A bias change over a sequence below this is no drift for any grade (navigation-grade
 #: bias instability is 0.0035 deg/h): 0.001 deg/h, rad/s.
 DRIFT_NEGLIGIBLE_RADPS = 5e-9
+
+
+def _g_sensitivity_evidence(meas: SeqType[SequenceMeasurement], drift_q: float,
+                            alpha: float) -> str:
+    """A warning when the gyro rows show a g-sensitivity the processing does not estimate:
+    the end-minus-start window rates regressed on the change of specific force (eq. [17]),
+    G = argmin sum_i |z_i - G df_i|^2 / var_i, tested against zero at `alpha`, and at
+    least G_SENSITIVITY_NOTICE_DEG_H_G in size."""
+    rows, ys = [], []
+    for m in meas:
+        nm = m.noise
+        if nm is None or m.heading_z is None:
+            continue
+        var = nm.var_z + drift_q * nm.span_s
+        rows.append(np.kron(np.eye(3), nm.df[None, :]) / np.sqrt(var)[:, None])
+        ys.append((m.heading_z + m.bias_change) / np.sqrt(var))
+    if not rows:
+        return ""
+    a, y = np.vstack(rows), np.concatenate(ys)
+    if np.linalg.matrix_rank(a) < 9:
+        return ""
+    g_hat, *_ = np.linalg.lstsq(a, y, rcond=None)
+    info = a.T @ a
+    chi2 = float(g_hat @ info @ g_hat)
+    if float(gammaincc(4.5, chi2 / 2.0)) >= alpha:
+        return ""
+    worst = float(np.max(np.abs(g_hat))) / DEG_H_G
+    if worst < G_SENSITIVITY_NOTICE_DEG_H_G:
+        return ""
+    return (f"the gyro rows show a g-sensitivity the model lacks (up to {worst:.3g} deg/h/g, "
+            f"chi2 {chi2:.3g} on 9): process with the g-sensitivity group "
+            "(--g-sensitivity, [processing] g_sensitivity = true)")
 
 
 def _same_intensity(q: float, q_next: float, span_s: float) -> bool:
