@@ -408,7 +408,7 @@ def _process(
                                f"further passes would change less than {options.tolerance:g}")
                 break
     assert sol is not None
-    if not stop_reason and unsettled:
+    if not stop_reason and unsettled and history[-1] < options.tolerance:
         stop_reason = (f"not converged: after {options.max_iterations} pass(es) the gyro drift "
                        f"intensity still changes (last update {history[-1]:.3g} ppm, urad, "
                        "ug): allow more iterations")
