@@ -4,10 +4,15 @@ Target: processing (load, validate, measure, solve, iterate) takes at most 4x a 
 `numpy.load` of the same file plus a sum over its arrays, and peak memory at most 4x the
 recording's decompressed size. Both are measured in this run, best of a few repetitions.
 Processing measures the sequences on all cores; its CPU time is printed too.
+
+As a user runs it (issue 9 part 5): `srt-station process REC.npz --json` in a fresh
+process, start-up included, at most 3x a fresh `python` doing the same `numpy.load` + sum;
+median of 5 runs, in turn with the baseline.
 """
 
 from __future__ import annotations
 
+import sys
 import tempfile
 import time
 import tracemalloc
@@ -19,8 +24,18 @@ from station.commands.process import sequence_data
 from station.recording import load_recording, save_recording
 from station.sim.physics.scenario import ScenarioConfig, simulate_run
 from station.srt.pipeline import process
+from tests.bench.fresh import station_command, time_commands
 
 REPEATS = 3
+
+#: The baseline in a fresh process: what any program reading the file must pay.
+_FRESH_BASELINE = """
+import sys
+import numpy as np
+with np.load(sys.argv[1]) as z:
+    total = sum(float(z[k].sum()) for k in z.files if k != "meta")
+assert np.isfinite(total)
+"""
 
 
 def _baseline(path: Path) -> float:
@@ -56,6 +71,10 @@ def main() -> None:
         _processing(path)
         _, peak = tracemalloc.get_traced_memory()
         tracemalloc.stop()
+        fresh = time_commands({
+            "baseline": [sys.executable, "-c", _FRESH_BASELINE, str(path)],
+            "process": [*station_command(), "process", str(path), "--json"],
+        }, repeats=5)
     b, p = min(base), min(proc)
     print(f"recording: {n} samples, {raw / 2**20:.1f} MiB decompressed, "
           f"{path.name} on disk")
@@ -64,3 +83,10 @@ def main() -> None:
     print(f"  its CPU time (all cores):    {min(cpu):.3f} s   ratio {min(cpu) / b:.2f}")
     print(f"peak traced memory:            {peak / 2**20:.1f} MiB   ratio {peak / raw:.2f} "
           "(target <= 4)")
+    fb, fp = fresh["baseline"], fresh["process"]
+    print("as a user runs it, fresh processes, median of 5:")
+    print(f"  baseline (python: numpy.load + sum): {fb.wall:.3f} s wall")
+    print(f"  srt-station process REC --json:      {fp.wall:.3f} s wall   ratio "
+          f"{fp.wall / fb.wall:.2f}  (target <= 3)")
+    print(f"  its CPU time (all threads):          {fp.cpu:.3f} s        ratio "
+          f"{fp.cpu / fb.cpu:.2f}")
