@@ -13,8 +13,8 @@ from collections.abc import Sequence as SeqType
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.special import gammaincc
 
+from station.srt.chisquare import chi2_sf
 from station.srt.params import INDEX, N_PARAMS, PARAM_NAMES
 
 #: Order in which parameters are held fixed when the sequences cannot separate them:
@@ -160,7 +160,7 @@ def _solve_augmented(
     wres = wy - wh @ xa
     chi2 = float(wres @ wres)
     dof = m + k - len(free)
-    p = float(gammaincc(dof / 2.0, chi2 / 2.0)) if dof > 0 else 1.0  # chi-square sf
+    p = chi2_sf(chi2, dof) if dof > 0 else 1.0
     fixed = tuple(PARAM_NAMES[j] for j in range(N_PARAMS) if j not in free)
     return Solution(x, cov, fixed, resid, chi2, dof, p, p >= alpha,
                     xa[len(free) :] if q else None)
