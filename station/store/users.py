@@ -124,27 +124,26 @@ def count_admins(conn: sqlite3.Connection) -> int:
 def authenticate(conn: sqlite3.Connection, name: str, password: str) -> User | None:
     """The enabled user with this name and password, or None.
 
-    Unknown names cost a hash too, so that timing does not tell which names exist.
+    Unknown names cost one argon2 computation too (hashing the password with the same
+    parameters costs what verifying it does), so that timing does not tell which names exist.
     """
     row = conn.execute(
         f"SELECT {_USER_COLS}, password_hash FROM users WHERE username = ?", (name,)
     ).fetchone()
-    stored = row["password_hash"] if row else _DUMMY_HASH
+    if row is None:
+        _hasher.hash(password)
+        return None
     try:
-        _hasher.verify(stored, password)
-        ok = row is not None
+        _hasher.verify(row["password_hash"], password)
     except (VerificationError, InvalidHashError):
-        ok = False
-    if not ok or row is None or row["disabled"]:
+        return None
+    if row["disabled"]:
         return None
     return _user(row)
 
 
 def record_login(conn: sqlite3.Connection, user_id: int) -> None:
     conn.execute("UPDATE users SET last_login_at = ? WHERE id = ?", (utcnow(), user_id))
-
-
-_DUMMY_HASH = _hasher.hash(secrets.token_hex(16))
 
 
 def set_password(conn: sqlite3.Connection, user_id: int, password: str) -> None:
