@@ -1,8 +1,12 @@
-"""`srt-station` entry point: builds the argument parser from the command modules.
+"""`srt-station` entry point: builds the argument parser, importing only what it needs.
 
-Each module in station.commands registers its own subcommands and sets `func` on its
-parser; `func(args)` returns the process exit code. Errors meant for the user are raised
-as `CommandError` and printed as one line, never as a traceback.
+`COMMANDS` names every subcommand, its module and its line in `srt-station --help`. Only
+the module of the command being run is imported (its `register(parser)` adds the
+command's options and sets `func`); the others appear in the listing by name and summary
+alone. Each module imports its heavy dependencies (numpy, the web stack, pymodbus, ...)
+inside `func`, so that `--help` and light commands start quickly (docs/architecture.md).
+`func(args)` returns the process exit code. Errors meant for the user are raised as
+`CommandError` and printed as one line, never as a traceback.
 """
 
 from __future__ import annotations
@@ -13,19 +17,23 @@ import sys
 
 from station import __version__
 
-# Order is the order of `srt-station --help`.
-COMMAND_MODULES = (
-    "station.commands.simulate",
-    "station.commands.process",
-    "station.commands.design",
-    "station.commands.imu",
-    "station.commands.fixture",
-    "station.commands.sim",
-    "station.commands.calibrate",
-    "station.commands.db",
-    "station.commands.serve",
-    "station.commands.user",
-    "station.commands.token",
+#: (name, module, summary) of every subcommand, in the order of `srt-station --help`.
+COMMANDS: tuple[tuple[str, str, str], ...] = (
+    ("simulate", "station.commands.simulate",
+     "simulate an SRT run of one unit and write its recording (.npz)"),
+    ("process", "station.commands.process", "calibrate from a recording (.npz) offline"),
+    ("design", "station.commands.design", "predict the accuracy of a test plan before running it"),
+    ("imu", "station.commands.imu", "IMU serial link tools (monitor)"),
+    ("fixture", "station.commands.fixture",
+     "read or drive the two-axis fixture over Modbus (status, home, move, stop, reset)"),
+    ("sim", "station.commands.sim",
+     "run a simulated device (fixture over Modbus, IMU on a serial port)"),
+    ("calibrate", "station.commands.calibrate", "calibrate one unit (simulated or real hardware)"),
+    ("db", "station.commands.db",
+     "database: schema upgrade and status, export or re-process a stored run"),
+    ("serve", "station.commands.serve", "start the web station (add --sim for simulated hardware)"),
+    ("user", "station.commands.user", "add and manage station users (operator, engineer, admin)"),
+    ("token", "station.commands.token", "create, list and revoke API tokens for the MES"),
 )
 
 
@@ -37,20 +45,32 @@ class CommandError(Exception):
         self.code = code
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
+    """The `srt-station` parser. The options of a command are added only for the command
+    named in `argv` (all of them when `argv` is None, e.g. for documentation)."""
     parser = argparse.ArgumentParser(
         prog="srt-station",
         description="IMU calibration station (improved Strapdown Rotation Test).",
     )
     parser.add_argument("--version", action="version", version=f"srt-station {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for name in COMMAND_MODULES:
-        importlib.import_module(name).register(sub)
+    chosen = None if argv is None else _command_in(argv)
+    for name, module, summary in COMMANDS:
+        p = sub.add_parser(name, help=summary, description=summary)
+        if argv is None or name == chosen:
+            importlib.import_module(module).register(p)
     return parser
 
 
+def _command_in(argv: list[str]) -> str | None:
+    """The subcommand argv names: its first word that is not an option (the top level has
+    no option that takes a value)."""
+    return next((a for a in argv if not a.startswith("-")), None)
+
+
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else argv
+    parser = build_parser(argv)
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):
         parser.print_help()

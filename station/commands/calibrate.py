@@ -18,22 +18,18 @@ import asyncio
 import json
 import sys
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from station.cli import CommandError
-from station.config import ConfigError, load_profile, load_station_config
-from station.fixture.errors import FixtureError
-from station.progress import Progress
-from station.runner.run import RunOutcome
-from station.runner.service import StationService
-from station.store import SchemaError, open_database
-from station.store import runs as runs_store
+
+if TYPE_CHECKING:
+    from station.runner.run import RunOutcome
+    from station.runner.service import StationService
 
 EXIT = {"PASS": 0, "FAIL": 1, "ABORTED": 3}
 
 
-def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("calibrate", help="calibrate one unit (simulated or real hardware)")
+def register(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sim", action="store_true", help="use the simulated fixture and IMU")
     p.add_argument("--serial", help="serial number of the unit (not needed with --resume)")
     p.add_argument("--operator", default="cli", help="who runs it (default: cli)")
@@ -53,6 +49,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from station.config import ConfigError
+    from station.store import SchemaError
+
     try:
         return asyncio.run(_main(args))
     except (ConfigError, SchemaError, ValueError) as e:
@@ -60,6 +59,11 @@ def run(args: argparse.Namespace) -> int:
 
 
 async def _main(args: argparse.Namespace) -> int:
+    from station.config import load_profile, load_station_config
+    from station.fixture.errors import FixtureError
+    from station.store import open_database
+    from station.store import runs as runs_store
+
     cfg = None
     if args.config:
         cfg = load_station_config(args.config)
@@ -110,6 +114,7 @@ async def _build(args: argparse.Namespace, cfg: Any, db: Any, profile: Any, grad
                                        site=cfg.site if cfg else None)
     from station.fixture.client import ModbusFixture
     from station.imu.reader import SerialImuReader
+    from station.runner.service import StationService
 
     return StationService(db, ModbusFixture(cfg.fixture), SerialImuReader(cfg.imu),
                           station_name=cfg.station_name, site=cfg.site, profile=profile,
@@ -117,6 +122,8 @@ async def _build(args: argparse.Namespace, cfg: Any, db: Any, profile: Any, grad
 
 
 async def _watch(service: StationService, run_id: int, quiet: bool) -> RunOutcome:
+    from station.progress import Progress
+
     run = service.current
     assert run is not None
     total = max(1, len(run.profile.sequences))

@@ -5,16 +5,17 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from station.cli import CommandError
-from station.store import SchemaError, migrate
-from station.store.db import Database
+
+if TYPE_CHECKING:
+    from station.store.db import Database
 
 DEFAULT_DB = "var/station.db"
 
 
-def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("db", help="database schema: upgrade, status")
+def register(p: argparse.ArgumentParser) -> None:
     cmds = p.add_subparsers(dest="db_command", metavar="ACTION", required=True)
     up = cmds.add_parser("upgrade", help="apply pending migrations (creates the database)")
     up.add_argument("--db", default=DEFAULT_DB, help=f"database file (default {DEFAULT_DB})")
@@ -37,6 +38,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _upgrade(args: argparse.Namespace) -> int:
+    from station.store import Database, SchemaError
+
     Path(args.db).parent.mkdir(parents=True, exist_ok=True)  # upgrade creates the database
     try:
         with Database(args.db) as db:
@@ -55,6 +58,8 @@ def _upgrade(args: argparse.Namespace) -> int:
 
 
 def _status(args: argparse.Namespace) -> int:
+    from station.store import Database, SchemaError, migrate
+
     if not Path(args.db).exists():
         raise CommandError(f"database {args.db} does not exist: run `srt-station db upgrade`")
     try:
@@ -76,7 +81,7 @@ def _status(args: argparse.Namespace) -> int:
 def _open_existing(path: str) -> Database:
     if not Path(path).exists():
         raise CommandError(f"database {path} does not exist")
-    from station.store import open_database
+    from station.store import SchemaError, open_database
 
     try:
         return open_database(path, upgrade=False)

@@ -5,25 +5,22 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-
-import numpy as np
+from typing import TYPE_CHECKING
 
 from station.cli import CommandError
-from station.sim.physics.grades import GRADES, grade
-from station.srt.design import DesignResult, NoiseSpec, TestPlan, predicted_sigma
-from station.srt.earth import Site
-from station.srt.measurements import MeasureOptions
-from station.srt.params import GROUP_OF, GROUPS
-from station.srt.sequences import SEQUENCES, TABLE1_ORDER, SequenceError
+
+if TYPE_CHECKING:
+    from station.srt.design import DesignResult, NoiseSpec, TestPlan
 
 
-def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser(
-        "design",
-        help="predict the accuracy of a test plan before running it",
-        description="Predict the one-sigma uncertainty of each SRT parameter for a set of "
-        "sequences, windows, rates and a sensor noise grade, next to the full Table 1 plan.",
-    )
+def register(p: argparse.ArgumentParser) -> None:
+    # The grade presets and Table 1 give the choices and defaults shown by --help.
+    from station.sim.physics.grades import GRADES
+    from station.srt.sequences import TABLE1_ORDER
+
+    p.description = ("Predict the one-sigma uncertainty of each SRT parameter for a set of "
+                     "sequences, windows, rates and a sensor noise grade, next to the full "
+                     "Table 1 plan.")
     p.add_argument("--grade", choices=sorted(GRADES), default="navigation",
                    help="sensor noise grade (default navigation)")
     p.add_argument("--arw", type=float, metavar="DEG_PER_SQRT_H",
@@ -44,6 +41,11 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _noise(args: argparse.Namespace) -> NoiseSpec:
+    import numpy as np
+
+    from station.sim.physics.grades import grade
+    from station.srt.design import NoiseSpec
+
     gn = grade(args.grade).noise
     arw = gn.arw_rad_per_sqrt_s if args.arw is None else np.deg2rad(args.arw) / 60.0
     vrw = gn.vrw_mps_per_sqrt_s if args.vrw is None else args.vrw / 60.0
@@ -53,6 +55,9 @@ def _noise(args: argparse.Namespace) -> NoiseSpec:
 
 
 def _plan(args: argparse.Namespace) -> TestPlan:
+    from station.srt.design import TestPlan
+    from station.srt.sequences import SEQUENCES, TABLE1_ORDER, SequenceError
+
     ids = [s.strip() for s in args.sequences.split(",") if s.strip()]
     unknown = [s for s in ids if s not in SEQUENCES]
     if unknown:
@@ -71,6 +76,14 @@ def _as_json(r: DesignResult) -> dict:
 
 
 def run(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from station.srt.design import TestPlan, predicted_sigma
+    from station.srt.earth import Site
+    from station.srt.measurements import MeasureOptions
+    from station.srt.params import GROUP_OF, GROUPS
+    from station.srt.sequences import SEQUENCES, TABLE1_ORDER
+
     noise = _noise(args)
     plan = _plan(args)
     site = Site(args.latitude)

@@ -9,24 +9,22 @@ import dataclasses
 import json
 import logging
 from collections.abc import Awaitable, Callable
+from typing import TYPE_CHECKING
 
 from station.cli import CommandError
-from station.fixture.client import ModbusFixture
-from station.fixture.errors import FixtureError
-from station.fixture.interface import AxisStatus, FixtureStatus
-from station.fixture.settings import FixtureSettings, FixtureSettingsError
+
+if TYPE_CHECKING:
+    from station.fixture.client import ModbusFixture
+    from station.fixture.interface import AxisStatus, FixtureStatus
+    from station.fixture.settings import FixtureSettings
 
 ACTIONS = ("status", "home", "move", "stop", "reset")
 
 
-def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser(
-        "fixture",
-        help="read or drive the two-axis fixture over Modbus (status, home, move, stop, reset)",
-        description="Talk to the fixture controller directly: read its status, home, move one "
-        "axis and wait until it is in position, stop, or reset faults. Ctrl-C during a move "
-        "stops the axes.",
-    )
+def register(p: argparse.ArgumentParser) -> None:
+    p.description = ("Talk to the fixture controller directly: read its status, home, move "
+                     "one axis and wait until it is in position, stop, or reset faults. "
+                     "Ctrl-C during a move stops the axes.")
     p.add_argument("action", choices=ACTIONS, help="what to do")
     p.add_argument("--config", metavar="STATION.toml",
                    help="take the fixture link from this station config ([fixture] table)")
@@ -49,6 +47,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def settings_from_args(args: argparse.Namespace) -> FixtureSettings:
+    from station.fixture.settings import FixtureSettings, FixtureSettingsError
+
     if args.config:
         from station.config import ConfigError, load_station_config
 
@@ -77,6 +77,8 @@ def settings_from_args(args: argparse.Namespace) -> FixtureSettings:
 
 
 def run(args: argparse.Namespace) -> int:
+    from station.fixture.errors import FixtureError
+
     # Every pymodbus failure reaches the user as one FixtureError line; its own log lines
     # would only repeat it less clearly.
     logging.getLogger("pymodbus").setLevel(logging.CRITICAL)
@@ -128,6 +130,9 @@ async def _session(
     act: Callable[[ModbusFixture], Awaitable[None]],
     observe_only: bool = False,
 ) -> FixtureStatus:
+    from station.fixture.client import ModbusFixture
+    from station.fixture.errors import FixtureError
+
     fx = ModbusFixture(settings)
     await fx.connect(observe_only=observe_only)
     try:

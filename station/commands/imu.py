@@ -7,15 +7,18 @@ import asyncio
 import json
 import sys
 import time
+from typing import TYPE_CHECKING
 
 from station.cli import CommandError
-from station.imu.reader import SerialImuReader
-from station.imu.settings import CODECS, ImuSettings
-from station.imu.stream import ImuStats
+
+if TYPE_CHECKING:
+    from station.imu.settings import ImuSettings
+    from station.imu.stream import ImuStats
 
 
-def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("imu", help="IMU serial link tools (monitor)")
+def register(p: argparse.ArgumentParser) -> None:
+    from station.imu.settings import CODECS  # the choices shown by --help
+
     cmds = p.add_subparsers(dest="imu_command", metavar="ACTION", required=True)
     m = cmds.add_parser(
         "monitor", help="show the IMU packet rate and link health (CRC errors, gaps, resyncs)"
@@ -47,6 +50,8 @@ def _line(s: ImuStats) -> str:
 
 
 async def _run(settings: ImuSettings, seconds: float | None, live: bool) -> ImuStats:
+    from station.imu.reader import SerialImuReader
+
     reader = SerialImuReader(settings)
     await reader.start()
     start = time.monotonic()
@@ -71,6 +76,8 @@ async def _run(settings: ImuSettings, seconds: float | None, live: bool) -> ImuS
 
 
 def _monitor(args: argparse.Namespace) -> int:
+    from station.imu.settings import ImuSettings
+
     try:
         settings = ImuSettings(
             port=args.port, baud=args.baud, codec=args.codec, sample_rate_hz=args.rate

@@ -6,28 +6,18 @@ import argparse
 import json
 import sys
 from pathlib import Path
-from typing import Any
-
-import numpy as np
+from typing import TYPE_CHECKING, Any
 
 from station.cli import CommandError
-from station.progress import Progress
-from station.recording import Recording, RecordingError, load_recording
-from station.srt.compensation import CoefficientSet
-from station.srt.measurements import MeasurementError, MeasureOptions
-from station.srt.params import DISPLAY_SCALE, PARAM_NAMES, vector_from_dict
-from station.srt.pipeline import ProcessingOptions, ProcessResult, SequenceData, process
-from station.srt.report import parameter_table
-from station.srt.solver import SolveError
+
+if TYPE_CHECKING:
+    from station.recording import Recording
+    from station.srt.pipeline import ProcessingOptions, ProcessResult, SequenceData
 
 
-def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser(
-        "process",
-        help="calibrate from a recording (.npz) offline",
-        description="Measure every sequence of a recording, solve and iterate; print the "
-        "24 SRT errors of the recorded data with their one-sigma uncertainty.",
-    )
+def register(p: argparse.ArgumentParser) -> None:
+    p.description = ("Measure every sequence of a recording, solve and iterate; print the "
+                     "24 SRT errors of the recorded data with their one-sigma uncertainty.")
     p.add_argument("recording", help="recording file (INTERFACES.md section 1)")
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     p.add_argument("--iterations", type=int, default=6, metavar="N",
@@ -58,6 +48,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def sequence_data(rec: Recording) -> list[SequenceData]:
     """The processing inputs of every sequence of a recording."""
+    from station.srt.pipeline import SequenceData
+
     return [
         SequenceData(s.key, s.spec, s.t, s.dtheta, s.dv, s.start_window_s, s.end_window_s,
                      s.rate_dps)
@@ -75,6 +67,9 @@ def _read_json(path: str, what: str) -> Any:
 
 
 def options_from_args(args: argparse.Namespace) -> ProcessingOptions:
+    from station.srt.measurements import MeasureOptions
+    from station.srt.pipeline import ProcessingOptions
+
     if args.iterations < 1:
         raise CommandError("--iterations must be at least 1")
     return ProcessingOptions(
@@ -96,6 +91,19 @@ def result_json(result: ProcessResult) -> dict[str, Any]:
 
 
 def run(args: argparse.Namespace) -> int:
+    # Imported here, not at the top: `srt-station --help` and the other commands do not
+    # pay for numpy and the SRT pipeline.
+    import numpy as np
+
+    from station.progress import Progress
+    from station.recording import RecordingError, load_recording
+    from station.srt.compensation import CoefficientSet
+    from station.srt.measurements import MeasurementError
+    from station.srt.params import DISPLAY_SCALE, PARAM_NAMES, vector_from_dict
+    from station.srt.pipeline import process
+    from station.srt.report import parameter_table
+    from station.srt.solver import SolveError
+
     try:
         rec = load_recording(args.recording)
     except RecordingError as e:

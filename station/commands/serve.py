@@ -24,8 +24,7 @@ ADMIN_NAME = "admin"
 ADMIN_PASSWORD_ENV = "SRT_ADMIN_PASSWORD"
 
 
-def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("serve", help="start the web station (add --sim for simulated hardware)")
+def register(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sim", action="store_true",
                    help="start a simulated fixture and IMU and calibrate a simulated unit")
     p.add_argument("--host", default=None,

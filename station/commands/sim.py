@@ -7,10 +7,7 @@ import argparse
 from station.commands import sim_fixture, sim_imu
 
 
-def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser(
-        "sim", help="run a simulated device (fixture over Modbus, IMU on a serial port)"
-    )
+def register(p: argparse.ArgumentParser) -> None:
     sims = p.add_subparsers(dest="sim_command", metavar="DEVICE", required=True)
     sim_fixture.register(sims)
     sim_imu.register(sims)

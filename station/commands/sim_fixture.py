@@ -7,10 +7,6 @@ import asyncio
 import sys
 
 from station.cli import CommandError
-from station.sim.clock import SimClock
-from station.sim.fixture_server import SimFixtureConfig, SimulatedFixture
-from station.sim.physics.axis import Axis
-from station.sim.physics.fixture_model import FixtureTruth
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -48,6 +44,11 @@ def run(args: argparse.Namespace) -> int:
 
 
 async def _serve(args: argparse.Namespace) -> None:
+    from station.sim.clock import SimClock
+    from station.sim.fixture_server import SimFixtureConfig, SimulatedFixture
+    from station.sim.physics.axis import Axis
+    from station.sim.physics.fixture_model import FixtureTruth
+
     clock = SimClock(args.speed)
     truth = FixtureTruth(inner=Axis(args.inner_deg), outer=Axis(args.outer_deg))
     sim = SimulatedFixture(

@@ -7,15 +7,19 @@ import os
 import signal
 import threading
 import time
+from typing import TYPE_CHECKING
 
 from station.cli import CommandError
-from station.imu.settings import CODECS, ImuSettings
-from station.sim.imu_device import Link, PtyLink, SampleSource, SimulatedImu, StationarySource
+
+if TYPE_CHECKING:
+    from station.sim.imu_device import Link, SampleSource
 
 GRADES = ("navigation", "tactical", "mems", "perfect")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    from station.imu.settings import CODECS  # the choices shown by --help
+
     p = sub.add_parser("imu", help="simulated IMU on a pseudo-terminal or TCP port")
     p.add_argument(
         "--port", default="pty",
@@ -36,7 +40,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _link(port: str) -> Link:
-    from station.sim.imu_device import TcpLink
+    from station.sim.imu_device import PtyLink, TcpLink
 
     if port == "pty":
         return PtyLink()
@@ -70,6 +74,9 @@ def _source(args: argparse.Namespace) -> tuple[SampleSource, str]:
 
 
 def _run(args: argparse.Namespace) -> int:
+    from station.imu.settings import ImuSettings
+    from station.sim.imu_device import SimulatedImu, StationarySource
+
     if not args.rate > 0 or not args.speed > 0:
         raise CommandError("--rate and --speed must be positive")
     try:

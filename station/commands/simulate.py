@@ -9,20 +9,15 @@ import sys
 from pathlib import Path
 
 from station.cli import CommandError
-from station.progress import Progress
-from station.recording import save_recording
-from station.sim.physics import GRADES, ScenarioConfig, simulate_run
-from station.srt.earth import Site
-from station.srt.sequences import SEQUENCES, TABLE1_ORDER
 
 
-def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser(
-        "simulate",
-        help="simulate an SRT run of one unit and write its recording (.npz)",
-        description="Simulate one unit through the SRT sequences on an imperfect fixture and "
-        "write the raw increments as a recording (INTERFACES.md section 1).",
-    )
+def register(p: argparse.ArgumentParser) -> None:
+    # The grade presets and Table 1 give the choices and defaults shown by --help.
+    from station.sim.physics.grades import GRADES
+    from station.srt.sequences import TABLE1_ORDER
+
+    p.description = ("Simulate one unit through the SRT sequences on an imperfect fixture and "
+                     "write the raw increments as a recording (INTERFACES.md section 1).")
     p.add_argument("--out", required=True, metavar="REC.npz", help="recording file to write")
     p.add_argument("--grade", default="navigation", choices=sorted(GRADES),
                    help="sensor grade of the unit's errors and noise (default navigation)")
@@ -51,6 +46,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _sequence_ids(text: str) -> tuple[str, ...]:
+    from station.srt.sequences import SEQUENCES, TABLE1_ORDER
+
     ids = tuple(s.strip() for s in text.split(",") if s.strip())
     if not ids:
         raise CommandError("--sequences is empty: give Table 1 ids such as 1,2,3")
@@ -63,6 +60,11 @@ def _sequence_ids(text: str) -> tuple[str, ...]:
 
 
 def run(args: argparse.Namespace) -> int:
+    from station.progress import Progress
+    from station.recording import save_recording
+    from station.sim.physics import ScenarioConfig, simulate_run
+    from station.srt.earth import Site
+
     ids = _sequence_ids(args.sequences)
     if not -90.0 <= args.latitude <= 90.0:
         raise CommandError(f"--latitude {args.latitude} is outside -90..90")

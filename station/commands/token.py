@@ -14,8 +14,7 @@ from station.store.tokens import revoke_token as store_revoke
 DEFAULT_DB = "var/station.db"
 
 
-def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("token", help="create, list and revoke API tokens for the MES")
+def register(p: argparse.ArgumentParser) -> None:
     cmds = p.add_subparsers(dest="token_command", metavar="ACTION", required=True)
 
     def common(q: argparse.ArgumentParser) -> None:

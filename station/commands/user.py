@@ -18,8 +18,7 @@ from station.store import users as store_users
 DEFAULT_DB = "var/station.db"
 
 
-def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("user", help="add and manage station users (operator, engineer, admin)")
+def register(p: argparse.ArgumentParser) -> None:
     cmds = p.add_subparsers(dest="user_command", metavar="ACTION", required=True)
 
     def db_arg(q: argparse.ArgumentParser) -> None:
