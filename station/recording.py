@@ -11,7 +11,10 @@ from __future__ import annotations
 
 import io
 import json
+import os
 import zipfile
+from collections.abc import Mapping
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -53,6 +56,7 @@ _SEQ_FIELDS = (
     "start_window_s", "end_window_s",
 )  # fmt: skip
 _TOP_FIELDS = ("format", "version", "site", "imu", "sequences")
+_ARRAY_SUFFIXES = ("_t", "_dtheta", "_dv")
 
 
 class RecordingError(ValueError):
@@ -184,7 +188,16 @@ def _parse(data: bytes, name: str) -> Recording:
         meta = _load_meta(npz, name)
         site, site_extra = _parse_site(meta["site"], name)
         rate, serial, imu_extra = _parse_imu(meta["imu"], name)
-        seqs = _parse_sequences(meta["sequences"], npz, files, rate, name)
+        # Inflating the arrays is most of the cost of loading; zlib releases the GIL while
+        # it works, so the arrays are read on all cores while the sequences are checked in
+        # order (an error names the first fault in file order, as a serial read would).
+        pool = ThreadPoolExecutor(max(1, min(8, os.cpu_count() or 1)))
+        try:
+            arrays = {k: pool.submit(_read_array, npz, k, name)
+                      for k in sorted(files) if k.endswith(_ARRAY_SUFFIXES)}
+            seqs = _parse_sequences(meta["sequences"], arrays, rate, name)
+        finally:
+            pool.shutdown(wait=True, cancel_futures=True)
     extra = {k: v for k, v in meta.items() if k not in _TOP_FIELDS}
     if site_extra:
         extra["site"] = site_extra
@@ -296,7 +309,7 @@ def _window(value: Any, where: str, name: str) -> tuple[float, float]:
 
 
 def _parse_sequences(
-    items: list[Any], npz: Any, files: set[str], rate: float, name: str
+    items: list[Any], arrays: Mapping[str, Future[np.ndarray]], rate: float, name: str
 ) -> tuple[SequenceRecord, ...]:
     out: list[SequenceRecord] = []
     seen: set[str] = set()
@@ -309,12 +322,13 @@ def _parse_sequences(
         if key in seen:
             raise RecordingError(f"{name}: duplicate sequence key {key!r}")
         seen.add(key)
-        out.append(_parse_sequence(d, key, npz, files, rate, name))
+        out.append(_parse_sequence(d, key, arrays, rate, name))
     return tuple(out)
 
 
 def _parse_sequence(
-    d: dict[str, Any], key: str, npz: Any, files: set[str], rate: float, name: str
+    d: dict[str, Any], key: str, arrays_in: Mapping[str, Future[np.ndarray]], rate: float,
+    name: str,
 ) -> SequenceRecord:
     where = f"sequence {key!r}"
     for f in ("id", "inner_deg", "outer_deg", "rotations", "rate_dps",
@@ -335,9 +349,9 @@ def _parse_sequence(
     arrays = {}
     for suffix, ncol in (("t", 0), ("dtheta", 3), ("dv", 3)):
         k = f"{key}_{suffix}"
-        if k not in files:
+        if k not in arrays_in:
             raise RecordingError(f"{name}: {where} has no array '{k}'")
-        a = _read_array(npz, k, name)
+        a = arrays_in[k].result()
         if a.dtype != np.float64:
             raise RecordingError(f"{name}: array '{k}' has dtype {a.dtype}, expected float64")
         want = "(N,)" if ncol == 0 else "(N, 3)"
