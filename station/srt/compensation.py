@@ -42,17 +42,17 @@ class TriadCoefficients:
         x = y @ minv_t
         if not np.any(self.asym):
             return x
-        # The exact inverse for the signs of the compensated value: with S fixed,
-        # x = M^-1 (y - diag(asym) S x) contracts by rho = |M^-1| max|asym| per pass, so
-        # n passes with rho^n below rounding give the exact inverse.
+        # The exact inverse, signs included: Sign(x) x = |x|, and x = M^-1 (y - diag(asym)
+        # |x|) contracts by rho = |M^-1| max|asym| per pass whatever the signs, so n passes
+        # with rho^n below rounding converge from the plain inverse. (Keeping the signs of
+        # the plain inverse instead gets values near zero wrong when it has the wrong sign.)
         rho = float(np.linalg.norm(minv_t, 2) * np.max(np.abs(self.asym)))
         if rho >= 0.5:
             raise ValueError(f"scale-factor asymmetry {np.max(np.abs(self.asym)):.3g} is too "
                              "large to compensate")
         passes = int(np.ceil(np.log(1e-17) / np.log(rho))) if rho > 0 else 0
-        s_asym = np.where(x >= 0, 1.0, -1.0) * self.asym
         for _ in range(passes):
-            x = (y - s_asym * x) @ minv_t
+            x = (y - self.asym * np.abs(x)) @ minv_t
         return x
 
     @property
