@@ -4,19 +4,20 @@
     m = predict(SEQUENCES["7"], errors={"kxx": 1e-4, "nxy": 2e-5}, g=9.80665)
 """
 
-from station.srt.compensation import CoefficientSet, TriadCoefficients
-from station.srt.earth import Site, normal_gravity
-from station.srt.gyro_bias import SequenceTiming, gyro_bias_effect
-from station.srt.model import Measurement, observability, predict, sensitivity
-from station.srt.params import PARAM_NAMES
-from station.srt.pipeline import (
-    ProcessingOptions,
-    ProcessResult,
-    SequenceData,
-    measure_sequence,
-    process,
-)
-from station.srt.sequences import SEQUENCES, TABLE1_ORDER, Rotation, Sequence, SequenceError
+from station.lazy import lazy_exports
+
+# Imported on first use: `import station.srt.sequences` need not load the pipeline.
+__getattr__, __dir__ = lazy_exports(__name__, {
+    "station.srt.compensation": ("CoefficientSet", "TriadCoefficients"),
+    "station.srt.earth": ("Site", "normal_gravity"),
+    "station.srt.gyro_bias": ("SequenceTiming", "gyro_bias_effect"),
+    "station.srt.model": ("Measurement", "observability", "predict", "sensitivity"),
+    "station.srt.params": ("PARAM_NAMES",),
+    "station.srt.pipeline": ("ProcessingOptions", "ProcessResult", "SequenceData",
+                             "measure_sequence", "process"),
+    "station.srt.sequences": ("SEQUENCES", "TABLE1_ORDER", "Rotation", "Sequence",
+                              "SequenceError"),
+})
 
 __all__ = [
     "PARAM_NAMES",

@@ -14,13 +14,18 @@ Offline: ``simulate_run(ScenarioConfig(grade="tactical", noise=False, seed=1))``
 a station.recording.Recording of the Table 1 sequences and the truth dictionary.
 """
 
-from station.sim.physics.axis import Axis, AxisState
-from station.sim.physics.fixture_model import FixtureImperfections, FixtureTruth
-from station.sim.physics.grades import GRADES, Grade, grade, random_unit
-from station.sim.physics.imu_model import ImuErrors, NoiseModel, NoiseStream, apply_errors
-from station.sim.physics.kinematics import c_b_i, log_rotation, true_increments
-from station.sim.physics.model import PhysicsModel
-from station.sim.physics.scenario import ScenarioConfig, simulate_run
+from station.lazy import lazy_exports
+
+# Imported on first use: `import station.sim.physics.grades` need not load the simulator.
+__getattr__, __dir__ = lazy_exports(__name__, {
+    "station.sim.physics.axis": ("Axis", "AxisState"),
+    "station.sim.physics.fixture_model": ("FixtureImperfections", "FixtureTruth"),
+    "station.sim.physics.grades": ("GRADES", "Grade", "grade", "random_unit"),
+    "station.sim.physics.imu_model": ("ImuErrors", "NoiseModel", "NoiseStream", "apply_errors"),
+    "station.sim.physics.kinematics": ("c_b_i", "log_rotation", "true_increments"),
+    "station.sim.physics.model": ("PhysicsModel",),
+    "station.sim.physics.scenario": ("ScenarioConfig", "simulate_run"),
+})
 
 __all__ = [
     "GRADES",
