@@ -19,7 +19,10 @@ Timestamps are ISO-8601 UTC text, millisecond precision, `Z` suffix (see `utcnow
 
 from __future__ import annotations
 
+import contextlib
+import os
 import sqlite3
+import stat
 import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -46,12 +49,46 @@ def utcnow() -> str:
     return datetime.now(UTC).isoformat(timespec="milliseconds").replace("+00:00", "Z")
 
 
+def _readonly_uri(path: str) -> str:
+    """A `file:` URI of `path` for a read-only connection; `as_uri` percent-escapes the
+    characters a URI gives meaning to (`#`, `?`, `%`), which SQLite would otherwise take
+    as the end of the file name (and then open or create another file)."""
+    return Path(path).absolute().as_uri() + "?mode=ro"
+
+
+#: The database, its WAL and its shared-memory file hold password hashes, sessions and the
+#: audit log: readable by the station's own user only.
+FILE_MODE = 0o600
+
+
+def _create_private(path: str) -> None:
+    """Create the database file 0600 if it does not exist yet; SQLite gives the -wal and
+    -shm files the mode of the database file."""
+    if path == ":memory:" or os.path.exists(path):
+        return
+    with contextlib.suppress(FileExistsError):
+        os.close(os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, FILE_MODE))
+
+
+def _restrict(path: str) -> None:
+    """0600 for the database and its -wal/-shm, also when an older version of the station
+    created them world-readable (only files this user owns: another's are left alone)."""
+    if path == ":memory:":
+        return
+    for name in (path, path + "-wal", path + "-shm"):
+        with contextlib.suppress(FileNotFoundError, PermissionError):
+            st = os.stat(name)
+            if st.st_uid == os.getuid() and stat.S_IMODE(st.st_mode) != FILE_MODE:
+                os.chmod(name, FILE_MODE)
+
+
 def _connect(path: str, *, readonly: bool) -> sqlite3.Connection:
     if readonly:
         conn = sqlite3.connect(
-            f"file:{path}?mode=ro", uri=True, isolation_level=None, check_same_thread=False
+            _readonly_uri(path), uri=True, isolation_level=None, check_same_thread=False
         )
     else:
+        _create_private(path)
         conn = sqlite3.connect(path, isolation_level=None, check_same_thread=False)
     conn.row_factory = sqlite3.Row
     conn.execute(f"PRAGMA busy_timeout = {BUSY_TIMEOUT_MS}")
@@ -65,6 +102,7 @@ def _connect(path: str, *, readonly: bool) -> sqlite3.Connection:
         # NORMAL in WAL mode: a committed transaction survives a process crash (SIGKILL);
         # only an OS crash or power loss may lose the last transactions, never corrupt.
         conn.execute("PRAGMA synchronous = NORMAL")
+        _restrict(path)
     return conn
 
 
