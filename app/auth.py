@@ -15,6 +15,7 @@ from typing import Annotated
 
 from fastapi import Depends, Request
 
+from app import peer
 from app.errors import CsrfError, Forbidden, NotAuthenticated
 from station.store import Database
 from station.store import users as store_users
@@ -32,7 +33,8 @@ def database(request: Request) -> Database:
 
 
 def client_address(request: Request) -> str:
-    return request.client.host if request.client else "unknown"
+    """The client's address for rate limits and the audit log (see app/peer.py)."""
+    return peer.client_address(request, request.app.state.settings.trusted_proxies)
 
 
 async def submitted_csrf(request: Request) -> str:

@@ -1,23 +1,23 @@
 """The app's small exception tree and the one handler that turns it into HTML or JSON.
 
-Routes raise these; `install_error_handlers` renders them: JSON under /api/, an HTML error
-page elsewhere (a bare fragment for htmx requests, so a failed swap shows the message in
-place), and a redirect to /login for a missing session on a page.
+Routes raise these; `install_error_handlers` renders them: problem+json under /api/ (for
+unknown paths and methods too), an HTML error page elsewhere (a bare fragment for htmx
+requests, so a failed swap shows the message in place), and a redirect to /login for a
+missing session on a page. An unexpected error shows a reference id, never its internals.
 """
 
 from __future__ import annotations
 
+from http import HTTPStatus
 from typing import TYPE_CHECKING
 from urllib.parse import quote
 
 from fastapi import FastAPI, Request
-from fastapi.exception_handlers import (
-    http_exception_handler,
-    request_validation_exception_handler,
-)
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import HTMLResponse, JSONResponse, RedirectResponse, Response
+from fastapi.responses import HTMLResponse, RedirectResponse, Response
 from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from app.api.problems import ApiProblem, problem_response
 
 if TYPE_CHECKING:
     from app.templating import Templates
@@ -53,6 +53,11 @@ class CsrfError(Forbidden):
     title = "Form expired"
 
 
+class Unprocessable(AppError):
+    status = 422
+    title = "Invalid request"
+
+
 class NotFound(AppError):
     status = 404
     title = "Not found"
@@ -81,15 +86,51 @@ def _wants_json(request: Request) -> bool:
     return request.url.path.startswith("/api/")
 
 
-def install_error_handlers(app: FastAPI, templates: Templates) -> None:
-    def render(request: Request, status: int, title: str, message: str) -> Response:
+#: The problem `type` of each status for errors raised outside the API's own routes
+#: (unknown paths and methods, refused bodies, unexpected errors).
+PROBLEM_KINDS = {
+    400: "invalid-request", 401: "unauthorized", 403: "forbidden", 404: "not-found",
+    405: "method-not-allowed", 406: "not-acceptable", 409: "conflict",
+    413: "too-large", 415: "unsupported-media-type", 422: "invalid-request",
+    429: "rate-limited", 500: "internal-error", 503: "unavailable",
+}
+
+
+class ErrorPages:
+    """Renders an error for a person (an HTML page, or a fragment for htmx) or, under
+    /api/, for a machine (application/problem+json)."""
+
+    def __init__(self, templates: Templates) -> None:
+        self.templates = templates
+
+    def render(self, request: Request, status: int, title: str, message: str) -> Response:
         if _wants_json(request):
-            return JSONResponse({"error": {"status": status, "message": message}}, status)
+            kind = PROBLEM_KINDS.get(status, "error")
+            return problem_response(ApiProblem(status, kind, title, message))
         name = "_error.html" if request.headers.get("HX-Request") else "error.html"
-        return templates.render(
+        return self.templates.render(
             request, name, {"title": title, "message": message, "status": status},
             status_code=status,
         )
+
+    def unexpected(self, request: Request, reference: str) -> Response:
+        """The answer to an unexpected error: its reference, never its internals (paths,
+        SQL, data); the log has the traceback under the same reference."""
+        return self.render(
+            request, 500, "Internal error",
+            f"The station hit an unexpected error (reference {reference}). Reload the "
+            "page; if it happens again, give the reference to the station's engineer.")
+
+
+def _phrase(status: int) -> str:
+    try:
+        return HTTPStatus(status).phrase
+    except ValueError:
+        return "Error"
+
+
+def install_error_handlers(app: FastAPI, pages: ErrorPages) -> None:
+    render = pages.render
 
     async def on_app_error(request: Request, exc: Exception) -> Response:
         assert isinstance(exc, AppError)
@@ -107,31 +148,33 @@ def install_error_handlers(app: FastAPI, templates: Templates) -> None:
 
     async def on_http_error(request: Request, exc: Exception) -> Response:
         assert isinstance(exc, StarletteHTTPException)
-        if _wants_json(request):
-            # The API keeps FastAPI's documented error shapes (its OpenAPI says so).
-            return await http_exception_handler(request, exc)
-        message = str(exc.detail) if exc.detail else "The request could not be served."
-        if exc.status_code == 404 and exc.detail in (None, "", "Not Found"):
-            message = f"There is no page at {request.url.path}."
-        return render(request, exc.status_code, "Error", message)
+        status = exc.status_code
+        title = _phrase(status)
+        message = str(exc.detail) if exc.detail and exc.detail != title else \
+            "The request could not be served."
+        if status == 404 and exc.detail in (None, "", title):
+            message = (f"There is no resource at {request.url.path}: the API's paths are in "
+                       "/api/v1/openapi.json." if _wants_json(request) else
+                       f"There is no page at {request.url.path}.")
+        elif status == 405:
+            message = f"{request.url.path} does not answer {request.method} requests."
+        response = render(request, status, title, message)
+        for key, value in (exc.headers or {}).items():  # Allow of a 405, ...
+            response.headers.setdefault(key, value)
+        return response
 
     async def on_validation_error(request: Request, exc: Exception) -> Response:
         assert isinstance(exc, RequestValidationError)
-        if _wants_json(request):
-            return await request_validation_exception_handler(request, exc)
+        errors = exc.errors()
+        if errors and all(err.get("loc", ("",))[0] == "path" for err in errors):
+            # A path whose id is not a number in range names nothing there is.
+            return render(request, 404, "Not found", f"There is no page at {request.url.path}.")
         parts = []
-        for err in exc.errors():
+        for err in errors:
             where = ".".join(str(x) for x in err.get("loc", ()) if x not in ("body", "query"))
             parts.append(f"{where}: {err.get('msg', 'invalid')}")
-        return render(request, 400, "Invalid request", "; ".join(parts) or "invalid input")
-
-    async def on_unexpected(request: Request, exc: Exception) -> Response:
-        # Starlette logs the traceback; the user gets a page that says what to do.
-        return render(request, 500, "Internal error",
-                      f"The station hit an unexpected error ({type(exc).__name__}: {exc}). "
-                      "It is logged; reload the page, and tell the engineer if it persists.")
+        return render(request, 422, "Invalid request", "; ".join(parts) or "invalid input")
 
     app.add_exception_handler(AppError, on_app_error)
-    app.add_exception_handler(Exception, on_unexpected)
     app.add_exception_handler(StarletteHTTPException, on_http_error)
     app.add_exception_handler(RequestValidationError, on_validation_error)

@@ -13,8 +13,10 @@ from typing import TYPE_CHECKING, Any
 from fastapi import FastAPI
 from fastapi.staticfiles import StaticFiles
 
-from app.errors import install_error_handlers
-from app.ratelimit import LoginLimiter
+from app.body_limit import BodyLimit
+from app.errors import ErrorPages, install_error_handlers
+from app.incident import UnexpectedErrors
+from app.ratelimit import LoginLimiter, PasswordGate
 from app.security_headers import SecurityHeaders
 from app.settings import AppSettings
 from app.templating import Templates
@@ -58,12 +60,20 @@ def create_app(
     app.state.db = database
     app.state.station = station
     app.state.templates = templates
-    app.state.login_limiter = LoginLimiter(settings.login_max_failures, settings.login_window_s)
-    app.state.address_limiter = LoginLimiter(settings.login_max_failures_per_address,
-                                             settings.login_window_s)
+    app.state.login_limiter = LoginLimiter(
+        {"user": settings.login_max_failures, "ip": settings.login_max_failures_per_address},
+        settings.login_window_s)
+    app.state.password_gate = PasswordGate(settings.password_check_slots)
 
-    install_error_handlers(app, templates)
-    app.add_middleware(SecurityHeaders)
+    pages = ErrorPages(templates)
+    install_error_handlers(app, pages)
+    # Middleware added last runs first. The body limit sees every request before routing,
+    # authentication and form parsing; an unexpected error becomes a page with a reference;
+    # the security and no-store headers go on every answer, those two included.
+    app.add_middleware(BodyLimit, render=pages.render, default_limit=settings.body_limit,
+                       limits=settings.body_limits)
+    app.add_middleware(UnexpectedErrors, render=pages.unexpected)
+    app.add_middleware(SecurityHeaders, hsts=settings.behind_tls)
     app.mount("/static", StaticFiles(directory=settings.static_dir), name="static")
 
     from app.pages import admin, live, login, operator, runs, trends, units

@@ -3,10 +3,22 @@
 from __future__ import annotations
 
 import re
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+from app.peer import parse_networks
+
+if TYPE_CHECKING:
+    from station.config import StationConfig
 
 ROOT = Path(__file__).resolve().parent.parent
+
+#: Form bodies: every form of the station is a few fields.
+DEFAULT_BODY_LIMIT = 64 * 1024
+#: Larger limits where a form needs them: a product profile pasted as JSON text.
+BODY_LIMITS = {"/admin/profiles": 256 * 1024}
 
 #: A serial number as barcode labels carry it: capitals, digits and dashes, 3 to 32 long.
 DEFAULT_SERIAL_PATTERN = r"[A-Z0-9][A-Z0-9-]{2,31}"
@@ -28,6 +40,11 @@ class AppSettings:
     station_name: str = "SRT station"
     session_ttl_s: float = 8 * 3600.0
     cookie_secure: bool = False  # loopback http by default; set True behind TLS
+    behind_tls: bool = False
+    trusted_proxies: tuple[str, ...] = ()
+    password_check_slots: int | None = None
+    body_limit: int = DEFAULT_BODY_LIMIT
+    body_limits: Mapping[str, int] = field(default_factory=lambda: dict(BODY_LIMITS))
     login_max_failures: int = 5
     login_max_failures_per_address: int = 20
     login_window_s: float = 300.0
@@ -40,5 +57,17 @@ class AppSettings:
             re.compile(self.serial_pattern)
         except re.error as e:
             raise ValueError(f"serial_pattern {self.serial_pattern!r} is not a regex: {e}") from e
+        object.__setattr__(self, "trusted_proxies", tuple(self.trusted_proxies))
+        parse_networks(self.trusted_proxies)  # a bad entry fails here, named
         if self.session_ttl_s <= 0:
             raise ValueError(f"session_ttl_s must be positive, got {self.session_ttl_s}")
+
+
+def station_settings(db_path: Path, station_name: str, config: StationConfig | None) -> AppSettings:
+    """The settings `srt-station serve` runs with: the [web] keys of the station config."""
+    if config is None:
+        return AppSettings(db_path=db_path, station_name=station_name)
+    return AppSettings(
+        db_path=db_path, station_name=station_name, cookie_secure=config.web_secure_cookies,
+        behind_tls=config.web_behind_tls, trusted_proxies=config.web_trusted_proxies,
+    )

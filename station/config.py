@@ -16,9 +16,10 @@ Unknown keys are errors too (a typo must not silently fall back to a default).
 from __future__ import annotations
 
 import hashlib
+import ipaddress
 import json
 import tomllib
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -30,6 +31,7 @@ from station.srt.sequences import SEQUENCES, Sequence, SequenceError
 _MISSING = object()
 REPO_ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_PROFILE = REPO_ROOT / "profiles" / "default.toml"
+IPNetwork = ipaddress.IPv4Network | ipaddress.IPv6Network
 AVERAGING_METHODS = ("mean", "average_of_averages")  # station.srt.measurements
 
 
@@ -361,6 +363,12 @@ class StationConfig:
     mes_url: str | None
     web_host: str
     web_port: int
+    #: Reverse proxies whose X-Forwarded-For / Forwarded headers name the client.
+    web_trusted_proxies: tuple[str, ...] = ()
+    #: The browser reaches the station over https (a TLS reverse proxy): HSTS is sent.
+    web_behind_tls: bool = False
+    #: Cookies marked Secure (default: as `web_behind_tls`).
+    web_secure_cookies: bool = False
     source: str = ""
     body: dict[str, Any] = field(default_factory=dict, compare=False)
 
@@ -399,6 +407,20 @@ def station_config_from_dict(data: Mapping[str, Any], source: str = "station con
     web = root.table("web")
     host = web.string("host", "127.0.0.1")
     port = web.integer("port", 8000, min=1)
+    proxies = web.get("trusted_proxies", [])
+    if not isinstance(proxies, list) or not all(isinstance(p, str) for p in proxies):
+        raise web.error("trusted_proxies", 'an array of addresses, e.g. ["127.0.0.1"]', proxies)
+    try:
+        ip_networks(proxies)
+    except ValueError as e:
+        raise ConfigError(f"{source}: Config 'web.trusted_proxies': {e}.") from None
+    behind_tls = web.boolean("behind_tls", False)
+    secure_cookies = web.boolean("secure_cookies", behind_tls)
+    if behind_tls and not proxies:
+        raise ConfigError(
+            f"{source}: Config 'web.behind_tls' needs 'web.trusted_proxies': the address of "
+            "the TLS reverse proxy (e.g. [\"127.0.0.1\"]), or every client would appear as "
+            "the proxy and one client's failed logins would lock out all.")
     web.finish()
     root.finish()
     return StationConfig(
@@ -406,9 +428,23 @@ def station_config_from_dict(data: Mapping[str, Any], source: str = "station con
         database=db if db.is_absolute() else base / db,
         imu=imu, fixture=fixture,
         profile=profile if profile.is_absolute() else base / profile,
-        mes_url=mes_url, web_host=host, web_port=port, source=source,
+        mes_url=mes_url, web_host=host, web_port=port, web_trusted_proxies=tuple(proxies),
+        web_behind_tls=behind_tls, web_secure_cookies=secure_cookies, source=source,
         body=json.loads(json.dumps(dict(data))),
     )
+
+
+def ip_networks(entries: Iterable[str]) -> tuple[IPNetwork, ...]:
+    """`["127.0.0.1", "10.0.0.0/8", "::1"]` -> networks; ValueError names a bad entry."""
+    out = []
+    for entry in entries:
+        try:
+            out.append(ipaddress.ip_network(entry.strip(), strict=False))
+        except ValueError:
+            raise ValueError(
+                f"{entry!r} is not an IP address or network (e.g. 127.0.0.1 or 10.0.0.0/8)"
+            ) from None
+    return tuple(out)
 
 
 def _imu_settings(data: dict[str, Any], source: str) -> Any:

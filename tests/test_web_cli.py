@@ -77,7 +77,9 @@ def test_serve_sim_creates_first_admin_and_serves(tmp_path):
             url = m.group(1) if m else None
         assert url, "".join(lines) + proc.stderr.read() if proc.poll() is not None else lines
         lines.append(proc.stdout.readline())
-        assert "user 'admin', password 'first-admin-pw'" in "".join(lines)
+        # The password the user chose is never printed; they know it.
+        assert "user 'admin', password from $SRT_ADMIN_PASSWORD" in "".join(lines)
+        assert "first-admin-pw" not in "".join(lines)
         with httpx.Client(base_url=url, timeout=10) as c:
             assert c.get("/", follow_redirects=False).headers["location"].startswith("/login")
             c.get("/login")
@@ -97,6 +99,7 @@ def test_serve_sim_creates_first_admin_and_serves(tmp_path):
     # Ctrl-C: the server shuts down, the station stops, the exit code says "interrupted".
     assert proc.returncode == 130, stderr
     assert "Traceback" not in stderr
+    assert "first-admin-pw" not in stderr
     # A second start finds the admin and creates none.
     with open_database(db) as d:
         assert d.query_one("SELECT count(*) FROM users")[0] == 1

@@ -14,6 +14,8 @@ import json
 from dataclasses import dataclass
 from typing import Literal
 
+from app.ids import INT64_MAX
+
 Direction = Literal["desc", "asc"]
 
 
@@ -44,6 +46,8 @@ class Cursor:
             or not isinstance(started_at, str)
             or not isinstance(run_id, int)
             or isinstance(run_id, bool)
+            # SQLite's integers: a larger one would make the page's query overflow.
+            or not 1 <= run_id <= INT64_MAX
         ):
             raise CursorError(f"cursor {text!r} is not a cursor returned by this API")
         return cls(started_at=started_at, run_id=run_id, direction=direction)

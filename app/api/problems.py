@@ -1,14 +1,14 @@
 """Errors of /api/v1 as RFC 9457 problem details (`application/problem+json`).
 
-The API router is mounted into the web app, whose exception handlers render HTML for
-people; machine clients need JSON for every error of the API alone. So the API's routes use
-`ProblemRoute`, which turns `ApiProblem` and request validation errors into problem
-responses inside the route itself, independent of the application's handlers.
+The API's routes use `ProblemRoute`, which turns `ApiProblem`, request validation errors
+and unexpected errors into problem responses inside the route itself, so the router gives
+machine clients problem+json in any app it is mounted in. In the web station the app's own
+handlers (app/errors.py) answer with problems too for what never reaches a route under
+/api/: unknown paths and methods, refused bodies.
 """
 
 from __future__ import annotations
 
-import logging
 from collections.abc import Callable, Coroutine
 from typing import Any
 
@@ -19,7 +19,7 @@ from fastapi.routing import APIRoute
 from pydantic import BaseModel, Field
 from starlette.responses import JSONResponse
 
-log = logging.getLogger(__name__)
+from app.incident import log_incident
 
 PROBLEM_MEDIA_TYPE = "application/problem+json"
 PROBLEM_BASE = "https://srt-station.invalid/problems/"
@@ -125,14 +125,14 @@ class ProblemRoute(APIRoute):
                     ApiProblem(422, "invalid-request", "Invalid request", _validation_detail(e))
                 )
             except Exception as e:
-                # Machine clients get a problem body for this too; the traceback goes to
-                # the log, where the station's engineer can find it.
-                log.exception("unexpected error in %s %s", request.method, request.url.path)
+                # Machine clients get a problem body for this too, with a reference; the
+                # traceback goes to the log under it, where the station's engineer finds it.
+                reference = log_incident(request.method, request.url.path, e)
                 return problem_response(
                     ApiProblem(
                         500, "internal-error", "Internal error",
-                        f"the station hit an unexpected error ({type(e).__name__}); it is "
-                        "logged: retry later, and tell the station's engineer if it persists",
+                        f"the station hit an unexpected error (reference {reference}); retry "
+                        "later, and give the reference to the station's engineer if it persists",
                     )
                 )
 

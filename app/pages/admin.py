@@ -12,6 +12,7 @@ from fastapi.responses import RedirectResponse, Response
 
 from app.auth import Admin, client_address, database
 from app.errors import BadRequest, NotFound
+from app.ids import INT64_MAX, PathId, QueryId
 from station.config import DEFAULT_PROFILE, ConfigError, load_profile, profile_from_dict
 from station.store import runs as store_runs
 from station.store import tokens as store_tokens
@@ -76,7 +77,7 @@ def _would_lock_out(conn: sqlite3.Connection, target: store_users.User, *,
 
 
 @router.post("/users/{user_id}/role")
-def set_role(request: Request, user: Admin, user_id: int,
+def set_role(request: Request, user: Admin, user_id: PathId,
              role: Annotated[str, Form()]) -> Response:
     try:
         with database(request).write() as conn:
@@ -92,7 +93,7 @@ def set_role(request: Request, user: Admin, user_id: int,
 
 
 @router.post("/users/{user_id}/disabled")
-def set_disabled(request: Request, user: Admin, user_id: int,
+def set_disabled(request: Request, user: Admin, user_id: PathId,
                  disabled: Annotated[bool, Form()]) -> Response:
     try:
         with database(request).write() as conn:
@@ -109,7 +110,7 @@ def set_disabled(request: Request, user: Admin, user_id: int,
 
 
 @router.post("/users/{user_id}/password")
-def reset_password(request: Request, user: Admin, user_id: int,
+def reset_password(request: Request, user: Admin, user_id: PathId,
                    password: Annotated[str, Form()]) -> Response:
     try:
         with database(request).write() as conn:
@@ -176,36 +177,53 @@ def profiles(request: Request, user: Admin, name: str = "") -> Response:
     return _profiles_page(request, edit_name=name)
 
 
+def _no_constant(name: str) -> None:
+    raise ValueError(f"{name} is not a number a profile can hold")
+
+
 @router.post("/profiles")
 def save_profile(request: Request, user: Admin, body: Annotated[str, Form()]) -> Response:
-    """A new version of a profile: the body as JSON, validated; older versions stay."""
+    """A new version of a profile: the body as JSON, validated; older versions stay.
+
+    The next version number is the station's to give, and it is read, given and stored
+    in one write transaction: two admins saving at once get consecutive versions.
+    """
     try:
-        data = json.loads(body)
+        data = json.loads(body, parse_constant=_no_constant)
         if not isinstance(data, dict) or not isinstance(data.get("profile"), dict):
             raise ValueError("the body must be a JSON object with a [profile] table")
         name = str(data["profile"].get("name", ""))
-        with database(request).read() as conn:
+        file_version = int(data["profile"].get("version", 0) or 0)
+        if not 0 <= file_version < INT64_MAX:
+            raise ValueError(f"profile.version {file_version} is out of range")
+        # Refuse a bad body before taking the write lock; the version is given below.
+        data["profile"]["version"] = file_version + 1
+        profile_from_dict(data, "the edited profile")
+    except (ValueError, TypeError, OverflowError, ConfigError) as e:
+        return _profiles_page(request, body_text=body, error=f"Not saved: {e}", status=422)
+    try:
+        with database(request).write() as conn:
             row = conn.execute("SELECT max(version) FROM limits_versions WHERE profile_name = ?",
                                (name,)).fetchone()
-        # The next version number is the station's to give, so two edits cannot collide.
-        previous = int(row[0] or 0)
-        file_version = int(data["profile"].get("version", 0) or 0)
-        data["profile"]["version"] = max(previous, file_version) + 1
-        profile = profile_from_dict(data, "the edited profile")
-    except (ValueError, ConfigError) as e:
-        return _profiles_page(request, body_text=body, error=f"Not saved: {e}", status=422)
-    with database(request).write() as conn:
-        store_runs.ensure_limits_version(conn, profile.name, profile.version, profile.as_dict(),
-                                         profile.sha256(), created_by=user.name)
-        store_users.audit(conn, user.name, "profile.change",
-                          f"profile:{profile.name}", {"version": profile.version},
-                          ip=client_address(request))
+            data["profile"]["version"] = max(int(row[0] or 0), file_version) + 1
+            profile = profile_from_dict(data, "the edited profile")
+            store_runs.ensure_limits_version(conn, profile.name, profile.version,
+                                             profile.as_dict(), profile.sha256(),
+                                             created_by=user.name)
+            store_users.audit(conn, user.name, "profile.change",
+                              f"profile:{profile.name}", {"version": profile.version},
+                              ip=client_address(request))
+    except (ValueError, OverflowError, ConfigError, sqlite3.IntegrityError) as e:
+        # Only a version number that cannot be stored (or a second station process
+        # writing the same profile) gets here.
+        return _profiles_page(request, body_text=body, status=409,
+                              error=f"Not saved: {e}. Reload the page and save again.")
     return _profiles_page(request, edit_name=profile.name,
                           message=f"Saved {profile.name} version {profile.version}.")
 
 
 @router.get("/profiles/{version_id}")
-def profile_version(request: Request, user: Admin, version_id: int) -> Response:
+def profile_version(request: Request, user: Admin, version_id: PathId) -> Response:
     with database(request).read() as conn:
         row = conn.execute("SELECT * FROM limits_versions WHERE id = ?", (version_id,)).fetchone()
     if row is None:
@@ -246,7 +264,7 @@ def create_token(request: Request, user: Admin, name: Annotated[str, Form()]) ->
 
 
 @router.post("/tokens/{token_id}/revoke")
-def revoke_token(request: Request, user: Admin, token_id: int) -> Response:
+def revoke_token(request: Request, user: Admin, token_id: PathId) -> Response:
     db = database(request)
     try:
         token = store_tokens.revoke_token(db, token_id)
@@ -262,7 +280,7 @@ def revoke_token(request: Request, user: Admin, token_id: int) -> Response:
 
 
 @router.get("/audit")
-def audit(request: Request, user: Admin, before: int | None = None, username: str = "",
+def audit(request: Request, user: Admin, before: QueryId = None, username: str = "",
           action: str = "") -> Response:
     with database(request).read() as conn:
         entries = store_users.list_audit(conn, before_id=before, username=username or None,

@@ -20,6 +20,7 @@ from app.auth import (
     same_token,
 )
 from app.errors import CsrfError, RateLimited
+from app.ratelimit import GateBusy, TooManyFailures
 from station.store import users as store_users
 
 router = APIRouter(include_in_schema=False)
@@ -55,7 +56,7 @@ def login_form(request: Request, next: str = "/") -> Response:
 
 
 @router.post("/login")
-def login(
+async def login(
     request: Request,
     username: str = Form(""),
     password: str = Form(""),
@@ -65,27 +66,43 @@ def login(
     settings = request.app.state.settings
     if not same_token(csrf_token, request.cookies.get(LOGIN_CSRF_COOKIE, "")):
         raise CsrfError("The login form expired; reload the page and log in again.")
-    by_name, by_address = request.app.state.login_limiter, request.app.state.address_limiter
+    name = username.strip()
     address = client_address(request)
-    name_key, address_key = f"user:{username.strip()}", f"ip:{address}"
-    wait = max(by_name.retry_after(name_key), by_address.retry_after(address_key))
-    if wait > 0:
+    # The slot is taken before the password is checked: concurrent guesses cannot all
+    # be checked before the first failure is counted.
+    try:
+        # User names have at most 64 characters: a longer one is counted under its first
+        # 64, so that a guesser cannot fill the limiter's memory with huge keys.
+        attempt = request.app.state.login_limiter.begin(user=name[:64], ip=address)
+    except TooManyFailures as e:
         raise RateLimited(
-            f"Too many failed logins; wait {wait:.0f} s before trying again.", wait
-        )
+            f"Too many failed logins; wait {e.retry_after_s:.0f} s before trying again.",
+            e.retry_after_s,
+        ) from e
     db = database(request)
-    with db.read() as conn:
-        user = store_users.authenticate(conn, username.strip(), password)
+
+    def check() -> store_users.User | None:
+        with db.read() as conn:
+            return store_users.authenticate(conn, name, password)
+
+    try:
+        user = await request.app.state.password_gate.run(check)
+    except GateBusy:
+        attempt.succeeded(forgive=())  # not checked: the slot is given back
+        raise RateLimited("The station is checking other logins; try again in a moment.",
+                          1.0) from None
+    except BaseException:
+        attempt.failed()
+        raise
     if user is None:
-        by_name.failed(name_key)
-        by_address.failed(address_key)
+        attempt.failed()
         with db.write() as conn:
-            store_users.audit(conn, username.strip() or None, "login.failed", ip=address)
+            store_users.audit(conn, name or None, "login.failed", ip=address)
         return _login_page(
             request, next_=safe_next(next), username=username,
             error="Wrong user name or password (or the account is disabled).", status=401,
         )
-    by_name.succeeded(name_key)
+    attempt.succeeded()
     with db.write() as conn:
         token, _ = store_users.create_session(conn, user.id, settings.session_ttl_s)
         store_users.record_login(conn, user.id)

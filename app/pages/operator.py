@@ -11,6 +11,7 @@ from fastapi.responses import Response
 
 from app.auth import Operator, client_address, database
 from app.errors import Conflict, StationUnavailable
+from app.ids import FormId
 from app.panel import panel_view
 from station.config import ConfigError, Profile, profile_from_dict
 from station.runner.service import StationBusy, StationService
@@ -114,7 +115,7 @@ async def start(request: Request, user: Operator, serial: Annotated[str, Form()]
 async def abort(
     request: Request,
     user: Operator,
-    run_id: Annotated[int, Form()],
+    run_id: FormId,
     reason: Annotated[str, Form()] = "operator abort",
 ) -> Response:
     reason = reason.strip() or "operator abort"
@@ -128,7 +129,7 @@ async def abort(
 
 
 @router.post("/run/resume")
-async def resume(request: Request, user: Operator, run_id: Annotated[int, Form()]) -> Response:
+async def resume(request: Request, user: Operator, run_id: FormId) -> Response:
     station = _station(request)
     try:
         await station.resume(run_id, user.name)

@@ -6,14 +6,16 @@ import asyncio
 import json
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Form, Query, Request
+from fastapi import APIRouter, Form, Request
 from fastapi.responses import Response
 
 from app import queries
 from app.auth import Engineer, client_address, database
 from app.coefficients import coefficient_rows, limits_of
 from app.errors import BadRequest, Conflict, NotFound
+from app.ids import PathId, QueryIds
 from app.recordings import NoRecording, decimated_rates, run_recording, sequence_data
+from app.reprocess_form import check_reprocess_options
 from station.recording import RecordingError, recording_to_bytes
 from station.srt.earth import normal_gravity
 from station.srt.pipeline import ProcessingOptions, process
@@ -66,7 +68,7 @@ def residual_chart(result: dict[str, Any] | None) -> dict[str, Any] | None:
 
 
 @router.get("/runs/{run_id}")
-def run_detail(request: Request, user: Engineer, run_id: int) -> Response:
+def run_detail(request: Request, user: Engineer, run_id: PathId) -> Response:
     run = _load_run(request, run_id)
     limits, limits_note = limits_of(run["profile"])
     solved = [c for c in run["coefficient_sets"] if c["kind"] == "solved"]
@@ -87,7 +89,7 @@ def run_detail(request: Request, user: Engineer, run_id: int) -> Response:
 
 @router.get("/runs/{run_id}/sequences/{seq_key}/{attempt}/plot")
 def sequence_plot(
-    request: Request, user: Engineer, run_id: int, seq_key: str, attempt: int,
+    request: Request, user: Engineer, run_id: PathId, seq_key: str, attempt: PathId,
     phase: str = "calibration",
 ) -> Response:
     if phase not in ("calibration", "verification"):
@@ -116,7 +118,7 @@ def sequence_plot(
 
 
 @router.get("/runs/{run_id}/recording.npz")
-def download_recording(request: Request, user: Engineer, run_id: int) -> Response:
+def download_recording(request: Request, user: Engineer, run_id: PathId) -> Response:
     try:
         rec = run_recording(database(request), run_id)
         body = recording_to_bytes(rec)
@@ -130,7 +132,7 @@ def download_recording(request: Request, user: Engineer, run_id: int) -> Respons
 
 
 @router.get("/runs/{run_id}/coefficients.json")
-def download_coefficients(request: Request, user: Engineer, run_id: int) -> Response:
+def download_coefficients(request: Request, user: Engineer, run_id: PathId) -> Response:
     run = _load_run(request, run_id)
     solved = [c for c in run["coefficient_sets"] if c["kind"] == "solved"]
     if not solved:
@@ -149,7 +151,7 @@ def download_coefficients(request: Request, user: Engineer, run_id: int) -> Resp
 
 
 @router.post("/runs/{run_id}/coefficients/{set_id}/approve")
-def approve(request: Request, user: Engineer, run_id: int, set_id: int) -> Response:
+def approve(request: Request, user: Engineer, run_id: PathId, set_id: PathId) -> Response:
     db = database(request)
     with db.write() as conn:
         row = conn.execute(
@@ -170,11 +172,12 @@ def approve(request: Request, user: Engineer, run_id: int, set_id: int) -> Respo
 async def reprocess(
     request: Request,
     user: Engineer,
-    run_id: int,
+    run_id: PathId,
     iterations: Annotated[int, Form(ge=1, le=20)] = 6,
     tolerance: Annotated[float, Form(gt=0)] = 0.01,
 ) -> Response:
     """Process the stored raw data again; the result is shown, never stored over the run's."""
+    check_reprocess_options(iterations, tolerance)
     db = database(request)
     run = _load_run(request, run_id)
     try:
@@ -216,7 +219,7 @@ def _solved_rows(run: dict[str, Any]) -> list:
 
 @router.get("/compare")
 def compare(
-    request: Request, user: Engineer, run: Annotated[list[int], Query()] = [],  # noqa: B006
+    request: Request, user: Engineer, run: QueryIds = [],  # noqa: B006
 ) -> Response:
     """Two runs' coefficients side by side, with the difference in units of its sigma."""
     if len(run) != 2:

@@ -11,6 +11,7 @@ from fastapi.responses import Response
 from app import queries
 from app.auth import Engineer, database
 from app.errors import BadRequest, NotFound
+from app.ids import QueryId
 from station.srt.params import GROUP_OF, PARAM_NAMES
 
 router = APIRouter(include_in_schema=False)
@@ -40,7 +41,7 @@ def latest_per_unit(conn: sqlite3.Connection, param: str) -> list[dict]:
 
 @router.get("/trends")
 def trends(
-    request: Request, user: Engineer, param: str = "kxx", unit_id: int | None = None,
+    request: Request, user: Engineer, param: str = "kxx", unit_id: QueryId = None,
     serial: str = "",
 ) -> Response:
     if param not in GROUP_OF:

@@ -10,6 +10,7 @@ from fastapi.responses import RedirectResponse, Response
 from app import queries
 from app.auth import Engineer, database
 from app.errors import BadRequest, NotFound
+from app.ids import PathId
 
 router = APIRouter(include_in_schema=False)
 
@@ -54,7 +55,7 @@ def units(
 
 
 @router.get("/units/{unit_id}")
-def unit(request: Request, user: Engineer, unit_id: int) -> Response:
+def unit(request: Request, user: Engineer, unit_id: PathId) -> Response:
     with database(request).read() as conn:
         u = queries.unit(conn, unit_id)
         if u is None:

@@ -45,15 +45,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_serve)
 
 
-def ensure_admin(db: Database) -> str | None:
-    """Create the first admin account when there is none; returns its password if created.
-
-    The password comes from $SRT_ADMIN_PASSWORD, else it is random and shown once.
-    """
+def ensure_admin(db: Database) -> tuple[str, str | None] | None:
+    """Create the first admin account when there is none: None if there was one, else
+    (name, password), the password None when it came from $SRT_ADMIN_PASSWORD (whoever set
+    it knows it; it is never printed) and the generated one otherwise (shown once)."""
     with db.write() as conn:
         if store_users.count_admins(conn) > 0:
             return None
-        password = os.environ.get(ADMIN_PASSWORD_ENV) or secrets.token_urlsafe(12)
+        chosen = os.environ.get(ADMIN_PASSWORD_ENV)
+        password = chosen or secrets.token_urlsafe(12)
         name = ADMIN_NAME
         if store_users.get_user_by_name(conn, name) is not None:
             name = f"{ADMIN_NAME}-{secrets.token_hex(2)}"
@@ -63,12 +63,20 @@ def ensure_admin(db: Database) -> str | None:
             raise CommandError(f"cannot create the first admin: {e} (${ADMIN_PASSWORD_ENV})") from e
         store_users.audit(conn, None, "user.create", f"user:{name}",
                           {"role": "admin", "first_admin": True})
-    return f"{name}:{password}"
+    return name, None if chosen else password
+
+
+def first_admin_message(name: str, password: str | None) -> str:
+    """What `serve` prints about the first admin: the password only when generated."""
+    secret = (f"password from ${ADMIN_PASSWORD_ENV}" if password is None else
+              f"password {password!r} (not shown again)")
+    return f"First admin account created: user {name!r}, {secret}. Log in and add " \
+           "operators under Users."
 
 
 def _serve(args: argparse.Namespace) -> int:
     from app.server import bound_port, serve_station
-    from app.settings import AppSettings
+    from app.settings import station_settings
     from station.config import ConfigError, load_profile, load_station_config
 
     try:
@@ -92,7 +100,7 @@ def _serve(args: argparse.Namespace) -> int:
 
     created = ensure_admin(db)
     station_name = config.station_name if config else "sim-station"
-    settings = AppSettings(db_path=db_path, station_name=station_name)
+    settings = station_settings(db_path, station_name, config)
 
     async def make_station() -> Any:  # StationService, imported only when serving
         if args.sim:
@@ -115,10 +123,7 @@ def _serve(args: argparse.Namespace) -> int:
         mode = f"simulated {args.grade} unit, speed x{args.speed:g}" if args.sim else "hardware"
         print(f"SRT station at {url} ({mode}; database {db_path})", flush=True)
         if created:
-            name, password = created.split(":", 1)
-            print(f"First admin account created: user {name!r}, password {password!r}. "
-                  "Log in and add operators under Users; the password is not shown again.",
-                  flush=True)
+            print(first_admin_message(*created), flush=True)
         if host not in ("127.0.0.1", "localhost", "::1"):
             print(f"warning: listening on {host}, reachable from the network", flush=True)
         print("Stop with Ctrl-C.", flush=True)
