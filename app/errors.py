@@ -1,9 +1,11 @@
-"""The app's small exception tree and the one handler that turns it into HTML or JSON.
+"""The app's small exception tree and the handlers that turn it into HTML or problems.
 
-Routes raise these; `install_error_handlers` renders them: problem+json under /api/ (for
-unknown paths and methods too), an HTML error page elsewhere (a bare fragment for htmx
-requests, so a failed swap shows the message in place), and a redirect to /login for a
-missing session on a page. An unexpected error shows a reference id, never its internals.
+Routes raise these; `install_error_handlers` renders them with `ErrorPages`:
+problem+json under /api/ (for unknown paths and methods too), an HTML error page
+elsewhere (a bare fragment for htmx requests, so a failed swap shows the message in
+place), and a redirect to /login for a missing session on a page. An unexpected error is
+rendered by `ErrorPages.unexpected` from the middleware in app/incident.py: a reference
+id, never its internals.
 """
 
 from __future__ import annotations

@@ -338,22 +338,35 @@ def _int_params(route: APIRoute) -> Iterator[tuple[str, Any]]:
             yield field.name, field
 
 
+def _api_routes(routes: list[Any]) -> Iterator[APIRoute]:
+    for route in routes:
+        if isinstance(route, APIRoute):
+            yield route
+        # An included router (FastAPI keeps it whole since 0.16x), or a mount.
+        inner = getattr(route, "original_router", route)
+        if inner is not route or not isinstance(route, APIRoute):
+            yield from _api_routes(list(getattr(inner, "routes", [])))
+
+
 def test_every_integer_a_route_takes_is_bounded(tmp_path):
     """By construction: a page added later with a plain `int` id fails here."""
     app = create_app(AppSettings(db_path=tmp_path / "s.db"))
-    unbounded = []
-    for route in app.routes:
-        if not isinstance(route, APIRoute):
-            continue
+    unbounded, checked = [], []
+    routes = list(_api_routes(app.routes))
+    assert len(routes) > 30 and any(r.path == "/units/{unit_id}" for r in routes)
+    for route in routes:
         for name, field in _int_params(route):
             annotation = str(field.field_info.annotation)
             if "int" not in annotation:
                 continue
-            text = repr(field.field_info) + repr(field.field_info.metadata)
+            text = annotation + repr(field.field_info) + repr(field.field_info.metadata)
             bounded = re.search(r"[Ll]e[=(](\d+)", text)
+            checked.append(f"{route.path} {name}")
             if bounded is None or int(bounded.group(1)) > INT64_MAX:
                 unbounded.append(f"{route.path} {name}")
     assert unbounded == []
+    assert {"/units/{unit_id} unit_id", "/run/resume run_id", "/compare run",
+            "/admin/audit before", "/runs/{run_id}/recording run_id"} <= set(checked)
 
 
 # -- row 5: 6 concurrent admin profile saves ------------------------------------------
