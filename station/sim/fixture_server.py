@@ -14,9 +14,17 @@ simulated time, e.g. the physics model's command time, or scaled wall time). ACT
 commanded-frame (encoder) angle, zeroed by homing at the nearest whole turn; the axis
 imperfections are truth the encoder cannot see.
 
-Fault injection for tests and demos: `inject_fault`, `set_estop`, `response_delay_s`,
-`drop_connections`, `stop()` (the controller dies). Call them on the event loop that runs
-the server (from another thread: `loop.call_soon_threadsafe`).
+Behaviours of real fixtures, as options of `SimFixtureConfig`: a ringing servo (`ring`:
+the axes overshoot and ring after every motion, MOVING clears before IN_POSITION, see
+station.sim.servo), an idle watchdog (`idle_watchdog`: fault 30 also when no axis moves),
+a watchdog that never trips (`watchdog=False`), the minimal map without the optional
+reject registers (`reject_registers=False`), another identity (`device_id`,
+`map_version`), and Modbus exceptions injected at a given request or time
+(`exceptions`, or `inject_exception`).
+
+Fault injection for tests and demos: `inject_fault`, `set_estop`, `inject_exception`,
+`response_delay_s`, `drop_connections`, `stop()` (the controller dies). Call them on the
+event loop that runs the server (from another thread: `loop.call_soon_threadsafe`).
 
 The heartbeat watchdog counts `time_source()` time: with a simulation faster than real
 time, clients need HEARTBEAT_TIMEOUT_MS about `speed` times their wall-clock period.
@@ -26,6 +34,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import dataclasses
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -38,6 +47,7 @@ from pymodbus.simulator import DataType, SimData, SimDevice
 
 from station.fixture import registers as R
 from station.fixture.registers import AxisReg, ControlBit, GlobalReg, Mode, StatusBit
+from station.sim.servo import RingingAxis, RingSpec
 
 
 class AxisModel(Protocol):
@@ -61,6 +71,36 @@ class FixtureModel(Protocol):
 
 
 @dataclass
+class InjectedException:
+    """Answer Modbus exception `code` instead of serving a request: the `at_request`-th
+    request since start (1 = the first), or the first request at or after fixture time
+    `at_time_s`; `count` requests in a row. `acted`: a write takes effect all the same (the
+    controller acted, then failed to answer), the case a client must not repeat blindly.
+    `delay_s` > 0 answers that many wall seconds late instead (a timeout, when longer
+    than the client's request timeout)."""
+
+    code: int = 4
+    at_request: int | None = None
+    at_time_s: float | None = None
+    count: int = 1
+    acted: bool = False
+    delay_s: float = 0.0
+
+    def __post_init__(self) -> None:
+        if (self.at_request is None) == (self.at_time_s is None):
+            raise ValueError("an injected exception needs exactly one of at_request, at_time_s")
+        if not 1 <= self.code <= 255:
+            raise ValueError(f"Modbus exception code must be 1..255, got {self.code}")
+        if self.count < 1:
+            raise ValueError(f"count must be >= 1, got {self.count}")
+
+    def due(self, request: int, t: float) -> bool:
+        if self.at_request is not None:
+            return request >= self.at_request
+        return t >= self.at_time_s  # type: ignore[operator]
+
+
+@dataclass
 class SimFixtureConfig:
     """Behaviour of the simulated fixture controller (times are simulated seconds)."""
 
@@ -79,7 +119,14 @@ class SimFixtureConfig:
         default_factory=lambda: {"inner": None, "outer": None}
     )
     firmware_version: tuple[int, int] = (1, 0)
+    device_id: int = R.DEVICE_ID
+    map_version: int = R.MAP_VERSION
     tick_s: float = 0.005  # wall seconds between watchdog/limit checks
+    ring: RingSpec | None = None  # servo ringing after every motion (station.sim.servo)
+    idle_watchdog: bool = False  # the watchdog trips also when no axis moves
+    watchdog: bool = True  # False: a fixture whose watchdog never trips (a defect)
+    reject_registers: bool = True  # False: the minimal map, without axis +25 and +26
+    exceptions: list[InjectedException] = field(default_factory=list)
 
 
 class _AxisController:
@@ -109,6 +156,7 @@ class _AxisController:
         self.cmd_seq_ack = 0
         self.reject_seq = 0
         self.reject_code = 0
+        self.ring = model if isinstance(model, RingingAxis) else None
 
     def limits(self) -> tuple[float, float] | None:
         return self.cfg.soft_limits.get(self.name)
@@ -151,12 +199,16 @@ class _AxisController:
         if st.moving:
             bits |= StatusBit.MOVING
         err = 0.0 if self.target is None else self.target - pos
+        tol = self.cfg.in_position_tol_deg
+        # In position: within the window now and for the whole settle time before (a
+        # ringing axis passes through the target at every swing without being there).
         if (
             not st.moving
             and self.target is not None
             and not self.abandoned
-            and abs(err) < self.cfg.in_position_tol_deg
+            and abs(err) < tol
             and t >= self.settled_at
+            and (self.ring is None or self.ring.envelope(t - self.cfg.settle_s) < tol)
         ):
             bits |= StatusBit.IN_POSITION
         if self.homed:
@@ -191,6 +243,13 @@ class SimulatedFixture:
         self._port = port
         self.serial_port = serial_port
         self.baudrate = baudrate
+        if self.cfg.ring is not None:
+            # The servo rings for real: its model replaces the axes of the physics truth,
+            # so the simulated IMU sees the ring the encoder reports.
+            for name in ("inner", "outer"):
+                axis = getattr(fixture, name)
+                if not isinstance(axis, RingingAxis):
+                    setattr(fixture, name, RingingAxis(axis, self.cfg.ring))
         self.axes = {
             "inner": _AxisController("inner", fixture.inner, self.cfg),
             "outer": _AxisController("outer", fixture.outer, self.cfg),
@@ -203,6 +262,9 @@ class SimulatedFixture:
         #: Fault injection: every request is answered this many wall seconds late.
         self.response_delay_s = 0.0
         self.requests = 0
+        self._injected = [dataclasses.replace(e) for e in self.cfg.exceptions]
+        #: (request number, function code, address, exception code) of each injected answer
+        self.exceptions_sent: list[tuple[int, int, int, int]] = []
         self._server: ModbusTcpServer | ModbusSerialServer | None = None
         self._tick_task: asyncio.Task | None = None
 
@@ -268,6 +330,22 @@ class SimulatedFixture:
     def inject_fault(self, axis: str, code: int) -> None:
         self.axes[axis].trip(self.now(), code)
 
+    def inject_exception(self, code: int = 4, **when: object) -> None:
+        """Answer exception `code` to a coming request (see InjectedException); without
+        `at_request`/`at_time_s`, to the next request."""
+        if "at_request" not in when and "at_time_s" not in when:
+            when["at_request"] = self.requests + 1
+        self._injected.append(InjectedException(code, **when))  # type: ignore[arg-type]
+
+    def _take_injected(self, t: float) -> InjectedException | None:
+        for inj in self._injected:
+            if inj.due(self.requests, t):
+                inj.count -= 1
+                if inj.count == 0:
+                    self._injected.remove(inj)
+                return inj
+        return None
+
     def set_estop(self, pressed: bool, door_open: bool = False) -> None:
         """The hard-wired e-stop input: quick stop and disable; moving axes latch fault 31."""
         self.estop_pressed, self.door_open = pressed, door_open
@@ -286,12 +364,13 @@ class SimulatedFixture:
 
     def _device(self) -> SimDevice:
         blocks = []
+        last = AxisReg.CMD_REJECT_CODE if self.cfg.reject_registers else AxisReg.CMD_SEQ_ACK
         for base in self.cfg.axis_bases.values():
             blocks.append(SimData(base, count=AxisReg.STATUS, datatype=DataType.REGISTERS))
             blocks.append(
                 SimData(
                     base + AxisReg.STATUS,
-                    count=AxisReg.CMD_REJECT_CODE + 1 - AxisReg.STATUS,
+                    count=last + 1 - AxisReg.STATUS,
                     datatype=DataType.REGISTERS,
                     readonly=True,
                 )
@@ -312,14 +391,29 @@ class SimulatedFixture:
         set_values: list[int] | list[bool] | None,
     ) -> ExcCodes | None:
         self.requests += 1
-        if self.response_delay_s > 0:
-            await asyncio.sleep(self.response_delay_s)
+        injected = self._take_injected(self.now())
+        delay = self.response_delay_s + (injected.delay_s if injected else 0.0)
+        if delay > 0:
+            await asyncio.sleep(delay)
+        if injected is not None and injected.delay_s > 0:
+            injected = None  # a late answer, not an exception
         t = self.now()
         self._update(t)
+        if injected is not None and not injected.acted:
+            return self._answer_exception(injected, function_code, address)
         if set_values is not None:
-            self._on_write(t, start_address, address, [int(v) for v in set_values], registers)
+            values = [int(v) for v in set_values]
+            self._on_write(t, start_address, address, values, registers)
+            if injected is not None:  # acted, then failed: the write lands all the same
+                registers[address - start_address : address - start_address + count] = values
         self._render(t, start_address, registers)
+        if injected is not None:
+            return self._answer_exception(injected, function_code, address)
         return None
+
+    def _answer_exception(self, inj: InjectedException, function_code: int, address: int):
+        self.exceptions_sent.append((self.requests, function_code, address, inj.code))
+        return ExcCodes(inj.code)
 
     # -- firmware --------------------------------------------------------------------------
 
@@ -340,6 +434,7 @@ class SimulatedFixture:
         to = R.global_address(GlobalReg.HEARTBEAT_TIMEOUT_MS)
         if to in written:
             self.heartbeat_timeout_ms = new[to - start]
+            self._heartbeat_changed_at = t  # a new timeout restarts the watchdog timer
         sw = R.global_address(GlobalReg.SW_STOP)
         if sw in written:
             self.sw_stop = bool(new[sw - start])
@@ -480,9 +575,9 @@ class SimulatedFixture:
                 elif st.moving and st.vel_dps < 0 and pos <= lim[0]:
                     ax.trip(t, R.FAULT_SOFT_LIMIT_NEG)
         timeout_s = self.heartbeat_timeout_ms / 1000.0
-        if timeout_s > 0 and t - self._heartbeat_changed_at > timeout_s:
+        if self.cfg.watchdog and timeout_s > 0 and t - self._heartbeat_changed_at > timeout_s:
             moving = [ax for ax in self.axes.values() if ax.model.state(t).moving]
-            if moving:
+            if moving or self.cfg.idle_watchdog:
                 # The station is gone: stop both axes and say why.
                 for ax in self.axes.values():
                     if ax.fault_code != R.FAULT_HEARTBEAT_LOST:
@@ -504,8 +599,9 @@ class SimulatedFixture:
             regs[o + AxisReg.ACT_VEL : o + AxisReg.ACT_VEL + 2] = R.f32_to_regs(vel)
             regs[o + AxisReg.POS_ERR : o + AxisReg.POS_ERR + 2] = R.f32_to_regs(err)
             regs[o + AxisReg.CMD_SEQ_ACK] = ax.cmd_seq_ack
-            regs[o + AxisReg.CMD_REJECT_SEQ] = ax.reject_seq
-            regs[o + AxisReg.CMD_REJECT_CODE] = ax.reject_code
+            if self.cfg.reject_registers:
+                regs[o + AxisReg.CMD_REJECT_SEQ] = ax.reject_seq
+                regs[o + AxisReg.CMD_REJECT_CODE] = ax.reject_code
         g = R.GLOBAL_BASE - start
         estop = (R.EstopBit.ESTOP_PRESSED if self.estop_pressed else 0) | (
             R.EstopBit.DOOR_OPEN if self.door_open else 0
@@ -513,10 +609,10 @@ class SimulatedFixture:
         regs[g + GlobalReg.ESTOP_STATUS] = int(estop)
         regs[g + GlobalReg.SW_STOP] = int(self.sw_stop)
         regs[g + GlobalReg.HEARTBEAT_TIMEOUT_MS] = self.heartbeat_timeout_ms
-        regs[g + GlobalReg.DEVICE_ID] = R.DEVICE_ID
+        regs[g + GlobalReg.DEVICE_ID] = self.cfg.device_id
         major, minor = self.cfg.firmware_version
         regs[g + GlobalReg.FIRMWARE_VERSION] = (major << 8) | minor
-        regs[g + GlobalReg.MAP_VERSION] = R.MAP_VERSION
+        regs[g + GlobalReg.MAP_VERSION] = self.cfg.map_version
 
 
 def _f32(regs: list[int], i: int) -> float:
