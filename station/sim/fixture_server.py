@@ -74,10 +74,13 @@ class FixtureModel(Protocol):
 class InjectedException:
     """Answer Modbus exception `code` instead of serving a request: the `at_request`-th
     request since start (1 = the first), or the first request at or after fixture time
-    `at_time_s`; `count` requests in a row. `acted`: a write takes effect all the same (the
-    controller acted, then failed to answer), the case a client must not repeat blindly.
+    `at_time_s`; `count` requests in a row. `acted`: the controller acts on a write and
+    then answers the exception, keeping the old register value (as a controller that
+    consumes its command bits does): sending that write again would act twice, the case
+    a client must not repeat blindly.
     `delay_s` > 0 answers that many wall seconds late instead (a timeout, when longer
-    than the client's request timeout)."""
+    than the client's request timeout). `function` / `address`: only requests with that
+    function code / start address count."""
 
     code: int = 4
     at_request: int | None = None
@@ -85,6 +88,8 @@ class InjectedException:
     count: int = 1
     acted: bool = False
     delay_s: float = 0.0
+    function: int | None = None
+    address: int | None = None
 
     def __post_init__(self) -> None:
         if (self.at_request is None) == (self.at_time_s is None):
@@ -94,7 +99,11 @@ class InjectedException:
         if self.count < 1:
             raise ValueError(f"count must be >= 1, got {self.count}")
 
-    def due(self, request: int, t: float) -> bool:
+    def due(self, request: int, t: float, function: int, address: int) -> bool:
+        if self.function is not None and function != self.function:
+            return False
+        if self.address is not None and address != self.address:
+            return False
         if self.at_request is not None:
             return request >= self.at_request
         return t >= self.at_time_s  # type: ignore[operator]
@@ -157,6 +166,7 @@ class _AxisController:
         self.reject_seq = 0
         self.reject_code = 0
         self.ring = model if isinstance(model, RingingAxis) else None
+        self.executed = 0  # commands acted on (CONTROL rising edges), for tests
 
     def limits(self) -> tuple[float, float] | None:
         return self.cfg.soft_limits.get(self.name)
@@ -337,9 +347,9 @@ class SimulatedFixture:
             when["at_request"] = self.requests + 1
         self._injected.append(InjectedException(code, **when))  # type: ignore[arg-type]
 
-    def _take_injected(self, t: float) -> InjectedException | None:
+    def _take_injected(self, t: float, function: int, address: int) -> InjectedException | None:
         for inj in self._injected:
-            if inj.due(self.requests, t):
+            if inj.due(self.requests, t, function, address):
                 inj.count -= 1
                 if inj.count == 0:
                     self._injected.remove(inj)
@@ -391,7 +401,7 @@ class SimulatedFixture:
         set_values: list[int] | list[bool] | None,
     ) -> ExcCodes | None:
         self.requests += 1
-        injected = self._take_injected(self.now())
+        injected = self._take_injected(self.now(), function_code, address)
         delay = self.response_delay_s + (injected.delay_s if injected else 0.0)
         if delay > 0:
             await asyncio.sleep(delay)
@@ -404,8 +414,6 @@ class SimulatedFixture:
         if set_values is not None:
             values = [int(v) for v in set_values]
             self._on_write(t, start_address, address, values, registers)
-            if injected is not None:  # acted, then failed: the write lands all the same
-                registers[address - start_address : address - start_address + count] = values
         self._render(t, start_address, registers)
         if injected is not None:
             return self._answer_exception(injected, function_code, address)
@@ -464,6 +472,7 @@ class SimulatedFixture:
             if bit == ControlBit.START and edges & ControlBit.STOP:
                 continue
             reject = self._execute(t, ax, bit, off, new) or reject
+        ax.executed += 1
         if reject:
             ax.reject_seq, ax.reject_code = seq, reject
         else:
