@@ -1,4 +1,11 @@
-"""`srt-station fixture status|home|move|stop|reset`: drive the fixture by hand (technicians)."""
+"""`srt-station fixture status|home|move|stop|reset|check`: the fixture by hand (technicians).
+
+`check` is the commissioning tool: it exercises a fixture against register map v1 item by
+item (station.fixture.check) and exits 1 when an item fails.
+
+A fault 30 (heartbeat lost) latched when an earlier session ended is expected, not an
+alarm: `home` and `move` clear it (and say so) before acting, `status` explains it.
+"""
 
 from __future__ import annotations
 
@@ -8,6 +15,7 @@ import contextlib
 import dataclasses
 import json
 import logging
+import sys
 from collections.abc import Awaitable, Callable
 
 from station.cli import CommandError
@@ -16,16 +24,18 @@ from station.fixture.errors import FixtureError
 from station.fixture.interface import AxisStatus, FixtureStatus
 from station.fixture.settings import FixtureSettings, FixtureSettingsError
 
-ACTIONS = ("status", "home", "move", "stop", "reset")
+ACTIONS = ("status", "home", "move", "stop", "reset", "check")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "fixture",
-        help="read or drive the two-axis fixture over Modbus (status, home, move, stop, reset)",
+        help="read, drive or commission the two-axis fixture over Modbus "
+        "(status, home, move, stop, reset, check)",
         description="Talk to the fixture controller directly: read its status, home, move one "
-        "axis and wait until it is in position, stop, or reset faults. Ctrl-C during a move "
-        "stops the axes.",
+        "axis and wait until it is in position, stop, or reset faults; `check` exercises a "
+        "fixture against register map v1 item by item (docs/fixture-register-map.md) and "
+        "exits 1 when an item fails. Ctrl-C during a move stops the axes.",
     )
     p.add_argument("action", choices=ACTIONS, help="what to do")
     p.add_argument("--config", metavar="STATION.toml",
@@ -35,7 +45,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--unit", type=int, help="Modbus unit id (default 1)")
     p.add_argument("--axis", choices=("inner", "outer"),
                    help="axis (move: required; home/stop/reset: default both)")
-    p.add_argument("--deg", type=float, help="move: target angle, deg (or step with --relative)")
+    p.add_argument("--deg", type=float,
+                   help="move: target angle, deg (or step with --relative); check: the size "
+                   "of its small moves (default 5)")
     p.add_argument("--relative", action="store_true", help="move: --deg is a step, not a target")
     p.add_argument("--vel", type=float, help="move: velocity, deg/s (default from settings)")
     p.add_argument("--acc", type=float, help="move: acceleration, deg/s^2 (default from settings)")
@@ -44,7 +56,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "a simulated fixture at --speed X needs about X times more")
     p.add_argument("--timeout", type=float, default=120.0,
                    help="home/move: seconds to wait for in-position (default 120)")
-    p.add_argument("--json", action="store_true", help="print the final status as one JSON object")
+    p.add_argument("--json", action="store_true",
+                   help="print the final status (check: the report) as one JSON object")
     p.set_defaults(func=run)
 
 
@@ -81,12 +94,15 @@ def run(args: argparse.Namespace) -> int:
     # would only repeat it less clearly.
     logging.getLogger("pymodbus").setLevel(logging.CRITICAL)
     settings = settings_from_args(args)
+    if args.action == "check":
+        return _check(args, settings)
     if args.action == "move" and (args.axis is None or args.deg is None):
         raise CommandError("move needs --axis inner|outer and --deg X")
     try:
-        status = asyncio.run(
-            _session(settings, _action(args, settings), observe_only=args.action == "status")
-        )
+        status = asyncio.run(_session(
+            settings, _action(args, settings), observe_only=args.action == "status",
+            clear_watchdog=args.action in ("home", "move"),
+        ))  # fmt: skip
     except FixtureError as e:
         raise CommandError(str(e)) from None
     except ValueError as e:
@@ -123,14 +139,38 @@ def _action(
     return act
 
 
+def _check(args: argparse.Namespace, settings: FixtureSettings) -> int:
+    from station.fixture.check import FixtureCheck, format_item
+
+    step = args.deg if args.deg is not None else 5.0
+    if not 0 < step <= 45:
+        raise CommandError(f"check: --deg must be in (0, 45], got {step:g}")
+    check = FixtureCheck(
+        settings, step_deg=step, vel_dps=args.vel or 5.0, acc_dps2=args.acc or 20.0,
+        on_item=None if args.json else lambda i: print(format_item(i), flush=True),
+    )  # fmt: skip
+    if not args.json:
+        print(f"fixture check of {check.fx.where} against register map v1 "
+              "(docs/fixture-register-map.md); the axes will move", flush=True)
+    report = asyncio.run(check.run())
+    if args.json:
+        print(json.dumps(report.as_dict(), indent=2))
+    else:
+        print(report.summary())
+    return 0 if report.verdict == "PASS" else 1
+
+
 async def _session(
     settings: FixtureSettings,
     act: Callable[[ModbusFixture], Awaitable[None]],
     observe_only: bool = False,
+    clear_watchdog: bool = False,
 ) -> FixtureStatus:
     fx = ModbusFixture(settings)
     await fx.connect(observe_only=observe_only)
     try:
+        if clear_watchdog:
+            await _clear_latched_watchdog(fx)
         try:
             await act(fx)
         except (asyncio.CancelledError, FixtureError):
@@ -141,6 +181,17 @@ async def _session(
         return await fx.status()
     finally:
         await fx.close()
+
+
+async def _clear_latched_watchdog(fx: ModbusFixture) -> None:
+    """A fault 30 found at the start of a session was latched after an earlier one ended:
+    say so, and clear it (other faults are left for the operator to look at)."""
+    tripped = (await fx.status()).watchdog_tripped
+    if tripped:
+        print(f"note: {' and '.join(tripped)} axis had fault 30 (heartbeat lost) latched: "
+              f"the fixture's watchdog tripped after an earlier session stopped its "
+              f"heartbeat; clearing it (FAULT_RESET)", file=sys.stderr, flush=True)
+        await fx.fault_reset(tripped[0] if len(tripped) == 1 else None)
 
 
 def _flags(a: AxisStatus) -> str:
@@ -167,4 +218,12 @@ def format_status(st: FixtureStatus) -> str:
         f"(timeout {st.heartbeat_timeout_ms} ms), device {st.device_id:#06x} "
         f"firmware {st.firmware_version}"
     )
+    if st.watchdog_tripped:
+        lines.append(
+            f"watchdog: fault 30 (heartbeat lost) latched on {' and '.join(st.watchdog_tripped)}"
+            ": the fixture stopped because HEARTBEAT did not change for "
+            f"{st.heartbeat_timeout_ms} ms (usually an earlier station session that ended); "
+            "`fixture home`, `fixture move` or `fixture reset` clear it, a run clears it "
+            "at its start"
+        )
     return "\n".join(lines)
