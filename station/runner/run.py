@@ -307,6 +307,8 @@ class CalibrationRun:
                                       chunk_samples=self._n(1.0), keep_samples=keep,
                                       on_block=self._imu_health)
             await self._recorder.start()
+            self.fixture.on_link_event = lambda e: self._emit(  # retries become run events
+                "fixture", e.message, level="warning", link_event=e.kind, **e.data)
             outcome = await self._run()
         except RunAborted as e:
             outcome = await self._finish_aborted(e.by, e.reason)
@@ -330,6 +332,7 @@ class CalibrationRun:
             log.exception("run %s failed", self.run_id)
             outcome = await self._finish_aborted("station", f"station error: {e}")
         finally:
+            self.fixture.on_link_event = None
             if self._recorder is not None:
                 with contextlib.suppress(Exception):
                     await self._recorder.stop()

@@ -11,6 +11,7 @@ on the IMU sample clock, so the data are those of a real-time run.
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import math
 import threading
 from dataclasses import dataclass
@@ -83,12 +84,16 @@ async def build_sim_station(
     db: Database, profile: Profile, grade: str = "navigation", seed: int = 0,
     speed: float = 50.0, *, site: Site | None = None, sample_rate_hz: float = 1000.0,
     fixture_error_rad: float = 1e-3, noise: bool = True, station_name: str = "sim-station",
-    heartbeat_timeout_ms: int | None = None,
+    heartbeat_timeout_ms: int | None = None, fixture_config: SimFixtureConfig | None = None,
+    fixture_settings: dict[str, Any] | None = None, fixture_device: Any = None,
 ) -> StationService:
     """A StationService on a simulated unit of `grade` drawn with `seed`; call `start()`.
 
     The simulators are started here (the fixture server listens, the IMU sends); they
     are stopped by the service's `stop()`. `service.sim` holds the SimHandles.
+    `fixture_config`: behaviours of the simulated fixture (ringing, idle watchdog, ...);
+    `fixture_settings`: the station's fixture settings to change; `fixture_device(truth,
+    time_source)`: another fixture device (with start(), stop() and port) instead of ours.
     """
     site = site or DEFAULT_SITE
     g = grade_of(grade)
@@ -102,8 +107,10 @@ async def build_sim_station(
     # The watchdog counts fixture (simulated) time: give it about one wall second.
     hb_timeout_ms = heartbeat_timeout_ms or int(min(65535, max(1000, math.ceil(speed * 1000.0))))
     serial = _Serialised(model)
-    server = SimulatedFixture(truth_fixture, serial.command_time,
-                              SimFixtureConfig(heartbeat_timeout_ms=hb_timeout_ms))
+    cfg = dataclasses.replace(fixture_config or SimFixtureConfig(),
+                              heartbeat_timeout_ms=hb_timeout_ms)
+    server = (fixture_device or (lambda f, now: SimulatedFixture(f, now, cfg)))(
+        truth_fixture, serial.command_time)
     await server.start()
     device = ImuSettings(port="sim", sample_rate_hz=sample_rate_hz)
     imu_dev = SimulatedImu(serial, PtyLink(), device, clock=clock, seed=seed)
@@ -114,7 +121,7 @@ async def build_sim_station(
         # Status polling every 10 ms: at speed 50 the default 20 ms is a second of
         # simulated station time lost at every wait.
         poll_interval_s=0.01,
-        heartbeat_timeout_ms=hb_timeout_ms,
+        heartbeat_timeout_ms=hb_timeout_ms, **(fixture_settings or {}),
     ))
     truth: dict[str, Any] = {
         **unit.as_dict(), "grade": grade, "seed": int(seed),
