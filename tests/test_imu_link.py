@@ -50,7 +50,10 @@ async def _start(sim: SimulatedImu, settings: ImuSettings) -> tuple[SerialImuRea
     reader = SerialImuReader(settings, reconnect_initial_s=0.05, reconnect_max_s=0.2)
     await reader.start()
     collector = Collector(reader)
-    await _until(lambda: reader.stats.connected, 5.0, "the reader to open the port")
+    # Open, and past the discard of input buffered before the open: from here every
+    # packet the simulator sends is fresh and counted.
+    await _until(lambda: reader.stats.connected and not reader.stats.settling, 5.0,
+                 "the reader to open the port")
     if isinstance(sim.link, TcpLink):
         await _until(lambda: sim.link.has_client or sim.link.write(b"") is not None, 5.0,
                      "the TCP client")
@@ -131,7 +134,8 @@ async def test_stim300_over_tcp_exact_counts() -> None:
         await asyncio.sleep(0.5)
         sim.corrupt(2)
         await asyncio.sleep(0.3)
-        sim.drop(200)  # more than a counter wrap would be ambiguous; 200 < 256 is not
+        # The counter steps by 2 at 1000 Hz: 128 samples to a wrap; more would be ambiguous.
+        sim.drop(100)
         await asyncio.sleep(0.3)
         sim.garbage(64)
         await asyncio.sleep(0.5)
@@ -144,7 +148,7 @@ async def test_stim300_over_tcp_exact_counts() -> None:
         sim.stop()
     s = reader.stats
     assert c.unsent == 0
-    assert s.packets == c.sent and s.crc_errors == 2 and s.missing == 202
+    assert s.packets == c.sent and s.crc_errors == 2 and s.missing == 102
     assert s.garbage_bytes == 64 + 2 * 38 and s.resyncs == 2
     assert s.last_index == c.produced - 1
     _check_blocks(collector.blocks, rate, 38)
@@ -220,5 +224,7 @@ async def test_wrong_codec_is_named_in_the_error() -> None:
         await reader.stop()
     s = reader.stats
     assert s.packets == 0 and s.garbage_bytes > 4096
-    assert "no valid stim300 packets" in (s.last_error or "")
-    assert "codec" in (s.last_error or "")
+    # The bytes frame as the other codec: that is named as the setting to change.
+    assert s.config_error == s.last_error
+    assert "the IMU data frame as codec = 'kvh1750'" in (s.last_error or "")
+    assert "set that in [imu]" in (s.last_error or "")

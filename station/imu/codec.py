@@ -29,18 +29,20 @@ class ImuSample:
     gyro: np.ndarray
     accel: np.ndarray
     temperature: float = float("nan")
+    latency_us: float = float("nan")  # STIM300: sampling to transmission, us; NaN if none
 
 
 @dataclass(frozen=True)
 class SampleBatch:
     """Many decoded packets: counter (n,), status (n,), gyro (n, 3), accel (n, 3),
-    temperature (n,), in the same units as `ImuSample`."""
+    temperature (n,), latency_us (n,) or None, in the same units as `ImuSample`."""
 
     counter: np.ndarray
     status: np.ndarray
     gyro: np.ndarray
     accel: np.ndarray
     temperature: np.ndarray
+    latency_us: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.counter)
@@ -52,6 +54,7 @@ class SampleBatch:
             gyro=self.gyro[i].copy(),
             accel=self.accel[i].copy(),
             temperature=float(self.temperature[i]),
+            latency_us=float("nan") if self.latency_us is None else float(self.latency_us[i]),
         )
 
 
@@ -116,6 +119,7 @@ def batch_of(sample: ImuSample) -> SampleBatch:
         gyro=np.asarray(sample.gyro, dtype=float).reshape(1, 3),
         accel=np.asarray(sample.accel, dtype=float).reshape(1, 3),
         temperature=np.array([sample.temperature], dtype=float),
+        latency_us=None if np.isnan(sample.latency_us) else np.array([sample.latency_us]),
     )
 
 
@@ -139,7 +143,8 @@ def decode_one(codec: Codec, packet: bytes | bytearray | memoryview) -> ImuSampl
 class CrcPacketCodec(ABC):
     """What every codec here shares: a fixed header, then `crc_span` bytes covered by a
     big-endian CRC-32/MPEG-2 that follows them, computed over `crc_length` bytes (the span
-    and any zero padding the device adds). Subclasses set name, packet_size, header,
+    and any zero padding the device adds), then an optional fixed `trailer` (a line
+    termination, not covered by the CRC). Subclasses set name, packet_size, header,
     crc_span, crc_length and implement encode_batch, decode_batch and status_ok."""
 
     name: str
@@ -147,6 +152,7 @@ class CrcPacketCodec(ABC):
     header: bytes
     crc_span: int
     crc_length: int
+    trailer: bytes = b""
 
     def __init__(self) -> None:
         from station.imu.crc import FixedLengthCrc
@@ -168,7 +174,11 @@ class CrcPacketCodec(ABC):
     def valid_rows(self, packets: np.ndarray) -> np.ndarray:
         end = self.crc_span
         crc = packets[:, end : end + 4].copy().view(">u4")[:, 0]
-        return self.header_rows(packets) & (self._crc.of_rows(packets[:, :end]) == crc)
+        ok = self.header_rows(packets) & (self._crc.of_rows(packets[:, :end]) == crc)
+        if self.trailer:
+            expected = np.frombuffer(self.trailer, dtype=np.uint8)
+            ok &= np.all(packets[:, end + 4 : end + 4 + len(self.trailer)] == expected, axis=1)
+        return ok
 
     def decode(self, packet: bytes) -> ImuSample:
         return decode_one(self, packet)  # type: ignore[arg-type]

@@ -2,11 +2,24 @@
 
 Opens the port (device path, pty, or `socket://host:port`) in the background, frames and
 checks packets as they arrive (station.imu.framer), decodes them in batches, puts them
-on the IMU sample clock from the sequence counter, converts them to SI increments and
-publishes contiguous `ImuBlock`s (station.imu.stream). A lost port is reported in
+on the IMU sample clock from the sequence counter (which steps by `counter_step` per
+sample: 2000 / rate for a STIM300), converts them to SI increments and publishes
+contiguous `ImuBlock`s (station.imu.stream). A lost port is reported in
 `stats.last_error` and re-opened with exponential back-off; every reconnect is counted.
 All work per read is vectorised numpy over the packets of that read, so the event loop
 is never held for long.
+
+Each connection begins with two guards:
+
+- Stale input. The port's own flush at open (pyserial) empties the operating system's
+  buffer, but data buffered before the open further up the line (a serial device
+  server's port buffer, a USB adapter's FIFO, a device's writer blocked on a full line)
+  arrive right after it, in a burst. The reader discards input until the line has been
+  quiet for QUIET_S or for at most `settings.stale_window_s`, and counts it
+  (`stats.stale_bytes`): the sample clock starts with fresh data.
+- Settings against the data. The first START_PACKETS packets are held back and checked
+  (station.imu.startcheck: counter step, framing, 1 g at start); a contradiction is one
+  `ImuConfigError` naming the setting, and nothing is published.
 """
 
 from __future__ import annotations
@@ -21,11 +34,15 @@ import numpy as np
 import serial
 import serial_asyncio_fast
 
+from station.imu import startcheck
+from station.imu.codec import SampleBatch
 from station.imu.framer import Framer
 from station.imu.settings import ImuSettings
-from station.imu.stream import ImuBlock, ImuStats, ImuStream
+from station.imu.stream import ImuBlock, ImuConfigError, ImuStats, ImuStream
 
 READ_SIZE = 65536
+QUIET_S = 0.02  # at open: the line quiet this long means the stale burst is over
+RELEASE_S = 0.25  # held packets are checked and published after this at the latest
 
 
 class _Link(asyncio.Protocol):
@@ -43,6 +60,7 @@ class _Link(asyncio.Protocol):
         # Larger reads take whatever has arrived, so fewer, bigger batches.
         if hasattr(transport, "_max_read_size"):
             transport._max_read_size = READ_SIZE  # type: ignore[attr-defined]
+        self.reader._opened()
 
     def data_received(self, data: bytes) -> None:
         self.reader._on_data(data)
@@ -74,6 +92,8 @@ class SerialImuReader(ImuStream):
         self.settings = settings
         self.codec = settings.make_codec()
         self.sample_rate_hz = settings.sample_rate_hz
+        self._step = settings.counter_step
+        self._wrap = self.codec.counter_modulus // self._step  # samples per counter wrap
         self.reconnect_initial_s = reconnect_initial_s
         self.reconnect_max_s = reconnect_max_s
         self.rate_window_s = rate_window_s
@@ -102,6 +122,20 @@ class SerialImuReader(ImuStream):
         self._rate_before_loss: float | None = None
         self._window: deque[tuple[float, int]] = deque()
         self._connected_at = 0.0
+        # the two guards at the start of each connection (module docstring)
+        self._settling = False
+        self._settle_deadline = 0.0
+        self._last_stale_at = 0.0
+        self._stale_bytes = 0
+        self._stale_last = 0
+        self._checking = False
+        self._held: list[tuple[np.ndarray, np.ndarray]] = []
+        self._held_n = 0
+        self._probe = bytearray()
+        self._resyncs_at_open = 0
+        self._release_timer: asyncio.TimerHandle | None = None
+        self._config_error: str | None = None
+        self._latency: float | None = None
 
     # -- ImuStream --------------------------------------------------------------------
 
@@ -113,6 +147,7 @@ class SerialImuReader(ImuStream):
 
     async def stop(self) -> None:
         self._stopping = True
+        self._release_held()  # a short stream's packets are still delivered
         if self._transport is not None and not self._transport.is_closing():
             self._transport.close()
         if self._link is not None:
@@ -149,6 +184,11 @@ class SerialImuReader(ImuStream):
             seconds_since_data=(
                 None if self._last_packet_at is None else now - self._last_packet_at
             ),
+            stale_bytes=self._stale_bytes,
+            stale_bytes_last=self._stale_last,
+            settling=self._settling,
+            config_error=self._config_error,
+            latency_us=self._latency,
         )
 
     # -- connection ---------------------------------------------------------------------
@@ -208,36 +248,129 @@ class SerialImuReader(ImuStream):
         span = min(w, now - self._connected_at) if self._connected else w
         return count / span if span > 0.05 else 0.0
 
+    def _opened(self) -> None:
+        """A connection is made: discard the stale burst, then check the first packets."""
+        now = time.monotonic()
+        self._stale_last = 0
+        self._settling = self.settings.stale_window_s > 0
+        self._settle_deadline = now + self.settings.stale_window_s
+        self._last_stale_at = now
+        self._checking = True
+        self._held, self._held_n = [], 0
+        self._probe = bytearray()
+        self._resyncs_at_open = self._framer.counts.resyncs
+        if self._settling:
+            asyncio.get_running_loop().call_later(QUIET_S, self._settle_tick)
+
+    def _settle_tick(self) -> None:
+        now = time.monotonic()
+        if not self._settling:
+            return
+        if now - self._last_stale_at >= QUIET_S or now >= self._settle_deadline:
+            self._settling = False
+        else:
+            asyncio.get_running_loop().call_later(QUIET_S, self._settle_tick)
+
     def _on_data(self, data: bytes) -> None:
         self._bytes += len(data)
+        if self._config_error is not None:
+            return  # nothing is published under settings the data contradict
+        if self._settling:
+            now = time.monotonic()
+            if now < self._settle_deadline and now - self._last_stale_at < QUIET_S:
+                self._stale_last += len(data)
+                self._stale_bytes += len(data)
+                self._last_stale_at = now
+                return
+            self._settling = False
         rows, crc_before = self._framer.feed(data)
-        if len(rows):
+        if self._checking:
+            self._hold(data, rows, crc_before)
+        elif len(rows):
             self._on_packets(rows, crc_before, time.monotonic())
-        elif self._packets == 0 and not self._said_no_packets and self._bytes > 4096:
-            # Bytes but never a packet: the usual cause is a wrong codec or baud rate.
-            self._said_no_packets = True
-            self._last_error = (
-                f"receiving bytes on {self.settings.port} but no valid {self.codec.name} "
-                f"packets: check the codec and baud settings ({self.settings.baud} baud)"
-            )
+
+    def _hold(self, data: bytes, rows: np.ndarray, crc_before: np.ndarray) -> None:
+        if len(self._probe) < startcheck.PROBE_BYTES:
+            self._probe += data[: startcheck.PROBE_BYTES - len(self._probe)]
+        if len(rows):
+            self._held.append((rows, crc_before))
+            self._held_n += len(rows)
+            if self._release_timer is None:
+                self._release_timer = asyncio.get_running_loop().call_later(
+                    RELEASE_S, self._release_held)
+        if self._held_n >= startcheck.START_PACKETS:
+            self._release_held()
+        elif len(self._probe) >= startcheck.PROBE_BYTES and self._held_n < 8:
+            # Bytes but (almost) no packets: the usual cause is a wrong codec, termination
+            # or baud rate.
+            error = startcheck.diagnose_framing(self.settings, bytes(self._probe))
+            if error is not None:
+                self._set_config_error(error)
+            elif not self._said_no_packets:
+                self._said_no_packets = True
+                self._last_error = (
+                    f"receiving bytes on {self.settings.port} but no valid "
+                    f"{self.codec.name} packets: check the codec and baud settings "
+                    f"({self.settings.baud} baud)"
+                )
+
+    def _release_held(self) -> None:
+        """Check the held packets against the settings, then publish them."""
+        if self._release_timer is not None:
+            self._release_timer.cancel()
+            self._release_timer = None
+        if not self._checking or not self._held or self._config_error is not None:
+            return
+        held, self._held, self._held_n = self._held, [], 0
+        rows = np.concatenate([r for r, _ in held])
+        error = None
+        if self._framer.counts.resyncs - self._resyncs_at_open >= max(2, len(rows) // 4):
+            error = startcheck.diagnose_framing(self.settings, bytes(self._probe))
+        batch = self.codec.decode_batch(rows)
+        error = (error or startcheck.check_counter_step(self.settings, batch.counter,
+                                                        self.codec.counter_modulus)
+                 or startcheck.check_gravity(self.settings, batch))
+        if error is not None:
+            self._set_config_error(error)
+            return
+        self._checking = False
+        now = time.monotonic()
+        for r, before in held:
+            self._on_packets(r, before, now)
+
+    def _set_config_error(self, message: str) -> None:
+        self._config_error = message
+        self._last_error = message
+        self._held, self._held_n, self._checking = [], 0, False
+        self._fail(ImuConfigError(message))
+
+    def _samples_between(self, d: np.ndarray) -> np.ndarray:
+        """Samples from one packet to the next, from counter increments mod the modulus:
+        the increment over the counter step, a whole wrap when the counter repeats."""
+        samples = (d + self._step // 2) // self._step
+        return np.where(samples == 0, self._wrap, samples)
 
     def _on_packets(self, rows: np.ndarray, crc_before: np.ndarray, now: float) -> None:
         codec = self.codec
-        batch = codec.decode_batch(rows)
+        batch: SampleBatch = codec.decode_batch(rows)
         counter = batch.counter
         n = len(counter)
         modulus = codec.counter_modulus
         gaps = np.zeros(n, dtype=np.int64)
-        gaps[1:] = (np.diff(counter) - 1) % modulus
+        if self._step == 1:
+            gaps[1:] = (np.diff(counter) - 1) % modulus
+        else:
+            gaps[1:] = self._samples_between(np.diff(counter) % modulus) - 1
         reconnected = False
         if self._last_counter is not None:
-            step = int((counter[0] - self._last_counter) % modulus)
+            d = int((counter[0] - self._last_counter) % modulus)
+            step = int(self._samples_between(np.array([d]))[0]) if d else 0
             if self._reconnect_pending:
-                step = self._estimate_step(step, now)
+                step = self._estimate_step(step % self._wrap, now)
                 reconnected = True
                 self._reconnect_pending = False
             else:
-                step = step or modulus  # same counter again: a whole wrap was lost
+                step = step or self._wrap  # same counter again: a whole wrap was lost
             gaps[0] = step - 1
         index = self._last_index + np.arange(1, n + 1) + np.cumsum(gaps)
         dtheta, dv = self.settings.to_increments(batch.gyro, batch.accel)
@@ -271,11 +404,14 @@ class SerialImuReader(ImuStream):
         self._last_counter = int(counter[-1])
         self._last_packet_at = now
         self._window.append((now, n))
+        if batch.latency_us is not None:
+            self._latency = float(batch.latency_us[-1])
 
     def _estimate_step(self, step_mod: int, now: float) -> int:
-        """Index step across an outage: congruent to the counter step, nearest to the
-        samples the device sent meanwhile at the rate seen before the loss."""
-        modulus = self.codec.counter_modulus
+        """Index step across an outage: congruent to the counter step (in samples, mod
+        the samples of one counter wrap), nearest to the samples the device sent
+        meanwhile at the rate seen before the loss."""
+        modulus = self._wrap
         rate = self._rate_before_loss or self.sample_rate_hz
         elapsed = now - (self._last_packet_at or now)
         expected = elapsed * rate

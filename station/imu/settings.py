@@ -10,7 +10,8 @@ import numpy as np
 
 from station.imu.codec import Codec
 from station.imu.kvh1750 import Kvh1750Codec
-from station.imu.stim300 import ACCEL_LSB, Stim300Codec
+from station.imu.stim300 import ACCEL_LSB, OUTPUT_RATES_HZ, TERMINATIONS, Stim300Codec
+from station.imu.stim300 import counter_step as stim300_counter_step
 
 CODECS = ("kvh1750", "stim300")
 OUTPUTS = ("increment", "rate")
@@ -30,6 +31,13 @@ class ImuSettings:
     the codec's own unit (KVH: g; STIM300: g for acceleration, m/s for increments).
     gravity_mps2: the g the device uses to scale its accelerometer output in g units
     (the KVH uses standard gravity). accel_range_g: STIM300 accelerometer range.
+    termination: STIM300 line termination, "none" or "crlf" (CR LF after each datagram).
+    The STIM300's sample_rate_hz must be one of its output rates: its datagram counter
+    steps by 2000 / sample_rate_hz (`counter_step`). These device settings are checked
+    against the data when the link opens (station.imu.startcheck).
+    stale_window_s: at open, input keeps being discarded as buffered before the open
+    (reader-side settle) until the line has been quiet for a moment or for at most this
+    long; 0 keeps everything after the port's own flush.
     """
 
     port: str
@@ -41,6 +49,8 @@ class ImuSettings:
     accel_unit: str | None = None
     gravity_mps2: float = STANDARD_GRAVITY
     accel_range_g: int = 10
+    termination: str = "none"
+    stale_window_s: float = 0.1
 
     def __post_init__(self) -> None:
         def bad(name: str, why: str) -> ValueError:
@@ -61,7 +71,16 @@ class ImuSettings:
             raise bad("accel_unit", f"must be 'g' or 'mps2', got {self.accel_unit!r}")
         if not _positive_number(self.gravity_mps2) or not 9.7 < self.gravity_mps2 < 9.9:
             raise bad("gravity_mps2", f"must be about 9.8 m/s^2, got {self.gravity_mps2!r}")
+        if not _number(self.stale_window_s) or not 0 <= self.stale_window_s <= 10:
+            raise bad("stale_window_s", f"must be 0..10 s, got {self.stale_window_s!r}")
+        if self.termination not in TERMINATIONS:
+            raise bad("termination", f"must be 'none' or 'crlf', got {self.termination!r}")
+        if self.codec != "stim300" and self.termination != "none":
+            raise bad("termination", f"is a stim300 setting; the {self.codec} has none")
         if self.codec == "stim300":
+            if self.sample_rate_hz not in OUTPUT_RATES_HZ:
+                raise bad("sample_rate_hz", f"must be a STIM300 output rate "
+                          f"({', '.join(map(str, OUTPUT_RATES_HZ))}), got {self.sample_rate_hz!r}")
             if self.accel_range_g not in ACCEL_LSB:
                 raise bad("accel_range_g", f"must be one of {sorted(ACCEL_LSB)} for the "
                           f"stim300, got {self.accel_range_g!r}")
@@ -84,13 +103,21 @@ class ImuSettings:
         if "port" not in d:
             raise ValueError("IMU setting 'port' is missing, and has no default")
         values = dict(d)
-        if isinstance(values.get("sample_rate_hz"), int):
-            values["sample_rate_hz"] = float(values["sample_rate_hz"])
+        for name in ("sample_rate_hz", "stale_window_s"):
+            if isinstance(values.get(name), int) and not isinstance(values.get(name), bool):
+                values[name] = float(values[name])
         return cls(**values)
 
     @property
     def sample_interval_s(self) -> float:
         return 1.0 / self.sample_rate_hz
+
+    @property
+    def counter_step(self) -> int:
+        """The device's sequence counter increment per sample (STIM300: 2000 / rate)."""
+        if self.codec == "stim300":
+            return stim300_counter_step(self.sample_rate_hz)
+        return 1
 
     @property
     def effective_accel_unit(self) -> str:
@@ -103,7 +130,8 @@ class ImuSettings:
     def make_codec(self) -> Codec:
         if self.codec == "kvh1750":
             return Kvh1750Codec()
-        return Stim300Codec(self.gyro_output, self.accel_output, self.accel_range_g)
+        return Stim300Codec(self.gyro_output, self.accel_output, self.accel_range_g,
+                            self.termination)
 
     def to_increments(self, gyro: np.ndarray, accel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """SI increments from decoded fields.
@@ -137,6 +165,10 @@ class ImuSettings:
         if self.accel_output == "rate":
             accel = accel / dt
         return gyro, accel
+
+
+def _number(x: object) -> bool:
+    return isinstance(x, int | float) and not isinstance(x, bool) and bool(np.isfinite(x))
 
 
 def _positive_number(x: object) -> bool:

@@ -1,22 +1,34 @@
 """Sensonor STIM300 normal-mode datagram 0x93: rate, acceleration, inclination (38 bytes).
 
-Layout (big-endian; each sensor field is 24-bit two's complement):
+After the datasheet (Sensonor TS1524 rev. 31, section 7.5.2 "normal mode datagrams"; the
+open rock-drivers and vortexntnu STIM300 drivers agree). Layout (big-endian; each sensor
+field is 24-bit two's complement):
 
 | offset | bytes | field |
 |---|---|---|
-| 0 | 1 | identifier 0x93 |
+| 0 | 1 | identifier 0x93 (rate, acceleration, inclination) |
 | 1, 4, 7 | 3 each | gyro x, y, z |
 | 10 | 1 | gyro status |
 | 11, 14, 17 | 3 each | accelerometer x, y, z |
 | 20 | 1 | accelerometer status |
 | 21, 24, 27 | 3 each | inclinometer x, y, z |
 | 30 | 1 | inclinometer status |
-| 31 | 1 | counter 0-255 |
+| 31 | 1 | datagram counter 0-255 |
 | 32 | 2 | latency, microseconds (u16) |
 | 34 | 4 | CRC-32/MPEG-2 of bytes 0-33 followed by 2 zero "dummy" bytes |
+| 38 | 2 | CR LF, only with the line termination setting on (not in the CRC) |
 
-Scale factors (STIM300 datasheet, TS1524; the output type and the accelerometer range
-are device settings, chosen when the unit is configured, so they are settings here too):
+Datagram counter (datasheet 7.5.2.2.18): it counts the sensor's internal samples, 2000
+per second, so it steps by 2000 / output rate per datagram (1 at 2000 Hz, 2 at 1000 Hz,
+4 at 500 Hz, 8 at 250 Hz, 16 at 125 Hz) and wraps at 256. `counter_step` gives the step
+for an output rate; the reader checks the data against it at start.
+
+Latency: microseconds from the moment the sample was taken to the start of the
+datagram's transmission (for time-stamping; the station's sample clock does not need it,
+the reader reports it).
+
+Scale factors (datasheet; the output type and the accelerometer range are device
+settings, chosen when the unit is configured, so they are settings here too):
 
 - gyro: angular rate 2^-14 deg/s per LSB; angle increment 2^-21 deg per LSB.
 - accelerometer, by range: 5 g: 2^-20 g or 2^-23 m/s; 10 g: 2^-19 g or 2^-22 m/s;
@@ -40,6 +52,9 @@ from station.imu.codec import CrcPacketCodec, SampleBatch
 
 IDENTIFIER = 0x93
 HEADER = bytes([IDENTIFIER])
+INTERNAL_RATE_HZ = 2000  # the counter counts these samples
+OUTPUT_RATES_HZ = (125, 250, 500, 1000, 2000)
+TERMINATIONS = {"none": b"", "crlf": b"\r\n"}
 GYRO_LSB_DEG = {"rate": 2.0**-14, "increment": 2.0**-21}
 ACCEL_LSB = {  # range g -> (acceleration g/LSB, velocity increment (m/s)/LSB)
     5: (2.0**-20, 2.0**-23),
@@ -49,6 +64,17 @@ ACCEL_LSB = {  # range g -> (acceleration g/LSB, velocity increment (m/s)/LSB)
 }
 _GYRO_COLS = (1, 4, 7)
 _ACCEL_COLS = (11, 14, 17)
+
+
+def counter_step(rate_hz: float) -> int:
+    """Datagram counter increment per datagram at output rate `rate_hz` (datasheet
+    7.5.2.2.18); ValueError for a rate the STIM300 does not offer."""
+    if rate_hz not in OUTPUT_RATES_HZ:
+        raise ValueError(
+            f"a STIM300 outputs {', '.join(map(str, OUTPUT_RATES_HZ))} samples/s, "
+            f"not {rate_hz:g}"
+        )
+    return int(INTERNAL_RATE_HZ // rate_hz)
 
 
 def _int24(packets: np.ndarray, starts: tuple[int, ...]) -> np.ndarray:
@@ -84,7 +110,7 @@ class Stim300Codec(CrcPacketCodec):
 
     def __init__(
         self, gyro_output: str = "increment", accel_output: str = "increment",
-        accel_range_g: int = 10,
+        accel_range_g: int = 10, termination: str = "none",
     ) -> None:
         if gyro_output not in GYRO_LSB_DEG:
             raise ValueError(
@@ -98,6 +124,13 @@ class Stim300Codec(CrcPacketCodec):
             raise ValueError(
                 f"stim300 accel_range_g must be one of {sorted(ACCEL_LSB)}, got {accel_range_g!r}"
             )
+        if termination not in TERMINATIONS:
+            raise ValueError(
+                f"stim300 termination must be 'none' or 'crlf', got {termination!r}"
+            )
+        self.termination = termination
+        self.trailer = TERMINATIONS[termination]
+        self.packet_size = 38 + len(self.trailer)
         self.gyro_lsb = math.radians(GYRO_LSB_DEG[gyro_output])  # rad or rad/s per LSB
         acc_g, inc_mps = ACCEL_LSB[accel_range_g]
         self.accel_lsb = inc_mps if accel_output == "increment" else acc_g
@@ -106,7 +139,7 @@ class Stim300Codec(CrcPacketCodec):
 
     def encode_batch(self, batch: SampleBatch) -> bytes:
         n = len(batch)
-        out = np.zeros((n, 38), dtype=np.uint8)
+        out = np.zeros((n, self.packet_size), dtype=np.uint8)
         out[:, 0] = IDENTIFIER
         lim = 2**23 - 1
         gyro = np.clip(np.round(np.asarray(batch.gyro) / self.gyro_lsb), -lim - 1, lim)
@@ -118,8 +151,13 @@ class Stim300Codec(CrcPacketCodec):
         out[:, 20] = (status >> 8) & 0xFF
         out[:, 30] = (status >> 16) & 0xFF
         out[:, 31] = np.asarray(batch.counter, dtype=np.int64) % 256
+        if batch.latency_us is not None:
+            latency = np.clip(np.round(np.asarray(batch.latency_us)), 0, 0xFFFF).astype(">u2")
+            out[:, 32:34] = latency.view(np.uint8).reshape(n, 2)
         crc = self._crc.of_rows(out[:, :34])
         out[:, 34:38] = crc.astype(">u4").view(np.uint8).reshape(n, 4)
+        if self.trailer:
+            out[:, 38:] = np.frombuffer(self.trailer, dtype=np.uint8)
         return out.tobytes()
 
     def decode_batch(self, packets: np.ndarray) -> SampleBatch:
@@ -134,6 +172,7 @@ class Stim300Codec(CrcPacketCodec):
             gyro=_int24(packets, _GYRO_COLS) * self.gyro_lsb,
             accel=_int24(packets, _ACCEL_COLS) * self.accel_lsb,
             temperature=np.full(len(packets), np.nan),
+            latency_us=(packets[:, 32].astype(np.int64) << 8 | packets[:, 33]).astype(float),
         )
 
     def status_ok(self, status: np.ndarray) -> np.ndarray:

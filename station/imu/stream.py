@@ -114,6 +114,11 @@ class ImuStats:
     lost link. connected: the link is open now. last_error: the last problem, for people
     (None if there was none). last_index: index of the newest sample (-1 before any).
     seconds_since_data: host seconds since the last valid packet (None before any).
+    stale_bytes: bytes discarded at opens as buffered before the port was opened (the
+    last open's in `stale_bytes_last`; station.imu.reader). settling: the reader is still
+    discarding such bytes after an open. config_error: the data contradict the IMU
+    settings (station.imu.startcheck); nothing is published then. latency_us: the last
+    datagram's own latency field (STIM300), None for codecs without one.
     """
 
     packets: int = 0
@@ -132,12 +137,22 @@ class ImuStats:
     last_error: str | None = None
     last_index: int = -1
     seconds_since_data: float | None = None
+    stale_bytes: int = 0
+    stale_bytes_last: int = 0
+    settling: bool = False
+    config_error: str | None = None
+    latency_us: float | None = None
 
     def as_dict(self) -> dict[str, object]:
         return dataclasses.asdict(self)
 
 
 _END = object()
+
+
+class ImuConfigError(Exception):
+    """The IMU's data contradict its settings (station.imu.startcheck): nothing was
+    published, and every subscription ends with this error. `str(e)` names the setting."""
 
 
 class BlockSubscription:
@@ -166,6 +181,9 @@ class BlockSubscription:
         if item is _END:
             self.closed = True
             raise StopAsyncIteration
+        if isinstance(item, BaseException):
+            self.closed = True
+            raise item
         assert isinstance(item, ImuBlock)
         return item
 
@@ -203,6 +221,7 @@ class ImuStream(ABC):
 
     def __init__(self) -> None:
         self._subscribers: list[BlockSubscription] = []
+        self._failure: BaseException | None = None
 
     @abstractmethod
     async def start(self) -> None:
@@ -220,8 +239,12 @@ class ImuStream(ABC):
         """A snapshot of the link's running statistics."""
 
     def blocks(self) -> BlockSubscription:
-        """Subscribe: every block published from now on is queued for this subscriber."""
+        """Subscribe: every block published from now on is queued for this subscriber.
+        On a stream that failed (`ImuConfigError`) the subscription raises that at once."""
         sub = BlockSubscription(self)
+        if self._failure is not None:
+            sub._put(self._failure)
+            return sub
         self._subscribers.append(sub)
         return sub
 
@@ -236,4 +259,11 @@ class ImuStream(ABC):
     def _finish(self) -> None:
         for sub in self._subscribers:
             sub._put(_END)
+        self._subscribers.clear()
+
+    def _fail(self, error: BaseException) -> None:
+        """End every subscription, present and future, with `error`."""
+        self._failure = error
+        for sub in self._subscribers:
+            sub._put(error)
         self._subscribers.clear()

@@ -197,9 +197,9 @@ class TcpLink:
 class InjectedCounts:
     """What the simulator did, exactly.
 
-    produced: samples generated (= last counter + 1). sent: packets handed to the link
-    intact and valid. corrupted: packets sent with a bad CRC. dropped: samples never sent
-    (counter skipped). garbage_bytes / garbage_bursts: junk written between packets (it
+    produced: samples generated (the sample number of the next one). sent: packets handed
+    to the link intact and valid. corrupted: packets sent with a bad CRC. dropped: samples
+    never sent (counter skipped). garbage_bytes / garbage_bursts: junk written between packets (it
     never contains the codec's first header byte, so a reader's counts can be exact).
     unsent: packets lost because nobody listened, the link was down, or the send buffer
     overflowed. pauses, disconnects: faults performed.
@@ -238,12 +238,17 @@ class SimulatedImu:
         clock: SimClock | None = None,
         max_pending_bytes: int = 8 << 20,
         seed: int = 0,
+        latency_us: float = 480.0,
     ) -> None:
         self.source = source
         self.link = link
         self.device = device or ImuSettings(port="sim")
         self.codec: Codec = self.device.make_codec()
         self.rate = self.device.sample_rate_hz
+        # As the datasheet has it: a STIM300's counter counts its internal 2000 samples/s,
+        # so it steps by 2000 / rate per datagram; the KVH's by one per message.
+        self.counter_step = self.device.counter_step
+        self.latency_us = latency_us
         self.speed = float(speed)
         self.clock = clock
         self.max_pending_bytes = max_pending_bytes
@@ -368,11 +373,13 @@ class SimulatedImu:
         _, dtheta, dv = self.source.generate(n)
         gyro, accel = self.device.from_increments(dtheta, dv)
         batch = SampleBatch(
-            counter=np.arange(first, first + n) % self.codec.counter_modulus,
+            counter=(np.arange(first, first + n) * self.counter_step)
+            % self.codec.counter_modulus,
             status=np.full(n, self.codec.all_ok_status),
             gyro=gyro,
             accel=accel,
             temperature=np.full(n, 25.0),
+            latency_us=np.full(n, self.latency_us),
         )
         data = self.codec.encode_batch(batch)
         size = self.codec.packet_size
