@@ -228,3 +228,51 @@ async def test_wrong_codec_is_named_in_the_error() -> None:
     assert s.config_error == s.last_error
     assert "the IMU data frame as codec = 'kvh1750'" in (s.last_error or "")
     assert "set that in [imu]" in (s.last_error or "")
+
+
+class NumberedSource:
+    """Gyro x carries the sample number (1e-6 rad per sample number, f32-exact here)."""
+
+    def __init__(self, rate: float) -> None:
+        self.rate = rate
+        self.count = 0
+
+    def generate(self, n: int):
+        k = self.count + np.arange(n)
+        self.count += n
+        dtheta = np.zeros((n, 3))
+        dtheta[:, 0] = k * 1e-6
+        dv = np.tile([0.0, 0.0, 9.80665 / self.rate], (n, 1))
+        return (k + 1) / self.rate, dtheta, dv
+
+
+async def test_input_buffered_before_the_open_is_discarded_and_measured(tmp_path: Path) -> None:
+    # The device sends for a second before the station opens the port: the pty's buffer
+    # fills and the rest waits at the device, as it would in a serial device server or
+    # behind a blocked writer. What arrives right after the open is that backlog.
+    rate, speed = 1000.0, 4.0
+    sim = SimulatedImu(NumberedSource(rate), PtyLink(str(tmp_path / "imu")),
+                       ImuSettings(port="sim", sample_rate_hz=rate), speed=speed)
+    path = sim.start()
+    await asyncio.sleep(1.0)
+    produced_at_open = sim.counts.produced
+    reader = SerialImuReader(ImuSettings(port=path, sample_rate_hz=rate))
+    await reader.start()
+    collector = Collector(reader)
+    try:
+        await _until(lambda: reader.stats.packets > 500, 5.0, "fresh data")
+    finally:
+        sim.stop()
+        await reader.stop()
+        await collector.done()
+    first = collector.blocks[0]
+    k_first = round(float(first.dtheta[0, 0]) / 1e-6)
+    s = reader.stats
+    stale_s = s.stale_bytes_last / 36 / (rate * speed)
+    print(f"\nproduced before the open {produced_at_open} samples; discarded at open "
+          f"{s.stale_bytes_last} bytes = {stale_s:.2f} s of data; first kept sample {k_first}")
+    # The first sample kept was produced after the port was opened, within the
+    # discard window (0.1 s at 4x) and some slack for a loaded machine.
+    assert produced_at_open <= k_first <= produced_at_open + 0.6 * rate * speed
+    assert s.stale_bytes_last >= 36 * 1000 and s.stale_bytes == s.stale_bytes_last
+    assert first.first_index == 0 and s.missing == 0

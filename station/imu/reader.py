@@ -60,7 +60,6 @@ class _Link(asyncio.Protocol):
         # Larger reads take whatever has arrived, so fewer, bigger batches.
         if hasattr(transport, "_max_read_size"):
             transport._max_read_size = READ_SIZE  # type: ignore[attr-defined]
-        self.reader._opened()
 
     def data_received(self, data: bytes) -> None:
         self.reader._on_data(data)
@@ -214,6 +213,7 @@ class SerialImuReader(ImuStream):
             assert isinstance(link, _Link)
             self._transport, self._link = transport, link
             self._framer.reset()
+            self._opened()  # before the first read (the transport reads from the next step)
             self._connected = True
             self._connected_at = time.monotonic()
             if self._ever_connected:

@@ -84,15 +84,17 @@ def check_gravity(settings: ImuSettings, batch: SampleBatch) -> str | None:
 
 def diagnose_framing(settings: ImuSettings, data: bytes) -> str | None:
     """When `data` frames better with another termination or codec, the setting to change."""
-    mine = _frame(settings, data)
-    if mine[0] >= START_PACKETS // 2 and mine[1] <= 1:
+    mine, mine_resyncs = _frame(settings, data)
+    if mine >= 8 and mine_resyncs <= 1:
         return None
     for alt in _framing_alternatives(settings):
         packets, resyncs = _frame(alt, data)
-        if packets >= max(8, 4 * mine[0]) and resyncs <= 1:
+        if packets >= max(8, mine // 2) and resyncs <= 1:
             changes = _describe(settings, alt)
             return (f"the IMU data frame as {changes} ({packets} packets in the first "
-                    f"{len(data)} bytes, {mine[0]} with the settings): set that in [imu]"
+                    f"{len(data)} bytes, {mine} with the settings"
+                    + (f" and {mine_resyncs} resyncs" if mine_resyncs else "")
+                    + "): set that in [imu]"
                     + (" or change the unit's line termination" if alt.codec == "stim300"
                        and alt.termination != settings.termination else ""))
     return None
