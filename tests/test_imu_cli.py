@@ -53,3 +53,38 @@ def test_monitor_on_a_missing_port_fails_in_one_line(tmp_path: Path) -> None:
     assert len(lines) == 1 and port in lines[0] and "cannot open IMU port" in lines[0]
     assert "retrying" not in lines[0]
     assert time.monotonic() - t0 < 20
+
+
+def test_monitor_names_a_stim300_setting_the_data_contradict(tmp_path: Path) -> None:
+    # A STIM300 at 500 samples/s with CR LF termination, as its datasheet has it.
+    port = str(tmp_path / "stim")
+    sim = subprocess.Popen(
+        [*STATION, "sim", "imu", "--port", port, "--codec", "stim300", "--rate", "500",
+         "--termination", "crlf", "--latency-us", "506", "--seconds", "20"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )
+    try:
+        assert sim.stdout is not None
+        sim.stdout.readline()
+        sim.stdout.readline()
+        assert "--termination crlf" in sim.stdout.readline()
+        monitor = [*STATION, "imu", "monitor", "--port", port, "--codec", "stim300",
+                   "--seconds", "1.5", "--json"]
+        good = subprocess.run([*monitor, "--rate", "500", "--termination", "crlf"],
+                              capture_output=True, text=True, timeout=30)
+        wrong_rate = subprocess.run([*monitor, "--rate", "1000", "--termination", "crlf"],
+                                    capture_output=True, text=True, timeout=30)
+        no_crlf = subprocess.run([*monitor, "--rate", "500"], capture_output=True, text=True,
+                                 timeout=30)
+    finally:
+        sim.terminate()
+        sim.wait(10)
+    assert good.returncode == 0, good.stderr
+    stats = json.loads(good.stdout)
+    assert stats["packets"] > 300 and stats["missing"] == 0 and stats["resyncs"] == 0
+    assert stats["latency_us"] == 506.0 and stats["config_error"] is None
+    for out, words in ((wrong_rate, "the unit outputs 500 samples/s, but sample_rate_hz is 1000"),
+                       (no_crlf, "termination = 'crlf'")):
+        assert out.returncode == 2 and out.stdout == ""
+        lines = out.stderr.strip().splitlines()
+        assert len(lines) == 1 and words in lines[0], out.stderr

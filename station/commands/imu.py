@@ -10,8 +10,37 @@ import time
 
 from station.cli import CommandError
 from station.imu.reader import SerialImuReader
-from station.imu.settings import CODECS, ImuSettings
+from station.imu.settings import CODECS, OUTPUTS, ImuSettings
+from station.imu.stim300 import ACCEL_LSB, TERMINATIONS
 from station.imu.stream import ImuStats
+
+
+def add_device_options(p: argparse.ArgumentParser) -> None:
+    """The IMU's own settings, shared by `imu monitor` and `sim imu`."""
+    p.add_argument("--codec", choices=CODECS, default="kvh1750", help="message format")
+    p.add_argument("--rate", type=float, default=1000.0,
+                   help="the IMU's sample rate, Hz (default 1000; a STIM300: 125, 250, 500, "
+                   "1000 or 2000)")
+    p.add_argument("--gyro-output", choices=OUTPUTS, default="increment",
+                   help="gyro fields: angle increments or rates (default increment)")
+    p.add_argument("--accel-output", choices=OUTPUTS, default="increment",
+                   help="accelerometer fields: velocity increments or accelerations "
+                   "(default increment)")
+    p.add_argument("--accel-range", type=int, choices=sorted(ACCEL_LSB), default=10,
+                   help="STIM300 accelerometer range, g (default 10)")
+    p.add_argument("--termination", choices=sorted(TERMINATIONS), default="none",
+                   help="STIM300 line termination after each datagram (default none)")
+
+
+def device_settings(args: argparse.Namespace, port: str, **more: object) -> ImuSettings:
+    try:
+        return ImuSettings(
+            port=port, codec=args.codec, sample_rate_hz=args.rate, gyro_output=args.gyro_output,
+            accel_output=args.accel_output, accel_range_g=args.accel_range,
+            termination=args.termination, **more,  # type: ignore[arg-type]
+        )  # fmt: skip
+    except ValueError as e:
+        raise CommandError(str(e)) from None
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -22,10 +51,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     m.add_argument("--port", required=True,
                    help="serial device, pty path or socket://127.0.0.1:PORT")
-    m.add_argument("--codec", choices=CODECS, default="kvh1750", help="message format")
     m.add_argument("--baud", type=int, default=921600, help="line rate (default 921600)")
-    m.add_argument("--rate", type=float, default=1000.0,
-                   help="the IMU's sample rate, Hz (default 1000)")
+    add_device_options(m)
     m.add_argument("--seconds", type=float, default=None,
                    help="stop after this many seconds (default: until Ctrl-C; 5 with --json)")
     m.add_argument("--json", action="store_true",
@@ -41,7 +68,11 @@ def _line(s: ImuStats) -> str:
         f"missing {s.missing:6d}  resyncs {s.resyncs:4d}  garbage {s.garbage_bytes:7d} B  "
         f"bad status {s.bad_status:5d}  reconnects {s.reconnects:3d}  {health}"
     )
-    if s.last_error and not s.connected:
+    if s.latency_us is not None:
+        text += f"  latency {s.latency_us:.0f} us"
+    if s.stale_bytes:
+        text += f"  discarded at open {s.stale_bytes} B"
+    if s.last_error and (not s.connected or s.config_error):
         text += f"  | {s.last_error}"
     return text
 
@@ -71,16 +102,13 @@ async def _run(settings: ImuSettings, seconds: float | None, live: bool) -> ImuS
 
 
 def _monitor(args: argparse.Namespace) -> int:
-    try:
-        settings = ImuSettings(
-            port=args.port, baud=args.baud, codec=args.codec, sample_rate_hz=args.rate
-        )
-    except ValueError as e:
-        raise CommandError(str(e)) from e
+    settings = device_settings(args, args.port, baud=args.baud)
     seconds = args.seconds if args.seconds is not None else (5.0 if args.json else None)
     if seconds is not None and seconds <= 0:
         raise CommandError(f"--seconds must be positive, got {seconds}")
     stats = asyncio.run(_run(settings, seconds, live=not args.json))
+    if stats.config_error:
+        raise CommandError(stats.config_error)
     if stats.packets == 0 and stats.reconnects == 0 and not stats.connected:
         # The reader's message ends with its retry plan, which is over now.
         message = (stats.last_error or f"cannot open IMU port {args.port}").split("; retrying")[0]

@@ -9,7 +9,7 @@ import threading
 import time
 
 from station.cli import CommandError
-from station.imu.settings import CODECS, ImuSettings
+from station.commands.imu import add_device_options, device_settings
 from station.sim.imu_device import Link, PtyLink, SampleSource, SimulatedImu, StationarySource
 
 GRADES = ("navigation", "tactical", "mems", "perfect")
@@ -22,8 +22,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="'pty' (a new pseudo-terminal), a path (a pty with a stable symlink there), "
              "or tcp:PORT / socket://127.0.0.1:PORT for a TCP server (default pty)",
     )
-    p.add_argument("--codec", choices=CODECS, default="kvh1750", help="message format")
-    p.add_argument("--rate", type=float, default=1000.0, help="sample rate, Hz (default 1000)")
+    add_device_options(p)
+    p.add_argument("--latency-us", type=float, default=480.0,
+                   help="STIM300 latency field, us (default 480)")
     p.add_argument("--speed", type=float, default=1.0,
                    help="simulated seconds per wall second (default 1)")
     p.add_argument("--grade", choices=GRADES, default="tactical",
@@ -72,15 +73,13 @@ def _source(args: argparse.Namespace) -> tuple[SampleSource, str]:
 def _run(args: argparse.Namespace) -> int:
     if not args.rate > 0 or not args.speed > 0:
         raise CommandError("--rate and --speed must be positive")
-    try:
-        device = ImuSettings(port="sim", codec=args.codec, sample_rate_hz=args.rate)
-    except ValueError as e:
-        raise CommandError(str(e)) from e
+    device = device_settings(args, "sim")
     try:
         source, what = _source(args)
     except ImportError:
         source, what = StationarySource(args.rate), "stationary unit (no physics model)"
-    sim = SimulatedImu(source, _link(args.port), device, speed=args.speed, seed=args.seed)
+    sim = SimulatedImu(source, _link(args.port), device, speed=args.speed, seed=args.seed,
+                       latency_us=args.latency_us)
     try:
         address = sim.start()
     except OSError as e:
@@ -89,8 +88,11 @@ def _run(args: argparse.Namespace) -> int:
     where = f"{address} (-> {target})" if target and target != address else address
     print(f"simulated {args.codec} IMU, {args.rate:g} Hz x{args.speed:g}, {what}", flush=True)
     print(f"connect to: {where}", flush=True)
+    extra = "".join(f" --{name.replace('_', '-')} {getattr(args, name)}" for name, default in (
+        ("gyro_output", "increment"), ("accel_output", "increment"), ("accel_range", 10),
+        ("termination", "none")) if getattr(args, name) != default)
     print(f"  e.g. srt-station imu monitor --port {address} --codec {args.codec} "
-          f"--rate {args.rate:g}", flush=True)
+          f"--rate {args.rate:g}{extra}", flush=True)
     done = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: done.set())
     start = time.monotonic()
