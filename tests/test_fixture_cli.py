@@ -140,3 +140,83 @@ def test_sim_fixture_process_serves_until_ctrl_c(capsys):
         capture_output=True, text=True, timeout=30,
     )  # fmt: skip
     assert r.returncode == 2 and "--speed must be > 0" in r.stderr
+
+
+def test_sim_fixture_options_and_rtu(tmp_path):
+    # `sim fixture --rtu` on one end of a null-modem pair of ptys, the station's RTU
+    # client on the other; the options of real fixtures are announced.
+    import os
+    import tty
+
+    from station.commands.sim_fixture import parse_exception
+    from station.sim.fixture_server import InjectedException
+
+    assert parse_exception("4@t=120") == InjectedException(4, at_time_s=120.0)
+    assert parse_exception("6@req=10") == InjectedException(6, at_request=10)
+    exe = str(Path(sys.executable).parent / "srt-station")
+    bad = subprocess.run([exe, "sim", "fixture", "--port", "0", "--exception", "4@later"],
+                         capture_output=True, text=True, timeout=30)
+    assert bad.returncode == 2 and "use CODE@req=N or CODE@t=SECONDS" in bad.stderr
+
+    pairs = []
+    for _ in range(2):
+        m, s = os.openpty()
+        tty.setraw(m)
+        tty.setraw(s)
+        pairs.append((m, s, os.ttyname(s)))
+    (ma, sa, path_a), (mb, sb, path_b) = pairs
+    stop = threading.Event()
+
+    def bridge() -> None:
+        import select
+
+        while not stop.is_set():
+            ready, _, _ = select.select([ma, mb], [], [], 0.05)
+            for fd in ready:
+                data = os.read(fd, 4096)
+                os.write(mb if fd == ma else ma, data)
+
+    t = threading.Thread(target=bridge, daemon=True)
+    t.start()
+    proc = subprocess.Popen(
+        [exe, "sim", "fixture", "--rtu", path_a, "--speed", "20", "--ring-mdeg", "25",
+         "--idle-watchdog", "--minimal-map", "--exception", "4@req=5"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        assert "(Modbus RTU, 115200 baud, unit 1, speed 20x)" in proc.stdout.readline()
+        assert proc.stdout.readline().strip() == (
+            "behaviours: servo ring 25 mdeg at 2 Hz, idle watchdog, minimal map, "
+            "1 injected exception(s)")
+
+        async def drive() -> tuple:
+            from station.fixture.client import ModbusFixture
+            from station.fixture.settings import FixtureSettings
+
+            events = []
+            fx = ModbusFixture(FixtureSettings.from_dict({
+                "transport": "rtu", "serial_port": path_b, "request_timeout_s": 0.5,
+                "heartbeat_period_s": 0.05, "heartbeat_timeout_ms": 60000,
+                "poll_interval_s": 0.01}), events.append)
+            await fx.connect()
+            try:
+                await fx.fault_reset()
+                await fx.enable()
+                await fx.home(timeout_s=10)
+                await fx.move_absolute("inner", 45.0, 60.0, 120.0)
+                st = await fx.wait_in_position("inner", timeout_s=10)
+                return st, fx.identity, events
+            finally:
+                await fx.close()
+
+        st, ident, events = asyncio.run(drive())
+        assert abs(st.inner.act_pos_deg - 45.0) < 0.01
+        assert ident.reject_registers == {"inner": False, "outer": False}
+        assert [e.data["modbus_exception"] for e in events] == [4]
+    finally:
+        proc.send_signal(signal.SIGINT)
+        proc.wait(10)
+        stop.set()
+        t.join(2)
+        for fd in (ma, sa, mb, sb):
+            os.close(fd)
