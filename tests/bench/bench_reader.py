@@ -105,7 +105,8 @@ async def _reader_run(path: str, sim: _Sim) -> tuple[dict[str, int], ImuStats, f
         durations.append(time.thread_time() - t)
 
     reader._on_data = timed  # type: ignore[method-assign]
-    while not reader.stats.connected:
+    # Open and past the discard of input buffered before the open (SerialImuReader).
+    while not reader.stats.connected or getattr(reader.stats, "settling", False):
         await asyncio.sleep(0.01)
     cpu0, wall0 = _cpu(), time.monotonic()
     sim.go()
