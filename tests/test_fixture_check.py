@@ -8,21 +8,16 @@ with a heartbeat timeout of SPEED seconds of fixture time (one wall second).
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import json
-import threading
-from collections.abc import Iterator
 
 import pytest
 
 from station.cli import main
 from station.fixture.check import FixtureCheck
 from station.fixture.settings import FixtureSettings
-from station.sim.clock import SimClock
-from station.sim.fixture_server import SimFixtureConfig, SimulatedFixture
-from station.sim.physics.axis import Axis
-from station.sim.physics.fixture_model import FixtureTruth
+from station.sim.fixture_server import SimFixtureConfig
 from station.sim.servo import RingSpec
+from tests.threaded_fixture import threaded_fixture
 
 pytestmark = pytest.mark.timeout(90)
 
@@ -31,27 +26,8 @@ HB_MS = int(SPEED * 1000)
 ALL_ITEMS = list(FixtureCheck.ITEMS)
 
 
-@contextlib.contextmanager
-def sim_fixture(cfg: SimFixtureConfig | None = None, speed: float = SPEED) -> Iterator[int]:
-    ready = threading.Event()
-    box: dict = {}
-
-    async def serve() -> None:
-        truth = FixtureTruth(inner=Axis(3.0), outer=Axis(-2.0))
-        async with SimulatedFixture(truth, SimClock(speed).now, cfg) as sim:
-            box["port"], box["stop"] = sim.port, asyncio.Event()
-            box["loop"] = asyncio.get_running_loop()
-            ready.set()
-            await box["stop"].wait()
-
-    thread = threading.Thread(target=asyncio.run, args=(serve(),), daemon=True)
-    thread.start()
-    assert ready.wait(10), "the simulated fixture did not start"
-    try:
-        yield box["port"]
-    finally:
-        box["loop"].call_soon_threadsafe(box["stop"].set)
-        thread.join(10)
+def sim_fixture(cfg: SimFixtureConfig | None = None, speed: float = SPEED):
+    return threaded_fixture(cfg, speed, inner_deg=3.0, outer_deg=-2.0)
 
 
 def check(port: int, hb_ms: int = HB_MS) -> dict[str, tuple[str, str, str]]:

@@ -19,10 +19,7 @@ from pathlib import Path
 import pytest
 
 from station.cli import main
-from station.sim.clock import SimClock
-from station.sim.fixture_server import SimulatedFixture
-from station.sim.physics.axis import Axis
-from station.sim.physics.fixture_model import FixtureTruth
+from tests.threaded_fixture import threaded_fixture
 
 pytestmark = pytest.mark.timeout(90)
 
@@ -34,23 +31,8 @@ HB = ["--heartbeat-timeout-ms", "50000"]
 
 @pytest.fixture(scope="module")
 def sim_port():
-    ready = threading.Event()
-    box: dict = {}
-
-    async def serve() -> None:
-        truth = FixtureTruth(inner=Axis(20.0), outer=Axis(0.0))
-        async with SimulatedFixture(truth, SimClock(SPEED).now) as sim:
-            box["port"], box["stop"] = sim.port, asyncio.Event()
-            box["loop"] = asyncio.get_running_loop()
-            ready.set()
-            await box["stop"].wait()
-
-    thread = threading.Thread(target=asyncio.run, args=(serve(),), daemon=True)
-    thread.start()
-    assert ready.wait(10), "the simulated fixture did not start"
-    yield box["port"]
-    box["loop"].call_soon_threadsafe(box["stop"].set)
-    thread.join(10)
+    with threaded_fixture(speed=SPEED, inner_deg=20.0) as port:
+        yield port
 
 
 def run_cli(capsys, *argv: str) -> tuple[int, str, str]:
