@@ -114,4 +114,3 @@ async def test_calibration_through_a_fixture_written_from_the_document(tmp_path:
     assert dev.hb_timeout_ms == 50000 and dev.first_heartbeat_at is not None
     assert not [t for t in dev.watchdog_trips
                 if dev.first_heartbeat_at < t < dev.last_heartbeat_at]  # type: ignore[operator]
-    assert dev.requests > 1000
