@@ -127,3 +127,10 @@ def test_function_codes_and_constants_match_the_code(doc) -> None:
     layout = {r["block"]: int(r["base address"], 0) for r in doc["2. Layout"]}
     assert layout == {"inner axis": 0x000, "outer axis": 0x040, "global": R.GLOBAL_BASE}
 
+
+
+def test_the_commissioning_items_are_the_ones_fixture_check_runs(doc) -> None:
+    from station.fixture.check import FixtureCheck
+
+    items = [r["item"] for r in doc["8. Commissioning: `srt-station fixture check`"]]
+    assert items == list(FixtureCheck.ITEMS)
