@@ -52,13 +52,14 @@ def s24(value: int) -> bytes:
 
 
 def datagram(k: int, counter: int, *, latency_us: int = 506, crlf: bool = False,
-             rate_hz: float = 1000.0, accel_mode: str = "increment", rng: int = 10) -> bytes:
-    """Datagram 0x93 of sample number k, at rest with z up."""
+             rate_hz: float = 1000.0, accel_mode: str = "increment", rng: int = 10,
+             g: float = 1.0) -> bytes:
+    """Datagram 0x93 of sample number k, at rest with z up (feeling `g` g)."""
     gyro = (k % 2**22, -7, 3)  # x: the sample number, as an LSB count
     if accel_mode == "increment":
-        az = round(G / rate_hz / ACC_INC_LSB_MPS[rng])
+        az = round(g * G / rate_hz / ACC_INC_LSB_MPS[rng])
     else:
-        az = round(1.0 / ACC_G_LSB[rng])
+        az = round(g / ACC_G_LSB[rng])
     body = bytes([0x93])
     body += b"".join(s24(v) for v in gyro) + b"\x00"
     body += s24(12) + s24(-30) + s24(az) + b"\x00"
@@ -207,3 +208,15 @@ def test_encoder_agrees_with_the_station_codec() -> None:
     assert s.gyro[1] < 0 and s.status == 0
     assert Stim300Codec("increment", "increment", 10, "crlf").decode(
         datagram(1, 2, crlf=True)).counter == 2
+
+
+async def test_a_unit_handled_at_start_is_not_a_configuration_error() -> None:
+    # 3 g for the first 100 ms (someone taps the unit), then at rest: the reader waits
+    # for packets that read 1 g instead of blaming the settings.
+    data = stream(100, 1000.0, g=3.0) + bytes(
+        b for k in range(100, 1000) for b in datagram(k, 7 + 2 * k))
+    reader, blocks = await read(data, settings(1000.0, False))
+    s = reader.stats
+    assert s.config_error is None and s.packets > 700
+    k0 = round(np.degrees(blocks[0].dtheta[0, 0]) / GYRO_INC_LSB_DEG)
+    assert 100 <= k0 < 300 and s.missing == 0

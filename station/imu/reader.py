@@ -132,6 +132,7 @@ class SerialImuReader(ImuStream):
         self._held_n = 0
         self._probe = bytearray()
         self._resyncs_at_open = 0
+        self._gravity_misses = 0
         self._release_timer: asyncio.TimerHandle | None = None
         self._config_error: str | None = None
         self._latency: float | None = None
@@ -259,6 +260,7 @@ class SerialImuReader(ImuStream):
         self._held, self._held_n = [], 0
         self._probe = bytearray()
         self._resyncs_at_open = self._framer.counts.resyncs
+        self._gravity_misses = 0
         if self._settling:
             asyncio.get_running_loop().call_later(QUIET_S, self._settle_tick)
 
@@ -327,9 +329,16 @@ class SerialImuReader(ImuStream):
         if self._framer.counts.resyncs - self._resyncs_at_open >= max(2, len(rows) // 4):
             error = startcheck.diagnose_framing(self.settings, bytes(self._probe))
         batch = self.codec.decode_batch(rows)
-        error = (error or startcheck.check_counter_step(self.settings, batch.counter,
-                                                        self.codec.counter_modulus)
-                 or startcheck.check_gravity(self.settings, batch))
+        error = error or startcheck.check_counter_step(self.settings, batch.counter,
+                                                       self.codec.counter_modulus)
+        if error is None and (gravity := startcheck.check_gravity(self.settings, batch)):
+            # A unit being handled can read anything for a moment; a wrong setting reads
+            # the same wrong value every time. Judge again on fresh packets, a few times.
+            self._gravity_misses += 1
+            if self._gravity_misses < startcheck.GRAVITY_TRIES and not self._stopping:
+                self._last_error = f"{gravity} (checking again)"
+                return  # these packets are dropped: nothing is published unconfirmed
+            error = gravity
         if error is not None:
             self._set_config_error(error)
             return

@@ -15,7 +15,8 @@ error that names the setting, and no data reach the station.
   and the one that frames them is named.
 - accelerometer output and range: a unit on the fixture feels 1 g at start. The mean
   specific force must be within 0.7 .. 1.4 g; otherwise the settings under which it
-  would read 1 g are named.
+  would read 1 g are named. A unit being handled may read anything for a moment, so the
+  reader judges GRAVITY_TRIES fresh batches before it calls this an error.
 
 The gyro output type cannot be told from data at rest (earth rate and gyro bias are of
 the same size in either unit); the runner catches it at the first rotation, when the
@@ -38,6 +39,7 @@ START_PACKETS = 64  # packets checked before the first block of a connection is 
 MIN_DIFFS = 8  # counter increments needed to judge the step
 PROBE_BYTES = 8192  # bytes framed with other settings when the configured ones fail
 GRAVITY_BAND = (0.7, 1.4)  # g, at start
+GRAVITY_TRIES = 3  # batches of START_PACKETS that must all miss 1 g before it is an error
 
 
 def check_counter_step(settings: ImuSettings, counter: np.ndarray, modulus: int) -> str | None:
