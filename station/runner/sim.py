@@ -85,15 +85,15 @@ async def build_sim_station(
     speed: float = 50.0, *, site: Site | None = None, sample_rate_hz: float = 1000.0,
     fixture_error_rad: float = 1e-3, noise: bool = True, station_name: str = "sim-station",
     heartbeat_timeout_ms: int | None = None, fixture_config: SimFixtureConfig | None = None,
-    fixture_settings: dict[str, Any] | None = None, fixture_device: Any = None,
+    fixture_device: Any = None,
 ) -> StationService:
     """A StationService on a simulated unit of `grade` drawn with `seed`; call `start()`.
 
     The simulators are started here (the fixture server listens, the IMU sends); they
     are stopped by the service's `stop()`. `service.sim` holds the SimHandles.
     `fixture_config`: behaviours of the simulated fixture (ringing, idle watchdog, ...);
-    `fixture_settings`: the station's fixture settings to change; `fixture_device(truth,
-    time_source)`: another fixture device (with start(), stop() and port) instead of ours.
+    `fixture_device(truth, time_source)`: another fixture device (with start(), stop()
+    and port) instead of ours.
     """
     site = site or DEFAULT_SITE
     g = grade_of(grade)
@@ -121,7 +121,7 @@ async def build_sim_station(
         # Status polling every 10 ms: at speed 50 the default 20 ms is a second of
         # simulated station time lost at every wait.
         poll_interval_s=0.01,
-        heartbeat_timeout_ms=hb_timeout_ms, **(fixture_settings or {}),
+        heartbeat_timeout_ms=hb_timeout_ms,
     ))
     truth: dict[str, Any] = {
         **unit.as_dict(), "grade": grade, "seed": int(seed),
