@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -50,6 +52,29 @@ class Site:
 
     def earth_rate_ned(self) -> np.ndarray:
         return earth_rate_ned(self.latitude_deg)
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> Site:
+        """The site of a stored run, a recording's `site` or a config table (docs/formats.md):
+        `latitude_deg` required, `height_m` and `fixture_heading_deg` default to 0,
+        `gravity_mps2` optional. Raises ValueError naming a missing or non-numeric field."""
+        if not isinstance(d, Mapping) or "latitude_deg" not in d:
+            raise ValueError("the site has no latitude_deg")
+        try:
+            g = d.get("gravity_mps2")
+            return cls(float(d["latitude_deg"]), float(d.get("height_m", 0.0)),
+                       float(d.get("fixture_heading_deg", 0.0)),
+                       None if g is None else float(g))
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"the site has a field that is not a number: {e}") from None
+
+    def as_dict(self) -> dict[str, float]:
+        """The JSON form `from_dict` reads; `gravity_mps2` only when surveyed."""
+        d = {"latitude_deg": float(self.latitude_deg), "height_m": float(self.height_m),
+             "fixture_heading_deg": float(self.fixture_heading_deg)}
+        if self.gravity_mps2 is not None:
+            d["gravity_mps2"] = float(self.gravity_mps2)
+        return d
 
     def c_f_ned(self) -> np.ndarray:
         return c_f_ned(self.fixture_heading_deg)

@@ -6,27 +6,36 @@
     with db.read() as conn:                        # a read-only connection of its own
         rows = conn.execute("SELECT * FROM units").fetchall()
 
-Every call blocks the calling thread. Writes are small (one run row, one second of raw
-IMU data, one event) and take well under a millisecond to a few milliseconds on WAL with
-`synchronous=NORMAL`, so asyncio code calls them directly; long reads (exports, history
-pages) belong in `await asyncio.to_thread(...)`. The writer connection is shared by all
-threads and guarded by a lock, so writes from the event loop and from worker threads are
-serialised in this process; `BEGIN IMMEDIATE` plus `busy_timeout` serialise them against
-other processes (a second station process, `srt-station db upgrade`, a test).
+    await db.run_write(lambda conn: ...)           # from async code: the writer thread
+
+`write()` blocks the calling thread: it is for synchronous callers (CLI commands, web
+handlers that run in worker threads). Async code never writes on the event loop: it hands
+the write to the writer thread (`submit` / `run_write`, station.store.writer), which waits
+out another process's lock without stopping the loop. Both paths use the one writer
+connection under one lock, so writes in this process are serialised; `BEGIN IMMEDIATE`
+plus `busy_timeout` serialise them against other processes (a second station process,
+`srt-station db upgrade`, a test). Reads are short and never blocked by a writer (WAL);
+long reads (exports, history pages) belong in `await asyncio.to_thread(...)`.
 
 Timestamps are ISO-8601 UTC text, millisecond precision, `Z` suffix (see `utcnow`).
 """
 
 from __future__ import annotations
 
+import asyncio
+import concurrent.futures
 import sqlite3
 import threading
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from datetime import UTC, datetime
 from pathlib import Path
+from typing import Any, TypeVar
 
 from station.store import migrate
+from station.store.writer import PATIENCE_S, WaitFn, WriterThread
+
+T = TypeVar("T")
 
 # Long enough for a writer in another process to finish a one-second raw chunk or a
 # migration; short enough that a stuck process is reported instead of hanging the station.
@@ -89,6 +98,7 @@ class Database:
         self._lock = threading.RLock()
         self._depth = 0
         self._closed = False
+        self._thread = WriterThread(self)
 
     # -- writes ---------------------------------------------------------------------
 
@@ -99,6 +109,29 @@ class Database:
         Nested use in the same thread joins the outer transaction (only the outermost
         commits). Blocks while another thread or process holds the write lock.
         """
+        with self._transaction(BUSY_TIMEOUT_MS) as conn:
+            yield conn
+
+    def _write_once(self, fn: Callable[[sqlite3.Connection], T], busy_ms: int) -> T:
+        """`fn(conn)` in one write transaction whose BEGIN waits at most `busy_ms` for
+        another process's lock (the writer thread's single try)."""
+        with self._transaction(busy_ms) as conn:
+            return fn(conn)
+
+    def submit(self, fn: Callable[[sqlite3.Connection], Any], *,
+               patience_s: float = PATIENCE_S,
+               on_wait: WaitFn | None = None) -> concurrent.futures.Future:
+        """Queue `fn(conn)` for the writer thread; never blocks (station.store.writer)."""
+        return self._thread.submit(fn, patience_s=patience_s, on_wait=on_wait)
+
+    async def run_write(self, fn: Callable[[sqlite3.Connection], T], *,
+                        patience_s: float = PATIENCE_S, on_wait: WaitFn | None = None) -> T:
+        """Await `fn(conn)` run by the writer thread: the event loop goes on meanwhile."""
+        return await asyncio.wrap_future(self.submit(fn, patience_s=patience_s,
+                                                     on_wait=on_wait))
+
+    @contextmanager
+    def _transaction(self, busy_ms: int) -> Iterator[sqlite3.Connection]:
         with self._lock:
             if self._closed:
                 raise SchemaError(f"database {self.path} is closed")
@@ -110,7 +143,14 @@ class Database:
                 finally:
                     self._depth -= 1
                 return
-            conn.execute("BEGIN IMMEDIATE")
+            if busy_ms != BUSY_TIMEOUT_MS:
+                conn.execute(f"PRAGMA busy_timeout = {int(busy_ms)}")
+                try:
+                    conn.execute("BEGIN IMMEDIATE")
+                finally:
+                    conn.execute(f"PRAGMA busy_timeout = {BUSY_TIMEOUT_MS}")
+            else:
+                conn.execute("BEGIN IMMEDIATE")
             self._depth = 1
             try:
                 yield conn
@@ -178,6 +218,8 @@ class Database:
             return str(self._writer.execute("PRAGMA integrity_check").fetchone()[0])
 
     def close(self) -> None:
+        """Finish the writes already queued for the writer thread, then close."""
+        self._thread.close()
         with self._lock:
             if not self._closed:
                 self._closed = True

@@ -76,22 +76,37 @@ def add_chunk(
     ).lastrowid)
 
 
+class RawDataError(ValueError):
+    """A stored raw chunk cannot be decoded (damaged, or a codec without decoded arrays)."""
+
+
 def read_sequence(db: Database, run_id: int, phase: str, seq_key: str, attempt: int) -> RawData:
     """All chunks of one attempt, concatenated in sample order (gaps stay gaps)."""
-    rows = db.query(
+    with db.read() as conn:
+        return read_chunks(conn, run_id, phase, seq_key, attempt)
+
+
+def read_chunks(conn: sqlite3.Connection, run_id: int, phase: str, seq_key: str,
+                attempt: int) -> RawData:
+    """`read_sequence` on a connection the caller holds (e.g. inside one snapshot)."""
+    rows = conn.execute(
         "SELECT first_sample_index, n, codec, arrays, missing, crc_errors FROM raw_chunks "
         "WHERE run_id = ? AND phase = ? AND seq_key = ? AND attempt = ? "
         "ORDER BY first_sample_index",
         (run_id, phase, seq_key, attempt),
-    )
+    ).fetchall()
     parts: dict[str, list[np.ndarray]] = {k: [] for k in
                                           ("index", "t", "dtheta", "dv", "counter", "status")}
     missing = crc = 0
     for r in rows:
         if r["codec"] != CODEC or r["arrays"] is None:
-            raise ValueError(f"raw chunk codec {r['codec']!r} without decoded arrays: "
-                             "re-decode its packets with the IMU codec")
-        a = decode_arrays(r["arrays"])
+            raise RawDataError(f"raw chunk codec {r['codec']!r} without decoded arrays: "
+                               "re-decode its packets with the IMU codec")
+        try:
+            a = decode_arrays(r["arrays"])
+        except (KeyError, ValueError, OSError, EOFError) as e:
+            raise RawDataError(f"raw chunk is not readable (the one from sample "
+                               f"{r['first_sample_index']}): {e}") from None
         parts["index"].append(r["first_sample_index"] + np.arange(r["n"], dtype=np.int64))
         for k in ("t", "dtheta", "dv", "counter", "status"):
             parts[k].append(a[k])

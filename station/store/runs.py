@@ -12,10 +12,10 @@ import sqlite3
 from dataclasses import dataclass
 from typing import Any
 
+from station.srt.earth import Site
+from station.states import Outcome, RunStatus, SequenceStatus
 from station.store.db import Database, utcnow
-
-RUN_STATUSES = ("running", "interrupted", "finished", "aborted")
-OUTCOMES = ("PASS", "FAIL", "ABORTED")
+from station.verdict import VerdictTable, not_judged
 
 
 def _j(value: Any) -> str:
@@ -78,6 +78,14 @@ def unit_by_serial(db: Database, serial: str) -> sqlite3.Row | None:
     return db.query_one("SELECT * FROM units WHERE serial = ?", (serial,))
 
 
+def unit_id(conn: sqlite3.Connection, serial: str) -> int:
+    """The id of unit `serial` (on the caller's connection, e.g. inside a write)."""
+    row = conn.execute("SELECT id FROM units WHERE serial = ?", (serial,)).fetchone()
+    if row is None:
+        raise ValueError(f"there is no unit {serial!r}")
+    return int(row[0])
+
+
 # -- runs -----------------------------------------------------------------------------
 
 
@@ -86,7 +94,7 @@ class NewRun:
     serial: str
     model: str | None
     station_name: str
-    site: dict[str, Any]
+    site: Site
     operator: str
     profile_name: str
     profile_version: int
@@ -101,7 +109,7 @@ class NewRun:
 
 def create_run(conn: sqlite3.Connection, r: NewRun) -> int:
     unit_id = ensure_unit(conn, r.serial, r.model)
-    station_id = ensure_station(conn, r.station_name, r.site)
+    station_id = ensure_station(conn, r.station_name, r.site.as_dict())
     limits_id = ensure_limits_version(
         conn, r.profile_name, r.profile_version, r.profile, r.profile_sha256, r.operator
     )
@@ -111,16 +119,17 @@ def create_run(conn: sqlite3.Connection, r: NewRun) -> int:
         "limits_version_id, coefficients_in, sim_truth) "
         "VALUES (?, ?, ?, ?, ?, ?, ?, ?, 'running', ?, ?, ?, ?, ?, ?)",
         (unit_id, station_id, r.operator, r.profile_name, r.profile_version, _j(r.profile),
-         _j(r.site), r.sample_rate_hz, utcnow(), r.software_version, r.config_hash, limits_id,
+         _j(r.site.as_dict()), r.sample_rate_hz, utcnow(), r.software_version, r.config_hash,
+         limits_id,
          None if r.coefficients_in is None else _j(r.coefficients_in),
          None if r.sim_truth is None else _j(r.sim_truth)),
     ).lastrowid)
 
 
-def set_run_status(conn: sqlite3.Connection, run_id: int, status: str) -> None:
-    if status not in ("running", "interrupted"):
+def set_run_status(conn: sqlite3.Connection, run_id: int, status: RunStatus) -> None:
+    if status not in (RunStatus.RUNNING, RunStatus.INTERRUPTED):
         raise ValueError(f"use finish_run for status {status!r}")
-    conn.execute("UPDATE runs SET status = ? WHERE id = ?", (status, run_id))
+    conn.execute("UPDATE runs SET status = ? WHERE id = ?", (str(status), run_id))
 
 
 def mark_resumed(conn: sqlite3.Connection, run_id: int, sequences_reused: int) -> None:
@@ -132,17 +141,17 @@ def mark_resumed(conn: sqlite3.Connection, run_id: int, sequences_reused: int) -
 
 
 def finish_run(
-    conn: sqlite3.Connection, run_id: int, *, outcome: str, reasons: list[str],
+    conn: sqlite3.Connection, run_id: int, *, outcome: Outcome, reasons: list[str],
     duration_s: float | None, result: dict[str, Any] | None = None,
     aborted_by: str | None = None,
 ) -> None:
-    if outcome not in OUTCOMES:
-        raise ValueError(f"outcome must be one of {OUTCOMES}, got {outcome!r}")
-    status = "aborted" if outcome == "ABORTED" else "finished"
+    if outcome not in tuple(Outcome):
+        raise ValueError(f"outcome must be one of {[str(o) for o in Outcome]}, got {outcome!r}")
+    status = RunStatus.ABORTED if outcome == Outcome.ABORTED else RunStatus.FINISHED
     conn.execute(
         "UPDATE runs SET status = ?, outcome = ?, reasons = ?, ended_at = ?, duration_s = ?, "
         "result = COALESCE(?, result), aborted_by = ? WHERE id = ?",
-        (status, outcome, _j(reasons), utcnow(), duration_s,
+        (str(status), str(outcome), _j(reasons), utcnow(), duration_s,
          None if result is None else _j(result), aborted_by, run_id),
     )
 
@@ -207,7 +216,7 @@ def list_runs(
 
 
 def interrupted_runs(db: Database) -> list[dict[str, Any]]:
-    return list_runs(db, status="interrupted", limit=1000)
+    return list_runs(db, status=RunStatus.INTERRUPTED, limit=1000)
 
 
 # -- sequence results -----------------------------------------------------------------
@@ -230,7 +239,7 @@ def end_sequence(
     measurements: dict[str, Any] | None = None, quality: dict[str, Any] | None = None,
     failure_reason: str | None = None,
 ) -> None:
-    if status not in ("ok", "failed"):
+    if status not in (SequenceStatus.OK, SequenceStatus.FAILED):
         raise ValueError(f"sequence status must be 'ok' or 'failed', got {status!r}")
     w = windows or (None, None, None, None)
     conn.execute(
@@ -263,7 +272,7 @@ def completed_sequences(db: Database, run_id: int, phase: str = "calibration") -
     """{seq_key: the ok attempt} of a run: what a resume reuses."""
     out: dict[str, dict] = {}
     for r in sequence_results(db, run_id, phase):
-        if r["status"] == "ok":
+        if r["status"] == SequenceStatus.OK:
             out[r["seq_key"]] = r
     return out
 
@@ -290,15 +299,34 @@ def attempts_so_far(db: Database, run_id: int, phase: str, seq_key: str) -> int:
 
 def add_coefficient_set(
     conn: sqlite3.Connection, *, unit_id: int, run_id: int | None, kind: str,
-    values: dict[str, Any], errors: dict[str, float] | None, sigma: dict[str, float] | None,
-    passed: bool | None,
+    values: dict[str, Any], errors: dict[str, float | None] | None,
+    sigma: dict[str, float | None] | None, verdicts: VerdictTable | None = None,
+    passed: bool | None = None,
 ) -> int:
+    """A coefficient set. A solved set carries its verdict table, and `passed` is the
+    table's; `passed` alone is for sets that no judge looks at (verification, nominal)."""
+    if verdicts is not None:
+        if passed is not None and passed != verdicts.passed:
+            raise ValueError("passed contradicts the verdict table: give only the table")
+        passed = verdicts.passed
     return int(conn.execute(
-        'INSERT INTO coefficient_sets (unit_id, run_id, kind, "values", errors, sigma, passed) '
-        "VALUES (?, ?, ?, ?, ?, ?, ?)",
+        'INSERT INTO coefficient_sets (unit_id, run_id, kind, "values", errors, sigma, passed, '
+        "verdicts) VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
         (unit_id, run_id, kind, _j(values), None if errors is None else _j(errors),
-         None if sigma is None else _j(sigma), None if passed is None else int(passed)),
+         None if sigma is None else _j(sigma), None if passed is None else int(passed),
+         None if verdicts is None else _j(verdicts.as_dict())),
     ).lastrowid)
+
+
+def verdict_table(coefficient_set: dict[str, Any]) -> VerdictTable:
+    """The stored verdict table of a coefficient set (decoded dict of a row); for a set
+    stored before verdicts were, a `not_judged` table of its values."""
+    stored = coefficient_set.get("verdicts")
+    if isinstance(stored, str):
+        stored = json.loads(stored)
+    if stored is None:
+        return not_judged(coefficient_set.get("errors"), coefficient_set.get("sigma"))
+    return VerdictTable.from_dict(stored)
 
 
 def approve_coefficient_set(conn: sqlite3.Connection, set_id: int, by: str) -> None:
@@ -310,7 +338,7 @@ def approve_coefficient_set(conn: sqlite3.Connection, set_id: int, by: str) -> N
 
 def _coef_dict(row: sqlite3.Row) -> dict[str, Any]:
     d = dict(row)
-    for k in ("values", "errors", "sigma"):
+    for k in ("values", "errors", "sigma", "verdicts"):
         d[k] = _load(d[k])
     return d
 
@@ -329,6 +357,12 @@ def coefficient_sets(db: Database, *, unit_id: int | None = None,
         sql += " WHERE " + " AND ".join(where)
     sql += " ORDER BY created_at DESC, id DESC"
     return [_coef_dict(r) for r in db.query(sql, tuple(params))]
+
+
+def solved_verdicts(db: Database, run_id: int) -> VerdictTable | None:
+    """The stored verdict table of the run's latest solved set; None: nothing solved."""
+    solved = [c for c in coefficient_sets(db, run_id=run_id) if c["kind"] == "solved"]
+    return verdict_table(solved[0]) if solved else None
 
 
 def current_coefficients(db: Database, serial: str) -> dict[str, Any] | None:
