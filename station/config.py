@@ -19,7 +19,7 @@ import hashlib
 import json
 import tomllib
 from collections.abc import Mapping
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -363,9 +363,6 @@ class StationConfig:
     web_port: int
     source: str = ""
     body: dict[str, Any] = field(default_factory=dict, compare=False)
-
-    def site_dict(self) -> dict[str, Any]:
-        return asdict(self.site)
 
 
 def station_config_from_dict(data: Mapping[str, Any], source: str = "station config",

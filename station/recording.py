@@ -105,14 +105,7 @@ def _meta_dict(rec: Recording) -> dict[str, Any]:
     extra = dict(rec.meta_extra)
     site_extra = dict(extra.pop("site", {}) or {})
     imu_extra = dict(extra.pop("imu", {}) or {})
-    site: dict[str, Any] = {
-        "latitude_deg": float(rec.site.latitude_deg),
-        "height_m": float(rec.site.height_m),
-        "fixture_heading_deg": float(rec.site.fixture_heading_deg),
-    }
-    if rec.site.gravity_mps2 is not None:
-        site["gravity_mps2"] = float(rec.site.gravity_mps2)
-    site.update(site_extra)
+    site: dict[str, Any] = {**rec.site.as_dict(), **site_extra}
     imu: dict[str, Any] = {"sample_rate_hz": float(rec.sample_rate_hz), "serial": rec.serial}
     imu.update(imu_extra)
     seqs = []

@@ -26,10 +26,12 @@ from station.fixture.errors import FixtureError
 from station.progress import Progress
 from station.runner.run import RunOutcome
 from station.runner.service import StationService
+from station.states import Outcome, RunStatus, TileState
 from station.store import SchemaError, open_database
 from station.store import runs as runs_store
+from station.verdict import VerdictTable
 
-EXIT = {"PASS": 0, "FAIL": 1, "ABORTED": 3}
+EXIT = {Outcome.PASS: 0, Outcome.FAIL: 1, Outcome.ABORTED: 3}
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -73,7 +75,8 @@ async def _main(args: argparse.Namespace) -> int:
     resume_id: int | None = None
     grade, seed = args.grade, args.seed
     if args.resume:
-        interrupted = runs_store.interrupted_runs(db) + runs_store.list_runs(db, status="running")
+        interrupted = (runs_store.interrupted_runs(db)
+                       + runs_store.list_runs(db, status=RunStatus.RUNNING))
         if not interrupted:
             raise CommandError(f"no interrupted run in {db_path} to resume")
         resume_id = int(interrupted[0]["id"])
@@ -96,8 +99,11 @@ async def _main(args: argparse.Namespace) -> int:
         outcome = await _watch(service, run_id, quiet=args.json)
     finally:
         await service.stop()
+    try:
+        verdicts = runs_store.solved_verdicts(db, outcome.run_id)  # as stored, not recomputed
+    finally:
         db.close()
-    return _report(args, outcome, service, db_path)
+    return _report(args, outcome, service, db_path, verdicts)
 
 
 async def _build(args: argparse.Namespace, cfg: Any, db: Any, profile: Any, grade: str,
@@ -124,7 +130,7 @@ async def _watch(service: StationService, run_id: int, quiet: bool) -> RunOutcom
     async def draw() -> None:
         with Progress("calibrating", total, enabled=not quiet) as bar:
             while not run.done.is_set():
-                done = sum(1 for t in run.tiles.values() if t["state"] == "done")
+                done = sum(1 for t in run.tiles.values() if t["state"] == TileState.DONE)
                 bar.update(done, run.step)
                 await asyncio.sleep(0.2)
             bar.update(total, run.outcome or "")
@@ -137,7 +143,7 @@ async def _watch(service: StationService, run_id: int, quiet: bool) -> RunOutcom
 
 
 def _report(args: argparse.Namespace, o: RunOutcome, service: StationService,
-            db_path: Path) -> int:
+            db_path: Path, verdicts: VerdictTable | None) -> int:
     r = o.result or {}
     out: dict[str, Any] = {
         "run_id": o.run_id, "serial": o.serial, "outcome": o.outcome, "reasons": o.reasons,
@@ -145,6 +151,7 @@ def _report(args: argparse.Namespace, o: RunOutcome, service: StationService,
         "gyro_bias_radps": r.get("gyro_bias_radps"), "coefficients": r.get("coefficients"),
         "residual_rms_mps2": r.get("residual_rms_mps2"), "duration_s": o.duration_s,
         "db": str(db_path),
+        "verdicts": None if verdicts is None else verdicts.as_dict(),
     }
     last = service.current
     if last is not None and last.schedule is not None:

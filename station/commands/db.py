@@ -85,13 +85,13 @@ def _open_existing(path: str) -> Database:
 
 
 def _export(args: argparse.Namespace) -> int:
-    from station.mes.recording_export import RecordingExportError, recording_from_run
     from station.recording import save_recording
+    from station.store.stored_run import StoredRunError, read_stored_run
 
-    with _open_existing(args.db) as db, db.read() as conn:
+    with _open_existing(args.db) as db:
         try:
-            rec = recording_from_run(conn, args.run_id)
-        except RecordingExportError as e:
+            rec = read_stored_run(db, args.run_id).recording()
+        except StoredRunError as e:
             raise CommandError(str(e)) from e
     save_recording(args.out, rec)
     print(f"run {args.run_id}: {len(rec.sequences)} sequences written to {args.out}")
@@ -100,21 +100,31 @@ def _export(args: argparse.Namespace) -> int:
 
 def _reprocess(args: argparse.Namespace) -> int:
     from station.runner.reprocess import ReprocessError, reprocess_run
-    from station.srt.params import GROUP_OF, PARAM_NAMES
+    from station.store import runs as runs_store
 
     with _open_existing(args.db) as db:
         try:
-            result = reprocess_run(db, args.run_id)
-        except (ReprocessError, ValueError) as e:
+            new = reprocess_run(db, args.run_id)
+        except ReprocessError as e:
             raise CommandError(str(e)) from e
+        original = runs_store.solved_verdicts(db, args.run_id)
     if args.json:
-        print(json.dumps(result.as_dict(), default=float))
+        out = new.result.as_dict()
+        out["verdicts"] = new.verdicts.as_dict()
+        out["passed"] = new.verdicts.passed
+        out["original_verdicts"] = None if original is None else original.as_dict()
+        print(json.dumps(out, default=float))
         return 0
-    print(f"run {args.run_id} re-processed: {result.iterations} iterations, residual "
-          f"{result.residual_rms_mps2:.3g} m/s^2 RMS")
-    for n in PARAM_NAMES:
-        g = GROUP_OF[n]
-        s = result.sigma[n]
-        sig = "not observable" if s is None else f"+/- {s / g.display_scale:.3f}"
-        print(f"  {n:5s} {result.errors[n] / g.display_scale:12.3f} {sig} {g.display_unit}")
+    verdict = "PASS" if new.verdicts.passed else "FAIL"
+    print(f"run {args.run_id} re-processed with its profile {new.profile.name} "
+          f"v{new.profile.version}: {new.result.iterations} iterations, residual "
+          f"{new.result.residual_rms_mps2:.3g} m/s^2 RMS; {verdict} against its limits")
+    for p in new.verdicts.parameters:
+        sig = "not observable" if p.sigma is None else f"+/- {p.display(p.sigma):.3f}"
+        was = original.get(p.name) if original is not None else None
+        before = f" (stored: {was.verdict})" if was is not None else ""
+        print(f"  {p.name:5s} {p.display(p.value) or 0.0:12.3f} {sig} {p.display_unit}  "
+              f"{p.verdict}{before}")
+    for reason in new.verdicts.reasons:
+        print(f"  - {reason}")
     return 0

@@ -6,6 +6,8 @@ e.g. `gyro.matrix.xy`, `accel.bias.z`. The sigma of an entry is that of the SRT 
 estimated for it (SRT-MATH.md section 5): a gyro off-diagonal entry is nu_ij / 2 [10], so its
 sigma is sigma(n_ij) / 2; gyro biases are not SRT parameters and have no sigma here.
 Values are written with `repr`, the shortest text that parses back to the same float.
+Each entry also names that parameter and carries its verdict from the run's stored verdict
+table (station.verdict), so the table the IMU loads says whether each entry passed.
 """
 
 from __future__ import annotations
@@ -16,7 +18,7 @@ import math
 from typing import Any
 
 _AX = "xyz"
-CSV_COLUMNS = ("name", "value", "sigma", "unit")
+CSV_COLUMNS = ("name", "value", "sigma", "unit", "parameter", "verdict")
 
 
 class CoefficientTableError(ValueError):
@@ -43,11 +45,14 @@ def _sigma_name(triad: str, quantity: str, axes: str) -> tuple[str | None, float
 _UNITS = {("gyro", "bias"): "rad/s", ("accel", "bias"): "m/s^2"}
 
 
-def coefficient_table(values: Any, sigma: dict[str, Any] | None) -> list[dict[str, Any]]:
-    """Rows {name, value, sigma, unit} of a stored coefficient set, gyro first."""
+def coefficient_table(values: Any, sigma: dict[str, Any] | None,
+                      verdicts: dict[str, str] | None = None) -> list[dict[str, Any]]:
+    """Rows {name, value, sigma, unit, parameter, verdict} of a stored coefficient set,
+    gyro first; `verdicts` {parameter: verdict} as stored with the set."""
     if not isinstance(values, dict):
         raise CoefficientTableError("coefficient set is not an object with gyro and accel triads")
     sigma = sigma or {}
+    verdicts = verdicts or {}
     rows: list[dict[str, Any]] = []
     for triad in ("gyro", "accel"):
         t = values.get(triad)
@@ -76,6 +81,8 @@ def coefficient_table(values: Any, sigma: dict[str, Any] | None) -> list[dict[st
                         "value": float(v),
                         "sigma": float(s) * factor if ok else None,
                         "unit": _UNITS.get((triad, quantity), "1"),
+                        "parameter": pname,
+                        "verdict": verdicts.get(pname) if pname else None,
                     }
                 )
     return rows
@@ -93,6 +100,8 @@ def table_to_csv(rows: list[dict[str, Any]]) -> str:
                 repr(float(r["value"])),
                 "" if r["sigma"] is None else repr(float(r["sigma"])),
                 r["unit"],
+                r["parameter"] or "",
+                r["verdict"] or "",
             ]
         )
     return buf.getvalue()

@@ -4,23 +4,27 @@ Plain dicts of JSON values, built from the database by one module so that the RE
 (`GET /api/v1/runs/{id}`) and the outbox push send the very same record. The shape is
 versioned by `RECORD_VERSION`; fields are only ever added.
 
-Each of the 24 SRT parameters (SRT-MATH.md section 5) is reported with its value (the
-error the run measured, SI units), sigma, the limit of the run's profile and a verdict.
+Each estimated parameter is reported with its value (the error the run measured, SI
+units), sigma, the limits of the run's profile and the verdict the runner stored with the
+coefficient set (station.verdict; never judged again here). Version 2 of the record: the
+verdicts are `pass`, `fail`, `not_observable`, `no_limit` and, for sets stored before
+verdicts were, `not_judged` (version 1 said `none` and judged the set itself); each
+parameter has a `reason` and the set has its run-level `checks`.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
-import math
 import sqlite3
 from dataclasses import dataclass
 from typing import Any, Literal
 
 from station.config import ConfigError, profile_from_dict
-from station.srt.params import GROUP_OF, PARAM_NAMES
+from station.store.runs import verdict_table
+from station.verdict import CheckVerdict, ParameterVerdict, VerdictTable
 
-RECORD_VERSION = 1
+RECORD_VERSION = 2
 
 Direction = Literal["desc", "asc"]
 
@@ -124,57 +128,41 @@ def limits_of_profile(profile: Any) -> RunLimits:
     return RunLimits({n: (lim.max_abs, lim.max_sigma) for n, lim in parsed.limits.items()})
 
 
-def coefficient_entries(
-    errors: dict[str, Any] | None, sigma: dict[str, Any] | None, limits: RunLimits
-) -> list[dict[str, Any]]:
-    """The 24 parameters with value, sigma, unit, limits and verdict, PARAM_NAMES order.
-
-    verdict: `fail` when |value| > max_abs or sigma > max_sigma, `pass` when a limit was
-    checked and met, `none` when the parameter has no limit (or no value).
-    """
-    errors = errors or {}
-    sigma = sigma or {}
-    out = []
-    for name in PARAM_NAMES:
-        value = _finite(errors.get(name))
-        sig = _finite(sigma.get(name))
-        max_abs, max_sigma = limits.by_name.get(name, (None, None))
-        checks = []
-        if max_abs is not None and value is not None:
-            checks.append(abs(value) <= max_abs)
-        if max_sigma is not None and sig is not None:
-            checks.append(sig <= max_sigma)
-        verdict = "none" if not checks else ("pass" if all(checks) else "fail")
-        group = GROUP_OF[name]
-        out.append(
-            {
-                "name": name,
-                "group": group.key,
-                "unit": group.unit,
-                "value": value,
-                "sigma": sig,
-                "limit": max_abs,
-                "sigma_limit": max_sigma,
-                "verdict": verdict,
-            }
-        )
-    return out
+def coefficient_entries(table: VerdictTable) -> list[dict[str, Any]]:
+    """The parameters of a stored verdict table, in its order, SI units."""
+    return [_parameter(p) for p in table.parameters]
 
 
-def _finite(v: Any) -> float | None:
-    if isinstance(v, bool) or not isinstance(v, int | float):
-        return None
-    f = float(v)
-    return f if math.isfinite(f) else None
+def _parameter(p: ParameterVerdict) -> dict[str, Any]:
+    return {
+        "name": p.name,
+        "group": p.group,
+        "unit": p.unit,
+        "value": p.value,
+        "sigma": p.sigma,
+        "limit": p.max_abs,
+        "sigma_limit": p.max_sigma,
+        "verdict": str(p.verdict),
+        "reason": p.reason,
+    }
 
 
-def coefficient_set_from_row(row: sqlite3.Row, limits: RunLimits) -> dict[str, Any]:
+def _check(c: CheckVerdict) -> dict[str, Any]:
+    return {"name": c.name, "title": c.title, "unit": c.unit, "value": c.value,
+            "limit": c.limit, "verdict": str(c.verdict), "reason": c.reason,
+            "on_fail": str(c.on_fail)}
+
+
+def coefficient_set_from_row(row: sqlite3.Row) -> dict[str, Any]:
+    table = verdict_table({k: row[k] if k == "verdicts" else _json(row[k])
+                           for k in ("errors", "sigma", "verdicts")})
     return {
         "id": int(row["id"]),
         "run_id": row["run_id"],
         "kind": row["kind"],
         "values": _json(row["values"]),
-        "parameters": coefficient_entries(_json(row["errors"]), _json(row["sigma"]), limits),
+        "parameters": coefficient_entries(table),
+        "checks": [_check(c) for c in table.checks],
         "passed": None if row["passed"] is None else bool(row["passed"]),
         "created_at": row["created_at"],
         "approved_by": row["approved_by"],
@@ -183,18 +171,19 @@ def coefficient_set_from_row(row: sqlite3.Row, limits: RunLimits) -> dict[str, A
 
 
 _SET_COLUMNS = (
-    'id, run_id, kind, "values", errors, sigma, passed, created_at, approved_by, approved_at'
+    'id, run_id, kind, "values", errors, sigma, verdicts, passed, created_at, approved_by, '
+    "approved_at"
 )
 
 
-def run_coefficient_set(conn: sqlite3.Connection, run_id: int, limits: RunLimits) -> dict | None:
+def run_coefficient_set(conn: sqlite3.Connection, run_id: int) -> dict | None:
     """The coefficient set a run solved (its latest 'solved' set), or None."""
     row = conn.execute(
         f"SELECT {_SET_COLUMNS} FROM coefficient_sets WHERE run_id = ? AND kind = 'solved' "
         "ORDER BY id DESC LIMIT 1",
         (run_id,),
     ).fetchone()
-    return coefficient_set_from_row(row, limits) if row else None
+    return coefficient_set_from_row(row) if row else None
 
 
 def _run_limits(run_row: sqlite3.Row) -> RunLimits:
@@ -266,7 +255,7 @@ def _run_record(conn: sqlite3.Connection, run_id: int) -> dict[str, Any] | None:
             "resumed_count": int(row["resumed_count"]),
             "sequences_reused": int(row["sequences_reused"]),
             "coefficients_in": _json(row["coefficients_in"]),
-            "coefficient_set": run_coefficient_set(conn, run_id, limits),
+            "coefficient_set": run_coefficient_set(conn, run_id),
             "result": _json(row["result"]),
             "sequences": [_sequence(s) for s in seqs],
         }
@@ -321,16 +310,7 @@ def unit_history(conn: sqlite3.Connection, serial: str) -> dict[str, Any] | None
         "AND (passed = 1 OR approved_by IS NOT NULL) ORDER BY created_at DESC, id DESC LIMIT 1",
         (unit["id"],),
     ).fetchone()
-    current = None
-    if approved is not None:
-        limits = RunLimits({}, "the set comes from no run")
-        if approved["run_id"] is not None:
-            run_row = conn.execute(
-                "SELECT profile FROM runs WHERE id = ?", (approved["run_id"],)
-            ).fetchone()
-            if run_row is not None:
-                limits = _run_limits(run_row)
-        current = coefficient_set_from_row(approved, limits)
+    current = None if approved is None else coefficient_set_from_row(approved)
     return {
         "serial": unit["serial"],
         "model": unit["model"],

@@ -1,18 +1,22 @@
 """The runner's IMU data path: consume the stream, keep recent samples, record captures.
 
 A `Recorder` reads every block of an `ImuStream` in a background task. It keeps the last
-few tens of seconds in memory (for stillness checks and for a capture that starts a
-little in the past, e.g. a shared window) and feeds the active `Capture`s, one per
-sequence attempt being recorded. A capture writes its samples to raw_chunks as they
-arrive, about one second (`chunk_samples`) per row and transaction, and splits chunks at
-gaps so that each chunk is contiguous on the sample clock. Waits are counted in samples
-(`wait_for_index`); only silence of the IMU is judged on the wall clock.
+minutes in memory (for stillness checks and for a capture that starts a little in the
+past, e.g. a shared window) and feeds the active `Capture`s, one per sequence attempt
+being recorded. A capture writes its samples to raw_chunks as they arrive, about one
+second (`chunk_samples`) per row and transaction, and splits chunks at gaps so that each
+chunk is contiguous on the sample clock. The chunks go to the database's writer thread
+(station.runner.storage): while another process locks the database they wait in memory,
+up to `buffer_samples`; beyond that the run must stop (`StorageOverflow`, naming the
+database) rather than lose data. Waits are counted in samples (`wait_for_index`); only
+silence of the IMU is judged on the wall clock.
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import sqlite3
 import time
 from collections import deque
 from collections.abc import Callable
@@ -21,12 +25,46 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from station.imu.stream import ImuBlock, ImuStream
+from station.runner.storage import RunStore
 from station.store import raw as raw_store
-from station.store.db import Database
 
 
 class ImuLost(Exception):
     """The IMU stopped sending (or the stream ended)."""
+
+
+class StorageOverflow(Exception):
+    """Raw data waiting for a locked database would no longer fit in memory."""
+
+
+@dataclass(frozen=True)
+class RawChunk:
+    """Consecutive samples of one attempt, ready for `station.store.raw.add_chunk`."""
+
+    run_id: int
+    phase: str
+    seq_key: str
+    attempt: int
+    first_sample_index: int
+    t: np.ndarray
+    dtheta: np.ndarray
+    dv: np.ndarray
+    counter: np.ndarray
+    status: np.ndarray
+    packets: bytes | None
+    missing: int
+    crc_errors: int
+
+    @property
+    def n(self) -> int:
+        return len(self.t)
+
+    def write(self, conn: sqlite3.Connection) -> int:
+        return raw_store.add_chunk(conn, **{k: getattr(self, k)
+                                            for k in self.__dataclass_fields__})
+
+
+ChunkSink = Callable[[RawChunk], None]
 
 
 @dataclass
@@ -57,7 +95,7 @@ class Capture:
     _pending_crc: int = 0
     _next_index: int | None = None
 
-    def add(self, block: ImuBlock, db: Database) -> None:
+    def add(self, block: ImuBlock, sink: ChunkSink) -> None:
         lo = self.start_index
         hi = self.end_index if self.end_index is not None else None
         if block.end_index <= lo or (hi is not None and block.first_index >= hi):
@@ -70,7 +108,7 @@ class Capture:
             missing = part.first_index - expected
             self.gaps.append(Gap(part.first_index, missing, block.crc_errors_before,
                                  block.reconnected_before))
-            self.flush(db)
+            self.flush(sink)
             self._pending_missing += max(missing, 0)
             self._pending_crc += block.crc_errors_before
         elif self._next_index is not None and (block.crc_errors_before or
@@ -83,25 +121,24 @@ class Capture:
         self._pending.append(part)
         self._pending_n += part.n
         if self._pending_n >= self.chunk_samples:
-            self.flush(db)
+            self.flush(sink)
 
-    def flush(self, db: Database) -> None:
-        """Write the pending samples as one raw chunk, in its own transaction."""
+    def flush(self, sink: ChunkSink) -> None:
+        """Hand the pending samples to `sink` as one raw chunk (one row, one transaction)."""
         if not self._pending:
             return
         parts = self._pending
-        with db.write() as conn:
-            raw_store.add_chunk(
-                conn, run_id=self.run_id, phase=self.phase, seq_key=self.seq_key,
-                attempt=self.attempt, first_sample_index=parts[0].first_index,
-                t=np.concatenate([p.t for p in parts]),
-                dtheta=np.concatenate([p.dtheta for p in parts]),
-                dv=np.concatenate([p.dv for p in parts]),
-                counter=np.concatenate([p.counter for p in parts]),
-                status=np.concatenate([p.status for p in parts]),
-                packets=b"".join(p.raw for p in parts) or None,
-                missing=self._pending_missing, crc_errors=self._pending_crc,
-            )
+        sink(RawChunk(
+            run_id=self.run_id, phase=self.phase, seq_key=self.seq_key,
+            attempt=self.attempt, first_sample_index=parts[0].first_index,
+            t=np.concatenate([p.t for p in parts]),
+            dtheta=np.concatenate([p.dtheta for p in parts]),
+            dv=np.concatenate([p.dv for p in parts]),
+            counter=np.concatenate([p.counter for p in parts]),
+            status=np.concatenate([p.status for p in parts]),
+            packets=b"".join(p.raw for p in parts) or None,
+            missing=self._pending_missing, crc_errors=self._pending_crc,
+        ))
         self._pending = []
         self._pending_n = self._pending_missing = self._pending_crc = 0
 
@@ -138,16 +175,22 @@ class Recorder:
     """Consumes an ImuStream for one run; see the module docstring.
 
     silence_s: wall seconds without a block after which waits raise ImuLost.
+    buffer_samples: raw samples that may wait in memory for the database (default: as
+    many as the ring keeps).
     """
 
-    def __init__(self, db: Database, run_id: int, stream: ImuStream, *,
+    def __init__(self, store: RunStore, run_id: int, stream: ImuStream, *,
                  chunk_samples: int, keep_samples: int, silence_s: float = 3.0,
+                 buffer_samples: int | None = None, sample_rate_hz: float = 0.0,
                  on_block: Callable[[ImuBlock], None] | None = None) -> None:
-        self.db = db
+        self.store = store
         self.run_id = run_id
         self.stream = stream
         self.chunk_samples = max(1, int(chunk_samples))
         self.keep_samples = int(keep_samples)
+        self.buffer_samples = int(buffer_samples if buffer_samples is not None
+                                  else keep_samples)
+        self.sample_rate_hz = sample_rate_hz
         self.silence_s = silence_s
         self.on_block = on_block
         self.ring: deque[ImuBlock] = deque()
@@ -167,13 +210,29 @@ class Recorder:
         self._task = asyncio.create_task(self._consume(sub), name=f"recorder run {self.run_id}")
 
     async def stop(self) -> None:
+        """Stop reading; hand what the captures hold to the database and wait for it."""
         if self._task is not None:
             self._task.cancel()
             with contextlib.suppress(asyncio.CancelledError):
                 await self._task
             self._task = None
         for c in self.captures:
-            c.flush(self.db)
+            c.flush(self._store_chunk)
+        await self.store.drain()
+
+    def _store_chunk(self, chunk: RawChunk) -> None:
+        """The captures' sink: queue the chunk for the writer thread; stop the run if
+        the chunks waiting for a locked database would overflow the buffer."""
+        self.store.write_later(chunk.write, samples=chunk.n)
+        waiting = self.store.buffered_samples
+        if waiting > self.buffer_samples and self._error is None:
+            rate = self.sample_rate_hz or 1.0
+            self._error = StorageOverflow(
+                f"the database {self.store.path} has not accepted raw data for too long: "
+                f"{waiting} IMU samples ({waiting / rate:.0f} s) are waiting in memory, "
+                f"more than the {self.buffer_samples} it holds; another program keeps the "
+                "database locked (close it), then start the run again")
+            self._new.set()
 
     async def _consume(self, sub: object) -> None:
         try:
@@ -198,7 +257,7 @@ class Recorder:
             self._ring_n -= self.ring.popleft().n
         self.end_index = block.end_index
         for c in self.captures:
-            c.add(block, self.db)
+            c.add(block, self._store_chunk)
         if self.on_block is not None:
             self.on_block(block)
         self._new.set()
@@ -208,6 +267,8 @@ class Recorder:
     async def wait_for_index(self, k: int) -> None:
         """Until sample k - 1 has arrived (end_index >= k). Raises ImuLost on silence."""
         while self.end_index < k:
+            if isinstance(self._error, StorageOverflow):
+                raise self._error
             if self._error is not None:
                 raise ImuLost(f"IMU stream failed: {self._error}")
             if self._ended:
@@ -257,7 +318,7 @@ class Recorder:
             raise ImuLost(f"samples from {start_index} are no longer in memory (oldest "
                           f"{oldest}): the station fell behind the IMU")
         for b in self.ring:
-            c.add(b, self.db)
+            c.add(b, self._store_chunk)
         self.captures.append(c)
         return c
 
@@ -269,12 +330,12 @@ class Recorder:
         # Pending samples past the end are not part of this attempt.
         c._pending = [_slice(b, 0, min(b.n, end_index - b.first_index)) for b in c._pending
                       if b.first_index < end_index]
-        c.flush(self.db)
+        c.flush(self._store_chunk)
         if c in self.captures:
             self.captures.remove(c)
 
     def discard(self, c: Capture) -> None:
         """Stop a capture early (aborted attempt): what was recorded is kept."""
-        c.flush(self.db)
+        c.flush(self._store_chunk)
         if c in self.captures:
             self.captures.remove(c)

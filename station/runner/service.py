@@ -12,7 +12,8 @@
 
 All methods are called from the event loop that called `start()`. None blocks for long:
 `start_run`, `abort` and `resume` return once the request is recorded (the run goes on
-in a task); database writes they make are small and synchronous.
+in a task); their database writes go to the writer thread, so the loop never waits for
+SQLite (station.store.writer).
 
 `snapshot()` is a plain JSON-able dict for the operator panel::
 
@@ -46,6 +47,7 @@ from station.imu.stream import ImuStream
 from station.runner.events import Event, EventBus
 from station.runner.run import CalibrationRun, RunOutcome, RunRequest
 from station.srt.earth import Site
+from station.states import RunState
 from station.store import runs as runs_store
 from station.store.db import Database
 
@@ -80,6 +82,7 @@ class StationService:
         self._task: asyncio.Task | None = None
         self._on_stop = on_stop
         self._started = False
+        self._launching = False
         #: Set by the simulator factory: the simulated devices, for demos and tests.
         self.sim: Any = None
 
@@ -87,8 +90,7 @@ class StationService:
 
     async def start(self) -> None:
         """Mark runs left 'running' by a crash as interrupted; connect IMU and fixture."""
-        with self.db.write() as conn:
-            found = runs_store.mark_running_as_interrupted(conn)
+        found = await self.db.run_write(runs_store.mark_running_as_interrupted)
         for rid in found:
             self.bus.publish(Event("state", f"run {rid} was interrupted (station stopped or "
                                    "crashed): it can be resumed", rid, "warning"))
@@ -131,15 +133,19 @@ class StationService:
     def busy(self) -> bool:
         return self._task is not None and not self._task.done()
 
-    def _launch(self, run: CalibrationRun) -> int:
+    async def _launch(self, run: CalibrationRun) -> int:
         if not self._started:
             raise RuntimeError("StationService.start() has not been called")
-        if self.busy:
+        if self.busy or self._launching:
             raise StationBusy(
                 f"run {self.current.run_id if self.current else '?'} is in progress on this "
                 "station: wait for it to end or abort it"
             )
-        run_id = run.prepare()
+        self._launching = True  # the run row is being written: no second start meanwhile
+        try:
+            run_id = await run.prepare()
+        finally:
+            self._launching = False
         self.current = run
         self._task = asyncio.create_task(run.execute(), name=f"run {run_id}")
         self._task.add_done_callback(self._ended)
@@ -158,13 +164,13 @@ class StationService:
                          sim_truth=self.sim_truth, station_config=self.station_config)
         run = CalibrationRun(self.db, self.fixture, self.imu, self.bus, request=req,
                              fixture_timeout_s=self.fixture_timeout_s)
-        return self._launch(run)
+        return await self._launch(run)
 
     async def resume(self, run_id: int, by: str) -> int:
         """Resume an interrupted run: re-home, then the sequences not yet complete."""
         run = CalibrationRun(self.db, self.fixture, self.imu, self.bus, resume_run_id=run_id,
                              resumed_by=by, fixture_timeout_s=self.fixture_timeout_s)
-        return self._launch(run)
+        return await self._launch(run)
 
     async def abort(self, run_id: int, by: str, reason: str) -> None:
         """Abort the current run: both axes stopped, run ABORTED by `by` with `reason`."""
@@ -196,7 +202,7 @@ class StationService:
         run = self.current
         if run is None:
             stats = self.imu.stats.as_dict()
-            base.update({"run_id": None, "serial": None, "state": "idle",
+            base.update({"run_id": None, "serial": None, "state": RunState.IDLE,
                          "step": "ready: scan a serial number to start", "tiles": [],
                          "time_left_s": 0.0, "duration_s": 0.0,
                          "fixture": {"inner": None, "outer": None},

@@ -10,7 +10,7 @@ exactly at its start window's beginning, where the attitude integration starts (
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -188,12 +188,8 @@ def simulate_run(
             "seed": int(config.seed),
             "fixture_imperfections": imperfections.as_dict(),
             "noise": noise.as_dict() if noise is not None else None,
-            "site": {
-                "latitude_deg": config.site.latitude_deg,
-                "height_m": config.site.height_m,
-                "fixture_heading_deg": config.site.fixture_heading_deg,
-                "gravity_mps2": config.site.g,
-            },
+            # The truth names the gravity the simulation used, surveyed or normal.
+            "site": replace(config.site, gravity_mps2=config.site.g).as_dict(),
             "sample_rate_hz": float(config.sample_rate_hz),
         }
     )
