@@ -9,18 +9,17 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
+from station.states import Outcome, TileState
+
 if TYPE_CHECKING:
     from station.runner.service import StationService
-
-TILE_STATES = ("pending", "moving", "settling", "averaging", "rotating", "done", "repeated",
-               "failed")
 
 
 @dataclass(frozen=True)
 class Tile:
     key: str
     label: str
-    state: str
+    state: TileState
     attempt: int = 1
 
 
@@ -38,7 +37,7 @@ class PanelView:
     imu_rate_hz: float | None = None
     imu_healthy: bool = True
     imu_health: str = ""
-    outcome: str | None = None
+    outcome: Outcome | None = None
     reasons: list[str] = field(default_factory=list)
     instructions: list[str] = field(default_factory=list)
     interrupted: list[dict[str, Any]] = field(default_factory=list)
@@ -66,7 +65,7 @@ def panel_view(station: StationService | None, *, fresh: bool = False) -> PanelV
     snap = station.snapshot()
     busy = bool(snap["busy"])
     tiles = [
-        Tile(key=str(t["key"]), label=str(t.get("id") or t["key"]), state=str(t["state"]),
+        Tile(key=str(t["key"]), label=str(t.get("id") or t["key"]), state=TileState(t["state"]),
              attempt=int(t.get("attempt") or 1))
         # In the order the fixture runs them (the schedule may reorder the profile's list).
         for t in sorted(snap.get("tiles") or [], key=lambda t: t.get("position", 0))
@@ -92,7 +91,7 @@ def panel_view(station: StationService | None, *, fresh: bool = False) -> PanelV
         imu_rate_hz=(snap.get("imu") or {}).get("rate_hz"),
         imu_healthy=healthy,
         imu_health=health,
-        outcome=outcome if show_result else None,
+        outcome=Outcome(outcome) if show_result else None,
         reasons=list(snap.get("reasons") or []) if show_result else [],
         instructions=list(snap.get("instructions") or []),
         interrupted=interrupted,

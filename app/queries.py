@@ -12,7 +12,9 @@ import sqlite3
 from dataclasses import dataclass
 from typing import Any
 
-OUTCOMES = ("PASS", "FAIL", "ABORTED")
+from station.states import Outcome
+
+OUTCOMES = tuple(str(o) for o in Outcome)
 PAGE_SIZE = 100
 
 
@@ -155,12 +157,12 @@ def events(conn: sqlite3.Connection, run_id: int, limit: int = 2000) -> list[dic
 def coefficient_sets(conn: sqlite3.Connection, run_id: int) -> list[dict]:
     out = []
     for r in conn.execute(
-        'SELECT id, unit_id, run_id, kind, "values", errors, sigma, passed, created_at,'
-        " approved_by, approved_at FROM coefficient_sets WHERE run_id = ? ORDER BY id",
+        'SELECT id, unit_id, run_id, kind, "values", errors, sigma, verdicts, passed,'
+        " created_at, approved_by, approved_at FROM coefficient_sets WHERE run_id = ? ORDER BY id",
         (run_id,),
     ):
         d = dict(r)
-        for key in ("values", "errors", "sigma"):
+        for key in ("values", "errors", "sigma", "verdicts"):
             d[key] = _json(d[key])
         out.append(d)
     return out

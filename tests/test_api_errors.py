@@ -78,7 +78,7 @@ def test_bad_requests_name_the_parameter(api):
     body = _problem(client.get("/runs", params={"outcome": "MAYBE"}), 422)
     assert "outcome" in body["detail"]
     _problem(client.get("/runs/0"), 422)
-    no_coef = store_light_run(api[0], "NOCOEF-1")
+    no_coef = store_light_run(api[0], "NOCOEF-1", "FAIL", coefficients=False)
     body = _problem(client.get(f"/runs/{no_coef}/coefficients"), 404)
     assert "no coefficient set" in body["detail"]
     assert json.loads(client.get(f"/runs/{no_coef}").text)["coefficient_set"] is None

@@ -9,15 +9,17 @@ import numpy as np
 import pytest
 
 from station.config import load_profile
-from station.mes.recording_export import recording_from_run
 from station.recording import load_recording, save_recording
+from station.runner.context import processing_options
 from station.runner.reprocess import reprocess_run
 from station.sim.physics import ScenarioConfig, simulate_run
+from station.srt.earth import Site
 from station.srt.pipeline import SequenceData, process
 from station.store import events as ev_store
 from station.store import raw as raw_store
 from station.store import runs as runs_store
 from station.store.db import Database, open_database
+from station.store.stored_run import stored_run
 
 
 @pytest.fixture
@@ -31,7 +33,7 @@ def new_run(db: Database, serial: str = "SN-1", **kw) -> int:
     p = load_profile()
     with db.write() as conn:
         return runs_store.create_run(conn, runs_store.NewRun(
-            serial=serial, model="M", station_name="st", site={"latitude_deg": 45.0},
+            serial=serial, model="M", station_name="st", site=Site(45.0),
             operator="op", profile_name=p.name, profile_version=p.version,
             profile=p.as_dict(), profile_sha256=p.sha256(), sample_rate_hz=200.0,
             software_version="0.1.0", config_hash="h", **kw))
@@ -156,15 +158,17 @@ def test_stored_run_exports_as_a_recording_and_reprocesses(db: Database,
             runs_store.end_sequence(conn, sid, status="ok",
                                     windows=(*s.start_window_s, *s.end_window_s))
     with db.read() as conn:
-        exported = recording_from_run(conn, rid)
+        exported = stored_run(conn, rid).recording()
     path = tmp_path / "run.npz"
     save_recording(path, exported)
     again = load_recording(path)
     for a, b in zip(rec.sequences, again.sequences, strict=True):
         assert a.key == b.key and np.array_equal(a.dtheta, b.dtheta)
         assert np.array_equal(a.t, b.t) and a.start_window_s == b.start_window_s
+    # Re-processing uses the run's stored profile's settings: compare like with like.
     direct = process([SequenceData(s.key, s.spec, s.t, s.dtheta, s.dv, s.start_window_s,
-                                   s.end_window_s, s.rate_dps) for s in rec.sequences], rec.site)
-    stored = reprocess_run(db, rid)
+                                   s.end_window_s, s.rate_dps) for s in rec.sequences], rec.site,
+                     processing_options(load_profile()))
+    stored = reprocess_run(db, rid).result
     for n, v in direct.errors.items():
         assert stored.errors[n] == pytest.approx(v, rel=1e-9, abs=1e-15)

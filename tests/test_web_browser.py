@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import json
 import re
-from dataclasses import asdict
 from pathlib import Path
 
 import pytest
@@ -47,7 +46,7 @@ def live(tmp_path_factory):
     with db.write() as conn:
         store_runs.create_run(conn, store_runs.NewRun(
             serial=INTERRUPTED_SERIAL, model=None, station_name="sim-station",
-            site=asdict(DEFAULT_SITE), operator="olga", profile_name=profile.name,
+            site=DEFAULT_SITE, operator="olga", profile_name=profile.name,
             profile_version=profile.version, profile=profile.as_dict(),
             profile_sha256=profile.sha256(), sample_rate_hz=1000.0, software_version="test",
             config_hash="0" * 64))

@@ -16,15 +16,11 @@ from station.mes.coefficient_table import (
     coefficient_table,
     table_to_csv,
 )
-from station.mes.recording_export import (
-    RecordingDataError,
-    RecordingExportError,
-    recording_from_run,
-)
 from station.mes.records import RunFilter, list_runs, record_etag, run_record, summary_from_row
 from station.mes.records import unit_history as store_unit_history
 from station.recording import recording_to_bytes
 from station.store import Database
+from station.store.stored_run import StoredRunDataError, StoredRunError, stored_run
 from station.store.tokens import ApiToken, authenticate
 
 MAX_LIMIT = 500
@@ -219,8 +215,9 @@ def build_api_router(db: Database) -> APIRouter:
         summary="A run's coefficient set",
         description=(
             "The coefficients the run solved. With `Accept: text/csv`: a flat table "
-            "`name,value,sigma,unit` for loading into the IMU (names `triad.quantity.axes`, "
-            "e.g. `gyro.matrix.xy`; values as shortest exact decimal text)."
+            "`name,value,sigma,unit,parameter,verdict` for loading into the IMU (names "
+            "`triad.quantity.axes`, e.g. `gyro.matrix.xy`; values as shortest exact decimal "
+            "text; the SRT parameter behind each entry and its verdict as the run judged it)."
         ),
         responses={
             200: {"content": {"text/csv": {"schema": {"type": "string"}}}},
@@ -235,8 +232,9 @@ def build_api_router(db: Database) -> APIRouter:
         if cset is None:
             raise not_found(f"run {run_id} has no coefficient set (status {record['status']})")
         sigma = {p["name"]: p["sigma"] for p in cset["parameters"]}
+        verdicts = {p["name"]: p["verdict"] for p in cset["parameters"]}
         try:
-            table = coefficient_table(cset["values"], sigma)
+            table = coefficient_table(cset["values"], sigma, verdicts)
         except CoefficientTableError as e:
             raise ApiProblem(
                 500, "bad-coefficients", "Stored coefficients unreadable",
@@ -282,13 +280,13 @@ def build_api_router(db: Database) -> APIRouter:
             if exists is None:
                 raise not_found(f"there is no run {run_id}")
             try:
-                rec = recording_from_run(conn, run_id)
-            except RecordingDataError as e:
+                rec = stored_run(conn, run_id).recording()
+            except StoredRunDataError as e:
                 raise ApiProblem(
                     500, "bad-recording", "Stored raw data unreadable",
                     f"{e}; the station's engineer must look at the database",
                 ) from e
-            except RecordingExportError as e:
+            except StoredRunError as e:
                 raise not_found(str(e)) from e
         return Response(
             recording_to_bytes(rec),

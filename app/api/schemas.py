@@ -6,8 +6,8 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, Field
 
-Outcome = Literal["PASS", "FAIL", "ABORTED"]
-RunStatus = Literal["running", "interrupted", "finished", "aborted"]
+from station.states import Outcome, Phase, RunStatus, SequenceStatus
+from station.verdict import OnFail, Verdict
 
 
 class ProfileRef(BaseModel):
@@ -60,7 +60,7 @@ class ParameterLimit(BaseModel):
 
 
 class Parameter(BaseModel):
-    """One of the 24 SRT error parameters as measured by a run (SRT-MATH.md section 5)."""
+    """One estimated error parameter of a run (docs/srt-math.md section 5) and its verdict."""
 
     name: str = Field(description="Parameter name, e.g. kxx, nxy, lz.")
     group: str = Field(description="Parameter group, e.g. gyro_scale, accel_bias.")
@@ -69,8 +69,29 @@ class Parameter(BaseModel):
     sigma: float | None = Field(description="One-standard-deviation uncertainty of value.")
     limit: float | None = Field(description="Largest allowed |value| under the run's limits.")
     sigma_limit: float | None = Field(description="Largest allowed sigma under the run's limits.")
-    verdict: Literal["pass", "fail", "none"] = Field(
-        description="`pass`/`fail` against the limits; `none` when nothing was checked."
+    verdict: Verdict = Field(
+        description=(
+            "As the run judged it: `pass`/`fail` against the limits; `not_observable` when "
+            "the run's sequences cannot separate it (no sigma: it fails the run); "
+            "`no_limit` when the profile sets none; `not_judged` for a set stored before "
+            "verdicts were (records before version 2 said `none`)."
+        )
+    )
+    reason: str = Field(description="The verdict as a sentence for people.")
+
+
+class Check(BaseModel):
+    """A run-level check (fit residual RMS, verification pass, ...) and its verdict."""
+
+    name: str = Field(description="e.g. residual_rms, verification.kxx.")
+    title: str
+    unit: str = Field(description="SI unit of value and limit.")
+    value: float | None
+    limit: float | None
+    verdict: Verdict
+    reason: str
+    on_fail: OnFail = Field(
+        description="`fail`: a failure fails the run; `approval`: an engineer may approve it."
     )
 
 
@@ -80,6 +101,7 @@ class CoefficientSet(BaseModel):
     kind: Literal["solved", "verification", "nominal"]
     values: Any = Field(description="Compensation coefficients as the station stores them.")
     parameters: list[Parameter]
+    checks: list[Check] = Field(description="Run-level checks judged with the parameters.")
     passed: bool | None = Field(description="Whether the set passed the run's limits.")
     created_at: str
     approved_by: str | None
@@ -87,12 +109,12 @@ class CoefficientSet(BaseModel):
 
 
 class SequenceResult(BaseModel):
-    phase: Literal["calibration", "verification"]
+    phase: Phase
     key: str = Field(description="Sequence key, unique in the run (s0, s1, ...).")
     id: str = Field(description="Table 1 sequence id or a user-defined name.")
     position: int
     attempt: int
-    status: Literal["running", "ok", "failed"]
+    status: SequenceStatus
     start_window_s: list[float] | None = Field(description="[t0, t1] on the IMU clock, s.")
     end_window_s: list[float] | None = Field(description="[t0, t1] on the IMU clock, s.")
     measurements: Any = Field(description="dA_H and down measurements of this attempt.")
@@ -103,7 +125,7 @@ class SequenceResult(BaseModel):
 
 
 class RunRecord(RunSummary):
-    record_version: int = Field(description="Version of this record's shape (now 1).")
+    record_version: int = Field(description="Version of this record's shape (now 2).")
     unit: Unit
     station_site: Any = Field(description="Site configured for the station, if known.")
     site: Any = Field(description="Site used by the run (latitude, height, heading, gravity).")
@@ -144,6 +166,8 @@ class CoefficientRow(BaseModel):
     value: float
     sigma: float | None = Field(description="Uncertainty of the SRT estimate behind the entry.")
     unit: str
+    parameter: str | None = Field(description="The SRT parameter estimated for the entry.")
+    verdict: Verdict | None = Field(description="That parameter's verdict, as the run judged it.")
 
 
 class RunCoefficients(BaseModel):

@@ -11,15 +11,17 @@ from fastapi.responses import Response
 
 from app import queries
 from app.auth import Engineer, client_address, database
-from app.coefficients import coefficient_rows, limits_of
+from app.coefficients import check_rows, coefficient_rows
 from app.errors import BadRequest, Conflict, NotFound
-from app.recordings import NoRecording, decimated_rates, run_recording, sequence_data
+from app.recordings import decimated_rates
+from station.config import ConfigError, profile_from_dict
 from station.recording import RecordingError, recording_to_bytes
-from station.srt.earth import normal_gravity
-from station.srt.pipeline import ProcessingOptions, process
+from station.runner.reprocess import ReprocessError, reprocess_run
 from station.store import raw as store_raw
 from station.store import runs as store_runs
 from station.store import users as store_users
+from station.store.stored_run import StoredRunDataError, StoredRunError, read_stored_run
+from station.verdict import VerdictTable
 
 router = APIRouter(include_in_schema=False)
 
@@ -65,23 +67,39 @@ def residual_chart(result: dict[str, Any] | None) -> dict[str, Any] | None:
     }
 
 
+def _solved(run: dict[str, Any]) -> tuple[dict[str, Any] | None, VerdictTable | None]:
+    """The run's (latest) solved coefficient set and its stored verdict table."""
+    solved = [c for c in run["coefficient_sets"] if c["kind"] == "solved"]
+    if not solved:
+        return None, None
+    return solved[-1], store_runs.verdict_table(solved[-1])
+
+
+def _profile_note(run: dict[str, Any]) -> tuple[str, int | None]:
+    """A note when the run's stored profile cannot be read, and its iterations."""
+    if not run["profile"]:
+        return "The run recorded no profile, so no limits are shown.", None
+    try:
+        profile = profile_from_dict(run["profile"], "the run's profile")
+    except ConfigError as e:
+        return f"The run's profile cannot be read by this software ({e}).", None
+    return "", profile.iterations
+
+
 @router.get("/runs/{run_id}")
 def run_detail(request: Request, user: Engineer, run_id: int) -> Response:
     run = _load_run(request, run_id)
-    limits, limits_note = limits_of(run["profile"])
-    solved = [c for c in run["coefficient_sets"] if c["kind"] == "solved"]
-    result = run["result"] or {}
-    if solved:
-        cs = solved[-1]
-        errors, sigma = cs["errors"], cs["sigma"]
-    else:
-        cs = None
-        errors, sigma = result.get("errors"), result.get("sigma")
-    rows = coefficient_rows(errors, sigma, limits) if errors else []
+    cs, table = _solved(run)
+    note, iterations = _profile_note(run)
+    if table is not None and not table.judged:
+        note = "This coefficient set is not judged: it was recorded before verdicts were stored."
     ok_keys = {(s["seq_key"], s["attempt"]) for s in run["sequences"] if s["status"] == "ok"}
     return request.app.state.templates.render(request, "run.html", {
-        "run": run, "rows": rows, "coefficient_set": cs, "limits_note": limits_note,
-        "result": result, "residuals": residual_chart(result), "ok_keys": ok_keys,
+        "run": run, "rows": coefficient_rows(table) if table else [],
+        "checks": check_rows(table) if table else [], "coefficient_set": cs,
+        "limits_note": note, "result": run["result"] or {},
+        "residuals": residual_chart(run["result"]), "ok_keys": ok_keys,
+        "profile_iterations": iterations,
     })
 
 
@@ -118,10 +136,12 @@ def sequence_plot(
 @router.get("/runs/{run_id}/recording.npz")
 def download_recording(request: Request, user: Engineer, run_id: int) -> Response:
     try:
-        rec = run_recording(database(request), run_id)
+        rec = read_stored_run(database(request), run_id).recording()
         body = recording_to_bytes(rec)
-    except NoRecording as e:
-        raise NotFound(str(e)) from e
+    except StoredRunDataError as e:
+        raise Conflict(f"Run {run_id}'s stored raw data cannot be read: {e}") from e
+    except StoredRunError as e:
+        raise NotFound(f"No recording: {e}.") from e
     except RecordingError as e:
         raise Conflict(f"Run {run_id}'s data do not form a valid recording: {e}") from e
     name = f"{rec.serial}-run{run_id}.npz"
@@ -132,16 +152,16 @@ def download_recording(request: Request, user: Engineer, run_id: int) -> Respons
 @router.get("/runs/{run_id}/coefficients.json")
 def download_coefficients(request: Request, user: Engineer, run_id: int) -> Response:
     run = _load_run(request, run_id)
-    solved = [c for c in run["coefficient_sets"] if c["kind"] == "solved"]
-    if not solved:
+    cs, table = _solved(run)
+    if cs is None or table is None:
         raise NotFound(f"Run {run_id} has no solved coefficient set.")
-    cs = solved[-1]
     body = {
         "serial": run["serial"], "run_id": run_id, "outcome": run["outcome"],
         "coefficient_set_id": cs["id"], "created_at": cs["created_at"],
         "approved_by": cs["approved_by"], "approved_at": cs["approved_at"],
         "passed": None if cs["passed"] is None else bool(cs["passed"]),
         "coefficients": cs["values"], "errors": cs["errors"], "sigma": cs["sigma"],
+        "verdicts": table.as_dict(),
     }
     name = f"{run['serial']}-run{run_id}-coefficients.json"
     return Response(json.dumps(body, indent=2), media_type="application/json",
@@ -166,52 +186,57 @@ def approve(request: Request, user: Engineer, run_id: int, set_id: int) -> Respo
     return run_detail(request, user, run_id)
 
 
+def _override(text: str, name: str, convert: type, lo: float, hi: float) -> Any:
+    """A re-process form field: blank keeps the run's profile, else a number in range."""
+    text = text.strip()
+    if not text:
+        return None
+    try:
+        value = convert(text)
+    except ValueError:
+        raise BadRequest(f"{name} must be a number, got {text!r}") from None
+    if not (lo <= value <= hi):
+        raise BadRequest(f"{name} must lie between {lo:g} and {hi:g}, got {text}")
+    return value
+
+
 @router.post("/runs/{run_id}/reprocess")
 async def reprocess(
     request: Request,
     user: Engineer,
     run_id: int,
-    iterations: Annotated[int, Form(ge=1, le=20)] = 6,
-    tolerance: Annotated[float, Form(gt=0)] = 0.01,
+    iterations: Annotated[str, Form()] = "",
+    tolerance: Annotated[str, Form()] = "",
 ) -> Response:
-    """Process the stored raw data again; the result is shown, never stored over the run's."""
+    """Process the stored raw data again with the run's own profile (iterations and
+    tolerance overridable on the form); shown beside the original, never stored over it."""
     db = database(request)
+    max_iterations = _override(iterations, "iterations", int, 1, 20)
+    tol = _override(tolerance, "tolerance", float, 1e-9, 1e6)
     run = _load_run(request, run_id)
     try:
-        rec = await asyncio.to_thread(run_recording, db, run_id)
-    except NoRecording as e:
-        raise NotFound(str(e)) from e
-    options = ProcessingOptions(max_iterations=iterations, tolerance=tolerance)
-    try:
-        new = await asyncio.to_thread(process, sequence_data(rec), rec.site, options)
-    except ValueError as e:
+        new = await asyncio.to_thread(reprocess_run, db, run_id,
+                                      max_iterations=max_iterations, tolerance=tol)
+    except ReprocessError as e:
         raise Conflict(f"Re-processing run {run_id} failed: {e}") from e
-    with db.write() as conn:
-        store_users.audit(conn, user.name, "run.reprocess", f"run:{run_id}",
-                          {"iterations": iterations, "tolerance": tolerance},
-                          ip=client_address(request))
-    limits, _ = limits_of(run["profile"])
-    original = (run["result"] or {})
-    solved = [c for c in run["coefficient_sets"] if c["kind"] == "solved"]
-    o_errors = solved[-1]["errors"] if solved else original.get("errors")
-    o_sigma = solved[-1]["sigma"] if solved else original.get("sigma")
-    old_rows = coefficient_rows(o_errors, o_sigma, limits) if o_errors else []
-    new_rows = coefficient_rows(new.errors, new.sigma, limits)
-    pairs = [(n, old_rows[i] if old_rows else None) for i, n in enumerate(new_rows)]
-    g = rec.site.gravity_mps2 or normal_gravity(rec.site.latitude_deg, rec.site.height_m)
+    await db.run_write(lambda conn: store_users.audit(
+        conn, user.name, "run.reprocess", f"run:{run_id}",
+        {"iterations": new.options.max_iterations, "tolerance": new.options.tolerance},
+        ip=client_address(request)))
+    _, table = _solved(run)
+    old_rows = {r.name: r for r in coefficient_rows(table)} if table else {}
+    new_rows = coefficient_rows(new.verdicts)
+    pairs = [(n, old_rows.get(n.name)) for n in new_rows]
     return request.app.state.templates.render(request, "_reprocess.html", {
-        "pairs": pairs, "new": new, "original": original, "options": options,
-        "gravity": g, "run": run,
+        "pairs": pairs, "new": new.result, "original": run["result"] or {},
+        "options": new.options, "checks": check_rows(new.verdicts),
+        "gravity": new.stored.site.g, "run": run, "profile": new.profile,
     })
 
 
 def _solved_rows(run: dict[str, Any]) -> list:
-    limits, _ = limits_of(run["profile"])
-    solved = [c for c in run["coefficient_sets"] if c["kind"] == "solved"]
-    result = run["result"] or {}
-    errors = solved[-1]["errors"] if solved else result.get("errors")
-    sigma = solved[-1]["sigma"] if solved else result.get("sigma")
-    return coefficient_rows(errors, sigma, limits) if errors else []
+    _, table = _solved(run)
+    return coefficient_rows(table) if table else []
 
 
 @router.get("/compare")

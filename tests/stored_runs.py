@@ -1,0 +1,157 @@
+"""Runs stored the way the runner stores them, for the page, API and MES tests.
+
+`store_simulated_run` simulates a unit (station.sim.physics) and writes what the runner
+writes, through the same store functions: the run row, each sequence attempt with the
+runner's spec, windows, measurements and quality, raw chunks of about one second on one
+sample clock, events, and at the end the runner's own finishing (station.runner.finish:
+the stored raw data read back by the one reader, processed with the profile's settings,
+judged by station.verdict, coefficient set + verdict table + outcome + outbox in one
+transaction). `store_light_run` writes a finished run without raw data (for listings
+and push tests), still in production's shape: its verdicts come from the same judge.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+from types import SimpleNamespace
+from typing import Any
+
+import numpy as np
+
+from station.config import Profile, load_profile
+from station.mes.records import run_record
+from station.runner.checks import stillness
+from station.runner.context import RunContext, processing_options
+from station.runner.finish import Finisher
+from station.runner.step import jsonable
+from station.runner.storage import RunStore
+from station.sim.physics.scenario import ScenarioConfig, simulate_run
+from station.srt.compensation import CoefficientSet
+from station.srt.earth import Site
+from station.srt.params import PARAM_NAMES
+from station.srt.pipeline import SequenceData, measure_sequence
+from station.states import Outcome, Phase, SequenceStatus
+from station.store import Database
+from station.store import events as store_events
+from station.store import outbox as store_outbox
+from station.store import raw as store_raw
+from station.store import runs as store_runs
+from station.verdict import judge
+
+SITE = Site(45.0, 100.0, 30.0)
+
+
+def new_run(serial: str, *, profile: Profile | None = None, site: Site = SITE,
+            sample_rate_hz: float = 200.0, operator: str = "alice", model: str = "SIM-IMU",
+            station_name: str = "station-1", software_version: str = "0.1.0",
+            config_hash: str = "cfg-test", sim_truth: dict | None = None) -> store_runs.NewRun:
+    profile = profile or load_profile()
+    return store_runs.NewRun(
+        serial=serial, model=model, station_name=station_name, site=site,
+        operator=operator, profile_name=profile.name, profile_version=profile.version,
+        profile=profile.as_dict(), profile_sha256=profile.sha256(),
+        sample_rate_hz=sample_rate_hz, software_version=software_version,
+        config_hash=config_hash, sim_truth=sim_truth,
+        coefficients_in=jsonable(CoefficientSet.nominal().as_dict()))
+
+
+def store_simulated_run(db: Database, cfg: ScenarioConfig, *, profile: Profile | None = None,
+                        **run: Any) -> int:
+    """Simulate `cfg` and store the run as the runner would; returns the run id."""
+    profile = profile or load_profile()
+    rec, truth = simulate_run(cfg)
+    rate = float(cfg.sample_rate_hz)
+    new = new_run(cfg.serial, profile=profile, site=cfg.site, sample_rate_hz=rate,
+                  sim_truth=json.loads(json.dumps(truth, default=float)), **run)
+    with db.write() as conn:
+        run_id = store_runs.create_run(conn, new)
+    options = processing_options(profile)
+    chunk = max(1, round(rate))  # about one second per chunk, as the runner writes them
+    first_index = 0
+    for pos, s in enumerate(rec.sequences):
+        spec = {**s.spec.as_dict(), "rate_dps": s.rate_dps, "shared_start_window": False}
+        with db.write() as conn:
+            rid = store_runs.start_sequence(conn, run_id, phase=Phase.CALIBRATION,
+                                            seq_key=s.key, seq_id=s.spec.id, position=pos,
+                                            attempt=1, spec=spec)
+        for i in range(0, len(s.t), chunk):
+            sl = slice(i, i + chunk)
+            n = len(s.t[sl])
+            with db.write() as conn:
+                store_raw.add_chunk(
+                    conn, run_id=run_id, phase=Phase.CALIBRATION, seq_key=s.key, attempt=1,
+                    first_sample_index=first_index + i, t=s.t[sl], dtheta=s.dtheta[sl],
+                    dv=s.dv[sl], counter=np.arange(first_index + i, first_index + i + n) % 128,
+                    status=np.full(n, 0x77))
+        first_index += len(s.t)
+        data = SequenceData(s.key, s.spec, s.t, s.dtheta, s.dv, s.start_window_s,
+                            s.end_window_s, s.rate_dps)
+        m = measure_sequence(data, cfg.site, options)
+        quality: dict[str, Any] = {}
+        for name, (a, b) in (("start_window", s.start_window_s),
+                             ("end_window", s.end_window_s)):
+            sl = (s.t > a) & (s.t <= b)
+            quality[name] = stillness(s.t[sl], s.dtheta[sl], s.dv[sl],
+                                      max_rate_dps=profile.still_gyro_dps,
+                                      max_accel_std_mps2=profile.still_accel_mps2).as_dict()
+        quality["samples"] = len(s.t)
+        quality["measure"] = jsonable(getattr(m, "quality", {}) or {})
+        with db.write() as conn:
+            store_runs.end_sequence(conn, rid, status=SequenceStatus.OK,
+                                    windows=(*s.start_window_s, *s.end_window_s),
+                                    measurements=jsonable(m.as_dict()), quality=quality)
+            store_runs.update_duration(conn, run_id, first_index / rate)
+            store_events.add_event(conn, run_id=run_id, kind="sequence",
+                                   message=f"sequence {s.spec.id} ({s.key}) done, attempt 1",
+                                   sample_index=first_index,
+                                   data={"key": s.key, "attempt": 1, "phase": "calibration"})
+    ctx = RunContext(run_id, cfg.serial, new.operator, profile, cfg.site, rate, resumed=False)
+
+    async def finish() -> None:
+        f = Finisher(ctx, RunStore(db), lambda: first_index / rate)
+        result = await f.solve()
+        f.keep(result)
+        await f.store_result(result, judge(profile, result))
+
+    asyncio.run(finish())
+    return run_id
+
+
+def store_light_run(db: Database, serial: str, outcome: str = "PASS", *,
+                    outbox: bool = False, coefficients: bool = True) -> int:
+    """A finished run without raw data. PASS/FAIL: a solved set judged by station.verdict
+    (FAIL: kxx beyond its limit); `coefficients=False`: a FAIL without a result, as when a
+    sequence failed every attempt; ABORTED: stopped by the operator."""
+    profile = load_profile()
+    with db.write() as conn:
+        run_id = store_runs.create_run(conn, new_run(serial, profile=profile))
+        if outcome == Outcome.ABORTED:
+            store_runs.finish_run(conn, run_id, outcome=Outcome.ABORTED,
+                                  reasons=["aborted by the operator"], duration_s=1.0,
+                                  aborted_by="alice")
+            return run_id
+        if not coefficients:
+            store_runs.finish_run(
+                conn, run_id, outcome=Outcome.FAIL, duration_s=1.0,
+                reasons=["sequence 1 (s0) failed 3 times; last: the unit did not come to "
+                         "rest before the start window within 30 s"])
+        else:
+            errors = dict.fromkeys(PARAM_NAMES, 1e-5)
+            if outcome == Outcome.FAIL:
+                errors["kxx"] = 6e-3
+            result = SimpleNamespace(errors=errors, sigma=dict.fromkeys(PARAM_NAMES, 1e-7),
+                                     residual_rms_mps2=1e-6)
+            table = judge(profile, result)
+            store_runs.add_coefficient_set(
+                conn, unit_id=store_runs.unit_id(conn, serial), run_id=run_id, kind="solved",
+                values=jsonable(CoefficientSet.nominal().as_dict()), errors=errors,
+                sigma=result.sigma, verdicts=table)
+            store_runs.finish_run(
+                conn, run_id, outcome=Outcome.PASS if table.passed else Outcome.FAIL,
+                reasons=table.reasons, duration_s=1.0,
+                result={"errors": errors, "sigma": result.sigma, "iterations": 3,
+                        "residual_rms_mps2": 1e-6, "sequences": []})
+        if outbox:
+            store_outbox.enqueue(conn, run_id, run_record(conn, run_id))
+    return run_id
