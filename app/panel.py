@@ -40,6 +40,7 @@ class PanelView:
     outcome: Outcome | None = None
     reasons: list[str] = field(default_factory=list)
     instructions: list[str] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)
     interrupted: list[dict[str, Any]] = field(default_factory=list)
 
 
@@ -94,5 +95,6 @@ def panel_view(station: StationService | None, *, fresh: bool = False) -> PanelV
         outcome=Outcome(outcome) if show_result else None,
         reasons=list(snap.get("reasons") or []) if show_result else [],
         instructions=list(snap.get("instructions") or []),
+        warnings=list(snap.get("warnings") or []) if busy else [],
         interrupted=interrupted,
     )

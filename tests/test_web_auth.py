@@ -7,40 +7,21 @@ tests in test_web_browser.py repeat the main paths through uvicorn and Chromium.
 from __future__ import annotations
 
 import re
-import shutil
 import time
-from pathlib import Path
 
 import pytest
 from fastapi.testclient import TestClient
 
 from app.main import create_app
 from app.settings import AppSettings
-from station.store import open_database
 from station.store import users as store_users
-
-PASSWORDS = {"olga": "operator-pw", "erik": "engineer-pw", "ada": "admin-pw-1"}
-ROLES = {"olga": "operator", "erik": "engineer", "ada": "admin"}
-
-
-@pytest.fixture(scope="module")
-def template_db(tmp_path_factory) -> Path:
-    """A database with the three users, made once: argon2 hashing takes a quarter of a
-    second per password here, so each test copies this file instead of hashing again."""
-    path = tmp_path_factory.mktemp("template") / "station.db"
-    with open_database(path) as database, database.write() as conn:
-        for name, pw in PASSWORDS.items():
-            store_users.create_user(conn, name, ROLES[name], pw)
-    return path
+from tests.users import PASSWORDS, csrf_of, login
 
 
 @pytest.fixture
-def db(tmp_path, template_db):
-    target = tmp_path / "station.db"
-    shutil.copyfile(template_db, target)
-    database = open_database(target)
-    yield database
-    database.close()
+def db(users_db):
+    """The three users' database (tests/conftest.py), copied for each test."""
+    return users_db
 
 
 def make_client(tmp_path, db, **settings) -> TestClient:
@@ -52,20 +33,6 @@ def make_client(tmp_path, db, **settings) -> TestClient:
 def client(tmp_path, db):
     with make_client(tmp_path, db) as c:
         yield c
-
-
-def login(c: TestClient, name: str, password: str | None = None):
-    c.get("/login")
-    return c.post("/login", data={
-        "username": name, "password": password or PASSWORDS[name],
-        "csrf_token": c.cookies.get("srt_login_csrf"), "next": "/",
-    }, follow_redirects=False)
-
-
-def page_csrf(c: TestClient) -> str:
-    m = re.search(r'name="csrf_token" value="([^"]+)"', c.get("/").text)
-    assert m
-    return m.group(1)
 
 
 def test_pages_without_session_redirect_to_login(client):
@@ -184,7 +151,7 @@ def test_post_without_csrf_token_is_refused(client, db):
 
 def test_post_with_csrf_header_or_field_is_accepted(client, db):
     login(client, "ada")
-    csrf = page_csrf(client)
+    csrf = csrf_of(client)
     r = client.post("/admin/users", data={"username": "eve", "role": "engineer",
                                           "password": "password-x", "csrf_token": csrf})
     assert r.status_code == 200 and "Created engineer eve" in r.text
@@ -201,7 +168,7 @@ def test_admin_user_changes_are_audited_and_end_sessions(tmp_path, db):
         login(admin, "ada")
         login(olga, "olga")
         assert olga.get("/", follow_redirects=False).status_code == 200
-        csrf = page_csrf(admin)
+        csrf = csrf_of(admin)
         with db.read() as conn:
             olga_id = store_users.get_user_by_name(conn, "olga").id
         r = admin.post(f"/admin/users/{olga_id}/disabled",
@@ -221,7 +188,7 @@ def test_admin_user_changes_are_audited_and_end_sessions(tmp_path, db):
 
 def test_last_admin_cannot_be_demoted(client, db):
     login(client, "ada")
-    csrf = page_csrf(client)
+    csrf = csrf_of(client)
     with db.read() as conn:
         ada = store_users.get_user_by_name(conn, "ada")
     r = client.post(f"/admin/users/{ada.id}/role", data={"role": "operator", "csrf_token": csrf})
@@ -230,7 +197,7 @@ def test_last_admin_cannot_be_demoted(client, db):
 
 def test_logout_ends_session(client, db):
     login(client, "olga")
-    csrf = page_csrf(client)
+    csrf = csrf_of(client)
     assert client.post("/logout", data={"csrf_token": csrf},
                        follow_redirects=False).status_code == 303
     assert client.get("/", follow_redirects=False).status_code == 303
@@ -244,7 +211,7 @@ def test_passwords_are_argon2_hashes(db):
 
 def test_api_tokens_page_creates_and_revokes(client, db):
     login(client, "ada")
-    csrf = page_csrf(client)
+    csrf = csrf_of(client)
     r = client.post("/admin/tokens", data={"name": "mes-line-3", "csrf_token": csrf})
     secret = re.search(r'id="token-secret">([^<]+)<', r.text).group(1)
     api = client.get("/api/v1/runs", headers={"Authorization": f"Bearer {secret}"})

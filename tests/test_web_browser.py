@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import re
+import shutil
 from pathlib import Path
 
 import pytest
@@ -15,7 +16,7 @@ from station.recording import load_recording
 from station.runner.sim import DEFAULT_SITE
 from station.store import open_database
 from station.store import runs as store_runs
-from station.store import users as store_users
+from tests.users import PASSWORDS
 from tests.web_live import short_profile, start_live_station
 
 pytestmark = [pytest.mark.browser, pytest.mark.slow]
@@ -26,21 +27,17 @@ CHROMIUM = "/usr/bin/chromium"
 ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
         "--disable-component-update", "--disable-sync"]
 ARTIFACTS = Path(__file__).parent / "artifacts"
-PASSWORDS = {"olga": "operator-pw", "erik": "engineer-pw", "ada": "admin-pw-1"}
-ROLES = {"olga": "operator", "erik": "engineer", "ada": "admin"}
 SERIAL = "SN-4711"
 INTERRUPTED_SERIAL = "SN-4700"
 
 
 @pytest.fixture(scope="module")
-def live(tmp_path_factory):
+def live(tmp_path_factory, users_template):
     if not Path(CHROMIUM).exists():
         pytest.skip("Debian's chromium is not installed (make chromium)")
     path = tmp_path_factory.mktemp("browser") / "station.db"
+    shutil.copyfile(users_template, path)  # the three users (tests/users.py)
     db = open_database(path)
-    with db.write() as conn:
-        for name, pw in PASSWORDS.items():
-            store_users.create_user(conn, name, ROLES[name], pw)
     # A run left 'running' by a "crash": the station finds it interrupted at start.
     profile = short_profile()
     with db.write() as conn:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import re
+import shutil
 
 import numpy as np
 import pytest
@@ -14,20 +15,15 @@ from app.settings import AppSettings
 from station.config import load_profile
 from station.recording import recording_from_bytes
 from station.store import open_database
-from station.store import users as store_users
+from tests.users import csrf_of, login
 from tests.web_seed import seed_simulated_run
-
-PASSWORDS = {"olga": "operator-pw", "erik": "engineer-pw", "ada": "admin-pw-1"}
-ROLES = {"olga": "operator", "erik": "engineer", "ada": "admin"}
 
 
 @pytest.fixture(scope="module")
-def station_db(tmp_path_factory):
+def station_db(tmp_path_factory, users_template):
     path = tmp_path_factory.mktemp("web") / "station.db"
+    shutil.copyfile(users_template, path)
     db = open_database(path)
-    with db.write() as conn:
-        for name, pw in PASSWORDS.items():
-            store_users.create_user(conn, name, ROLES[name], pw)
     run_id = seed_simulated_run(db, "SN-0001", seed=3)
     seed_simulated_run(db, "SN-0002", seed=4)
     yield path, db, run_id
@@ -37,11 +33,7 @@ def station_db(tmp_path_factory):
 def client_for(station_db, name: str) -> TestClient:
     path, db, _ = station_db
     c = TestClient(create_app(AppSettings(db_path=path), db=db))
-    c.get("/login")
-    r = c.post("/login", data={"username": name, "password": PASSWORDS[name],
-                               "csrf_token": c.cookies.get("srt_login_csrf")},
-               follow_redirects=False)
-    assert r.status_code == 303
+    assert login(c, name).status_code == 303
     return c
 
 
@@ -55,10 +47,6 @@ def engineer(station_db):
 def admin(station_db):
     with client_for(station_db, "ada") as c:
         yield c
-
-
-def csrf_of(c: TestClient, path: str = "/") -> str:
-    return re.search(r'name="csrf_token" value="([^"]+)"', c.get(path).text).group(1)
 
 
 def text_of(html: str) -> str:

@@ -70,9 +70,11 @@ def render_panel(
     )
 
 
-def _audit(request: Request, user: User, action: str, target: str, detail: dict) -> None:
-    with database(request).write() as conn:
-        store_users.audit(conn, user.name, action, target, detail, ip=client_address(request))
+async def _audit(request: Request, user: User, action: str, target: str, detail: dict) -> None:
+    # These routes run on the station's event loop: the write goes to the writer thread.
+    ip = client_address(request)
+    await database(request).run_write(lambda conn: store_users.audit(
+        conn, user.name, action, target, detail, ip=ip))
 
 
 # The panel routes are async: StationService is used from the event loop it runs on.
@@ -105,7 +107,7 @@ async def start(request: Request, user: Operator, serial: Annotated[str, Form()]
     except (StationBusy, ValueError, RuntimeError) as e:  # a run is active, not started, ...
         raise Conflict(f"The run could not start: {e}") from e
     used = profile or station.profile
-    _audit(request, user, "run.start", f"run:{run_id}",
+    await _audit(request, user, "run.start", f"run:{run_id}",
            {"serial": serial, "profile": used.name, "version": used.version})
     return render_panel(request)
 
@@ -123,7 +125,7 @@ async def abort(
         await station.abort(run_id, user.name, reason)
     except (ValueError, RuntimeError) as e:
         raise Conflict(f"Run {run_id} could not be aborted: {e}") from e
-    _audit(request, user, "run.abort", f"run:{run_id}", {"reason": reason})
+    await _audit(request, user, "run.abort", f"run:{run_id}", {"reason": reason})
     return render_panel(request)
 
 
@@ -134,5 +136,5 @@ async def resume(request: Request, user: Operator, run_id: Annotated[int, Form()
         await station.resume(run_id, user.name)
     except (StationBusy, ValueError, RuntimeError) as e:
         raise Conflict(f"Run {run_id} could not be resumed: {e}") from e
-    _audit(request, user, "run.resume", f"run:{run_id}", {})
+    await _audit(request, user, "run.resume", f"run:{run_id}", {})
     return render_panel(request)

@@ -197,6 +197,8 @@ class Recorder:
         self._ring_n = 0
         self.end_index = -1  # one past the newest sample; -1 before any
         self.captures: list[Capture] = []
+        #: Samples handed to the database so far (committed, or waiting in memory).
+        self.samples_stored = 0
         self.missing_total = 0
         self.crc_total = 0
         self._new = asyncio.Event()
@@ -224,6 +226,7 @@ class Recorder:
         """The captures' sink: queue the chunk for the writer thread; stop the run if
         the chunks waiting for a locked database would overflow the buffer."""
         self.store.write_later(chunk.write, samples=chunk.n)
+        self.samples_stored += chunk.n
         waiting = self.store.buffered_samples
         if waiting > self.buffer_samples and self._error is None:
             rate = self.sample_rate_hz or 1.0

@@ -37,6 +37,8 @@ class LiveRun:
         self.outcome: Outcome | None = None
         self.reasons: list[str] = []
         self.instructions: list[str] = []
+        #: Conditions the operator should know of while they last (e.g. a locked database).
+        self.warnings: dict[str, str] = {}
 
     def emit(self, kind: str, message: str, *, level: str = "info", store: bool = True,
              **data: Any) -> None:
@@ -68,6 +70,13 @@ class LiveRun:
         t.update(extra)
         self.emit("sequence", f"sequence {t['id']} ({key}): {state}", store=False,
                   key=key, state=state, **extra)
+
+    def warn(self, topic: str, message: str | None) -> None:
+        """Show `message` on the panel under `topic` until it is replaced or cleared (None)."""
+        if message is None:
+            self.warnings.pop(topic, None)
+        else:
+            self.warnings[topic] = message
 
     def instruct(self, *lines: str) -> None:
         self.instructions = list(lines)

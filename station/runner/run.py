@@ -58,6 +58,10 @@ log = logging.getLogger(__name__)
 
 T = TypeVar("T")
 
+#: IMU data (s) that may wait in memory while another program locks the database (about
+#: 65 MB at 1 kHz): ten minutes of a real-time run, half a minute of a simulator at 20x.
+RAW_BUFFER_S = 600.0
+
 __all__ = ["CalibrationRun", "RunAborted", "RunOutcome", "RunRequest", "SequenceFailed"]
 
 
@@ -161,6 +165,7 @@ class CalibrationRun:
             "outcome": live.outcome,
             "reasons": list(live.reasons),
             "instructions": list(live.instructions),
+            "warnings": list(live.warnings.values()),
             "duration_s": self.duration_s,
             "schedule": None if live.schedule is None else {
                 "duration_s": live.schedule.duration_s,
@@ -253,11 +258,11 @@ class CalibrationRun:
             p = ctx.profile
             self._finisher = Finisher(ctx, self.store, lambda: self.duration_s)
             # Enough for a shared window and for data arriving in bursts of minutes when
-            # a simulator runs fast on a loaded machine (about 30 MB at 1 kHz); raw data
-            # waiting for a locked database may fill as much.
+            # a simulator runs fast on a loaded machine (about 30 MB at 1 kHz).
             keep = ctx.samples(2 * p.window_s + p.still_timeout_s + 240.0)
             self._recorder = Recorder(self.store, ctx.run_id, self.imu,
                                       chunk_samples=ctx.samples(1.0), keep_samples=keep,
+                                      buffer_samples=ctx.samples(RAW_BUFFER_S),
                                       sample_rate_hz=ctx.sample_rate_hz,
                                       on_block=self._imu_health)
             await self._recorder.start()
@@ -362,15 +367,18 @@ class CalibrationRun:
         rec = self._recorder
         buffered = self.store.buffered_samples
         if over:
+            self.live.warn("storage", None)
             self.live.emit("storage", f"database {self.db.path} accepts writes again (they "
                            f"had waited {waited_s:.0f} s); the buffered IMU data are stored",
                            waited_s=waited_s)
             return
         room = f" of {rec.buffer_samples}" if rec is not None else ""
-        self.live.emit("storage", f"database {self.db.path} is locked by another program: "
-                       f"writes have waited {waited_s:.0f} s; {buffered}{room} IMU samples are "
-                       "kept in memory meanwhile (the run goes on)", level="warning",
-                       waited_s=waited_s, buffered_samples=buffered)
+        message = (f"database {self.db.path} is locked by another program: writes have waited "
+                   f"{waited_s:.0f} s; {buffered}{room} IMU samples are kept in memory "
+                   "meanwhile (the run goes on)")
+        self.live.warn("storage", message)
+        self.live.emit("storage", message, level="warning", waited_s=waited_s,
+                       buffered_samples=buffered)
 
     # -- endings ----------------------------------------------------------------------
 

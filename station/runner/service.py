@@ -29,6 +29,7 @@ SQLite (station.store.writer).
      "imu": {"rate_hz", "connected", "missing", "crc_errors", "last_error"},
      "outcome": "PASS" | "FAIL" | "ABORTED" | None, "reasons": [str],
      "instructions": [str],                       # what the operator must do now
+     "warnings": [str],                           # conditions going on (locked database)
      "schedule": {"duration_s", "naive_duration_s", "shared_windows"} | None,
      "interrupted_runs": [run ids]}
 """
@@ -153,6 +154,12 @@ class StationService:
 
     def _ended(self, task: asyncio.Task) -> None:
         self.last = self.current
+        # The run's task is over only after its last writes (the outcome event is
+        # published before them): tell watchers the station is free, so the panel's
+        # last frame shows the result and not a busy station.
+        run_id = self.current.run_id if self.current is not None else None
+        self.bus.publish(Event("state", "the station is ready for the next unit", run_id,
+                               data={"state": RunState.IDLE}))
 
     async def start_run(self, serial: str, operator: str, profile: Profile | None = None) -> int:
         """Start calibrating unit `serial`; returns the new run id at once."""
@@ -209,7 +216,8 @@ class StationService:
                          "imu": {k: stats.get(k) for k in
                                  ("rate_hz", "connected", "missing", "crc_errors",
                                   "last_error")},
-                         "outcome": None, "reasons": [], "instructions": [], "schedule": None})
+                         "outcome": None, "reasons": [], "instructions": [], "warnings": [],
+                         "schedule": None})
             return base
         base.update(run.snapshot())
         return base

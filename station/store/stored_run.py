@@ -116,7 +116,7 @@ def _read(conn: sqlite3.Connection, run_id: int, phase: Phase) -> StoredRun:
     for r in rows:  # a later ok attempt of a key replaces an earlier one
         last[r["seq_key"]] = r
     if not last:
-        raise StoredRunError(f"run {run_id} has no completed {phase} sequence")
+        raise StoredRunError(f"run {run_id} has no completed sequence in its {phase} pass")
     sequences = [_sequence(conn, run_id, phase, r)
                  for r in sorted(last.values(), key=lambda r: _order(r["seq_key"],
                                                                       r["position"]))]

@@ -1,0 +1,111 @@
+"""One verdict per parameter, everywhere (issue 9, part 1 acceptance).
+
+Tried as a new user would: a product profile of only Table 1 sequences 1, 2 and 3 (a copy
+of the default with `order` changed), `srt-station calibrate --sim --profile FILE --json`
+in its own process. Those sequences cannot observe every parameter, so the run FAILs, and
+the run page, `GET /api/v1/runs/{id}`, the coefficients JSON (page download and API),
+the coefficients CSV and `calibrate --json` show the same verdict for every parameter.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from fastapi.testclient import TestClient
+
+from app.main import create_app
+from app.settings import AppSettings
+from station.config import DEFAULT_PROFILE
+from station.srt.params import PARAM_NAMES
+from station.store import open_database
+from station.store.tokens import create_token
+from tests.users import PASSWORDS, login
+
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(240)]
+
+#: The run page's labels (app/coefficients.py) back to the stored verdicts.
+PAGE = {"PASS": "pass", "FAIL": "fail", "NOT OBSERVABLE": "not_observable",
+        "no limit": "no_limit", "not judged": "not_judged"}
+
+
+def profile_123(tmp_path: Path) -> Path:
+    text = Path(DEFAULT_PROFILE).read_text()
+    text = re.sub(r"order = \[[^\]]*\]", 'order = ["1", "2", "3"]', text, flags=re.S)
+    text = text.replace('name = "default"', 'name = "three-sequences"')
+    text = text.replace("length_s = 10.0", "length_s = 2.0")
+    path = tmp_path / "three.toml"
+    path.write_text(text)
+    return path
+
+
+def page_verdicts(html: str) -> dict[str, str]:
+    table = html[html.index('id="coefficients"'):]
+    table = table[:table.index("</table>")]
+    out = {}
+    for row in re.findall(r"<tr[^>]*>(.*?)</tr>", table, re.S)[1:]:
+        cells = re.findall(r"<td[^>]*>([^<]*)</td>", row)
+        out[cells[0]] = PAGE[cells[7]]
+    return out
+
+
+def test_three_sequence_profile_fails_and_every_view_agrees(tmp_path: Path, users_template):
+    db_path = tmp_path / "station.db"
+    db_path.write_bytes(users_template.read_bytes())  # the users, without hashing again
+    p = subprocess.run(
+        [sys.executable, "-m", "station.cli", "calibrate", "--sim", "--serial", "SN-123",
+         "--profile", str(profile_123(tmp_path)), "--speed", "50", "--rate", "200",
+         "--db", str(db_path), "--json"],
+        capture_output=True, text=True, timeout=200)
+    assert p.stdout.strip(), p.stderr
+    cli = json.loads(p.stdout)
+    assert p.returncode == 1 and cli["outcome"] == "FAIL", cli["reasons"]
+    assert any(r.startswith("not observable with this profile's sequences") for r in
+               cli["reasons"])
+    run_id = cli["run_id"]
+    views: dict[str, dict[str, str]] = {
+        "calibrate --json": {r["name"]: r["verdict"] for r in cli["verdicts"]["parameters"]}}
+
+    db = open_database(db_path)
+    try:
+        _, secret = create_token(db, "verdict-test")
+        with TestClient(create_app(AppSettings(db_path=db_path), db=db)) as c:
+            assert login(c, "erik", PASSWORDS["erik"]).status_code == 303
+            page = c.get(f"/runs/{run_id}")
+            assert page.status_code == 200
+            views["run page"] = page_verdicts(page.text)
+            body = c.get(f"/runs/{run_id}/coefficients.json").json()
+            views["coefficients.json"] = {r["name"]: r["verdict"]
+                                          for r in body["verdicts"]["parameters"]}
+            api = {"Authorization": f"Bearer {secret}"}
+            record = c.get(f"/api/v1/runs/{run_id}", headers=api).json()
+            assert record["outcome"] == "FAIL" and record["reasons"] == cli["reasons"]
+            views["GET /api/v1/runs/{id}"] = {
+                r["name"]: r["verdict"] for r in record["coefficient_set"]["parameters"]}
+            coef = c.get(f"/api/v1/runs/{run_id}/coefficients", headers=api).json()
+            views["API coefficients JSON"] = {
+                r["name"]: r["verdict"] for r in coef["coefficient_set"]["parameters"]}
+            text = c.get(f"/api/v1/runs/{run_id}/coefficients",
+                         headers={**api, "Accept": "text/csv"}).text
+            csv_rows = list(csv.DictReader(io.StringIO(text)))
+            # Each loadable entry carries the verdict of the parameter estimated for it.
+            views["coefficients CSV"] = {r["parameter"]: r["verdict"] for r in csv_rows
+                                         if r["parameter"]}
+            outbox = json.loads(db.query_one("SELECT payload FROM outbox WHERE run_id = ?",
+                                             (run_id,))["payload"])
+            views["outbox payload"] = {r["name"]: r["verdict"]
+                                       for r in outbox["coefficient_set"]["parameters"]}
+    finally:
+        db.close()
+
+    reference = views["calibrate --json"]
+    assert set(reference) == set(PARAM_NAMES)
+    assert "not_observable" in reference.values()  # 1, 2, 3 cannot see everything
+    for name, view in views.items():
+        assert view == reference, name
