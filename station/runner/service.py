@@ -79,7 +79,6 @@ class StationService:
         self.fixture_timeout_s = fixture_timeout_s
         self.bus = EventBus()
         self.current: CalibrationRun | None = None
-        self.last: CalibrationRun | None = None
         self._task: asyncio.Task | None = None
         self._on_stop = on_stop
         self._started = False
@@ -153,7 +152,6 @@ class StationService:
         return run_id
 
     def _ended(self, task: asyncio.Task) -> None:
-        self.last = self.current
         # The run's task is over only after its last writes (the outcome event is
         # published before them): tell watchers the station is free, so the panel's
         # last frame shows the result and not a busy station.

@@ -162,8 +162,6 @@ class Database:
             self._depth = 0
             conn.execute("COMMIT")
 
-    transaction = write
-
     def execute(self, sql: str, params: tuple | dict = ()) -> int:
         """One write statement in its own transaction; returns `lastrowid`."""
         with self.write() as conn:
