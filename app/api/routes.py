@@ -20,6 +20,7 @@ from station.mes.records import RunFilter, list_runs, record_etag, run_record, s
 from station.mes.records import unit_history as store_unit_history
 from station.recording import recording_to_bytes
 from station.store import Database
+from station.store.runs import run_exists
 from station.store.stored_run import StoredRunDataError, StoredRunError, stored_run
 from station.store.tokens import ApiToken, authenticate
 
@@ -276,8 +277,7 @@ def build_api_router(db: Database) -> APIRouter:
     )
     def get_recording(run_id: Annotated[int, _RUN_ID]) -> Response:
         with db.read() as conn:
-            exists = conn.execute("SELECT 1 FROM runs WHERE id = ?", (run_id,)).fetchone()
-            if exists is None:
+            if not run_exists(conn, run_id):
                 raise not_found(f"there is no run {run_id}")
             try:
                 rec = stored_run(conn, run_id).recording()

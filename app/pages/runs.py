@@ -9,7 +9,6 @@ from typing import Annotated, Any
 from fastapi import APIRouter, Form, Query, Request
 from fastapi.responses import Response
 
-from app import queries
 from app.auth import Engineer, client_address, database
 from app.coefficients import check_rows, coefficient_rows
 from app.errors import BadRequest, Conflict, NotFound
@@ -17,6 +16,7 @@ from app.recordings import decimated_rates
 from station.config import ConfigError, profile_from_dict
 from station.recording import RecordingError, recording_to_bytes
 from station.runner.reprocess import ReprocessError, reprocess_run
+from station.store import queries
 from station.store import raw as store_raw
 from station.store import runs as store_runs
 from station.store import users as store_users
@@ -172,14 +172,11 @@ def download_coefficients(request: Request, user: Engineer, run_id: int) -> Resp
 def approve(request: Request, user: Engineer, run_id: int, set_id: int) -> Response:
     db = database(request)
     with db.write() as conn:
-        row = conn.execute(
-            "SELECT id, approved_by FROM coefficient_sets WHERE id = ? AND run_id = ?",
-            (set_id, run_id)).fetchone()
-        if row is None:
+        found, approved_by = store_runs.coefficient_set_approval(conn, set_id, run_id)
+        if not found:
             raise NotFound(f"Run {run_id} has no coefficient set {set_id}.")
-        if row["approved_by"]:
-            raise Conflict(f"Coefficient set {set_id} was already approved by "
-                           f"{row['approved_by']}.")
+        if approved_by:
+            raise Conflict(f"Coefficient set {set_id} was already approved by {approved_by}.")
         store_runs.approve_coefficient_set(conn, set_id, user.name)
         store_users.audit(conn, user.name, "coefficients.approve", f"coefficient_set:{set_id}",
                           {"run_id": run_id}, ip=client_address(request))

@@ -8,10 +8,10 @@ import numpy as np
 from fastapi import APIRouter, Request
 from fastapi.responses import Response
 
-from app import queries
 from app.auth import Engineer, database
 from app.errors import BadRequest, NotFound
 from station.srt.params import GROUP_OF, PARAM_NAMES
+from station.store import queries
 
 router = APIRouter(include_in_schema=False)
 

@@ -7,9 +7,9 @@ import re
 from fastapi import APIRouter, Request
 from fastapi.responses import RedirectResponse, Response
 
-from app import queries
 from app.auth import Engineer, database
 from app.errors import BadRequest, NotFound
+from station.store import queries
 
 router = APIRouter(include_in_schema=False)
 

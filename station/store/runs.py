@@ -182,6 +182,10 @@ _RUN_SELECT = (
 )
 
 
+def run_exists(conn: sqlite3.Connection, run_id: int) -> bool:
+    return conn.execute("SELECT 1 FROM runs WHERE id = ?", (run_id,)).fetchone() is not None
+
+
 def get_run(db: Database, run_id: int) -> dict[str, Any] | None:
     row = db.query_one(_RUN_SELECT + "WHERE runs.id = ?", (run_id,))
     return None if row is None else _run_dict(row)
@@ -329,7 +333,17 @@ def verdict_table(coefficient_set: dict[str, Any]) -> VerdictTable:
     return VerdictTable.from_dict(stored)
 
 
+def coefficient_set_approval(conn: sqlite3.Connection, set_id: int,
+                             run_id: int) -> tuple[bool, str | None]:
+    """(whether run `run_id` has coefficient set `set_id`, who approved it if anyone)."""
+    row = conn.execute("SELECT approved_by FROM coefficient_sets WHERE id = ? AND run_id = ?",
+                       (set_id, run_id)).fetchone()
+    return (False, None) if row is None else (True, row["approved_by"])
+
+
 def approve_coefficient_set(conn: sqlite3.Connection, set_id: int, by: str) -> None:
+    """Record an engineer's approval; the set's verdicts stay as judged (the approval is a
+    decision beside them, and makes the set the unit's current one)."""
     conn.execute(
         "UPDATE coefficient_sets SET approved_by = ?, approved_at = ? WHERE id = ?",
         (by, utcnow(), set_id),
