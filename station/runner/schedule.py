@@ -23,10 +23,14 @@ import functools
 import math
 from collections.abc import Sequence as SeqType
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from station.srt.sequences import Sequence, fixture_attitude, fixture_moves
+
+if TYPE_CHECKING:
+    from station.config import Profile
 
 _SAME_ATTITUDE_TOL = 1e-9
 
@@ -44,10 +48,9 @@ class Timing:
     travel_acc_dps2: float
 
     @classmethod
-    def from_profile(cls, profile: object) -> Timing:
-        p = profile
-        return cls(p.window_s, p.settle_s, p.still_window_s, p.rate_dps, p.acc_dps2,  # type: ignore[attr-defined]
-                   p.travel_rate_dps, p.travel_acc_dps2)  # type: ignore[attr-defined]
+    def from_profile(cls, p: Profile) -> Timing:
+        return cls(p.window_s, p.settle_s, p.still_window_s, p.rate_dps, p.acc_dps2,
+                   p.travel_rate_dps, p.travel_acc_dps2)
 
 
 @dataclass(frozen=True)

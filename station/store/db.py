@@ -98,7 +98,7 @@ class Database:
         self._lock = threading.RLock()
         self._depth = 0
         self._closed = False
-        self._thread = WriterThread(self)
+        self._thread = WriterThread(self.path, self._write_once)
 
     # -- writes ---------------------------------------------------------------------
 

@@ -27,10 +27,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
-
-if TYPE_CHECKING:
-    from station.store.db import Database
+from typing import Any
 
 log = logging.getLogger(__name__)
 
@@ -41,6 +38,8 @@ TRY_TIMEOUT_MS = 1_000
 PATIENCE_S = 300.0
 
 WaitFn = Callable[[float], None]
+#: The database's single try: `write_once(fn, busy_ms)` runs fn(conn) in one transaction.
+WriteOnce = Callable[[Callable[[sqlite3.Connection], Any], int], Any]
 
 
 class DatabaseBusy(sqlite3.OperationalError):
@@ -66,10 +65,11 @@ class _Job:
 
 
 class WriterThread:
-    """The queue of write jobs of one Database and the thread that runs them."""
+    """The queue of write jobs of one database and the thread that runs them."""
 
-    def __init__(self, db: Database) -> None:
-        self._db = db
+    def __init__(self, path: str, write_once: WriteOnce) -> None:
+        self.path = path
+        self._write_once = write_once
         self._queue: queue.SimpleQueue[_Job | None] = queue.SimpleQueue()
         self._thread: threading.Thread | None = None
         self._start_lock = threading.Lock()
@@ -79,7 +79,7 @@ class WriterThread:
                patience_s: float = PATIENCE_S,
                on_wait: WaitFn | None = None) -> concurrent.futures.Future:
         if self._closed:
-            raise RuntimeError(f"database {self._db.path} is closed")
+            raise RuntimeError(f"database {self.path} is closed")
         fut: concurrent.futures.Future = concurrent.futures.Future()
         self._start()
         self._queue.put(_Job(fn, fut, patience_s, on_wait))
@@ -89,7 +89,7 @@ class WriterThread:
         with self._start_lock:
             if self._thread is None:
                 self._thread = threading.Thread(target=self._run, daemon=True,
-                                                name=f"sqlite writer {self._db.path}")
+                                                name=f"sqlite writer {self.path}")
                 self._thread.start()
 
     def _run(self) -> None:
@@ -104,7 +104,7 @@ class WriterThread:
         started = time.monotonic()
         while True:
             try:
-                result = self._db._write_once(job.fn, TRY_TIMEOUT_MS)
+                result = self._write_once(job.fn, TRY_TIMEOUT_MS)
             except BaseException as e:  # handed to the waiting caller
                 if not is_busy(e):
                     job.future.set_exception(e)
@@ -117,7 +117,7 @@ class WriterThread:
                         log.exception("on_wait listener failed")
                 if waited >= job.patience_s:
                     job.future.set_exception(DatabaseBusy(
-                        f"database {self._db.path} has been locked by another process for "
+                        f"database {self.path} has been locked by another process for "
                         f"{waited:.0f} s: find the program holding it (a backup, an open "
                         "sqlite3 shell, a second station) and close it"))
                     return
