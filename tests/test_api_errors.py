@@ -7,21 +7,18 @@ import json
 import httpx
 import pytest
 
-from station.store import open_database
 from station.store import runs as run_store
 from station.store.tokens import create_token
 from tests.test_api_support import api_server, store_light_run
 
 
 @pytest.fixture
-def api(tmp_path):
-    db = open_database(tmp_path / "station.db")
+def api(db):
     _, secret = create_token(db, "mes")
     with api_server(db) as server, httpx.Client(
         base_url=server.url + "/api/v1", headers={"Authorization": f"Bearer {secret}"}
     ) as client:
         yield db, client
-    db.close()
 
 
 def _problem(r: httpx.Response, status: int) -> dict:

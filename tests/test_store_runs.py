@@ -18,15 +18,8 @@ from station.srt.pipeline import SequenceData, process
 from station.store import events as ev_store
 from station.store import raw as raw_store
 from station.store import runs as runs_store
-from station.store.db import Database, open_database
+from station.store.db import Database
 from station.store.stored_run import stored_run
-
-
-@pytest.fixture
-def db(tmp_path: Path) -> Database:
-    d = open_database(tmp_path / "station.db")
-    yield d
-    d.close()
 
 
 def new_run(db: Database, serial: str = "SN-1", **kw) -> int:
