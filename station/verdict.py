@@ -189,14 +189,23 @@ class VerdictTable:
             raise ValueError(f"verdict table version {version!r} is not supported "
                              f"(this software reads 1 to {TABLE_VERSION})")
         try:
-            params = tuple(ParameterVerdict(**{**p, "verdict": Verdict(p["verdict"])})
+            params = tuple(ParameterVerdict(**{**_known(ParameterVerdict, p),
+                                               "verdict": Verdict(p["verdict"])})
                            for p in d.get("parameters", ()))
-            checks = tuple(CheckVerdict(**{**c, "verdict": Verdict(c["verdict"]),
+            checks = tuple(CheckVerdict(**{**_known(CheckVerdict, c),
+                                           "verdict": Verdict(c["verdict"]),
                                            "on_fail": OnFail(c.get("on_fail", "fail"))})
                            for c in d.get("checks", ()))
         except (TypeError, ValueError, KeyError) as e:
             raise ValueError(f"verdict table row is not readable: {e}") from None
         return cls(params, checks, version)
+
+
+def _known(cls: type, d: Mapping[str, Any]) -> dict[str, Any]:
+    """The fields of `cls` in a stored row: fields a newer version added are skipped."""
+    if not isinstance(d, Mapping):
+        raise TypeError("a row must be a JSON object")
+    return {k: v for k, v in d.items() if k in cls.__dataclass_fields__}
 
 
 def _row_dict(row: ParameterVerdict | CheckVerdict) -> dict[str, Any]:

@@ -184,6 +184,13 @@ def test_table_round_trips_through_json():
     assert back.parameter("kxxx").verdict is Verdict.NOT_OBSERVABLE
 
 
+def test_fields_a_newer_version_adds_are_skipped_on_read():
+    d = judge(load_profile(), Result()).as_dict()
+    d["parameters"][0]["drift_per_hour"] = 1.0
+    d["checks"][0]["severity"] = "high"
+    assert VerdictTable.from_dict(d) == judge(load_profile(), Result())
+
+
 @pytest.mark.parametrize("bad", [{"version": 99, "parameters": []}, {"parameters": []},
                                  {"version": 1, "parameters": [{"name": "kxx"}]},
                                  {"version": 1, "parameters": [], "checks": [{"x": 1}]}, []])
