@@ -109,3 +109,31 @@ def test_three_sequence_profile_fails_and_every_view_agrees(tmp_path: Path, user
     assert "not_observable" in reference.values()  # 1, 2, 3 cannot see everything
     for name, view in views.items():
         assert view == reference, name
+
+
+def test_a_set_stored_before_verdicts_is_shown_not_judged(users_db, tmp_path: Path):
+    """A coefficient set from before migration 0002 (no verdicts column value) is shown
+    with its values and "not judged" everywhere, never judged a second time."""
+    from tests.stored_runs import store_light_run
+
+    run_id = store_light_run(users_db, "SN-OLD", coefficients=False)
+    unit_id = users_db.query_one("SELECT unit_id FROM runs WHERE id = ?", (run_id,))[0]
+    errors = dict.fromkeys(PARAM_NAMES, 1e-5) | {"kxx": 0.5}  # far beyond any limit
+    with users_db.write() as conn:
+        conn.execute(
+            'INSERT INTO coefficient_sets (unit_id, run_id, kind, "values", errors, sigma, '
+            "passed) VALUES (?, ?, 'solved', ?, ?, ?, 1)",
+            (unit_id, run_id, json.dumps({}), json.dumps(errors),
+             json.dumps(dict.fromkeys(PARAM_NAMES, 1e-7))))
+    _, secret = create_token(users_db, "old")
+    with TestClient(create_app(AppSettings(db_path=tmp_path / "station.db"),
+                               db=users_db)) as c:
+        assert login(c, "erik", PASSWORDS["erik"]).status_code == 303
+        page = c.get(f"/runs/{run_id}").text
+        assert set(page_verdicts(page).values()) == {"not_judged"}
+        assert "recorded before verdicts were stored" in page
+        record = c.get(f"/api/v1/runs/{run_id}",
+                       headers={"Authorization": f"Bearer {secret}"}).json()
+    params = record["coefficient_set"]["parameters"]
+    assert {p["verdict"] for p in params} == {"not_judged"}
+    assert params[0]["value"] == 0.5 and record["coefficient_set"]["checks"] == []
