@@ -2,7 +2,8 @@
 
 Plain dicts of JSON values, built from the database by one module so that the REST API
 (`GET /api/v1/runs/{id}`) and the outbox push send the very same record. The shape is
-versioned by `RECORD_VERSION`; fields are only ever added.
+versioned by `RECORD_VERSION`: fields are added, and a change of an existing field's
+values (version 2, the verdicts) raises the version.
 
 Each estimated parameter is reported with its value (the error the run measured, SI
 units), sigma, the limits of the run's profile and the verdict the runner stored with the
