@@ -114,13 +114,14 @@ def test_reprocess_page_shows_the_profile_and_refuses_bad_overrides(stored) -> N
     with TestClient(create_app(AppSettings(db_path=stored["path"]), db=db)) as c:
         assert login(c, "erik").status_code == 303
         csrf = csrf_of(c, f"/runs/{run_id}")
-        r = c.post(f"/runs/{run_id}/reprocess", data={"csrf_token": csrf})
-        assert r.status_code == 200
+        r = c.post(f"/runs/{run_id}/reprocess",
+                   data={"csrf_token": csrf, "iterations": "", "tolerance": ""})
+        assert r.status_code == 200  # blank fields: the profile's settings
         assert "profile one-pass v1 (averaging average_of_averages), at most 1 iterations" in r.text
         r = c.post(f"/runs/{run_id}/reprocess", data={"csrf_token": csrf, "iterations": "3"})
         assert "at most 3 iterations" in r.text
         r = c.post(f"/runs/{run_id}/reprocess", data={"csrf_token": csrf, "iterations": "99"})
-        assert r.status_code == 400 and "iterations must lie between 1 and 20" in r.text
+        assert r.status_code == 422 and "iterations" in r.text
 
 
 def test_a_missing_sample_rate_is_one_clear_error_on_every_path(stored, tmp_path) -> None:

@@ -6,16 +6,18 @@ import asyncio
 import json
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Form, Query, Request
+from fastapi import APIRouter, Form, Request
 from fastapi.responses import Response
 
 from app.auth import Engineer, client_address, database
 from app.coefficients import check_rows, coefficient_rows
 from app.errors import BadRequest, Conflict, NotFound
+from app.ids import PathId, QueryIds
 from app.recordings import decimated_rates
+from app.reprocess_form import check_reprocess_options
 from station.config import ConfigError, profile_from_dict
 from station.recording import RecordingError, recording_to_bytes
-from station.runner.reprocess import ReprocessError, reprocess_run
+from station.runner.reprocess import NothingToReprocess, ReprocessError, reprocess_run
 from station.store import queries
 from station.store import raw as store_raw
 from station.store import runs as store_runs
@@ -87,7 +89,7 @@ def _profile_note(run: dict[str, Any]) -> tuple[str, int | None]:
 
 
 @router.get("/runs/{run_id}")
-def run_detail(request: Request, user: Engineer, run_id: int) -> Response:
+def run_detail(request: Request, user: Engineer, run_id: PathId) -> Response:
     run = _load_run(request, run_id)
     cs, table = _solved(run)
     note, iterations = _profile_note(run)
@@ -105,7 +107,7 @@ def run_detail(request: Request, user: Engineer, run_id: int) -> Response:
 
 @router.get("/runs/{run_id}/sequences/{seq_key}/{attempt}/plot")
 def sequence_plot(
-    request: Request, user: Engineer, run_id: int, seq_key: str, attempt: int,
+    request: Request, user: Engineer, run_id: PathId, seq_key: str, attempt: PathId,
     phase: str = "calibration",
 ) -> Response:
     if phase not in ("calibration", "verification"):
@@ -134,7 +136,7 @@ def sequence_plot(
 
 
 @router.get("/runs/{run_id}/recording.npz")
-def download_recording(request: Request, user: Engineer, run_id: int) -> Response:
+def download_recording(request: Request, user: Engineer, run_id: PathId) -> Response:
     try:
         rec = read_stored_run(database(request), run_id).recording()
         body = recording_to_bytes(rec)
@@ -150,7 +152,7 @@ def download_recording(request: Request, user: Engineer, run_id: int) -> Respons
 
 
 @router.get("/runs/{run_id}/coefficients.json")
-def download_coefficients(request: Request, user: Engineer, run_id: int) -> Response:
+def download_coefficients(request: Request, user: Engineer, run_id: PathId) -> Response:
     run = _load_run(request, run_id)
     cs, table = _solved(run)
     if cs is None or table is None:
@@ -169,7 +171,7 @@ def download_coefficients(request: Request, user: Engineer, run_id: int) -> Resp
 
 
 @router.post("/runs/{run_id}/coefficients/{set_id}/approve")
-def approve(request: Request, user: Engineer, run_id: int, set_id: int) -> Response:
+def approve(request: Request, user: Engineer, run_id: PathId, set_id: PathId) -> Response:
     db = database(request)
     with db.write() as conn:
         found, approved_by = store_runs.coefficient_set_approval(conn, set_id, run_id)
@@ -183,37 +185,25 @@ def approve(request: Request, user: Engineer, run_id: int, set_id: int) -> Respo
     return run_detail(request, user, run_id)
 
 
-def _override(text: str, name: str, convert: type, lo: float, hi: float) -> Any:
-    """A re-process form field: blank keeps the run's profile, else a number in range."""
-    text = text.strip()
-    if not text:
-        return None
-    try:
-        value = convert(text)
-    except ValueError:
-        raise BadRequest(f"{name} must be a number, got {text!r}") from None
-    if not (lo <= value <= hi):
-        raise BadRequest(f"{name} must lie between {lo:g} and {hi:g}, got {text}")
-    return value
-
-
 @router.post("/runs/{run_id}/reprocess")
 async def reprocess(
     request: Request,
     user: Engineer,
-    run_id: int,
-    iterations: Annotated[str, Form()] = "",
-    tolerance: Annotated[str, Form()] = "",
+    run_id: PathId,
+    iterations: Annotated[int | None, Form(ge=1, le=20)] = None,
+    tolerance: Annotated[float | None, Form(gt=0)] = None,
 ) -> Response:
     """Process the stored raw data again with the run's own profile (iterations and
-    tolerance overridable on the form); shown beside the original, never stored over it."""
+    tolerance overridable on the form; blank keeps the profile's); shown beside the
+    original, never stored over it."""
+    check_reprocess_options(iterations, tolerance)
     db = database(request)
-    max_iterations = _override(iterations, "iterations", int, 1, 20)
-    tol = _override(tolerance, "tolerance", float, 1e-9, 1e6)
     run = _load_run(request, run_id)
     try:
         new = await asyncio.to_thread(reprocess_run, db, run_id,
-                                      max_iterations=max_iterations, tolerance=tol)
+                                      max_iterations=iterations, tolerance=tolerance)
+    except NothingToReprocess as e:
+        raise NotFound(f"Run {run_id} cannot be re-processed: {e}.") from e
     except ReprocessError as e:
         raise Conflict(f"Re-processing run {run_id} failed: {e}") from e
     await db.run_write(lambda conn: store_users.audit(
@@ -238,7 +228,7 @@ def _solved_rows(run: dict[str, Any]) -> list:
 
 @router.get("/compare")
 def compare(
-    request: Request, user: Engineer, run: Annotated[list[int], Query()] = [],  # noqa: B006
+    request: Request, user: Engineer, run: QueryIds = [],  # noqa: B006
 ) -> Response:
     """Two runs' coefficients side by side, with the difference in units of its sigma."""
     if len(run) != 2:

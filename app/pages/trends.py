@@ -10,6 +10,7 @@ from fastapi.responses import Response
 
 from app.auth import Engineer, database
 from app.errors import BadRequest, NotFound
+from app.ids import QueryId
 from station.srt.params import GROUP_OF, PARAM_NAMES
 from station.store import queries
 
@@ -40,7 +41,7 @@ def latest_per_unit(conn: sqlite3.Connection, param: str) -> list[dict]:
 
 @router.get("/trends")
 def trends(
-    request: Request, user: Engineer, param: str = "kxx", unit_id: int | None = None,
+    request: Request, user: Engineer, param: str = "kxx", unit_id: QueryId = None,
     serial: str = "",
 ) -> Response:
     if param not in GROUP_OF:

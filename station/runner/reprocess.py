@@ -17,12 +17,21 @@ from station.runner.context import processing_options
 from station.srt.pipeline import ProcessingOptions, ProcessResult, process
 from station.srt.solver import SolveError
 from station.store.db import Database
-from station.store.stored_run import StoredRun, StoredRunError, read_stored_run
+from station.store.stored_run import (
+    StoredRun,
+    StoredRunDataError,
+    StoredRunError,
+    read_stored_run,
+)
 from station.verdict import VerdictTable, judge
 
 
 class ReprocessError(ValueError):
     """The run cannot be processed again; the message says why."""
+
+
+class NothingToReprocess(ReprocessError):
+    """The run has no (complete) raw data stored: nothing to process."""
 
 
 @dataclass(frozen=True)
@@ -39,8 +48,10 @@ def reprocess_run(db: Database, run_id: int, *, max_iterations: int | None = Non
     """Solve the run again from its stored raw data and judge it (the run is not changed)."""
     try:
         stored = read_stored_run(db, run_id)
-    except StoredRunError as e:
+    except StoredRunDataError as e:
         raise ReprocessError(str(e)) from e
+    except StoredRunError as e:
+        raise NothingToReprocess(str(e)) from e
     try:
         profile = profile_from_dict(stored.profile, f"run {run_id}'s stored profile")
     except ConfigError as e:
