@@ -15,13 +15,15 @@ MAX_ITERATIONS = 20
 MAX_TOLERANCE = 1000.0
 
 
-def check_reprocess_options(iterations: int, tolerance: float) -> None:
-    """Raise `Unprocessable` (422) naming the field unless both are usable."""
-    if not 1 <= iterations <= MAX_ITERATIONS:
+def check_reprocess_options(iterations: int | None, tolerance: float | None) -> None:
+    """Raise `Unprocessable` (422) naming the field unless both are usable (None: the
+    field was left blank, the run's profile decides)."""
+    if iterations is not None and not 1 <= iterations <= MAX_ITERATIONS:
         raise Unprocessable(
             f"Max. iterations must be a whole number from 1 to {MAX_ITERATIONS}, "
             f"got {iterations}.")
-    if not math.isfinite(tolerance) or not 0 < tolerance <= MAX_TOLERANCE:
+    if tolerance is not None and (not math.isfinite(tolerance)
+                                  or not 0 < tolerance <= MAX_TOLERANCE):
         raise Unprocessable(
             f"Tolerance must be a number above 0 and at most {MAX_TOLERANCE:g} "
             f"(ppm, urad, ug), got {tolerance}.")

@@ -38,20 +38,9 @@ from station.store import Database, open_database
 from station.store import users as store_users
 from station.store.tokens import create_token
 from tests.test_api_support import store_light_run
+from tests.users import PASSWORDS
 
-PASSWORDS = {"olga": "operator-pw", "erik": "engineer-pw", "ada": "admin-pw-1"}
-ROLES = {"olga": "operator", "erik": "engineer", "ada": "admin"}
 HUGE = "99999999999999999999"  # > 2**63 - 1
-
-
-@pytest.fixture(scope="module")
-def template_db(tmp_path_factory) -> Path:
-    """The three users, hashed once (argon2 costs a quarter of a second per password)."""
-    path = tmp_path_factory.mktemp("template") / "station.db"
-    with open_database(path) as database, database.write() as conn:
-        for name, pw in PASSWORDS.items():
-            store_users.create_user(conn, name, ROLES[name], pw)
-    return path
 
 
 @dataclass
@@ -102,17 +91,14 @@ def live_station(db: Database, db_path: Path, **settings: Any) -> Iterator[Live]
 
 
 @pytest.fixture
-def db_path(tmp_path, template_db) -> Path:
-    target = tmp_path / "station.db"
-    shutil.copyfile(template_db, target)
-    return target
+def db(users_db) -> Database:
+    """The three users' database (tests/conftest.py), copied for each test."""
+    return users_db
 
 
 @pytest.fixture
-def db(db_path) -> Iterator[Database]:
-    database = open_database(db_path)
-    yield database
-    database.close()
+def db_path(db) -> Path:
+    return Path(db.path)
 
 
 @pytest.fixture
@@ -428,11 +414,11 @@ def test_reprocess_options_are_checked_before_any_work(station, db):
 # -- row 7: database path containing '#' or '?' --------------------------------------
 
 
-def test_database_path_with_uri_characters_works(tmp_path, template_db):
+def test_database_path_with_uri_characters_works(tmp_path, users_template):
     parent = tmp_path / "line#2?bay=3%20"
     parent.mkdir()
     path = parent / "station#1?.db"
-    shutil.copyfile(template_db, path)
+    shutil.copyfile(users_template, path)
     with open_database(path) as database, live_station(database, path) as live, \
             logged_in(live, "ada") as c:
         assert c.get("/admin/users").status_code == 200
@@ -531,7 +517,7 @@ def test_admin_password_is_printed_only_when_generated(tmp_path, monkeypatch):
 # -- row 12: database files world-readable ----------------------------------------------
 
 
-def test_database_files_are_created_private(tmp_path, template_db):
+def test_database_files_are_created_private(tmp_path, users_template):
     old = os.umask(0o022)
     try:
         path = tmp_path / "new" / "station.db"
@@ -546,7 +532,7 @@ def test_database_files_are_created_private(tmp_path, template_db):
         assert set(files.values()) == {0o600}, {k: oct(v) for k, v in files.items()}
         # A database an older version left world-readable is tightened when opened.
         legacy = tmp_path / "legacy.db"
-        shutil.copyfile(template_db, legacy)
+        shutil.copyfile(users_template, legacy)
         legacy.chmod(0o644)
         open_database(legacy).close()
         assert stat.S_IMODE(legacy.stat().st_mode) == 0o600
