@@ -16,10 +16,11 @@ Unknown keys are errors too (a typo must not silently fall back to a default).
 from __future__ import annotations
 
 import hashlib
+import ipaddress
 import json
 import tomllib
-from collections.abc import Mapping
-from dataclasses import asdict, dataclass, field
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -30,6 +31,7 @@ from station.srt.sequences import SEQUENCES, Sequence, SequenceError
 _MISSING = object()
 REPO_ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_PROFILE = REPO_ROOT / "profiles" / "default.toml"
+IPNetwork = ipaddress.IPv4Network | ipaddress.IPv6Network
 AVERAGING_METHODS = ("mean", "average_of_averages")  # station.srt.measurements
 
 
@@ -192,20 +194,6 @@ class Profile:
 
     def sequence_keys(self) -> list[str]:
         return [f"s{i}" for i in range(len(self.sequences))]
-
-    def processing_options(self) -> Any:
-        """The station.srt.pipeline.ProcessingOptions this profile asks for: its averaging,
-        iterations and [processing] settings."""
-        from station.srt.measurements import MeasureOptions
-        from station.srt.pipeline import ProcessingOptions
-
-        pr = self.processing
-        return ProcessingOptions(
-            measure=MeasureOptions(averaging=self.averaging),  # type: ignore[arg-type]
-            max_iterations=self.iterations, g_sensitivity=pr.g_sensitivity,
-            gyro_bias=pr.gyro_bias,  # type: ignore[arg-type]
-            held_prior_sigma=dict(pr.held_prior_sigma), birge=pr.birge,
-        )
 
 
 @dataclass(frozen=True)
@@ -415,11 +403,14 @@ class StationConfig:
     mes_url: str | None
     web_host: str
     web_port: int
+    #: Reverse proxies whose X-Forwarded-For / Forwarded headers name the client.
+    web_trusted_proxies: tuple[str, ...] = ()
+    #: The browser reaches the station over https (a TLS reverse proxy): HSTS is sent.
+    web_behind_tls: bool = False
+    #: Cookies marked Secure (default: as `web_behind_tls`).
+    web_secure_cookies: bool = False
     source: str = ""
     body: dict[str, Any] = field(default_factory=dict, compare=False)
-
-    def site_dict(self) -> dict[str, Any]:
-        return asdict(self.site)
 
 
 def station_config_from_dict(data: Mapping[str, Any], source: str = "station config",
@@ -453,6 +444,20 @@ def station_config_from_dict(data: Mapping[str, Any], source: str = "station con
     web = root.table("web")
     host = web.string("host", "127.0.0.1")
     port = web.integer("port", 8000, min=1)
+    proxies = web.get("trusted_proxies", [])
+    if not isinstance(proxies, list) or not all(isinstance(p, str) for p in proxies):
+        raise web.error("trusted_proxies", 'an array of addresses, e.g. ["127.0.0.1"]', proxies)
+    try:
+        ip_networks(proxies)
+    except ValueError as e:
+        raise ConfigError(f"{source}: Config 'web.trusted_proxies': {e}.") from None
+    behind_tls = web.boolean("behind_tls", False)
+    secure_cookies = web.boolean("secure_cookies", behind_tls)
+    if behind_tls and not proxies:
+        raise ConfigError(
+            f"{source}: Config 'web.behind_tls' needs 'web.trusted_proxies': the address of "
+            "the TLS reverse proxy (e.g. [\"127.0.0.1\"]), or every client would appear as "
+            "the proxy and one client's failed logins would lock out all.")
     web.finish()
     root.finish()
     return StationConfig(
@@ -460,9 +465,23 @@ def station_config_from_dict(data: Mapping[str, Any], source: str = "station con
         database=db if db.is_absolute() else base / db,
         imu=imu, fixture=fixture,
         profile=profile if profile.is_absolute() else base / profile,
-        mes_url=mes_url, web_host=host, web_port=port, source=source,
+        mes_url=mes_url, web_host=host, web_port=port, web_trusted_proxies=tuple(proxies),
+        web_behind_tls=behind_tls, web_secure_cookies=secure_cookies, source=source,
         body=json.loads(json.dumps(dict(data))),
     )
+
+
+def ip_networks(entries: Iterable[str]) -> tuple[IPNetwork, ...]:
+    """`["127.0.0.1", "10.0.0.0/8", "::1"]` -> networks; ValueError names a bad entry."""
+    out = []
+    for entry in entries:
+        try:
+            out.append(ipaddress.ip_network(entry.strip(), strict=False))
+        except ValueError:
+            raise ValueError(
+                f"{entry!r} is not an IP address or network (e.g. 127.0.0.1 or 10.0.0.0/8)"
+            ) from None
+    return tuple(out)
 
 
 def _imu_settings(data: dict[str, Any], source: str) -> Any:

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from station.config import ConfigError, load_profile, profile_from_dict
+from station.runner.context import processing_options
 from station.srt.params import DEG_H_G, GROUP_OF
 
 
@@ -15,7 +16,7 @@ def _body() -> dict:
 
 def test_defaults_hold_an_unseen_parameter_within_the_profile_limits() -> None:
     p = load_profile()
-    opts = p.processing_options()
+    opts = processing_options(p)
     assert opts.g_sensitivity is False and opts.gyro_bias == "drift" and opts.birge is True
     assert opts.max_iterations == p.iterations
     assert opts.measure.averaging == p.averaging
@@ -30,7 +31,7 @@ def test_processing_settings_are_read() -> None:
     body["processing"].update({"g_sensitivity": True, "gyro_bias": "start_window",
                                "birge": False,
                                "held_prior": {"gyro_asym": 300.0, "gyro_gsens": 20.0}})
-    opts = profile_from_dict(body).processing_options()
+    opts = processing_options(profile_from_dict(body))
     assert opts.g_sensitivity and opts.gyro_bias == "start_window" and not opts.birge
     assert opts.held_prior_sigma["kyyy"] == pytest.approx(300e-6)
     assert opts.held_prior_sigma["gzz"] == pytest.approx(20.0 * DEG_H_G)

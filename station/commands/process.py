@@ -5,31 +5,19 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from dataclasses import replace
 from pathlib import Path
-from typing import Any
-
-import numpy as np
+from typing import TYPE_CHECKING, Any
 
 from station.cli import CommandError
-from station.config import ConfigError, load_profile
-from station.progress import Progress
-from station.recording import Recording, RecordingError, load_recording
-from station.srt.compensation import CoefficientSet
-from station.srt.measurements import MeasurementError
-from station.srt.params import GROUP_OF
-from station.srt.pipeline import ProcessingOptions, ProcessResult, SequenceData, process
-from station.srt.report import fit_line, noise_table, observability_lines, parameter_table
-from station.srt.solver import SolveError
+
+if TYPE_CHECKING:
+    from station.recording import Recording
+    from station.srt.pipeline import ProcessingOptions, ProcessResult, SequenceData
 
 
-def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser(
-        "process",
-        help="calibrate from a recording (.npz) offline",
-        description="Measure every sequence of a recording, solve and iterate; print the "
-        "24 SRT errors of the recorded data with their one-sigma uncertainty.",
-    )
+def register(p: argparse.ArgumentParser) -> None:
+    p.description = ("Measure every sequence of a recording, solve and iterate; print the "
+                     "24 SRT errors of the recorded data with their one-sigma uncertainty.")
     p.add_argument("recording", help="recording file (INTERFACES.md section 1)")
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     p.add_argument("--iterations", type=int, default=None, metavar="N",
@@ -55,8 +43,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="down measurement: g - |a| (default) or u_Dwn . a + g")
     p.add_argument("--gyro-bias", choices=("drift", "start_window", "none"), default=None,
                    help="drift (default): each sequence's gyro bias from its start window, "
-                   "changing linearly to its end window; start_window: constant over the "
-                   "sequence; none: trust the coefficients")
+                   "changing to its end window as both windows show; start_window: constant "
+                   "over the sequence; none: trust the coefficients")
     p.add_argument("--heading", choices=("orientation", "sequence"), default="orientation",
                    help="solve the azimuth of the earth-rate frame once per start orientation "
                    "(default) or per sequence (then the gyro bias defaults to start_window: "
@@ -71,6 +59,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def sequence_data(rec: Recording) -> list[SequenceData]:
     """The processing inputs of every sequence of a recording."""
+    from station.srt.pipeline import SequenceData
+
     return [
         SequenceData(s.key, s.spec, s.t, s.dtheta, s.dv, s.start_window_s, s.end_window_s,
                      s.rate_dps)
@@ -90,17 +80,22 @@ def _read_json(path: str, what: str) -> Any:
 def options_from_args(args: argparse.Namespace) -> ProcessingOptions:
     """The processing options: the profile's (with --profile) or the defaults, overridden by
     the options given on the command line."""
+    from dataclasses import replace
+
+    from station.config import ConfigError, load_profile
+    from station.runner.context import processing_options
+    from station.srt.pipeline import ProcessingOptions
+
     if args.iterations is not None and args.iterations < 1:
         raise CommandError("--iterations must be at least 1")
     base = ProcessingOptions()
     if getattr(args, "profile", None):
         try:
-            base = load_profile(args.profile).processing_options()
+            base = processing_options(load_profile(args.profile))
         except ConfigError as e:
             raise CommandError(str(e)) from None
     gyro_bias = args.gyro_bias or base.gyro_bias
-    heading = args.heading
-    if heading == "sequence" and args.gyro_bias is None:
+    if args.heading == "sequence" and args.gyro_bias is None:
         gyro_bias = "start_window"  # the drift model needs the azimuth per orientation
     try:
         return replace(
@@ -113,7 +108,7 @@ def options_from_args(args: argparse.Namespace) -> ProcessingOptions:
             max_iterations=args.iterations or (base.max_iterations if args.profile else 6),
             sensitivity=args.sensitivity,
             gyro_bias=gyro_bias,
-            heading=heading,
+            heading=args.heading,
             g_sensitivity=bool(args.g_sensitivity) or base.g_sensitivity,
             birge=base.birge and not args.no_birge,
         )
@@ -129,6 +124,16 @@ def result_json(result: ProcessResult) -> dict[str, Any]:
 
 
 def run(args: argparse.Namespace) -> int:
+    # Imported here, not at the top: `srt-station --help` and the other commands do not
+    # pay for numpy and the SRT pipeline.
+
+    from station.progress import Progress
+    from station.recording import RecordingError, load_recording
+    from station.srt.compensation import CoefficientSet
+    from station.srt.measurements import MeasurementError
+    from station.srt.pipeline import process
+    from station.srt.solver import SolveError
+
     try:
         rec = load_recording(args.recording)
     except RecordingError as e:
@@ -172,6 +177,11 @@ def run(args: argparse.Namespace) -> int:
 
 def _print_table(args: argparse.Namespace, rec: Recording, data: list[SequenceData],
                  result: ProcessResult, truth: dict[str, Any] | None) -> None:
+    import numpy as np
+
+    from station.srt.params import GROUP_OF
+    from station.srt.report import fit_line, noise_table, observability_lines, parameter_table
+
     print(f"recording {args.recording}: unit {rec.serial}, {len(data)} sequences, "
           f"{rec.sample_rate_hz:g} Hz, g = {rec.site.g:.6f} m/s^2")
     print(parameter_table(result.errors, result.sigma, truth))

@@ -20,8 +20,8 @@ from collections.abc import Sequence as SeqType
 from dataclasses import dataclass, field, replace
 
 import numpy as np
-from scipy.special import gammaincc
 
+from station.srt.chisquare import chi2_sf
 from station.srt.params import INDEX, N_PARAMS, PARAM_NAMES
 
 #: Order in which parameters are held fixed when the sequences cannot separate them:
@@ -80,8 +80,10 @@ def free_parameters(h: np.ndarray, tol: float = 1e-3) -> list[int]:
 
     The processing decides this structurally instead (`observability.structural`); this
     data-based form stays for callers of `solve`."""
-    free = list(range(N_PARAMS))
-    hn = h / np.where(np.linalg.norm(h, axis=0) > 0, np.linalg.norm(h, axis=0), 1.0)
+    norms = np.linalg.norm(h, axis=0)
+    # A column of rounding (1e-15 of the largest) is a parameter not seen at all.
+    free = [j for j in range(N_PARAMS) if norms[j] > 1e-12 * norms.max()]
+    hn = h / np.where(norms > 0, norms, 1.0)
 
     def rank(cols: list[int]) -> int:
         if not cols:
@@ -225,7 +227,7 @@ def solve_blocks(
     wres = wy - wh @ xa
     chi2 = float(wres @ wres)
     dof = m - nf
-    p = float(gammaincc(dof / 2.0, chi2 / 2.0)) if dof > 0 else 1.0  # chi-square sf
+    p = chi2_sf(chi2, dof) if dof > 0 else 1.0
     consistent = p >= alpha
     scale = 1.0
     if birge and not consistent and dof > 0:

@@ -6,27 +6,39 @@
     with db.read() as conn:                        # a read-only connection of its own
         rows = conn.execute("SELECT * FROM units").fetchall()
 
-Every call blocks the calling thread. Writes are small (one run row, one second of raw
-IMU data, one event) and take well under a millisecond to a few milliseconds on WAL with
-`synchronous=NORMAL`, so asyncio code calls them directly; long reads (exports, history
-pages) belong in `await asyncio.to_thread(...)`. The writer connection is shared by all
-threads and guarded by a lock, so writes from the event loop and from worker threads are
-serialised in this process; `BEGIN IMMEDIATE` plus `busy_timeout` serialise them against
-other processes (a second station process, `srt-station db upgrade`, a test).
+    await db.run_write(lambda conn: ...)           # from async code: the writer thread
+
+`write()` blocks the calling thread: it is for synchronous callers (CLI commands, web
+handlers that run in worker threads). Async code never writes on the event loop: it hands
+the write to the writer thread (`submit` / `run_write`, station.store.writer), which waits
+out another process's lock without stopping the loop. Both paths use the one writer
+connection under one lock, so writes in this process are serialised; `BEGIN IMMEDIATE`
+plus `busy_timeout` serialise them against other processes (a second station process,
+`srt-station db upgrade`, a test). Reads are short and never blocked by a writer (WAL);
+long reads (exports, history pages) belong in `await asyncio.to_thread(...)`.
 
 Timestamps are ISO-8601 UTC text, millisecond precision, `Z` suffix (see `utcnow`).
 """
 
 from __future__ import annotations
 
+import asyncio
+import concurrent.futures
+import contextlib
+import os
 import sqlite3
+import stat
 import threading
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from datetime import UTC, datetime
 from pathlib import Path
+from typing import Any, TypeVar
 
 from station.store import migrate
+from station.store.writer import PATIENCE_S, WaitFn, WriterThread
+
+T = TypeVar("T")
 
 # Long enough for a writer in another process to finish a one-second raw chunk or a
 # migration; short enough that a stuck process is reported instead of hanging the station.
@@ -46,12 +58,46 @@ def utcnow() -> str:
     return datetime.now(UTC).isoformat(timespec="milliseconds").replace("+00:00", "Z")
 
 
+def _readonly_uri(path: str) -> str:
+    """A `file:` URI of `path` for a read-only connection; `as_uri` percent-escapes the
+    characters a URI gives meaning to (`#`, `?`, `%`), which SQLite would otherwise take
+    as the end of the file name (and then open or create another file)."""
+    return Path(path).absolute().as_uri() + "?mode=ro"
+
+
+#: The database, its WAL and its shared-memory file hold password hashes, sessions and the
+#: audit log: readable by the station's own user only.
+FILE_MODE = 0o600
+
+
+def _create_private(path: str) -> None:
+    """Create the database file 0600 if it does not exist yet; SQLite gives the -wal and
+    -shm files the mode of the database file."""
+    if path == ":memory:" or os.path.exists(path):
+        return
+    with contextlib.suppress(FileExistsError):
+        os.close(os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, FILE_MODE))
+
+
+def _restrict(path: str) -> None:
+    """0600 for the database and its -wal/-shm, also when an older version of the station
+    created them world-readable (only files this user owns: another's are left alone)."""
+    if path == ":memory:":
+        return
+    for name in (path, path + "-wal", path + "-shm"):
+        with contextlib.suppress(FileNotFoundError, PermissionError):
+            st = os.stat(name)
+            if st.st_uid == os.getuid() and stat.S_IMODE(st.st_mode) != FILE_MODE:
+                os.chmod(name, FILE_MODE)
+
+
 def _connect(path: str, *, readonly: bool) -> sqlite3.Connection:
     if readonly:
         conn = sqlite3.connect(
-            f"file:{path}?mode=ro", uri=True, isolation_level=None, check_same_thread=False
+            _readonly_uri(path), uri=True, isolation_level=None, check_same_thread=False
         )
     else:
+        _create_private(path)
         conn = sqlite3.connect(path, isolation_level=None, check_same_thread=False)
     conn.row_factory = sqlite3.Row
     conn.execute(f"PRAGMA busy_timeout = {BUSY_TIMEOUT_MS}")
@@ -65,6 +111,7 @@ def _connect(path: str, *, readonly: bool) -> sqlite3.Connection:
         # NORMAL in WAL mode: a committed transaction survives a process crash (SIGKILL);
         # only an OS crash or power loss may lose the last transactions, never corrupt.
         conn.execute("PRAGMA synchronous = NORMAL")
+        _restrict(path)
     return conn
 
 
@@ -89,6 +136,7 @@ class Database:
         self._lock = threading.RLock()
         self._depth = 0
         self._closed = False
+        self._thread = WriterThread(self.path, self._write_once)
 
     # -- writes ---------------------------------------------------------------------
 
@@ -99,6 +147,29 @@ class Database:
         Nested use in the same thread joins the outer transaction (only the outermost
         commits). Blocks while another thread or process holds the write lock.
         """
+        with self._transaction(BUSY_TIMEOUT_MS) as conn:
+            yield conn
+
+    def _write_once(self, fn: Callable[[sqlite3.Connection], T], busy_ms: int) -> T:
+        """`fn(conn)` in one write transaction whose BEGIN waits at most `busy_ms` for
+        another process's lock (the writer thread's single try)."""
+        with self._transaction(busy_ms) as conn:
+            return fn(conn)
+
+    def submit(self, fn: Callable[[sqlite3.Connection], Any], *,
+               patience_s: float = PATIENCE_S,
+               on_wait: WaitFn | None = None) -> concurrent.futures.Future:
+        """Queue `fn(conn)` for the writer thread; never blocks (station.store.writer)."""
+        return self._thread.submit(fn, patience_s=patience_s, on_wait=on_wait)
+
+    async def run_write(self, fn: Callable[[sqlite3.Connection], T], *,
+                        patience_s: float = PATIENCE_S, on_wait: WaitFn | None = None) -> T:
+        """Await `fn(conn)` run by the writer thread: the event loop goes on meanwhile."""
+        return await asyncio.wrap_future(self.submit(fn, patience_s=patience_s,
+                                                     on_wait=on_wait))
+
+    @contextmanager
+    def _transaction(self, busy_ms: int) -> Iterator[sqlite3.Connection]:
         with self._lock:
             if self._closed:
                 raise SchemaError(f"database {self.path} is closed")
@@ -110,7 +181,14 @@ class Database:
                 finally:
                     self._depth -= 1
                 return
-            conn.execute("BEGIN IMMEDIATE")
+            if busy_ms != BUSY_TIMEOUT_MS:
+                conn.execute(f"PRAGMA busy_timeout = {int(busy_ms)}")
+                try:
+                    conn.execute("BEGIN IMMEDIATE")
+                finally:
+                    conn.execute(f"PRAGMA busy_timeout = {BUSY_TIMEOUT_MS}")
+            else:
+                conn.execute("BEGIN IMMEDIATE")
             self._depth = 1
             try:
                 yield conn
@@ -121,8 +199,6 @@ class Database:
                 raise
             self._depth = 0
             conn.execute("COMMIT")
-
-    transaction = write
 
     def execute(self, sql: str, params: tuple | dict = ()) -> int:
         """One write statement in its own transaction; returns `lastrowid`."""
@@ -178,6 +254,8 @@ class Database:
             return str(self._writer.execute("PRAGMA integrity_check").fetchone()[0])
 
     def close(self) -> None:
+        """Finish the writes already queued for the writer thread, then close."""
+        self._thread.close()
         with self._lock:
             if not self._closed:
                 self._closed = True

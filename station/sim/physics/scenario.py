@@ -248,12 +248,8 @@ def simulate_run(
             "fixture_imperfections": imperfections.as_dict(),
             "noise": noise.as_dict() if noise is not None else None,
             "quantization": quantization.as_dict() if quantization is not None else None,
-            "site": {
-                "latitude_deg": config.site.latitude_deg,
-                "height_m": config.site.height_m,
-                "fixture_heading_deg": config.site.fixture_heading_deg,
-                "gravity_mps2": config.site.g,
-            },
+            # The truth names the gravity the simulation used, surveyed or normal.
+            "site": replace(config.site, gravity_mps2=config.site.g).as_dict(),
             "sample_rate_hz": float(config.sample_rate_hz),
         }
     )
