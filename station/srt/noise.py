@@ -23,10 +23,10 @@ from __future__ import annotations
 
 from collections.abc import Sequence as SeqType
 from dataclasses import dataclass
+from itertools import combinations
 from typing import Any
 
 import numpy as np
-from scipy.optimize import nnls
 
 from station.srt.params import G0
 
@@ -135,9 +135,25 @@ def allan_deviation(segments: SeqType[np.ndarray], dt: float,
     fit = np.zeros((4, 3))
     for ax in range(3):
         w = np.sqrt(np.maximum(pairs, 1.0)) / np.maximum(avar[:, ax], 1e-300)
-        coef, _ = nnls(a * w[:, None], avar[:, ax] * w)
-        fit[:, ax] = np.sqrt(coef)
+        fit[:, ax] = np.sqrt(_nnls(a * w[:, None], avar[:, ax] * w))
     return AllanCurve(tau, np.sqrt(avar), pairs, fit)
+
+
+def _nnls(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """min |a x - b| with x >= 0, for the few columns of the model [25]: the optimum is the
+    unconstrained fit on its support, so the best fit with non-negative coefficients over
+    every subset of the columns is it (exact, and no scipy.optimize at start-up)."""
+    n = a.shape[1]
+    best, best_r = np.zeros(n), float(b @ b)
+    for k in range(1, n + 1):
+        for cols in combinations(range(n), k):
+            x, *_ = np.linalg.lstsq(a[:, cols], b, rcond=None)
+            if np.all(x >= 0):
+                r = float(np.sum((a[:, cols] @ x - b) ** 2))
+                if r < best_r:
+                    best, best_r = np.zeros(n), r
+                    best[list(cols)] = x
+    return best
 
 
 @dataclass(frozen=True)

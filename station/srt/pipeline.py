@@ -16,9 +16,9 @@ from dataclasses import dataclass, field, replace
 from typing import Any, Literal
 
 import numpy as np
-from scipy.special import gammaincc
 from threadpoolctl import threadpool_limits
 
+from station.srt.chisquare import chi2_sf
 from station.srt.compensation import CoefficientSet
 from station.srt.drift import drift_intensity
 from station.srt.earth import EARTH_RATE, Site
@@ -425,7 +425,7 @@ def _process(
     # The test of the data against the stated noise model, and by how much the sigmas grew
     # beyond what that model alone gives (extra variance and Birge scaling, eq. [22]).
     chi2 = model_chi2(sol, run, heading, meas)
-    p_value = float(gammaincc(sol.dof / 2.0, chi2 / 2.0)) if sol.dof > 0 else 1.0
+    p_value = chi2_sf(chi2, sol.dof) if sol.dof > 0 else 1.0
     plain = sol
     if run.srt_extra_var or run.z_extra_var or sol.sigma_scale != 1.0:
         plain = solve_measurements(meas, specs, g, options.alpha, options.sensitivity, heading,
@@ -509,7 +509,7 @@ def _g_sensitivity_evidence(meas: SeqType[SequenceMeasurement], drift_q: float,
     g_hat, *_ = np.linalg.lstsq(a, y, rcond=None)
     info = a.T @ a
     chi2 = float(g_hat @ info @ g_hat)
-    if float(gammaincc(4.5, chi2 / 2.0)) >= alpha:
+    if chi2_sf(chi2, 9) >= alpha:
         return ""
     worst = float(np.max(np.abs(g_hat))) / DEG_H_G
     if worst < G_SENSITIVITY_NOTICE_DEG_H_G:

@@ -16,8 +16,8 @@ from collections.abc import Sequence as SeqType
 from dataclasses import dataclass, replace
 
 import numpy as np
-from scipy.special import gammaincc
 
+from station.srt.chisquare import chi2_sf
 from station.srt.drift import drift_intensity
 from station.srt.measurements import SequenceMeasurement
 from station.srt.model import sequence_sensitivity
@@ -217,7 +217,7 @@ def extra_variance(blocks: SeqType[tuple[np.ndarray, np.ndarray]], dof: float,
     if not blocks or dof <= 0:
         return 0.0
     chi2 = _chi2_with(blocks, 0.0)
-    if float(gammaincc(dof / 2.0, chi2 / 2.0)) >= alpha:
+    if chi2_sf(chi2, dof) >= alpha:
         return 0.0
     hi = max(float(np.max([r @ r for r, _ in blocks])), 1e-300)
     lo = hi * 1e-30
