@@ -140,7 +140,12 @@ def _write(target: Any, rec: Recording) -> None:
 
 
 def save_recording(path: str | Path, rec: Recording) -> None:
-    """Write `rec` to `path` (np.savez_compressed; the name is used exactly as given)."""
+    """Write `rec` to `path` (np.savez_compressed; the name is used exactly as given).
+
+    Deterministic: numpy writes each entry with a fixed zip time stamp (1980-01-01) and the
+    meta JSON keeps its key order, so the same recording always gives the same bytes; the
+    fleet relies on it (a download must match the sha256 the station pushed), and
+    tests/test_recording_format.py holds numpy to it."""
     with open(path, "wb") as f:
         _write(f, rec)
 

@@ -102,6 +102,28 @@ def test_built_recording_bytes_round_trip_without_gravity():
     assert "gravity_mps2" not in meta["site"]
 
 
+def test_same_recording_gives_the_same_bytes_at_any_time(monkeypatch):
+    """The fleet stores a station's recording with its sha256 and serves it back: a second
+    export of the same run must be the same bytes. numpy 2 writes fixed zip entry times
+    (older versions wrote the clock's): this holds it to that."""
+    import time
+    import zipfile
+
+    rec = recording_from_bytes(_npz(_meta(), _arrays()))
+    monkeypatch.setattr(time, "time", lambda: 1.0e9)  # 2001
+    first = recording_to_bytes(rec)
+    monkeypatch.setattr(time, "time", lambda: 2.0e9)  # 2033
+    second = recording_to_bytes(rec)
+    assert first == second
+    # The same archive numpy writes: the same entries, deflated, and numpy reads it.
+    names = sorted(zipfile.ZipFile(io.BytesIO(first)).namelist())
+    assert names == sorted(zipfile.ZipFile(io.BytesIO(_npz(_meta(), _arrays()))).namelist())
+    assert all(i.compress_type == zipfile.ZIP_DEFLATED
+               for i in zipfile.ZipFile(io.BytesIO(first)).infolist())
+    with np.load(io.BytesIO(first)) as z:
+        np.testing.assert_array_equal(z["s1_dv"], _arrays()["s1_dv"])
+
+
 def _edit_meta(fn):
     def make():
         meta = _meta()
