@@ -1,0 +1,143 @@
+"""The fleet database: a psycopg connection pool on PostgreSQL, schema checked at open.
+
+    db = open_fleet("postgresql://fleet@db-host/fleet")   # applies pending migrations
+    with db.connection() as conn:                          # a pooled connection
+        with conn.transaction():
+            conn.execute(...)
+    db.close()
+
+Connections are UTC (`timestamptz` values come back as aware UTC datetimes) and name
+themselves `srt-fleet` in pg_stat_activity. Every function of this package takes a
+connection, so one transaction can span several of them.
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Iterator
+from contextlib import contextmanager
+from datetime import UTC, datetime
+
+import psycopg
+from psycopg_pool import ConnectionPool, PoolTimeout
+
+from fleet import migrate
+
+__all__ = ["FleetDatabase", "FleetDbError", "iso", "open_fleet", "parse_iso", "redact"]
+
+
+class FleetDbError(Exception):
+    """The fleet database cannot be reached or used; the message says what to do."""
+
+
+def redact(url: str) -> str:
+    """The URL without its password, for messages."""
+    return re.sub(r"(://[^:/@]+):[^@]*@", r"\1:***@", url)
+
+
+def check_url(url: str) -> str:
+    if not url.startswith(("postgresql://", "postgres://")):
+        raise FleetDbError(
+            f"fleet database {url!r} is not a PostgreSQL URL: give "
+            "postgresql://USER@HOST[:PORT]/DBNAME"
+        )
+    return url
+
+
+def iso(t: datetime | None) -> str | None:
+    """A timestamp in the station's text form: ISO-8601 UTC, milliseconds, `Z`."""
+    if t is None:
+        return None
+    return t.astimezone(UTC).isoformat(timespec="milliseconds").replace("+00:00", "Z")
+
+
+def parse_iso(text: str, what: str) -> datetime:
+    """The station's timestamp text as an aware datetime; ValueError naming `what`."""
+    try:
+        t = datetime.fromisoformat(text.replace("Z", "+00:00"))
+    except (TypeError, ValueError, AttributeError):
+        raise ValueError(f"{what} must be an ISO-8601 time, got {text!r}") from None
+    if t.tzinfo is None:
+        raise ValueError(f"{what} must carry a time zone (Z), got {text!r}")
+    return t
+
+
+def _configure(conn: psycopg.Connection) -> None:
+    conn.execute("SET TIME ZONE 'UTC'")
+    conn.execute("SET application_name = 'srt-fleet'")
+    conn.commit()
+
+
+class FleetDatabase:
+    """A pool of connections to one fleet database. Thread-safe."""
+
+    def __init__(self, url: str, *, min_size: int = 1, max_size: int = 10,
+                 timeout_s: float = 10.0) -> None:
+        self.url = check_url(url)
+        self.pool = ConnectionPool(
+            url, min_size=min_size, max_size=max_size, open=False, configure=_configure,
+            timeout=timeout_s, name="srt-fleet",
+            # A server restart or a dropped connection must not leave broken ones in use.
+            check=ConnectionPool.check_connection,
+        )
+        try:
+            self.pool.open(wait=True, timeout=timeout_s)
+        except PoolTimeout as e:
+            self.pool.close()
+            raise FleetDbError(
+                f"cannot connect to the fleet database {redact(url)} within {timeout_s:g} s: "
+                f"{_last_error(url)}"
+            ) from e
+
+    @contextmanager
+    def connection(self) -> Iterator[psycopg.Connection]:
+        try:
+            with self.pool.connection() as conn:
+                yield conn
+        except PoolTimeout as e:
+            raise FleetDbError(
+                f"no fleet database connection free within {self.pool.timeout:g} s "
+                f"({self.pool.max_size} in use): the database is overloaded or unreachable"
+            ) from e
+
+    def close(self) -> None:
+        self.pool.close()
+
+    def __enter__(self) -> FleetDatabase:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def _last_error(url: str) -> str:
+    """Why a direct connection fails (the pool only says it timed out)."""
+    try:
+        psycopg.connect(url, connect_timeout=5).close()
+    except psycopg.Error as e:
+        return str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+    return "the server answered too slowly"
+
+
+def open_fleet(url: str, *, max_size: int = 10, upgrade: bool = True) -> FleetDatabase:
+    """Connect and bring the schema up to date (`upgrade=False`: only check it)."""
+    db = FleetDatabase(url, max_size=max_size)
+    try:
+        with db.connection() as conn:
+            conn.autocommit = True
+            try:
+                if upgrade:
+                    migrate.apply(conn)
+                st = migrate.status(conn)
+                if st.newer_than_code or st.edited or st.pending:
+                    raise FleetDbError(f"fleet database {redact(url)}: {st.describe()}"
+                                       + ("; run `srt-station fleet db upgrade`"
+                                          if st.pending and not st.newer_than_code else ""))
+            except migrate.MigrationError as e:
+                raise FleetDbError(f"fleet database {redact(url)}: {e}") from e
+            finally:
+                conn.autocommit = False
+    except BaseException:
+        db.close()
+        raise
+    return db

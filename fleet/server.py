@@ -1,0 +1,272 @@
+"""The fleet server (`srt-station fleet serve`): stations push runs in, clients read them.
+
+    POST /ingest/v1/runs            a station's push (push token): multipart/form-data with
+                                    `record` (JSON), `profile` (JSON), `recording` (.npz,
+                                    optional) and `recording_sha256`; 201 stored, 200 already
+                                    stored (same content), 409 conflicting content, 403 a
+                                    run of another station
+    GET  /api/v1/runs               runs, keyset pages as on the station, plus `station`
+    GET  /api/v1/runs/{id}          a run's record (ETag)
+    GET  /api/v1/runs/{id}/recording  the recording, the very bytes the station pushed
+    GET  /api/v1/units/{serial}     one unit's runs from every station
+    GET  /api/v1/trends             one parameter across the fleet, by station/model/time
+    GET  /healthz                   the database answers
+
+Errors are problem+json (the station API's app.api.problems); reads need a `read` token,
+pushes a `push` token. Handlers call fleet.storage / fleet.ingest: no SQL here.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import base64
+import contextlib
+from collections.abc import Callable, Iterator
+from datetime import UTC, datetime
+from typing import Annotated, Any
+
+import psycopg
+import uvicorn
+from fastapi import APIRouter, Depends, FastAPI, Header, Path, Query, Request, Response
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from starlette.concurrency import run_in_threadpool
+from starlette.datastructures import UploadFile
+
+from app.api.cursor import Cursor, CursorError
+from app.api.problems import ApiProblem, ProblemRoute, not_found
+from fleet import ingest, storage
+from fleet.db import FleetDatabase, FleetDbError, parse_iso
+from fleet.tokens import FleetToken, authenticate
+from station import __version__
+from station.mes.records import record_etag
+
+MAX_LIMIT = 500
+DEFAULT_LIMIT = 50
+_RUN_ID = Path(ge=1, le=2**63 - 1, description="The fleet's run id.")
+_bearer = HTTPBearer(auto_error=False, scheme_name="FleetToken",
+                     description="`Authorization: Bearer <token>` from "
+                                 "`srt-station fleet token create NAME --scope push|read`.")
+
+
+def _unauthorized(detail: str) -> ApiProblem:
+    return ApiProblem(401, "unauthorized", "Unauthorized", detail,
+                      headers={"WWW-Authenticate": 'Bearer realm="srt-fleet"'})
+
+
+def _aware(value: datetime | None, name: str) -> datetime | None:
+    if value is not None and (value.tzinfo is None or value.utcoffset() is None):
+        raise ApiProblem(422, "invalid-request", "Invalid request",
+                         f"{name} must carry a time zone, e.g. 2026-12-13T19:00:00Z")
+    return value
+
+
+def create_fleet_app(db: FleetDatabase) -> FastAPI:
+    app = FastAPI(title="SRT fleet server", version=__version__,
+                  openapi_url="/api/v1/openapi.json", docs_url=None, redoc_url=None)
+
+    @contextlib.contextmanager
+    def connection() -> Iterator[psycopg.Connection]:
+        try:
+            with db.connection() as conn:
+                yield conn
+        except (FleetDbError, psycopg.OperationalError) as e:
+            raise ApiProblem(503, "database-unavailable", "Fleet database unavailable",
+                             f"{str(e).strip()}; retry later", headers={"Retry-After": "5"}
+                             ) from e
+
+    def token(credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
+              ) -> FleetToken:
+        if credentials is None:
+            raise _unauthorized("a fleet token is required: send `Authorization: Bearer "
+                                "<token>`")
+        with connection() as conn:
+            found = authenticate(conn, credentials.credentials)
+        if found is None:
+            raise _unauthorized("the fleet token is wrong or revoked: ask the fleet's "
+                                "admin for a valid one")
+        return found
+
+    def scoped(scope: str, doing: str) -> Callable[..., FleetToken]:
+        # Dependencies local to this factory go in defaults: FastAPI resolves string
+        # annotations in the module's globals, where these closures do not exist.
+        def check(t: FleetToken = Depends(token)) -> FleetToken:  # noqa: B008
+            if t.scope != scope:
+                raise ApiProblem(403, "wrong-scope", "Forbidden",
+                                 f"token {t.name!r} has scope {t.scope!r}; {doing} needs a "
+                                 f"{scope!r} token")
+            return t
+        return check
+
+    push_token = scoped("push", "pushing runs")
+    read_token = scoped("read", "reading the fleet's history")
+
+    # -- ingest -------------------------------------------------------------------------
+
+    pushes = APIRouter(route_class=ProblemRoute, tags=["ingest"])
+
+    def store(station: str, parts: dict[str, bytes | None], sha: str | None,
+              key: str | None) -> ingest.IngestResult:
+        record = parts["record"]
+        if record is None:
+            raise ingest.IngestError("the push has no `record` part (the run's record)")
+        pushed = ingest.parse_push(record, parts["profile"], parts["recording"], sha)
+        with connection() as conn:
+            return ingest.store_run(conn, station, pushed, key)
+
+    @pushes.post("/runs", status_code=201, summary="Push one ended run (station)")
+    async def push_run(
+        request: Request, response: Response,
+        t: FleetToken = Depends(push_token),  # noqa: B008
+        idempotency_key: Annotated[str | None, Header(max_length=200)] = None,
+    ) -> dict[str, Any]:
+        if not request.headers.get("content-type", "").startswith("multipart/form-data"):
+            raise ApiProblem(415, "unsupported-media-type", "Unsupported media type",
+                             "a push is multipart/form-data with parts record, profile and "
+                             "recording (what `srt-station push` sends)")
+        async with request.form(max_files=3, max_fields=3) as form:
+            parts: dict[str, bytes | None] = {}
+            for name in ("record", "profile", "recording"):
+                v = form.get(name)
+                parts[name] = (await v.read() if isinstance(v, UploadFile)
+                               else v.encode() if isinstance(v, str) else None)
+            sha = form.get("recording_sha256")
+        try:
+            result = await run_in_threadpool(store, t.name, parts,
+                                             sha if isinstance(sha, str) else None,
+                                             idempotency_key)
+        except ingest.IngestError as e:
+            raise ApiProblem(e.status, e.kind, "Push refused", str(e)) from e
+        response.status_code = 201 if result.created else 200
+        return result.as_dict()
+
+    # -- reads --------------------------------------------------------------------------
+
+    api = APIRouter(route_class=ProblemRoute, tags=["fleet"],
+                    dependencies=[Depends(read_token)])
+
+    @api.get("/runs", summary="List runs of every station")
+    def get_runs(
+        since: Annotated[datetime | None, Query()] = None,
+        until: Annotated[datetime | None, Query()] = None,
+        outcome: Annotated[str | None, Query(pattern="^(PASS|FAIL|ABORTED)$")] = None,
+        serial: Annotated[str | None, Query(min_length=1, max_length=64)] = None,
+        station: Annotated[str | None, Query(min_length=1, max_length=200)] = None,
+        cursor: Annotated[str | None, Query(max_length=512, pattern=r"^[A-Za-z0-9_-]+$")
+                          ] = None,
+        limit: Annotated[int, Query(ge=1, le=MAX_LIMIT)] = DEFAULT_LIMIT,
+    ) -> dict[str, Any]:
+        direction: storage.Direction = "asc" if since is not None else "desc"
+        after = None
+        if cursor is not None:
+            try:
+                c = Cursor.decode(cursor)
+                after = (parse_iso(c.started_at, "cursor"), c.run_id)
+            except (CursorError, ValueError) as e:
+                raise ApiProblem(400, "bad-cursor", "Bad cursor", str(e)) from e
+            if c.direction != direction:
+                raise ApiProblem(400, "bad-cursor", "Bad cursor",
+                                 "the cursor belongs to a listing "
+                                 + ("with" if c.direction == "asc" else "without")
+                                 + " `since`: repeat the filters of the first page")
+        flt = storage.RunFilter(since=_aware(since, "since"), until=_aware(until, "until"),
+                                outcome=outcome, serial=serial, station=station)
+        with connection() as conn:
+            runs = storage.list_runs(conn, flt, direction=direction, after=after,
+                                     limit=limit + 1)
+        more = len(runs) > limit
+        runs = runs[:limit]
+        next_cursor = None
+        if runs and (more or direction == "asc"):
+            last = runs[-1].as_dict()
+            next_cursor = Cursor(last["started_at"], last["id"], direction).encode()
+        elif not runs and direction == "asc" and cursor is not None:
+            next_cursor = cursor
+        return {"runs": [r.as_dict() for r in runs], "next_cursor": next_cursor,
+                "limit": limit}
+
+    @api.get("/runs/{run_id}", summary="A run's full record, as its station pushed it")
+    def get_run(run_id: Annotated[int, _RUN_ID], response: Response,
+                if_none_match: Annotated[str | None, Header()] = None) -> Any:
+        with connection() as conn:
+            found = storage.run_record(conn, run_id)
+        if found is None:
+            raise not_found(f"there is no run {run_id} in the fleet")
+        record = found.as_dict()
+        etag = record_etag(record)
+        if if_none_match is not None:
+            tags = {t.strip().removeprefix("W/") for t in if_none_match.split(",")}
+            if etag in tags or "*" in tags:
+                return Response(status_code=304, headers={"ETag": etag})
+        response.headers["ETag"] = etag
+        return record
+
+    @api.get("/runs/{run_id}/recording", response_class=Response,
+             summary="A run's recording: the bytes its station pushed")
+    def get_recording(run_id: Annotated[int, _RUN_ID]) -> Response:
+        with connection() as conn:
+            rec = storage.recording(conn, run_id)
+            exists = rec is not None or storage.run_exists(conn, run_id)
+        if rec is None:
+            raise not_found(f"run {run_id} has no recording in the fleet" if exists
+                            else f"there is no run {run_id} in the fleet")
+        digest = base64.b64encode(bytes.fromhex(rec.sha256)).decode()
+        return Response(rec.data, media_type="application/octet-stream", headers={
+            "ETag": f'"{rec.sha256}"', "Repr-Digest": f"sha-256=:{digest}:",
+            "Content-Disposition": f'attachment; filename="fleet-run-{run_id}.npz"'})
+
+    @api.get("/units/{serial}", summary="A unit's history, merged across stations")
+    def get_unit(serial: Annotated[str, Path(min_length=1, max_length=64)]) -> dict[str, Any]:
+        with connection() as conn:
+            history = storage.unit_history(conn, serial)
+        if history is None:
+            raise not_found(f"there is no unit with serial {serial!r} in the fleet")
+        return history.as_dict()
+
+    @api.get("/trends", summary="One parameter across the fleet, by station/model and time")
+    def get_trend(
+        param: Annotated[str, Query(min_length=1, max_length=32)],
+        by: Annotated[str, Query(pattern="^(station|model|fleet)$")] = "fleet",
+        bucket: Annotated[str, Query(pattern="^(day|week|month)$")] = "week",
+        since: Annotated[datetime | None, Query()] = None,
+        until: Annotated[datetime | None, Query()] = None,
+        model: Annotated[str | None, Query(max_length=200)] = None,
+        station: Annotated[str | None, Query(max_length=200)] = None,
+    ) -> dict[str, Any]:
+        with connection() as conn:
+            tr = storage.trend(conn, param, by=by, bucket=bucket,  # type: ignore[arg-type]
+                               since=_aware(since, "since"), until=_aware(until, "until"),
+                               model=model, station=station)
+        return {"param": tr.param, "by": tr.by, "bucket": tr.bucket, "n_runs": tr.n_runs,
+                "series": [{"group": s.group, "points": [
+                    {"start": p.start.astimezone(UTC).isoformat().replace("+00:00", "Z"),
+                     "n": p.n, "mean": p.mean, "std": p.std, "min": p.min, "max": p.max,
+                     "mean_sigma": p.mean_sigma} for p in s.points]} for s in tr.series]}
+
+    app.include_router(pushes, prefix="/ingest/v1")
+    app.include_router(api, prefix="/api/v1")
+
+    @app.get("/healthz", include_in_schema=False)
+    def healthz() -> dict[str, str]:
+        with connection() as conn:
+            conn.execute("SELECT 1")
+        return {"status": "ok"}
+
+    return app
+
+
+def serve_fleet(db: FleetDatabase, host: str, port: int,
+                on_ready: Callable[[int], None] | None = None) -> None:
+    """Serve until SIGINT/SIGTERM; `on_ready(port)` once listening (`port=0` picks one)."""
+    config = uvicorn.Config(create_fleet_app(db), host=host, port=port, log_level="warning",
+                            access_log=False, lifespan="off")
+    server = uvicorn.Server(config)
+
+    async def main() -> None:
+        task = asyncio.create_task(server.serve())
+        while not server.started and not task.done():
+            await asyncio.sleep(0.02)
+        if server.started and on_ready is not None:
+            on_ready(int(server.servers[0].sockets[0].getsockname()[1]))
+        await task
+
+    asyncio.run(main())

@@ -1,0 +1,283 @@
+"""Reads of the fleet's history, with typed results: the one place that queries them.
+
+    list_runs(conn, RunFilter(serial="SN-1"), direction="desc", after=None, limit=50)
+    run_record(conn, run_id)            # the record as the station pushed it, fleet ids
+    recording(conn, run_id)             # the pushed .npz bytes and their sha256
+    unit_history(conn, serial)          # every station's runs of one unit, merged
+    trend(conn, "kxx", by="station", bucket="week")   # one parameter across the fleet
+
+Route handlers (and, later, the engineer pages over the same storage interface as the
+station's SQLite) call these and never write SQL. Each query is shaped for an index of
+migrations/fleet/0001 (keyset pages on (started_at, id), a unit's runs, the index-only
+trend index), so pages cost the same with a million runs as with ten.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from datetime import datetime
+from typing import Any, Literal
+
+import psycopg
+from psycopg import sql
+
+from fleet.db import iso
+
+Direction = Literal["desc", "asc"]
+GroupBy = Literal["station", "model", "fleet"]
+Bucket = Literal["day", "week", "month"]
+BUCKETS: tuple[Bucket, ...] = ("day", "week", "month")
+GROUPS: tuple[GroupBy, ...] = ("station", "model", "fleet")
+
+
+@dataclass(frozen=True)
+class RunFilter:
+    since: datetime | None = None  # started_at >= since
+    until: datetime | None = None  # started_at < until
+    outcome: str | None = None
+    serial: str | None = None
+    station: str | None = None
+
+
+@dataclass(frozen=True)
+class RunSummary:
+    """A run in a listing. `id` is the fleet's; `station_run_id` the station's own."""
+
+    id: int
+    station: str
+    station_run_id: int
+    serial: str
+    model: str | None
+    operator: str
+    status: str
+    outcome: str
+    started_at: datetime
+    ended_at: datetime | None
+    profile_name: str
+    profile_version: int | None
+    software_version: str
+
+    def as_dict(self) -> dict[str, Any]:
+        """The station API's run summary (same fields and forms) plus `station_run_id`."""
+        return {
+            "id": self.id, "serial": self.serial, "model": self.model,
+            "station": self.station, "station_run_id": self.station_run_id,
+            "operator": self.operator, "status": self.status, "outcome": self.outcome,
+            "started_at": iso(self.started_at), "ended_at": iso(self.ended_at),
+            "profile": {"name": self.profile_name, "version": self.profile_version},
+            "software_version": self.software_version,
+        }
+
+
+_SUMMARY = sql.SQL(
+    "r.id, s.name, r.station_run_id, u.serial, r.model, r.operator, r.status, r.outcome, "
+    "r.started_at, r.ended_at, r.profile_name, r.profile_version, r.software_version")
+_FROM = sql.SQL("FROM runs r JOIN units u ON u.id = r.unit_id "
+                "JOIN stations s ON s.id = r.station_id")
+
+
+def _summary(row: tuple) -> RunSummary:
+    return RunSummary(*row)
+
+
+def list_runs(conn: psycopg.Connection, flt: RunFilter, *, direction: Direction,
+              after: tuple[datetime, int] | None, limit: int) -> list[RunSummary]:
+    """Up to `limit` runs in keyset order strictly after `after` = (started_at, id):
+    `desc` newest first, `asc` oldest first."""
+    where: list[sql.Composable] = []
+    params: list[Any] = []
+    if flt.serial is not None:
+        # A unit's runs through runs_unit: the serial's id first, not a join filter.
+        where.append(sql.SQL("r.unit_id = (SELECT id FROM units WHERE serial = %s)"))
+        params.append(flt.serial)
+    if flt.station is not None:
+        where.append(sql.SQL("r.station_id = (SELECT id FROM stations WHERE name = %s)"))
+        params.append(flt.station)
+    if flt.since is not None:
+        where.append(sql.SQL("r.started_at >= %s"))
+        params.append(flt.since)
+    if flt.until is not None:
+        where.append(sql.SQL("r.started_at < %s"))
+        params.append(flt.until)
+    if flt.outcome is not None:
+        where.append(sql.SQL("r.outcome = %s"))
+        params.append(flt.outcome)
+    if after is not None:
+        where.append(sql.SQL("(r.started_at, r.id) {} (%s, %s)").format(
+            sql.SQL("<" if direction == "desc" else ">")))
+        params.extend(after)
+    order = sql.SQL("DESC" if direction == "desc" else "ASC")
+    query = sql.SQL("SELECT {} {} {} ORDER BY r.started_at {}, r.id {} LIMIT %s").format(
+        _SUMMARY, _FROM,
+        sql.SQL("WHERE ") + sql.SQL(" AND ").join(where) if where else sql.SQL(""),
+        order, order)
+    params.append(limit)
+    return [_summary(r) for r in conn.execute(query, params).fetchall()]
+
+
+@dataclass(frozen=True)
+class RunRecord:
+    """A run's full record as its station pushed it, with the fleet's id and the station
+    the fleet recorded (the push token's NAME); the station's own id is `station_run_id`."""
+
+    summary: RunSummary
+    record: dict[str, Any]
+    profile: dict[str, Any] | None
+    recording_sha256: str | None
+    received_at: datetime
+
+    def as_dict(self) -> dict[str, Any]:
+        return {**self.record, "id": self.summary.id, "station": self.summary.station,
+                "station_run_id": self.summary.station_run_id}
+
+
+def run_record(conn: psycopg.Connection, run_id: int) -> RunRecord | None:
+    row = conn.execute(
+        sql.SQL("SELECT {}, r.record::text, p.body, r.recording_sha256, r.received_at {} "
+                "LEFT JOIN profiles p ON p.sha256 = r.profile_sha256 WHERE r.id = %s"
+                ).format(_SUMMARY, _FROM), (run_id,)).fetchone()
+    if row is None:
+        return None
+    return RunRecord(_summary(row[:13]), json.loads(row[13]), row[14], row[15], row[16])
+
+
+@dataclass(frozen=True)
+class StoredRecording:
+    run_id: int
+    sha256: str
+    data: bytes
+
+
+def recording(conn: psycopg.Connection, run_id: int) -> StoredRecording | None:
+    row = conn.execute("SELECT sha256, data FROM recordings WHERE run_id = %s",
+                       (run_id,)).fetchone()
+    return None if row is None else StoredRecording(run_id, row[0], bytes(row[1]))
+
+
+def run_exists(conn: psycopg.Connection, run_id: int) -> bool:
+    return conn.execute("SELECT 1 FROM runs WHERE id = %s", (run_id,)).fetchone() is not None
+
+
+@dataclass(frozen=True)
+class UnitHistory:
+    """One unit across the fleet: every station's runs, newest first, and the coefficient
+    set now in force (the newest run whose set passed its limits, whichever station)."""
+
+    serial: str
+    model: str | None
+    created_at: datetime
+    runs: list[RunSummary]
+    current_coefficient_set: dict[str, Any] | None
+    current_run_id: int | None
+
+    @property
+    def stations(self) -> list[str]:
+        return sorted({r.station for r in self.runs})
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"serial": self.serial, "model": self.model, "created_at": iso(self.created_at),
+                "runs": [r.as_dict() for r in self.runs], "stations": self.stations,
+                "current_coefficient_set": self.current_coefficient_set,
+                "current_run_id": self.current_run_id}
+
+
+def unit_history(conn: psycopg.Connection, serial: str) -> UnitHistory | None:
+    unit = conn.execute("SELECT id, serial, model, created_at FROM units WHERE serial = %s",
+                        (serial,)).fetchone()
+    if unit is None:
+        return None
+    runs = [_summary(r) for r in conn.execute(
+        sql.SQL("SELECT {} {} WHERE r.unit_id = %s ORDER BY r.started_at DESC, r.id DESC"
+                ).format(_SUMMARY, _FROM), (unit[0],)).fetchall()]
+    current = conn.execute(
+        "SELECT id, record -> 'coefficient_set' FROM runs WHERE unit_id = %s AND passed "
+        "ORDER BY started_at DESC, id DESC LIMIT 1", (unit[0],)).fetchone()
+    return UnitHistory(unit[1], unit[2], unit[3], runs,
+                       None if current is None else current[1],
+                       None if current is None else int(current[0]))
+
+
+# -- trends ------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class TrendPoint:
+    """One time bucket of one group: statistics of the parameter's values (SI)."""
+
+    start: datetime
+    n: int
+    mean: float | None
+    std: float | None  # sample standard deviation; None for a single value
+    min: float | None
+    max: float | None
+    mean_sigma: float | None  # the runs' own mean reported sigma
+
+
+@dataclass(frozen=True)
+class TrendSeries:
+    group: str  # a station name, a model, or "fleet"
+    points: list[TrendPoint]
+
+
+@dataclass(frozen=True)
+class Trend:
+    param: str
+    by: GroupBy
+    bucket: Bucket
+    series: list[TrendSeries]
+
+    @property
+    def n_runs(self) -> int:
+        return sum(p.n for s in self.series for p in s.points)
+
+
+_BUCKET_SQL = {"day": "1 day", "week": "7 days", "month": "month"}
+
+
+def trend(conn: psycopg.Connection, param: str, *, by: GroupBy = "fleet",
+          bucket: Bucket = "week", since: datetime | None = None,
+          until: datetime | None = None, model: str | None = None,
+          station: str | None = None, set_id: int = 0) -> Trend:
+    """One parameter of the stations' own coefficient sets across the fleet, per time
+    bucket (weeks start on Mondays, UTC) and per station, model or the whole fleet."""
+    if bucket not in BUCKETS:
+        raise ValueError(f"bucket must be one of {', '.join(BUCKETS)}, got {bucket!r}")
+    if by not in GROUPS:
+        raise ValueError(f"by must be one of {', '.join(GROUPS)}, got {by!r}")
+    start = (sql.SQL("date_trunc('month', p.started_at)") if bucket == "month" else
+             sql.SQL("date_bin({}::interval, p.started_at, '2001-01-01')").format(
+                 sql.Literal(_BUCKET_SQL[bucket])))
+    group = {"station": sql.SQL("p.station_id"), "model": sql.SQL("coalesce(p.model, '')"),
+             "fleet": sql.SQL("''")}[by]
+    where = [sql.SQL("p.param = %s"), sql.SQL("p.set_id = %s")]
+    params: list[Any] = [param, set_id]
+    if since is not None:
+        where.append(sql.SQL("p.started_at >= %s"))
+        params.append(since)
+    if until is not None:
+        where.append(sql.SQL("p.started_at < %s"))
+        params.append(until)
+    if model is not None:
+        where.append(sql.SQL("p.model = %s"))
+        params.append(model)
+    if station is not None:
+        where.append(sql.SQL("p.station_id = (SELECT id FROM stations WHERE name = %s)"))
+        params.append(station)
+    query = sql.SQL(
+        "SELECT {g} AS grp, {b} AS bucket, count(p.value), avg(p.value), stddev_samp(p.value), "
+        "min(p.value), max(p.value), avg(p.sigma) FROM run_parameters p WHERE {w} "
+        "GROUP BY grp, bucket ORDER BY grp, bucket").format(
+            g=group, b=start, w=sql.SQL(" AND ").join(where))
+    rows = conn.execute(query, params).fetchall()
+    names: dict[Any, str] = {}
+    if by == "station":
+        names = dict(conn.execute("SELECT id, name FROM stations").fetchall())
+    series: dict[str, list[TrendPoint]] = {}
+    for grp, start_t, n, mean, std, lo, hi, msig in rows:
+        if by == "station":
+            label = names.get(grp, str(grp))
+        else:
+            label = "fleet" if by == "fleet" else (grp or "(no model)")
+        series.setdefault(label, []).append(TrendPoint(start_t, int(n), mean, std, lo, hi, msig))
+    return Trend(param, by, bucket, [TrendSeries(g, pts) for g, pts in sorted(series.items())])
