@@ -26,6 +26,7 @@ COMMAND_MODULES = (
     "station.commands.serve",
     "station.commands.user",
     "station.commands.token",
+    "station.commands.push",
     "station.commands.fleet",
 )
 

@@ -361,6 +361,8 @@ class StationConfig:
     mes_url: str | None
     web_host: str
     web_port: int
+    fleet_url: str | None = None  # the fleet server this station pushes its runs to
+    fleet_token: str | None = None  # its push token (`srt-station fleet token create`)
     source: str = ""
     body: dict[str, Any] = field(default_factory=dict, compare=False)
 
@@ -396,6 +398,17 @@ def station_config_from_dict(data: Mapping[str, Any], source: str = "station con
     if mes_url is not None and not mes_url.startswith(("http://", "https://")):
         raise mes.error("url", "an http:// or https:// URL", mes_url)
     mes.finish()
+    fleet = root.table("fleet")
+    fleet_url = fleet.opt_string("url")
+    fleet_token = fleet.opt_string("token")
+    if fleet_url is not None and not fleet_url.startswith(("http://", "https://")):
+        raise fleet.error("url", "an http:// or https:// URL", fleet_url)
+    if (fleet_url is None) != (fleet_token is None):
+        raise ConfigError(
+            f"{source}: Config 'fleet.url' and 'fleet.token' go together: the token is the "
+            "station's push token (`srt-station fleet token create NAME --scope push` on the "
+            "fleet).")
+    fleet.finish()
     web = root.table("web")
     host = web.string("host", "127.0.0.1")
     port = web.integer("port", 8000, min=1)
@@ -406,9 +419,18 @@ def station_config_from_dict(data: Mapping[str, Any], source: str = "station con
         database=db if db.is_absolute() else base / db,
         imu=imu, fixture=fixture,
         profile=profile if profile.is_absolute() else base / profile,
-        mes_url=mes_url, web_host=host, web_port=port, source=source,
-        body=json.loads(json.dumps(dict(data))),
+        mes_url=mes_url, web_host=host, web_port=port, fleet_url=fleet_url,
+        fleet_token=fleet_token, source=source, body=_without_secrets(data),
     )
+
+
+def _without_secrets(data: Mapping[str, Any]) -> dict[str, Any]:
+    """The config as recorded with each run (its hash): the fleet token is a credential,
+    not configuration; rotating it must not change the runs' configuration version."""
+    body = json.loads(json.dumps(dict(data)))
+    if isinstance(body.get("fleet"), dict):
+        body["fleet"].pop("token", None)
+    return body
 
 
 def _imu_settings(data: dict[str, Any], source: str) -> Any:

@@ -124,8 +124,22 @@ class PgCluster:
     def initialised(self) -> bool:
         return (self.data / "PG_VERSION").is_file()
 
+    def _check_reachable(self) -> None:
+        """As root, the server's account must be able to walk down to the cluster."""
+        if self.account is None:
+            return
+        for d in self.root.resolve().parents:
+            st = d.stat()
+            if not (st.st_mode & 0o001 or (st.st_uid == self.account.pw_uid
+                                           and st.st_mode & 0o100)):
+                raise RuntimeError(
+                    f"the PostgreSQL server runs as {self.account.pw_name!r} and cannot enter "
+                    f"{d} (mode {oct(st.st_mode & 0o777)}): put the cluster under a folder "
+                    "others may traverse, such as one made by tempfile.mkdtemp() in /tmp")
+
     def init(self) -> None:
         self.root.mkdir(parents=True, exist_ok=True)
+        self._check_reachable()
         self._own(self.root)
         self._run("initdb", "-D", str(self.data), "-U", USER, "--auth=trust", "-E", "UTF8",
                   "--no-locale", "--no-instructions")

@@ -124,11 +124,15 @@ def _serve(args: argparse.Namespace) -> int:
         print("Stop with Ctrl-C.", flush=True)
 
     async def main() -> None:
-        # Results go to the MES from the outbox while the station serves ([mes] url).
+        # Results go to the MES and runs to the fleet from the outbox while the station
+        # serves ([mes] url, [fleet] url and token).
+        from station.mes.fleet import fleet_push
         from station.mes.push import outbox_push
 
         try:
-            async with outbox_push(db, config.mes_url if config else None):
+            async with (outbox_push(db, config.mes_url if config else None),
+                        fleet_push(db, config.fleet_url if config else None,
+                                   config.fleet_token if config else None)):
                 await serve_station(settings, db, make_station, host=host, port=port,
                                     on_ready=ready)
         finally:

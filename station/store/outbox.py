@@ -1,10 +1,13 @@
-"""Queries of the outbox: results waiting for, or done with, delivery to the MES.
+"""Queries of the outbox: results waiting for, or done with, delivery to the MES or the fleet.
 
 The runner inserts a row in the transaction that finishes a run (`status 'pending'`); the
 push task (station.mes.push) delivers it and records the outcome here, so that delivery
 state survives restarts and admins can see it. A row is `delivered` once the MES answered
 2xx, `failed` when the MES refused it for good (a 4xx other than 408/429), and otherwise
 stays `pending` with `next_attempt_at` pushed back.
+
+Each row has a `destination` (migration 0005): `mes` (what the runner queues) or `fleet`
+(station.mes.fleet queues one per ended run). Each pusher reads and marks only its own.
 """
 
 from __future__ import annotations
@@ -18,9 +21,10 @@ from typing import Any
 from station.store.db import Database, utcnow
 
 STATUSES = ("pending", "delivered", "failed")
+DESTINATIONS = ("mes", "fleet")
 _COLUMNS = (
     "id, run_id, payload, idempotency_key, status, attempts, next_attempt_at, last_error, "
-    "created_at, delivered_at"
+    "created_at, delivered_at, destination"
 )
 
 
@@ -36,6 +40,7 @@ class OutboxRow:
     last_error: str | None
     created_at: str
     delivered_at: str | None
+    destination: str = "mes"
 
     @classmethod
     def from_row(cls, r: sqlite3.Row) -> OutboxRow:
@@ -44,7 +49,7 @@ class OutboxRow:
             idempotency_key=str(r["idempotency_key"]), status=str(r["status"]),
             attempts=int(r["attempts"]), next_attempt_at=str(r["next_attempt_at"]),
             last_error=r["last_error"], created_at=str(r["created_at"]),
-            delivered_at=r["delivered_at"],
+            delivered_at=r["delivered_at"], destination=str(r["destination"]),
         )
 
 
@@ -62,7 +67,7 @@ class DeliveryState:
 
 def enqueue(
     conn: sqlite3.Connection, run_id: int | None, payload: dict[str, Any],
-    key: str | None = None,
+    key: str | None = None, destination: str = "mes",
 ) -> str:
     """Add a result to deliver, on the caller's write transaction (the one that finishes
     the run, so a finished run always has its row); returns the idempotency key.
@@ -71,29 +76,33 @@ def enqueue(
     run_id)` read on the same connection. The key is unique per result, so the MES can
     recognise a re-delivery after a lost response or a station restart.
     """
+    if destination not in DESTINATIONS:
+        raise ValueError(f"outbox destination must be one of {DESTINATIONS}, got {destination!r}")
     key = key or f"run-{run_id}-{uuid.uuid4().hex}"
     conn.execute(
-        "INSERT INTO outbox (run_id, payload, idempotency_key, next_attempt_at, created_at) "
-        "VALUES (?, ?, ?, ?, ?)",
+        "INSERT INTO outbox (run_id, payload, idempotency_key, next_attempt_at, created_at, "
+        "destination) VALUES (?, ?, ?, ?, ?, ?)",
         (run_id, json.dumps(payload, allow_nan=False, separators=(",", ":")), key,
-         utcnow(), utcnow()),
+         utcnow(), utcnow(), destination),
     )
     return key
 
 
-def due(db: Database, now: str | None = None, limit: int = 20) -> list[OutboxRow]:
-    """Pending rows whose next attempt is due, oldest first."""
+def due(db: Database, now: str | None = None, limit: int = 20,
+        destination: str = "mes") -> list[OutboxRow]:
+    """Pending rows of `destination` whose next attempt is due, oldest first."""
     rows = db.query(
-        f"SELECT {_COLUMNS} FROM outbox WHERE status = 'pending' AND next_attempt_at <= ? "
-        "ORDER BY next_attempt_at, id LIMIT ?",
-        (now or utcnow(), limit),
+        f"SELECT {_COLUMNS} FROM outbox WHERE destination = ? AND status = 'pending' "
+        "AND next_attempt_at <= ? ORDER BY next_attempt_at, id LIMIT ?",
+        (destination, now or utcnow(), limit),
     )
     return [OutboxRow.from_row(r) for r in rows]
 
 
-def next_attempt_at(db: Database) -> str | None:
-    """When the earliest pending row is due (None: nothing pending)."""
-    row = db.query_one("SELECT min(next_attempt_at) FROM outbox WHERE status = 'pending'")
+def next_attempt_at(db: Database, destination: str = "mes") -> str | None:
+    """When the earliest pending row of `destination` is due (None: nothing pending)."""
+    row = db.query_one("SELECT min(next_attempt_at) FROM outbox WHERE destination = ? "
+                       "AND status = 'pending'", (destination,))
     return None if row is None else row[0]
 
 
