@@ -74,6 +74,14 @@ class FleetDatabase:
     def __init__(self, url: str, *, min_size: int = 1, max_size: int = 10,
                  timeout_s: float = 10.0) -> None:
         self.url = check_url(url)
+        # One direct connection first: a wrong URL, a missing database or a server that is
+        # down fails at once with PostgreSQL's own reason (the pool would only time out).
+        try:
+            psycopg.connect(url, connect_timeout=max(1, int(timeout_s))).close()
+        except psycopg.Error as e:
+            reason = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+            raise FleetDbError(
+                f"cannot connect to the fleet database {redact(url)}: {reason}") from e
         self.pool = ConnectionPool(
             url, min_size=min_size, max_size=max_size, open=False, configure=_configure,
             timeout=timeout_s, name="srt-fleet",
@@ -85,8 +93,7 @@ class FleetDatabase:
         except PoolTimeout as e:
             self.pool.close()
             raise FleetDbError(
-                f"cannot connect to the fleet database {redact(url)} within {timeout_s:g} s: "
-                f"{_last_error(url)}"
+                f"cannot connect to the fleet database {redact(url)} within {timeout_s:g} s"
             ) from e
 
     @contextmanager
@@ -108,15 +115,6 @@ class FleetDatabase:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
-
-
-def _last_error(url: str) -> str:
-    """Why a direct connection fails (the pool only says it timed out)."""
-    try:
-        psycopg.connect(url, connect_timeout=5).close()
-    except psycopg.Error as e:
-        return str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-    return "the server answered too slowly"
 
 
 def open_fleet(url: str, *, max_size: int = 10, upgrade: bool = True) -> FleetDatabase:

@@ -1,1 +1,59 @@
-"""Shared test fixtures."""
+"""Shared test fixtures.
+
+PostgreSQL (the fleet tests): one throwaway cluster per test session, started only when a
+test asks for it (initdb + pg_ctl in a temporary folder, loopback, a free port; see
+tests/pgcluster.py), a migrated template database, and a fresh copy of it per test.
+"""
+
+from __future__ import annotations
+
+import itertools
+import shutil
+import tempfile
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+_db_numbers = itertools.count(1)
+
+
+@pytest.fixture(scope="session")
+def pg_cluster() -> Iterator:
+    from tests.pgcluster import PgCluster, PgUnavailable
+
+    # mkdtemp in /tmp, not pytest's tmp_path: as root the server runs as `postgres`, which
+    # cannot enter pytest's private (0700) folders.
+    root = Path(tempfile.mkdtemp(prefix="srt-pg-"))
+    try:
+        cluster = PgCluster(root)
+    except PgUnavailable as e:
+        shutil.rmtree(root, ignore_errors=True)
+        pytest.fail(str(e))
+    cluster.start()
+    try:
+        yield cluster
+    finally:
+        cluster.stop()
+        shutil.rmtree(root, ignore_errors=True)
+
+
+@pytest.fixture(scope="session")
+def fleet_template(pg_cluster) -> str:
+    """A database with the fleet schema applied, copied for each test."""
+    from fleet.db import open_fleet
+
+    url = pg_cluster.create_database("fleet_template")
+    open_fleet(url, max_size=1).close()
+    return "fleet_template"
+
+
+@pytest.fixture
+def fleet_url(pg_cluster, fleet_template) -> Iterator[str]:
+    """The URL of a fresh, migrated fleet database of this test's own."""
+    name = f"fleet_test_{next(_db_numbers)}"
+    url = pg_cluster.create_database(name, template=fleet_template)
+    try:
+        yield url
+    finally:
+        pg_cluster.drop_database(name)
