@@ -1,14 +1,20 @@
-"""Helpers of the fleet tests: records, a fleet server process, fleet tokens."""
+"""Helpers of the fleet tests: records, tokens, a fleet server process, copies of stored
+runs, and a TCP relay that cuts an exchange where a crash would."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
+import socket
+import sqlite3
 import subprocess
 import sys
+import threading
 import time
 from datetime import UTC, datetime, timedelta
+from pathlib import Path
 from typing import Any
 
 import httpx
@@ -52,11 +58,23 @@ def record_bytes(rec: dict[str, Any]) -> bytes:
 
 
 def create_token(url: str, name: str, scope: str) -> str:
+    """A fleet token, made in this process (the CLI's own test runs it as a command)."""
+    import psycopg
+
+    from fleet import tokens
+
+    with psycopg.connect(url) as conn:
+        _, secret = tokens.create_token(conn, name, scope)
+    return secret
+
+
+def cli_token(url: str, name: str, scope: str) -> dict[str, Any]:
+    """`srt-station fleet token create NAME --scope S --json` as a user runs it."""
     p = subprocess.run([*CLI, "fleet", "token", "create", name, "--scope", scope,
                         "--database", url, "--json"], capture_output=True, text=True,
                        timeout=60)
     assert p.returncode == 0, p.stderr
-    return json.loads(p.stdout)["token"]
+    return json.loads(p.stdout)
 
 
 class FleetProcess:
@@ -113,3 +131,127 @@ class FleetProcess:
 
     def __exit__(self, *exc: object) -> None:
         self.stop()
+
+
+def clone_run(db_path: str | Path, run_id: int, serial: str) -> int:
+    """A copy of stored run `run_id` (raw data, sequences, coefficient sets) as a run of
+    unit `serial`, in the same station database: more real runs without calibrating each."""
+    con = sqlite3.connect(db_path, isolation_level=None)
+    try:
+        con.execute("BEGIN IMMEDIATE")
+
+        def copy(table: str, where: str, args: tuple, replace: dict[str, Any]) -> int:
+            cols = [r[1] for r in con.execute(f"PRAGMA table_info({table})") if r[1] != "id"]
+            select = ", ".join("?" if c in replace else f'"{c}"' for c in cols)
+            values = [replace[c] for c in cols if c in replace]
+            quoted = ", ".join(f'"{c}"' for c in cols)
+            cur = con.execute(f"INSERT INTO {table} ({quoted}) SELECT {select} FROM {table} "
+                              f"WHERE {where} ORDER BY id", (*values, *args))
+            return int(cur.lastrowid)
+
+        model = con.execute("SELECT u.model FROM runs r JOIN units u ON u.id = r.unit_id "
+                            "WHERE r.id = ?", (run_id,)).fetchone()[0]
+        unit_id = int(con.execute("INSERT INTO units (serial, model) VALUES (?, ?)",
+                                  (serial, model)).lastrowid)
+        new = copy("runs", "id = ?", (run_id,), {"unit_id": unit_id})
+        copy("sequence_results", "run_id = ?", (run_id,), {"run_id": new})
+        copy("raw_chunks", "run_id = ?", (run_id,), {"run_id": new})
+        copy("coefficient_sets", "run_id = ?", (run_id,), {"run_id": new, "unit_id": unit_id})
+        con.execute("COMMIT")
+        return new
+    finally:
+        con.close()
+
+
+class Relay:
+    """A TCP relay on loopback in front of a server, which can stop the first exchange at a
+    chosen moment, as a crash would:
+
+    - `cut_request_after=N`: forward only the first N bytes the client sends, then hold;
+    - `hold_response=True`: forward the whole request, but hold the server's answer (the
+      server has done its work; the client has not heard of it).
+
+    `reached` is set at that moment. `release()` closes every relayed connection; later
+    connections are relayed whole.
+    """
+
+    def __init__(self, target_port: int, *, cut_request_after: int | None = None,
+                 hold_response: bool = False) -> None:
+        self.target_port = target_port
+        self.cut_request_after = cut_request_after
+        self.hold_response = hold_response
+        self.reached = threading.Event()
+        self._armed = cut_request_after is not None or hold_response
+        self._socks: list[socket.socket] = []
+        self._lock = threading.Lock()
+        self._listener = socket.create_server(("127.0.0.1", 0))
+        self.port = int(self._listener.getsockname()[1])
+        threading.Thread(target=self._accept, daemon=True).start()
+
+    @property
+    def url(self) -> str:
+        return f"http://127.0.0.1:{self.port}"
+
+    def _accept(self) -> None:
+        while True:
+            try:
+                client, _ = self._listener.accept()
+            except OSError:
+                return
+            try:
+                upstream = socket.create_connection(("127.0.0.1", self.target_port), 5)
+            except OSError:
+                client.close()
+                continue
+            with self._lock:
+                armed, self._armed = self._armed, False
+                self._socks += [client, upstream]
+            threading.Thread(target=self._pump, args=(client, upstream, armed, True),
+                             daemon=True).start()
+            threading.Thread(target=self._pump, args=(upstream, client, armed, False),
+                             daemon=True).start()
+
+    def _pump(self, src: socket.socket, dst: socket.socket, armed: bool,
+              request: bool) -> None:
+        sent = 0
+        holding = False
+        while True:
+            try:
+                data = src.recv(65536)
+            except OSError:
+                return
+            if not data:
+                with contextlib.suppress(OSError):
+                    dst.shutdown(socket.SHUT_WR)
+                return
+            if holding:
+                continue
+            if armed and request and self.cut_request_after is not None:
+                room = self.cut_request_after - sent
+                if len(data) >= room:
+                    with contextlib.suppress(OSError):
+                        dst.sendall(data[:max(room, 0)])
+                    holding = True
+                    self.reached.set()
+                    continue
+            if armed and not request and self.hold_response:
+                holding = True
+                self.reached.set()
+                continue
+            try:
+                dst.sendall(data)
+            except OSError:
+                return
+            sent += len(data)
+
+    def release(self) -> None:
+        with self._lock:
+            socks, self._socks = self._socks, []
+        for s in socks:
+            with contextlib.suppress(OSError):
+                s.shutdown(socket.SHUT_RDWR)
+            s.close()
+
+    def close(self) -> None:
+        self.release()
+        self._listener.close()
