@@ -10,7 +10,9 @@ the NAME of the push token, never what the record claims:
   station, a second `push`): nothing is stored, and the answer is success;
 - the same key with other content: refused (`IngestConflict`), nothing changes.
 
-Content is the sha256 of the record's canonical JSON plus the recording's sha256.
+Content is the record and the recording: the same bytes (sha256, the fast path of every
+re-delivery, whose payload the station's outbox keeps as it was queued), or a record that
+differs only in its JSON formatting (compared in canonical form).
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ import psycopg
 from psycopg.types.json import Jsonb
 
 from fleet.db import parse_iso
+from fleet.parameters import Parameter, store_parameters
 from station.recording import RecordingError, recording_from_bytes
 
 #: Largest recording the fleet takes (PostgreSQL's bytea holds up to 1 GiB).
@@ -54,16 +57,6 @@ class IngestConflict(IngestError):
 def canonical_sha256(doc: Any) -> str:
     text = json.dumps(doc, sort_keys=True, separators=(",", ":"), allow_nan=False)
     return hashlib.sha256(text.encode("utf-8")).hexdigest()
-
-
-@dataclass(frozen=True)
-class Parameter:
-    """One estimated parameter of the station's coefficient set (SI units)."""
-
-    name: str
-    value: float | None
-    sigma: float | None
-    verdict: str | None
 
 
 @dataclass(frozen=True)
@@ -131,9 +124,13 @@ def _parameters(record: dict[str, Any]) -> tuple[bool | None, tuple[Parameter, .
     if not isinstance(cset, dict) or not isinstance(cset.get("parameters"), list):
         raise IngestError("record field 'coefficient_set' must hold a 'parameters' list")
     out = []
+    seen: set[str] = set()
     for p in cset["parameters"]:
         if not isinstance(p, dict) or not isinstance(p.get("name"), str):
             raise IngestError("each coefficient_set parameter needs a 'name'")
+        if p["name"] in seen:
+            raise IngestError(f"coefficient_set parameter {p['name']!r} is given twice")
+        seen.add(p["name"])
         verdict = p.get("verdict")
         out.append(Parameter(p["name"], _number(p.get("value")), _number(p.get("sigma")),
                              verdict if isinstance(verdict, str) else None))
@@ -188,7 +185,8 @@ def parse_push(record_bytes: bytes, profile_bytes: bytes | None = None,
     if recording is not None:
         rec_sha = _check_recording(recording, recording_sha256, serial, run_id)
     return PushedRun(
-        record=record, record_text=record_text, record_sha256=canonical_sha256(record),
+        record=record, record_text=record_text,
+        record_sha256=hashlib.sha256(record_bytes).hexdigest(),
         station_run_id=run_id, serial=serial,
         model=model if isinstance(model, str) and model else None,
         status=status, outcome=outcome, operator=_field(record, "operator", str),
@@ -224,11 +222,18 @@ def _check_recording(data: bytes, claimed: str | None, serial: str, run_id: int)
     return sha
 
 
-def _same_content(existing: tuple[str, str | None], pushed: PushedRun, station: str) -> None:
-    rec_sha, recording_sha = existing
-    if rec_sha == pushed.record_sha256 and recording_sha == pushed.recording_sha256:
+def _check_same(conn: psycopg.Connection, run_id: int, pushed: PushedRun,
+                station: str) -> None:
+    """Nothing if run `run_id` (stored) has the content of `pushed`; else IngestConflict."""
+    rec_sha, recording_sha, text = conn.execute(
+        "SELECT record_sha256, recording_sha256, CASE WHEN record_sha256 = %s THEN NULL "
+        "ELSE record::text END FROM runs WHERE id = %s",
+        (pushed.record_sha256, run_id)).fetchone()
+    same_record = rec_sha == pushed.record_sha256 or (
+        canonical_sha256(json.loads(text)) == canonical_sha256(pushed.record))
+    if same_record and recording_sha == pushed.recording_sha256:
         return
-    what = "record" if rec_sha != pushed.record_sha256 else "recording"
+    what = "record" if not same_record else "recording"
     raise IngestConflict(
         f"station {station!r} already pushed its run {pushed.station_run_id} with another "
         f"{what}; the fleet keeps the first and refuses the change (was this station's "
@@ -248,11 +253,10 @@ def store_run(conn: psycopg.Connection, station: str, pushed: PushedRun,
             "INSERT INTO stations (name, last_push_at) VALUES (%s, now()) ON CONFLICT (name) "
             "DO UPDATE SET last_push_at = now() RETURNING id", (station,)).fetchone()[0]
         found = conn.execute(
-            "SELECT id, record_sha256, recording_sha256 FROM runs "
-            "WHERE station_id = %s AND station_run_id = %s",
+            "SELECT id FROM runs WHERE station_id = %s AND station_run_id = %s",
             (station_id, pushed.station_run_id)).fetchone()
         if found is not None:
-            _same_content((found[1], found[2]), pushed, station)
+            _check_same(conn, int(found[0]), pushed, station)
             return IngestResult(int(found[0]), station, pushed.station_run_id, False)
         unit_id = conn.execute(
             "INSERT INTO units (serial, model) VALUES (%s, %s) ON CONFLICT (serial) DO UPDATE "
@@ -281,21 +285,12 @@ def store_run(conn: psycopg.Connection, station: str, pushed: PushedRun,
             # The same run, pushed twice at once (a retry while the first try was still in
             # flight): the other transaction stored it first.
             found = conn.execute(
-                "SELECT id, record_sha256, recording_sha256 FROM runs "
-                "WHERE station_id = %s AND station_run_id = %s",
+                "SELECT id FROM runs WHERE station_id = %s AND station_run_id = %s",
                 (station_id, pushed.station_run_id)).fetchone()
-            _same_content((found[1], found[2]), pushed, station)
+            _check_same(conn, int(found[0]), pushed, station)
             return IngestResult(int(found[0]), station, pushed.station_run_id, False)
         run_id = int(row[0])
-        if pushed.parameters:
-            ps = pushed.parameters
-            conn.execute(
-                "INSERT INTO run_parameters (run_id, param, started_at, station_id, unit_id, "
-                "model, value, sigma, verdict) SELECT %s, p, %s, %s, %s, %s, v, s, d "
-                "FROM unnest(%s::text[], %s::float8[], %s::float8[], %s::text[]) AS t(p, v, s, d)",
-                (run_id, pushed.started_at, station_id, unit_id, pushed.model,
-                 [p.name for p in ps], [p.value for p in ps], [p.sigma for p in ps],
-                 [p.verdict for p in ps]))
+        store_parameters(conn, run_id, pushed.parameters)
         if pushed.recording is not None:
             conn.execute(
                 "INSERT INTO recordings (run_id, sha256, size, data) VALUES (%s, %s, %s, %s)",

@@ -24,6 +24,8 @@ from typing import Any
 import psycopg
 from psycopg.types.json import Jsonb
 
+from fleet.parameters import Parameter, store_parameters
+
 DEFAULT_LEASE_S = 60.0
 DEFAULT_MAX_ATTEMPTS = 3
 
@@ -73,7 +75,7 @@ class JobResult:
     passed: bool | None
     result: dict[str, Any]
     software_version: str
-    parameters: list[tuple[str, float | None, float | None, str | None]]  # name, v, s, verdict
+    parameters: list[Parameter]
 
 
 def queue_batch(conn: psycopg.Connection, *, model: str | None, since: datetime | None,
@@ -166,15 +168,8 @@ def complete(conn: psycopg.Connection, job: Job, result: JobResult) -> int | Non
             (job.run_id, job.id, Jsonb(result.values), Jsonb(result.errors),
              Jsonb(result.sigma), Jsonb(result.verdicts), result.passed, Jsonb(result.result),
              result.software_version)).fetchone()[0]
-        if result.parameters:
-            names, values, sigmas, verdicts = zip(*result.parameters, strict=True)
-            conn.execute(
-                "INSERT INTO run_parameters (run_id, set_id, param, started_at, station_id, "
-                "unit_id, model, value, sigma, verdict) SELECT r.id, %s, p, r.started_at, "
-                "r.station_id, r.unit_id, r.model, v, s, d FROM runs r, "
-                "unnest(%s::text[], %s::float8[], %s::float8[], %s::text[]) AS t(p, v, s, d) "
-                "WHERE r.id = %s",
-                (set_id, list(names), list(values), list(sigmas), list(verdicts), job.run_id))
+        store_parameters(conn, job.run_id, result.parameters, set_id=int(set_id),
+                         source=job.batch_id)
     return int(set_id)
 
 

@@ -15,8 +15,9 @@ trend index), so pages cost the same with a million runs as with ten.
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass
-from datetime import datetime
+from datetime import UTC, datetime
 from typing import Any, Literal
 
 import psycopg
@@ -232,52 +233,83 @@ class Trend:
         return sum(p.n for s in self.series for p in s.points)
 
 
-_BUCKET_SQL = {"day": "1 day", "week": "7 days", "month": "month"}
+_BUCKETS_SQL = {"day": sql.SQL("d.day"),
+                "week": sql.SQL("d.day - ((extract(isodow FROM d.day))::int - 1)"),
+                "month": sql.SQL("date_trunc('month', d.day)::date")}
+_GROUPS_SQL = {"station": sql.SQL("d.station_id::text"), "model": sql.SQL("d.model"),
+               "fleet": sql.SQL("''")}
 
 
 def trend(conn: psycopg.Connection, param: str, *, by: GroupBy = "fleet",
           bucket: Bucket = "week", since: datetime | None = None,
           until: datetime | None = None, model: str | None = None,
-          station: str | None = None, set_id: int = 0) -> Trend:
-    """One parameter of the stations' own coefficient sets across the fleet, per time
-    bucket (weeks start on Mondays, UTC) and per station, model or the whole fleet."""
+          station: str | None = None, batch: int | None = None) -> Trend:
+    """One parameter across the fleet per time bucket (UTC days; weeks from Monday) and
+    per station, model or the whole fleet: the stations' own coefficient sets, or those
+    of re-processing `batch`. Reads the daily sums (trend_daily), not the runs, so it
+    costs the same for a year of runs as for a week. `since`/`until` are taken to whole
+    UTC days (the day of `since` included, the day of `until` not)."""
     if bucket not in BUCKETS:
         raise ValueError(f"bucket must be one of {', '.join(BUCKETS)}, got {bucket!r}")
     if by not in GROUPS:
         raise ValueError(f"by must be one of {', '.join(GROUPS)}, got {by!r}")
-    start = (sql.SQL("date_trunc('month', p.started_at)") if bucket == "month" else
-             sql.SQL("date_bin({}::interval, p.started_at, '2001-01-01')").format(
-                 sql.Literal(_BUCKET_SQL[bucket])))
-    group = {"station": sql.SQL("p.station_id"), "model": sql.SQL("coalesce(p.model, '')"),
-             "fleet": sql.SQL("''")}[by]
-    where = [sql.SQL("p.param = %s"), sql.SQL("p.set_id = %s")]
-    params: list[Any] = [param, set_id]
+    where = [sql.SQL("d.param = %s"), sql.SQL("d.source = %s")]
+    params: list[Any] = [param, batch or 0]
     if since is not None:
-        where.append(sql.SQL("p.started_at >= %s"))
+        where.append(sql.SQL("d.day >= (%s AT TIME ZONE 'UTC')::date"))
         params.append(since)
     if until is not None:
-        where.append(sql.SQL("p.started_at < %s"))
+        where.append(sql.SQL("d.day < (%s AT TIME ZONE 'UTC')::date"))
         params.append(until)
     if model is not None:
-        where.append(sql.SQL("p.model = %s"))
+        where.append(sql.SQL("d.model = %s"))
         params.append(model)
     if station is not None:
-        where.append(sql.SQL("p.station_id = (SELECT id FROM stations WHERE name = %s)"))
+        where.append(sql.SQL("d.station_id = (SELECT id FROM stations WHERE name = %s)"))
         params.append(station)
     query = sql.SQL(
-        "SELECT {g} AS grp, {b} AS bucket, count(p.value), avg(p.value), stddev_samp(p.value), "
-        "min(p.value), max(p.value), avg(p.sigma) FROM run_parameters p WHERE {w} "
+        "SELECT {g} AS grp, {b} AS bucket, sum(d.n), sum(d.sum), sum(d.sumsq), min(d.min), "
+        "max(d.max), sum(d.n_sigma), sum(d.sum_sigma) FROM trend_daily d WHERE {w} "
         "GROUP BY grp, bucket ORDER BY grp, bucket").format(
-            g=group, b=start, w=sql.SQL(" AND ").join(where))
+            g=_GROUPS_SQL[by], b=_BUCKETS_SQL[bucket], w=sql.SQL(" AND ").join(where))
     rows = conn.execute(query, params).fetchall()
-    names: dict[Any, str] = {}
+    names: dict[str, str] = {}
     if by == "station":
-        names = dict(conn.execute("SELECT id, name FROM stations").fetchall())
+        names = {str(i): n for i, n in conn.execute("SELECT id, name FROM stations")}
     series: dict[str, list[TrendPoint]] = {}
-    for grp, start_t, n, mean, std, lo, hi, msig in rows:
-        if by == "station":
-            label = names.get(grp, str(grp))
-        else:
-            label = "fleet" if by == "fleet" else (grp or "(no model)")
-        series.setdefault(label, []).append(TrendPoint(start_t, int(n), mean, std, lo, hi, msig))
+    for grp, day, n, total, total_sq, lo, hi, n_sigma, sum_sigma in rows:
+        n = int(n)
+        mean = total / n
+        # Sums of squares lose digits when the mean is far larger than the spread; the
+        # errors trended here are centred near zero, where this is exact to ~1e-15.
+        std = math.sqrt(max(0.0, (total_sq - total * total / n) / (n - 1))) if n > 1 else None
+        label = (names.get(grp, grp) if by == "station" else
+                 "fleet" if by == "fleet" else (grp or "(no model)"))
+        start = datetime(day.year, day.month, day.day, tzinfo=UTC)
+        series.setdefault(label, []).append(TrendPoint(
+            start, n, mean, std, lo, hi, sum_sigma / n_sigma if n_sigma else None))
     return Trend(param, by, bucket, [TrendSeries(g, pts) for g, pts in sorted(series.items())])
+
+
+@dataclass(frozen=True)
+class SeriesPoint:
+    """One run's value of a parameter (SI), for a unit's series."""
+
+    run_id: int
+    station: str
+    started_at: datetime
+    outcome: str
+    value: float | None
+    sigma: float | None
+
+
+def unit_series(conn: psycopg.Connection, serial: str, param: str, set_id: int = 0
+                ) -> list[SeriesPoint]:
+    """A unit's value of `param` run by run, oldest first, from every station."""
+    rows = conn.execute(
+        "SELECT r.id, s.name, r.started_at, r.outcome, p.value, p.sigma FROM runs r "
+        "JOIN stations s ON s.id = r.station_id JOIN run_parameters p ON p.run_id = r.id "
+        "AND p.set_id = %s AND p.param = %s "
+        "WHERE r.unit_id = (SELECT id FROM units WHERE serial = %s) "
+        "ORDER BY r.started_at, r.id", (set_id, param, serial)).fetchall()
+    return [SeriesPoint(*r) for r in rows]

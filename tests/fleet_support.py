@@ -29,6 +29,26 @@ def stamp(t: datetime) -> str:
     return t.astimezone(UTC).isoformat(timespec="milliseconds").replace("+00:00", "Z")
 
 
+async def calibrate_sim(db: Any, station: str, serial: str, seed: int = 3) -> int:
+    """One real calibration by `station` on the simulator: Table 1 with short windows, a
+    PASS in about 9 s of wall time. Returns the run id."""
+    from station.config import load_profile, profile_with
+    from station.runner.sim import build_sim_station
+
+    profile = profile_with(load_profile(), **{"windows.length_s": 2.0,
+                                              "motion.settle_s": 0.5})
+    service = await build_sim_station(db, profile, grade="navigation", seed=seed, speed=50.0,
+                                      sample_rate_hz=200.0, station_name=station)
+    await service.start()
+    try:
+        run_id = await service.start_run(serial, "alice")
+        outcome = await service.wait(run_id)
+    finally:
+        await service.stop()
+    assert outcome.outcome == "PASS", outcome.reasons
+    return run_id
+
+
 def record(run_id: int, serial: str, station: str | None, started: datetime, *,
            outcome: str = "PASS", model: str = "IMU-A", operator: str = "alice",
            values: dict[str, float] | None = None) -> dict[str, Any]:

@@ -17,34 +17,15 @@ import httpx
 import psycopg
 import pytest
 
-from station.config import load_profile, profile_with
 from station.store import open_database
 from station.store.tokens import create_token as station_token
-from tests.fleet_support import CLI, FleetProcess, Relay, clone_run, create_token
+from tests.fleet_support import CLI, FleetProcess, Relay, calibrate_sim, clone_run, create_token
 from tests.pgcluster import free_port
 from tests.test_api_support import api_server
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(240)]
 
 SERIAL = "SN-TWIN"
-
-
-async def _calibrate(db, station: str, serial: str) -> int:
-    from station.runner.sim import build_sim_station
-
-    # Table 1 with short windows: a real PASS in about 9 s of wall time.
-    profile = profile_with(load_profile(), **{"windows.length_s": 2.0,
-                                              "motion.settle_s": 0.5})
-    service = await build_sim_station(db, profile, grade="navigation", seed=3, speed=50.0,
-                                      sample_rate_hz=200.0, station_name=station)
-    await service.start()
-    try:
-        run_id = await service.start_run(serial, "alice")
-        outcome = await service.wait(run_id)
-    finally:
-        await service.stop()
-    assert outcome.outcome == "PASS", outcome.reasons
-    return run_id
 
 
 @pytest.fixture(scope="session")
@@ -56,7 +37,7 @@ def twin_stations(tmp_path_factory) -> dict[str, Path]:
         path = root / f"{name}.db"
         db = open_database(path)
         try:
-            asyncio.run(_calibrate(db, name, SERIAL))
+            asyncio.run(calibrate_sim(db, name, SERIAL))
         finally:
             db.close()
         out[name] = path

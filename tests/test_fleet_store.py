@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import json
 import shutil
 import threading
 from datetime import timedelta
@@ -105,11 +106,20 @@ def test_a_repeated_push_stores_nothing_twice_and_a_changed_one_is_refused(fleet
     other = push(fleet, "line-2", {**rec, "station": "line-2"})
     assert other.created and other.run_id != first.run_id
     with fleet.connection() as conn:
-        n_runs, n_params = conn.execute(
-            "SELECT (SELECT count(*) FROM runs), (SELECT count(*) FROM run_parameters)"
-        ).fetchone()
+        n_runs, n_params, n_trend = conn.execute(
+            "SELECT (SELECT count(*) FROM runs), (SELECT count(*) FROM run_parameters), "
+            "(SELECT sum(n) FROM trend_daily WHERE param = 'kxx')").fetchone()
         operator = storage.run_record(conn, first.run_id).record["operator"]
-    assert (n_runs, n_params, operator) == (2, 48, "alice")
+    assert (n_runs, n_params, n_trend, operator) == (2, 48, 2, "alice")
+
+
+def test_a_record_differing_only_in_json_formatting_is_the_same_run(fleet):
+    rec = record(8, "SN-8", "line-1", T0)
+    first = push(fleet, "line-1", rec)
+    pushed = ingest.parse_push(json.dumps(rec, indent=2, sort_keys=True).encode())
+    with fleet.connection() as conn:
+        again = ingest.store_run(conn, "line-1", pushed)
+    assert not again.created and again.run_id == first.run_id
 
 
 def test_a_station_cannot_push_another_stations_run(fleet):

@@ -61,7 +61,7 @@ CREATE TABLE runs (
     record_version    integer NOT NULL,
     passed            boolean,                      -- the station's coefficient set passed
     record            json NOT NULL,                -- exactly as pushed (text kept)
-    record_sha256     text NOT NULL,                -- of the canonical JSON: the content key
+    record_sha256     text NOT NULL,                -- of the record text as first pushed
     recording_sha256  text,                         -- NULL: the run has no recording
     idempotency_key   text,
     received_at       timestamptz NOT NULL DEFAULT now(),
@@ -84,10 +84,9 @@ CREATE TABLE recordings (
 );
 ALTER TABLE recordings ALTER COLUMN data SET STORAGE EXTERNAL;
 
--- One row per estimated parameter of a run's coefficient set, for trends across the fleet.
--- set_id 0 is the station's own set (in the record); a re-processed set has its id.
--- The trend index holds everything a trend reads, so a trend is an index-only scan of
--- one parameter's time range.
+-- One row per estimated parameter of a run's coefficient set: a unit's series, the points
+-- of a trend. set_id 0 is the station's own set (in the record); a re-processed set has
+-- its coefficient_sets id.
 CREATE TABLE run_parameters (
     run_id      bigint NOT NULL REFERENCES runs (id),
     set_id      bigint NOT NULL DEFAULT 0,
@@ -101,8 +100,28 @@ CREATE TABLE run_parameters (
     verdict     text,
     PRIMARY KEY (run_id, set_id, param)
 );
-CREATE INDEX run_parameters_trend ON run_parameters (param, set_id, started_at)
-    INCLUDE (station_id, model, value, sigma);
+CREATE INDEX run_parameters_points ON run_parameters (param, set_id, started_at);
+
+-- Trends across the fleet read sums per (parameter, day, station, model), kept by ingest
+-- and re-processing in the transaction that stores the run's parameters: a trend costs
+-- days x stations x models, however many runs there are. source 0: the stations' own
+-- sets; otherwise the re-processing batch. Days are UTC; every trend bucket (day, week
+-- from Monday, month) is a whole number of days, so bucketed sums are exact.
+CREATE TABLE trend_daily (
+    param       text NOT NULL,
+    source      bigint NOT NULL,
+    day         date NOT NULL,
+    station_id  integer NOT NULL,
+    model       text NOT NULL,                      -- '' when the run named none
+    n           integer NOT NULL,                   -- values
+    sum         double precision NOT NULL,
+    sumsq       double precision NOT NULL,
+    min         double precision NOT NULL,
+    max         double precision NOT NULL,
+    n_sigma     integer NOT NULL,                   -- values that had a sigma
+    sum_sigma   double precision NOT NULL,
+    PRIMARY KEY (param, source, day, station_id, model)
+);
 
 -- Re-processing: a batch (what the engineer asked for) and one job per run. Workers claim
 -- jobs with FOR UPDATE SKIP LOCKED and hold them by a lease that they renew while they

@@ -8,8 +8,9 @@ commit on), with more memory than a test cluster.
 Each bulk run has a record of the station's shape (summary fields, unit, limits, reasons
 and a 24-parameter coefficient set with verdicts; no per-sequence detail, which only
 GET /runs/{id} reads, so the listing and trend figures do not depend on it), its
-run_parameters rows (the same values), and a profile reference; units are spread over the
-stations (a unit has four runs on average, usually on several stations). Records are
+run_parameters rows and daily trend sums (the same values), and a profile reference. A
+station calibrates mostly one product model (90 % of its runs), as a line is set up for a
+product; a unit has four runs on average, usually on several stations of its model. Records are
 written in canonical JSON, so the text's sha256 is the record's content key.
 """
 
@@ -40,7 +41,9 @@ N_RUNS = 1_000_000
 N_UNITS = 250_000
 MODELS = ("IMU-A", "IMU-B", "IMU-C", "IMU-N", "IMU-T")
 T0 = datetime(2025, 1, 6, tzinfo=UTC)  # a Monday
-SPAN_S = 2 * 365 * 86400  # two years of production
+# Half a year of a 200-station factory: about 27 runs per station and day (a Table 1 run
+# takes some 9 minutes of station time).
+SPAN_S = 182 * 86400
 DATABASE = "fleet_bench"
 BENCH_SETTINGS = {
     "shared_buffers": "'1GB'", "work_mem": "'64MB'", "maintenance_work_mem": "'1GB'",
@@ -145,8 +148,12 @@ def _blocks(n_runs: int, block: int = 10_000) -> Iterator[tuple[bytes, bytes]]:
     value_keys = [(f"V{k}", f"S{k}", f"D{k}", f"R{k}") for k in range(n_par)]
     for start in range(0, n_runs, block):
         n = min(block, n_runs - start)
-        stations = rng.integers(1, N_STATIONS + 1, n).tolist()
         units = rng.integers(1, N_UNITS + 1, n).tolist()
+        # Station s calibrates model (s - 1) % 5 mostly: one of its model's stations, or any.
+        own = (rng.integers(0, N_STATIONS // len(MODELS), n) * len(MODELS)
+               + unit_model[units]) % N_STATIONS + 1
+        stations = np.where(rng.random(n) < 0.9, own, rng.integers(1, N_STATIONS + 1, n)
+                            ).tolist()
         u = rng.random(n)
         outcomes = np.where(u < 0.90, 0, np.where(u < 0.98, 1, 2)).tolist()
         picks = rng.integers(0, POOL, (n, n_par)).tolist()
@@ -281,13 +288,21 @@ def generate(url: str, n_runs: int) -> None:
         if errors:
             raise errors[0]
         t1 = time.perf_counter()
+        conn.execute(
+            "INSERT INTO trend_daily (param, source, day, station_id, model, n, sum, sumsq, "
+            "min, max, n_sigma, sum_sigma) SELECT param, 0, (started_at AT TIME ZONE 'UTC')"
+            "::date, station_id, coalesce(model, ''), count(*), sum(value), "
+            "sum(value * value), min(value), max(value), count(sigma), coalesce(sum(sigma), 0) "
+            "FROM run_parameters WHERE set_id = 0 AND value IS NOT NULL GROUP BY 1, 2, 3, 4, 5")
+        print(f"  daily trend sums: {time.perf_counter() - t1:.0f} s", flush=True)
+        t1 = time.perf_counter()
         for name, ddl in constraints:
             conn.execute(f'ALTER TABLE run_parameters ADD CONSTRAINT "{name}" {ddl}')
         for _, ddl in indexes:
             conn.execute(ddl)
         print(f"  keys and indexes: {time.perf_counter() - t1:.0f} s", flush=True)
         t1 = time.perf_counter()
-        for table in ("runs", "run_parameters", "units", "stations"):
+        for table in ("runs", "run_parameters", "trend_daily", "units", "stations"):
             conn.execute(f"VACUUM (ANALYZE) {table}")
         conn.execute("CREATE TABLE bench_complete (at timestamptz DEFAULT now())")
         print(f"  vacuum and analyze: {time.perf_counter() - t1:.0f} s", flush=True)
