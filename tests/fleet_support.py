@@ -275,3 +275,16 @@ class Relay:
     def close(self) -> None:
         self.release()
         self._listener.close()
+
+
+def tiny_recording(serial: str) -> bytes:
+    """A valid recording (one Table 1 sequence of zeros, 4 s at 100 Hz) of unit `serial`."""
+    import numpy as np
+
+    from station.recording import Recording, SequenceRecord, Site, recording_to_bytes
+    from station.srt.sequences import SEQUENCES
+
+    t = np.arange(1, 401) / 100.0
+    seq = SequenceRecord("s0", SEQUENCES["1"], 30.0, (0.0, 1.0), (3.0, 4.0), t,
+                         np.zeros((400, 3)), np.zeros((400, 3)))
+    return recording_to_bytes(Recording(Site(45.0), 100.0, serial, (seq,)))
