@@ -6,8 +6,9 @@
             conn.execute(...)
     db.close()
 
-Connections are UTC (`timestamptz` values come back as aware UTC datetimes) and name
-themselves `srt-fleet` in pg_stat_activity. Every function of this package takes a
+Connections are UTC (`timestamptz` values come back as aware UTC datetimes), name
+themselves `srt-fleet` in pg_stat_activity, and are in autocommit mode: what must be
+atomic runs in `with conn.transaction():`. Every function of this package takes a
 connection, so one transaction can span several of them.
 """
 
@@ -65,7 +66,6 @@ def parse_iso(text: str, what: str) -> datetime:
 def _configure(conn: psycopg.Connection) -> None:
     conn.execute("SET TIME ZONE 'UTC'")
     conn.execute("SET application_name = 'srt-fleet'")
-    conn.commit()
 
 
 class FleetDatabase:
@@ -82,11 +82,13 @@ class FleetDatabase:
             reason = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
             raise FleetDbError(
                 f"cannot connect to the fleet database {redact(url)}: {reason}") from e
+        # Autocommit: a single statement needs no BEGIN/COMMIT round trips; work that
+        # must be atomic says so with `conn.transaction()`. No check on checkout (it costs
+        # a round trip per request): a connection broken by a server restart fails its
+        # request once (503, which a station retries) and the pool replaces it.
         self.pool = ConnectionPool(
             url, min_size=min_size, max_size=max_size, open=False, configure=_configure,
-            timeout=timeout_s, name="srt-fleet",
-            # A server restart or a dropped connection must not leave broken ones in use.
-            check=ConnectionPool.check_connection,
+            timeout=timeout_s, name="srt-fleet", kwargs={"autocommit": True},
         )
         try:
             self.pool.open(wait=True, timeout=timeout_s)
@@ -122,7 +124,6 @@ def open_fleet(url: str, *, max_size: int = 10, upgrade: bool = True) -> FleetDa
     db = FleetDatabase(url, max_size=max_size)
     try:
         with db.connection() as conn:
-            conn.autocommit = True
             try:
                 if upgrade:
                     migrate.apply(conn)
@@ -133,8 +134,6 @@ def open_fleet(url: str, *, max_size: int = 10, upgrade: bool = True) -> FleetDa
                                           if st.pending and not st.newer_than_code else ""))
             except migrate.MigrationError as e:
                 raise FleetDbError(f"fleet database {redact(url)}: {e}") from e
-            finally:
-                conn.autocommit = False
     except BaseException:
         db.close()
         raise

@@ -184,6 +184,11 @@ class UnitHistory:
 
 
 def unit_history(conn: psycopg.Connection, serial: str) -> UnitHistory | None:
+    with conn.transaction():  # one snapshot for the unit, its runs and its current set
+        return _unit_history(conn, serial)
+
+
+def _unit_history(conn: psycopg.Connection, serial: str) -> UnitHistory | None:
     unit = conn.execute("SELECT id, serial, model, created_at FROM units WHERE serial = %s",
                         (serial,)).fetchone()
     if unit is None:

@@ -120,7 +120,10 @@ CREATE TABLE trend_daily (
     max         double precision NOT NULL,
     n_sigma     integer NOT NULL,                   -- values that had a sigma
     sum_sigma   double precision NOT NULL,
+    -- The sums ride in the key's index: a trend is an index-only scan of one parameter's
+    -- entries, not a visit to heap pages that the other parameters' rows share.
     PRIMARY KEY (param, source, day, station_id, model)
+        INCLUDE (n, sum, sumsq, min, max, n_sigma, sum_sigma)
 );
 
 -- Re-processing: a batch (what the engineer asked for) and one job per run. Workers claim

@@ -127,7 +127,6 @@ def _db(args: argparse.Namespace) -> int:
         raise CommandError(str(e)) from e
     try:
         with db.connection() as conn:
-            conn.autocommit = True
             try:
                 if args.db_action == "upgrade":
                     done = migrate.apply(conn)
@@ -136,8 +135,6 @@ def _db(args: argparse.Namespace) -> int:
                 st = migrate.status(conn)
             except migrate.MigrationError as e:
                 raise CommandError(str(e)) from e
-            finally:
-                conn.autocommit = False
     finally:
         db.close()
     print(f"fleet database {redact(url)}: {st.describe()}")
