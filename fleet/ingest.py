@@ -28,7 +28,7 @@ import psycopg
 from psycopg.types.json import Jsonb
 
 from fleet.db import parse_iso
-from fleet.parameters import Parameter, store_parameters
+from fleet.parameters import Parameter, parameter_args, parameter_ctes
 from station.recording import RecordingError, recording_from_bytes
 
 #: Largest recording the fleet takes (PostgreSQL's bytea holds up to 1 GiB).
@@ -240,59 +240,80 @@ def _check_same(conn: psycopg.Connection, run_id: int, pushed: PushedRun,
         "database replaced? a new database must have a new station name and push token)")
 
 
+# One statement, one round trip, atomic on its own: the station, the unit (only read when
+# it is known with this model, so two stations pushing one unit's runs at once do not wait
+# for each other), the profile, the run (nothing more when its key is taken), its
+# parameters and trend sums, its recording.
+_STORE = """
+WITH
+station AS (
+    INSERT INTO stations (name, last_push_at) VALUES (%(station)s, now())
+    ON CONFLICT (name) DO UPDATE SET last_push_at = now() RETURNING id),
+known AS (
+    SELECT id FROM units WHERE serial = %(serial)s
+    AND (%(model)s::text IS NULL OR model = %(model)s)),
+made AS (
+    INSERT INTO units (serial, model) SELECT %(serial)s, %(model)s
+    WHERE NOT EXISTS (SELECT 1 FROM known)
+    ON CONFLICT (serial) DO UPDATE SET model = coalesce(EXCLUDED.model, units.model)
+    RETURNING id),
+unit AS (SELECT id FROM known UNION ALL SELECT id FROM made),
+profile AS (
+    INSERT INTO profiles (sha256, name, body)
+    SELECT %(profile_sha256)s, %(profile_name)s, %(profile)s
+    WHERE %(profile_sha256)s::text IS NOT NULL
+    ON CONFLICT (sha256) DO NOTHING),
+run AS (
+    INSERT INTO runs (station_id, station_run_id, unit_id, model, status, outcome, operator,
+                      started_at, ended_at, profile_name, profile_version, profile_sha256,
+                      software_version, record_version, passed, record, record_sha256,
+                      recording_sha256, idempotency_key)
+    SELECT station.id, %(station_run_id)s, unit.id, %(model)s, %(status)s, %(outcome)s,
+           %(operator)s, %(started_at)s, %(ended_at)s, %(profile_name)s, %(profile_version)s,
+           %(profile_sha256)s, %(software_version)s, %(record_version)s, %(passed)s,
+           %(record)s::json, %(record_sha256)s, %(recording_sha256)s, %(idempotency_key)s
+    FROM station, unit
+    ON CONFLICT (station_id, station_run_id) DO NOTHING
+    RETURNING id, station_id, unit_id, started_at, model),
+""" + parameter_ctes("run", "0", "0") + """,
+recording AS (
+    INSERT INTO recordings (run_id, sha256, size, data)
+    SELECT run.id, %(recording_sha256)s, %(recording_size)s, %(recording)s FROM run
+    WHERE %(recording)s::bytea IS NOT NULL)
+SELECT station.id, (SELECT id FROM run) FROM station
+"""
+
+
 def store_run(conn: psycopg.Connection, station: str, pushed: PushedRun,
               idempotency_key: str | None = None) -> IngestResult:
-    """Store `pushed` as a run of `station` (the push token's NAME), once; commits."""
+    """Store `pushed` as a run of `station` (the push token's NAME), once. One statement:
+    on an autocommit connection (the pool's) it commits by itself."""
     if pushed.claimed_station is not None and pushed.claimed_station != station:
         raise IngestForbidden(
             f"this push token belongs to station {station!r}; run {pushed.station_run_id} "
             f"is from station {pushed.claimed_station!r}: each station pushes with a token "
             "named after it (`srt-station fleet token create NAME --scope push`)")
-    with conn.transaction():
-        station_id = conn.execute(
-            "INSERT INTO stations (name, last_push_at) VALUES (%s, now()) ON CONFLICT (name) "
-            "DO UPDATE SET last_push_at = now() RETURNING id", (station,)).fetchone()[0]
-        found = conn.execute(
-            "SELECT id FROM runs WHERE station_id = %s AND station_run_id = %s",
-            (station_id, pushed.station_run_id)).fetchone()
-        if found is not None:
-            _check_same(conn, int(found[0]), pushed, station)
-            return IngestResult(int(found[0]), station, pushed.station_run_id, False)
-        unit_id = conn.execute(
-            "INSERT INTO units (serial, model) VALUES (%s, %s) ON CONFLICT (serial) DO UPDATE "
-            "SET model = coalesce(EXCLUDED.model, units.model) RETURNING id",
-            (pushed.serial, pushed.model)).fetchone()[0]
-        if pushed.profile is not None:
-            conn.execute(
-                "INSERT INTO profiles (sha256, name, body) VALUES (%s, %s, %s) "
-                "ON CONFLICT (sha256) DO NOTHING",
-                (pushed.profile_sha256, pushed.profile_name,
-                 Jsonb(pushed.profile)))
-        row = conn.execute(
-            "INSERT INTO runs (station_id, station_run_id, unit_id, model, status, outcome, "
-            "operator, started_at, ended_at, profile_name, profile_version, profile_sha256, "
-            "software_version, record_version, passed, record, record_sha256, "
-            "recording_sha256, idempotency_key) VALUES (%s, %s, %s, %s, %s, %s, %s, %s, %s, "
-            "%s, %s, %s, %s, %s, %s, %s::json, %s, %s, %s) "
-            "ON CONFLICT (station_id, station_run_id) DO NOTHING RETURNING id",
-            (station_id, pushed.station_run_id, unit_id, pushed.model, pushed.status,
-             pushed.outcome, pushed.operator, pushed.started_at, pushed.ended_at,
-             pushed.profile_name, pushed.profile_version, pushed.profile_sha256,
-             pushed.software_version, pushed.record_version, pushed.passed,
-             pushed.record_text, pushed.record_sha256, pushed.recording_sha256,
-             idempotency_key)).fetchone()
-        if row is None:
-            # The same run, pushed twice at once (a retry while the first try was still in
-            # flight): the other transaction stored it first.
-            found = conn.execute(
-                "SELECT id FROM runs WHERE station_id = %s AND station_run_id = %s",
-                (station_id, pushed.station_run_id)).fetchone()
-            _check_same(conn, int(found[0]), pushed, station)
-            return IngestResult(int(found[0]), station, pushed.station_run_id, False)
-        run_id = int(row[0])
-        store_parameters(conn, run_id, pushed.parameters)
-        if pushed.recording is not None:
-            conn.execute(
-                "INSERT INTO recordings (run_id, sha256, size, data) VALUES (%s, %s, %s, %s)",
-                (run_id, pushed.recording_sha256, len(pushed.recording), pushed.recording))
-    return IngestResult(run_id, station, pushed.station_run_id, True)
+    args = {
+        "station": station, "serial": pushed.serial, "model": pushed.model,
+        "profile_sha256": pushed.profile_sha256, "profile_name": pushed.profile_name,
+        "profile": None if pushed.profile is None else Jsonb(pushed.profile),
+        "station_run_id": pushed.station_run_id, "status": pushed.status,
+        "outcome": pushed.outcome, "operator": pushed.operator,
+        "started_at": pushed.started_at, "ended_at": pushed.ended_at,
+        "profile_version": pushed.profile_version,
+        "software_version": pushed.software_version, "record_version": pushed.record_version,
+        "passed": pushed.passed, "record": pushed.record_text,
+        "record_sha256": pushed.record_sha256, "recording_sha256": pushed.recording_sha256,
+        "recording_size": None if pushed.recording is None else len(pushed.recording),
+        "recording": pushed.recording, "idempotency_key": idempotency_key,
+        **parameter_args(pushed.parameters),
+    }
+    station_id, run_id = conn.execute(_STORE, args).fetchone()
+    if run_id is not None:
+        return IngestResult(int(run_id), station, pushed.station_run_id, True)
+    # The key is taken: a repeat (a re-delivery, or the same push twice at once, whose
+    # other statement stored it first) or a conflicting change.
+    found = conn.execute("SELECT id FROM runs WHERE station_id = %s AND station_run_id = %s",
+                         (station_id, pushed.station_run_id)).fetchone()
+    _check_same(conn, int(found[0]), pushed, station)
+    return IngestResult(int(found[0]), station, pushed.station_run_id, False)

@@ -92,17 +92,19 @@ def revoke_token(conn: psycopg.Connection, token_id: int) -> FleetToken:
 
 
 def authenticate(conn: psycopg.Connection, secret: str) -> FleetToken | None:
-    """The active token whose secret this is (None: unknown or revoked). Its own short
-    transaction: call it before the request's work, on an idle connection."""
+    """The active token whose secret this is (None: unknown or revoked). One read; the
+    use is recorded (a second statement) at most once a minute."""
     if not secret.startswith(TOKEN_PREFIX):
         return None
-    with conn.transaction(), conn.cursor(row_factory=class_row(FleetToken)) as cur:
+    with conn.cursor(row_factory=class_row(FleetToken)) as cur:
         token = cur.execute(
             f"SELECT {_COLUMNS} FROM tokens WHERE token_hash = %s AND revoked_at IS NULL",
             (hash_token(secret),)).fetchone()
-        if token is not None and (token.last_used_at is None or
-                                  datetime.now(UTC) - token.last_used_at > _TOUCH_EVERY):
-            cur.execute("UPDATE tokens SET last_used_at = now() WHERE id = %s AND "
-                        "(last_used_at IS NULL OR last_used_at < now() - %s)",
-                        (token.id, _TOUCH_EVERY))
+    if token is not None and (token.last_used_at is None or
+                              datetime.now(UTC) - token.last_used_at > _TOUCH_EVERY):
+        conn.execute("UPDATE tokens SET last_used_at = now() WHERE id = %s AND "
+                     "(last_used_at IS NULL OR last_used_at < now() - %s)",
+                     (token.id, _TOUCH_EVERY))
+    if not conn.autocommit:
+        conn.commit()
     return token

@@ -26,7 +26,7 @@ def _store(conn, station: str, run_id: int, serial: str, model: str, days: int,
 
 @pytest.fixture
 def conn(fleet_url):
-    with psycopg.connect(fleet_url) as c:
+    with psycopg.connect(fleet_url, autocommit=True) as c:
         for i in range(1, 6):
             _store(c, "line-1", i, f"SN-{i}", "IMU-A" if i != 5 else "IMU-B", days=i)
         _store(c, "line-1", 6, "SN-6", "IMU-A", days=6, recording=False)

@@ -289,9 +289,11 @@ def bench_ingest(url: str, fleet: FleetProcess, sample: dict[str, Any]) -> None:
         limits = httpx.Limits(max_connections=INGEST_STATIONS * 2)
         async with httpx.AsyncClient(timeout=60, limits=limits) as client:
             t = time.perf_counter()
+            # Each station its own units, as on a line (a unit is on one station at a time).
             await asyncio.gather(*(
-                _push_station(client, fleet.url, tokens[s], s, base, profile, serials,
-                              1, INGEST_PER_STATION, lat) for s in stations))
+                _push_station(client, fleet.url, tokens[s], s, base, profile,
+                              serials[k * INGEST_PER_STATION:(k + 1) * INGEST_PER_STATION],
+                              1, INGEST_PER_STATION, lat) for k, s in enumerate(stations)))
             return time.perf_counter() - t, lat
 
     elapsed, lat = asyncio.run(run())
