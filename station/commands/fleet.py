@@ -23,9 +23,7 @@ from station.cli import CommandError
 DATABASE_ENV = "SRT_FLEET_DATABASE"
 
 
-def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("fleet", help="the fleet server on PostgreSQL: serve, tokens, "
-                                     "re-processing jobs and workers")
+def register(p: argparse.ArgumentParser) -> None:
     cmds = p.add_subparsers(dest="fleet_command", metavar="ACTION", required=True)
 
     def database(q: argparse.ArgumentParser) -> None:

@@ -23,8 +23,7 @@ from station.cli import CommandError
 TOKEN_ENV = "SRT_FLEET_TOKEN"
 
 
-def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("push", help="deliver every pending run to the fleet server once")
+def register(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", default=None, help="station config (TOML) with [fleet] url, token")
     p.add_argument("--db", default=None, help="station database (default: the config's)")
     p.add_argument("--fleet-url", default=None, help="the fleet server, e.g. http://fleet:8100")
