@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STATION := $(VENV)/bin/srt-station
 
-.PHONY: setup run demo test lint chromium bench clean
+.PHONY: setup run demo test lint chromium postgresql bench clean
 
 setup: $(VENV)/.installed
 
@@ -32,13 +32,21 @@ chromium:
 	elif [ "$$(id -u)" = 0 ]; then apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium; \
 	else echo "browser tests need Debian's chromium: sudo apt-get install chromium" >&2; exit 1; fi
 
+# Debian's PostgreSQL server programs for the fleet tests and benchmark: the suite starts a
+# throwaway cluster of its own (initdb + pg_ctl in a temporary folder; as root it runs the
+# server as the `postgres` account the package creates). No server is left running for it.
+postgresql:
+	@if ls /usr/lib/postgresql/*/bin/initdb >/dev/null 2>&1 || command -v initdb >/dev/null; then :; \
+	elif [ "$$(id -u)" = 0 ]; then apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq postgresql; \
+	else echo "fleet tests need Debian's postgresql: sudo apt-get install postgresql" >&2; exit 1; fi
+
 lint: setup
 	$(VENV)/bin/ruff check .
 
-test: setup chromium lint
+test: setup chromium postgresql lint
 	$(PY) -m pytest -q -p no:cacheprovider
 
-bench: setup
+bench: setup postgresql
 	$(PY) -m tests.bench
 
 clean:
