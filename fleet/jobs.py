@@ -4,7 +4,8 @@
     job = claim(conn, worker="host:1234", lease_s=60)     # None: nothing to do now
     renew(conn, job, lease_s=60)                           # while working: keep the lease
     complete(conn, job, result)                            # the new set, once; or
-    fail(conn, job, "why")                                 # a result that cannot be had
+    fail(conn, job, "why")                                 # a result that cannot be had; or
+    release(conn, job)                                     # stopping: queued again now
     progress(conn, batch.id)                               # counts by state
 
 A claim takes the oldest open job with `FOR UPDATE SKIP LOCKED`, so workers on any number
@@ -178,6 +179,17 @@ def fail(conn: psycopg.Connection, job: Job, error: str) -> bool:
     for good, with the reason; False if it was no longer this worker's."""
     with conn.transaction():
         return _release(conn, job, "failed", error[:2000])
+
+
+def release(conn: psycopg.Connection, job: Job) -> bool:
+    """Hand a job back unfinished (the worker is stopping): queued again at once, this
+    claim not counted. False if it was no longer this worker's."""
+    with conn.transaction():
+        cur = conn.execute(
+            "UPDATE reprocess_jobs SET state = 'queued', attempts = attempts - 1, worker = NULL, "
+            "lease_until = NULL, started_at = NULL WHERE id = %s AND worker = %s AND "
+            "attempts = %s AND state = 'running'", (job.id, job.worker, job.attempt))
+    return cur.rowcount == 1
 
 
 def progress(conn: psycopg.Connection, batch_id: int) -> Progress:

@@ -3,8 +3,8 @@
     fleet serve     --database URL [--host --port]     the server stations push to
     fleet db        status|upgrade --database URL      the fleet schema (migrations/fleet)
     fleet token     create NAME --scope push|read | list | revoke ID|NAME
-    fleet reprocess --model M [--since DATE] [--profile FILE] [--no-wait]
-    fleet worker    [--once] [--name NAME]              process re-processing jobs
+    fleet reprocess --model M [--since DATE] [--profile FILE] [--no-wait] | --watch BATCH
+    fleet worker    [--name NAME] [--exit-when-idle]    process re-processing jobs
 
 The database URL comes from --database or $SRT_FLEET_DATABASE (which keeps a password
 out of the process list). Heavy imports happen inside the commands.
@@ -63,6 +63,32 @@ def register(p: argparse.ArgumentParser) -> None:
     database(r)
     r.add_argument("--json", action="store_true", help="print JSON")
     r.set_defaults(func=_token_revoke)
+
+    rp = cmds.add_parser("reprocess", help="queue re-processing of stored runs and follow it")
+    rp.add_argument("--model", default=None, help="the units' model whose runs to re-process")
+    rp.add_argument("--since", default=None, metavar="DATE",
+                    help="only runs started on or after DATE (YYYY-MM-DD, UTC, or ISO-8601)")
+    rp.add_argument("--profile", default=None, metavar="FILE",
+                    help="product profile (TOML) to re-process with (default: each run's own)")
+    rp.add_argument("--max-attempts", type=int, default=3,
+                    help="claims of a job before it is given up (a worker killed each time)")
+    rp.add_argument("--no-wait", action="store_true", help="queue and exit")
+    rp.add_argument("--watch", type=int, default=None, metavar="BATCH",
+                    help="follow an already queued batch instead of queueing one")
+    database(rp)
+    rp.add_argument("--json", action="store_true", help="print the summary as JSON")
+    rp.set_defaults(func=_reprocess)
+
+    w = cmds.add_parser("worker", help="process re-processing jobs (run any number, anywhere)")
+    database(w)
+    w.add_argument("--name", default=None, help="how the jobs name this worker (host:pid)")
+    w.add_argument("--lease-s", type=float, default=60.0,
+                   help="a job not renewed for this long is taken for lost (default 60 s)")
+    w.add_argument("--poll-s", type=float, default=2.0,
+                   help="how often an idle worker looks for jobs (default 2 s)")
+    w.add_argument("--exit-when-idle", action="store_true",
+                   help="exit when no job is left instead of waiting for more")
+    w.set_defaults(func=_worker)
 
 
 def database_url(args: argparse.Namespace) -> str:
@@ -212,4 +238,148 @@ def _token_revoke(args: argparse.Namespace) -> int:
         print(json.dumps(_token_dict(token)))
     else:
         print(f"fleet token {token.id} '{token.name}' revoked at {iso(token.revoked_at)}")
+    return 0
+
+
+# -- re-processing ----------------------------------------------------------------------
+
+
+def _since(text: str | None) -> Any:
+    from datetime import UTC, datetime
+
+    if text is None:
+        return None
+    try:
+        t = datetime.fromisoformat(text.replace("Z", "+00:00"))
+    except ValueError:
+        raise CommandError(f"--since must be a date (YYYY-MM-DD) or an ISO-8601 time, got "
+                           f"{text!r}") from None
+    return t if t.tzinfo is not None else t.replace(tzinfo=UTC)
+
+
+def _reprocess(args: argparse.Namespace) -> int:
+    import time
+
+    from fleet import jobs
+    from fleet.db import iso
+    from station.progress import Progress
+
+    with open_db(args) as db:
+        if args.watch is not None:
+            batch_id = args.watch
+            with db.connection() as conn:
+                try:
+                    total = jobs.progress(conn, batch_id).total
+                except ValueError as e:
+                    raise CommandError(str(e)) from e
+        else:
+            if args.model is None:
+                raise CommandError("give --model M (the units' model whose runs to re-process)"
+                                   " or --watch BATCH")
+            if args.max_attempts < 1:
+                raise CommandError("--max-attempts must be at least 1")
+            since = _since(args.since)
+            profile_sha = _store_profile(db, args.profile) if args.profile else None
+            with db.connection() as conn:
+                batch = jobs.queue_batch(conn, model=args.model, since=since,
+                                         profile_sha256=profile_sha,
+                                         max_attempts=args.max_attempts)
+            batch_id, total = batch.id, batch.total
+            what = f"{total} run(s) of model {args.model!r}" + (
+                f" started since {iso(since)}" if since else "")
+            note = (f"; {batch.without_recording} without a recording left out"
+                    if batch.without_recording else "")
+            print(f"queued batch {batch_id}: {what}{note}", file=sys.stderr, flush=True)
+            if args.no_wait or total == 0:
+                return _reprocess_summary(db, batch_id, args.json, waited=False)
+        started = time.monotonic()
+        hinted = False
+        with Progress("re-processing", max(total, 1), enabled=not args.json) as bar:
+            while True:
+                with db.connection() as conn:
+                    p = jobs.progress(conn, batch_id)
+                bar.update(p.done + p.failed, f"{p.done} done, {p.failed} failed, "
+                                             f"{p.running} running")
+                if p.finished:
+                    break
+                if (not hinted and p.running == 0 and p.done + p.failed == 0
+                        and time.monotonic() - started > 30):
+                    print("\nno worker has taken a job yet: start `srt-station fleet worker` "
+                          "(any number, on any machine with access to the database)",
+                          file=sys.stderr, flush=True)
+                    hinted = True
+                time.sleep(0.5)
+        return _reprocess_summary(db, batch_id, args.json, waited=True)
+
+
+def _store_profile(db: Any, path: str) -> str:
+    from psycopg.types.json import Jsonb
+
+    from fleet.ingest import canonical_sha256
+    from station.config import ConfigError, load_profile
+
+    try:
+        profile = load_profile(path)
+    except (ConfigError, OSError) as e:
+        raise CommandError(str(e)) from e
+    body = profile.as_dict()
+    sha = canonical_sha256(body)
+    with db.connection() as conn:
+        conn.execute("INSERT INTO profiles (sha256, name, body) VALUES (%s, %s, %s) "
+                     "ON CONFLICT (sha256) DO NOTHING", (sha, profile.name, Jsonb(body)))
+    return sha
+
+
+def _reprocess_summary(db: Any, batch_id: int, as_json: bool, waited: bool) -> int:
+    from fleet import jobs
+
+    with db.connection() as conn:
+        p = jobs.progress(conn, batch_id)
+        changes = conn.execute(
+            "SELECT r.passed, c.passed, count(*) FROM reprocess_jobs j "
+            "JOIN coefficient_sets c ON c.job_id = j.id JOIN runs r ON r.id = j.run_id "
+            "WHERE j.batch_id = %s GROUP BY 1, 2 ORDER BY 1, 2", (batch_id,)).fetchall()
+        failed = jobs.failures(conn, batch_id)
+    word = {True: "PASS", False: "FAIL", None: "not judged"}
+    verdicts = {f"{word[a]} -> {word[b]}": int(n) for a, b, n in changes}
+    summary = {"batch": batch_id, "total": p.total, "done": p.done, "failed": p.failed,
+               "queued": p.queued, "running": p.running, "verdicts": verdicts,
+               "failures": [{"run_id": r, "reason": why} for r, why in failed]}
+    if as_json:
+        print(json.dumps(summary))
+    else:
+        print(f"batch {batch_id}: {p.done} of {p.total} re-processed, {p.failed} failed"
+              + ("" if p.finished else f", {p.queued + p.running} still to do"))
+        for change, n in verdicts.items():
+            print(f"  {change}: {n}")
+        for f in summary["failures"]:
+            print(f"  failed: run {f['run_id']}: {f['reason']}")
+        if not waited and not p.finished:
+            print(f"follow it with `srt-station fleet reprocess --watch {batch_id}`")
+    return 0 if p.failed == 0 else 1
+
+
+def _worker(args: argparse.Namespace) -> int:
+    import signal
+
+    from fleet.worker import Worker
+
+    def done(d: Any) -> None:
+        print(f"job {d.job.id}: run {d.job.run_id} (try {d.job.attempt}) {d.state}: "
+              f"{d.detail} [{d.seconds:.1f} s]", flush=True)
+
+    def terminate(signum: int, frame: Any) -> None:
+        raise KeyboardInterrupt  # SIGTERM as Ctrl-C: the job in hand goes back to the queue
+
+    with open_db(args, max_size=3) as db:
+        try:
+            worker = Worker(db, args.name, lease_s=args.lease_s, poll_s=args.poll_s,
+                            on_done=done)
+        except ValueError as e:
+            raise CommandError(str(e)) from e
+        print(f"fleet worker {worker.name} waiting for jobs (Ctrl-C to stop)", file=sys.stderr,
+              flush=True)
+        signal.signal(signal.SIGTERM, terminate)
+        finished = worker.run(exit_when_idle=args.exit_when_idle)
+    print(f"fleet worker {worker.name}: {len(finished)} job(s) finished", file=sys.stderr)
     return 0
