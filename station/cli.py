@@ -25,7 +25,8 @@ COMMANDS: tuple[tuple[str, str, str], ...] = (
     ("design", "station.commands.design", "predict the accuracy of a test plan before running it"),
     ("imu", "station.commands.imu", "IMU serial link tools (monitor)"),
     ("fixture", "station.commands.fixture",
-     "read or drive the two-axis fixture over Modbus (status, home, move, stop, reset)"),
+     "read, drive or commission the two-axis fixture over Modbus "
+     "(status, home, move, stop, reset, check)"),
     ("sim", "station.commands.sim",
      "run a simulated device (fixture over Modbus, IMU on a serial port)"),
     ("calibrate", "station.commands.calibrate", "calibrate one unit (simulated or real hardware)"),
