@@ -66,10 +66,8 @@ def reprocess_recording(data: bytes, profile_body: dict[str, Any], where: str
     from station import __version__
     from station.config import ConfigError, profile_from_dict
     from station.recording import RecordingError, recording_from_bytes
-    from station.runner.context import processing_options
     from station.srt.pipeline import SequenceData, process
     from station.srt.solver import SolveError
-    from station.verdict import judge
 
     try:
         rec = recording_from_bytes(data, f"{where}'s recording")
@@ -79,6 +77,10 @@ def reprocess_recording(data: bytes, profile_body: dict[str, Any], where: str
         profile = profile_from_dict(profile_body, f"{where}'s profile")
     except ConfigError as e:
         raise JobError(str(e)) from None
+    # The station's one translation of a profile into settings, and its one judge.
+    from station.runner.context import processing_options
+    from station.verdict import judge
+
     sequences = [SequenceData(key=s.key, spec=s.spec, t=s.t, dtheta=s.dtheta, dv=s.dv,
                               start_window_s=s.start_window_s, end_window_s=s.end_window_s,
                               rate_dps=s.rate_dps) for s in rec.sequences]
