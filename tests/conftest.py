@@ -57,3 +57,12 @@ def fleet_url(pg_cluster, fleet_template) -> Iterator[str]:
         yield url
     finally:
         pg_cluster.drop_database(name)
+
+
+@pytest.fixture(scope="session")
+def twin_stations(tmp_path_factory) -> dict[str, Path]:
+    """Two simulated stations' databases (line-1, line-2), each having calibrated the same
+    unit once (tests/fleet_support.py); copy a file before changing it."""
+    from tests.fleet_support import make_twin_stations
+
+    return make_twin_stations(tmp_path_factory.mktemp("twin-stations"))

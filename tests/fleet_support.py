@@ -3,9 +3,11 @@ runs, and a TCP relay that cuts an exchange where a crash would."""
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import json
 import os
+import shutil
 import signal
 import socket
 import sqlite3
@@ -288,3 +290,30 @@ def tiny_recording(serial: str) -> bytes:
     seq = SequenceRecord("s0", SEQUENCES["1"], 30.0, (0.0, 1.0), (3.0, 4.0), t,
                          np.zeros((400, 3)), np.zeros((400, 3)))
     return recording_to_bytes(Recording(Site(45.0), 100.0, serial, (seq,)))
+
+
+SERIAL = "SN-TWIN"
+
+
+def make_twin_stations(root: Path) -> dict[str, Path]:
+    """Two stations' databases in `root`, each having calibrated unit SERIAL once."""
+    from station.store import open_database
+
+    out = {}
+    for name in ("line-1", "line-2"):
+        path = root / f"{name}.db"
+        db = open_database(path)
+        try:
+            asyncio.run(calibrate_sim(db, name, SERIAL))
+        finally:
+            db.close()
+        out[name] = path
+    return out
+
+
+def copy_db(src: Path, dst_dir: Path) -> Path:
+    dst = dst_dir / src.name
+    shutil.copyfile(src, dst)
+    return dst
+
+

@@ -4,10 +4,8 @@ PostgreSQL cluster, and SIGKILL of either side in the middle of a delivery."""
 
 from __future__ import annotations
 
-import asyncio
 import hashlib
 import json
-import shutil
 import signal
 import sqlite3
 import subprocess
@@ -19,36 +17,19 @@ import pytest
 
 from station.store import open_database
 from station.store.tokens import create_token as station_token
-from tests.fleet_support import CLI, FleetProcess, Relay, calibrate_sim, clone_run, create_token
+from tests.fleet_support import (
+    CLI,
+    SERIAL,
+    FleetProcess,
+    Relay,
+    clone_run,
+    copy_db,
+    create_token,
+)
 from tests.pgcluster import free_port
 from tests.test_api_support import api_server
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(240)]
-
-SERIAL = "SN-TWIN"
-
-
-@pytest.fixture(scope="session")
-def twin_stations(tmp_path_factory) -> dict[str, Path]:
-    """Two stations' databases, each having calibrated the same unit once."""
-    root = tmp_path_factory.mktemp("twin-stations")
-    out = {}
-    for name in ("line-1", "line-2"):
-        path = root / f"{name}.db"
-        db = open_database(path)
-        try:
-            asyncio.run(calibrate_sim(db, name, SERIAL))
-        finally:
-            db.close()
-        out[name] = path
-    return out
-
-
-def _copy(src: Path, dst_dir: Path) -> Path:
-    dst = dst_dir / src.name
-    shutil.copyfile(src, dst)
-    return dst
-
 
 def push(db: Path, url: str, token: str, timeout: float = 120) -> tuple[int, dict]:
     p = subprocess.run([*CLI, "push", "--db", str(db), "--fleet-url", url, "--fleet-token",
@@ -95,7 +76,7 @@ def station_recording(db_path: Path, run_id: int) -> bytes:
 
 def test_two_stations_calibrate_one_unit_and_the_fleet_has_its_whole_history(
         twin_stations, fleet_url, tmp_path):
-    dbs = {name: _copy(path, tmp_path) for name, path in twin_stations.items()}
+    dbs = {name: copy_db(path, tmp_path) for name, path in twin_stations.items()}
     tokens = {name: create_token(fleet_url, name, "push") for name in dbs}
     reader = create_token(fleet_url, "mes", "read")
     with FleetProcess(fleet_url, free_port()) as fleet:
@@ -126,7 +107,7 @@ def test_two_stations_calibrate_one_unit_and_the_fleet_has_its_whole_history(
 @pytest.fixture
 def station_with_runs(twin_stations, tmp_path) -> tuple[Path, list[int]]:
     """line-1's database with its calibrated run and three copies of it (four real runs)."""
-    db = _copy(twin_stations["line-1"], tmp_path)
+    db = copy_db(twin_stations["line-1"], tmp_path)
     ids = [1] + [clone_run(db, 1, f"SN-COPY-{i}") for i in range(1, 4)]
     return db, ids
 
