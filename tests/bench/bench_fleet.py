@@ -340,6 +340,96 @@ def _remove_ingested(url: str, stations: list[str]) -> None:
         conn.execute("VACUUM (ANALYZE) runs")
 
 
+# -- re-processing ---------------------------------------------------------------------------
+
+REPROCESS_RUNS = 12
+REPROCESS_MODEL = "BENCH-RP"
+
+
+def _recordings() -> list[bytes]:
+    """REPROCESS_RUNS simulated Table 1 runs at 1000 Hz (navigation grade), cached."""
+    from station.recording import recording_to_bytes
+    from station.sim.physics.scenario import ScenarioConfig, simulate_run
+
+    cache = fleet_data.bench_dir() / "reprocess"
+    cache.mkdir(parents=True, exist_ok=True)
+    out = []
+    for i in range(1, REPROCESS_RUNS + 1):
+        f = cache / f"run-{i}.npz"
+        if not f.is_file():
+            rec, _ = simulate_run(ScenarioConfig(grade="navigation", seed=i,
+                                                 serial=f"SN-RP-{i:03d}"))
+            f.write_bytes(recording_to_bytes(rec))
+        out.append(f.read_bytes())
+    return out
+
+
+def _workers(url: str, n: int) -> float:
+    """Seconds for `n` `fleet worker` processes to finish one batch of every run."""
+    import subprocess
+
+    from tests.fleet_support import CLI
+
+    with psycopg.connect(url, autocommit=True) as conn:
+        from fleet import jobs
+
+        batch = jobs.queue_batch(conn, model=REPROCESS_MODEL, since=None)
+    t = time.perf_counter()
+    procs = [subprocess.Popen([*CLI, "fleet", "worker", "--database", url, "--exit-when-idle",
+                               "--poll-s", "0.2", "--name", f"bench-{i}"],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+             for i in range(n)]
+    for p in procs:
+        _, err = p.communicate(timeout=1800)
+        if p.returncode != 0:
+            raise RuntimeError(f"fleet worker failed: {err}")
+    elapsed = time.perf_counter() - t
+    with psycopg.connect(url) as conn:
+        p_ = jobs.progress(conn, batch.id)
+    if p_.done != batch.total:
+        raise RuntimeError(f"batch {batch.id}: {p_}")
+    return elapsed
+
+
+def bench_reprocess(cluster: Any) -> None:
+    from fleet.worker import reprocess_recording
+    from station.config import load_profile
+
+    recordings = _recordings()
+    profile = load_profile().as_dict()
+    n = len(recordings)
+    print(f"re-processing {n} recorded Table 1 runs (1000 Hz, "
+          f"{sum(map(len, recordings)) / n / 1e6:.0f} MB each):")
+    # Baseline: one process solving the same recordings from memory, no database, no queue.
+    t = time.perf_counter()
+    for i, data in enumerate(recordings):
+        reprocess_recording(data, profile, f"recording {i + 1}")
+    base = n / (time.perf_counter() - t)
+    print(f"  baseline, one process, no database: {base:.2f} runs/s")
+    name = "fleet_reprocess_bench"
+    cluster.drop_database(name)
+    url = cluster.create_database(name)
+    db = open_fleet(url, max_size=1)
+    try:
+        from tests.fleet_support import T0, record
+
+        with db.connection() as conn:
+            for i, data in enumerate(recordings, start=1):
+                rec = record(i, f"SN-RP-{i:03d}", "bench-rp", T0 + timedelta(hours=i),
+                             model=REPROCESS_MODEL)
+                ingest.store_run(conn, "bench-rp", ingest.parse_push(
+                    json.dumps(rec).encode(), json.dumps(profile).encode(), data))
+    finally:
+        db.close()
+    for workers in (1, 2):
+        el = _workers(url, workers)
+        rate = n / el
+        print(f"  {workers} fleet worker process(es): {rate:.2f} runs/s, "
+              f"{rate / workers:.2f} per worker ({rate / base:.2f}x the baseline, "
+              f"{rate / workers / base:.2f}x per worker)")
+    cluster.drop_database(name)
+
+
 # -- main ----------------------------------------------------------------------------------
 
 
@@ -354,5 +444,6 @@ def main() -> None:
             bench_ingest(url, fleet, sample)
         with psycopg.connect(url) as conn:
             conn.execute("DELETE FROM tokens WHERE name = 'bench-reader'")
+        bench_reprocess(cluster)
     finally:
         cluster.stop()
