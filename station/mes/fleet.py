@@ -37,13 +37,15 @@ def fleet_key(run_id: int) -> str:
     return f"fleet-run-{run_id}"
 
 
-def queue_ended_runs(db: Database, limit: int | None = 200) -> int:
+def queue_ended_runs(db: Database, limit: int | None = 200, *, after: int | None = None,
+                     only: int | None = None) -> int:
     """Queue a fleet row for ended runs that have none (at most `limit`; None: all); how
     many were queued.
 
     Records are built on a reader connection and inserted in small write transactions,
     so a back-fill of thousands of runs never holds the writer for long (a calibration
     may be writing raw data). A run queued meanwhile by another process is skipped.
+    `after`: only runs with a higher id; `only`: just that run.
     """
     from station.mes.records import run_record
 
@@ -55,7 +57,8 @@ def queue_ended_runs(db: Database, limit: int | None = 200) -> int:
             ids = [int(r[0]) for r in conn.execute(
                 "SELECT r.id FROM runs r WHERE r.status IN ('finished', 'aborted') AND NOT "
                 "EXISTS (SELECT 1 FROM outbox o WHERE o.destination = 'fleet' AND "
-                "o.run_id = r.id) ORDER BY r.id LIMIT ?", (n,))]
+                "o.run_id = r.id) AND r.id > ? AND (? IS NULL OR r.id = ?) "
+                "ORDER BY r.id LIMIT ?", (after or 0, only, only, n))]
         if not ids:
             break
         for start in range(0, len(ids), 20):
@@ -73,6 +76,35 @@ def queue_ended_runs(db: Database, limit: int | None = 200) -> int:
         if left is not None:
             left -= len(ids)
     return queued
+
+
+class EndedRunSweep:
+    """`queue_ended_runs` for a long-running pusher, without rereading a station's whole
+    history on every pass: after one full sweep it looks only at runs it has not seen end
+    (newer ids, and the ones that were still running), a few index probes per pass."""
+
+    def __init__(self, db: Database) -> None:
+        self.db = db
+        self.seen_up_to: int | None = None  # every run up to this id was ended and queued...
+        self.open: set[int] = set()  # ... but these, which had not ended yet
+
+    def __call__(self) -> int:
+        # Which runs are still open is read before queueing: a run that ends in between
+        # is queued now and looked at once more next time, never missed.
+        floor = self.seen_up_to or 0
+        with self.db.read() as conn:
+            top = int(conn.execute("SELECT coalesce(max(id), 0) FROM runs").fetchone()[0])
+            still_open = {int(r[0]) for r in conn.execute(
+                "SELECT id FROM runs WHERE status NOT IN ('finished', 'aborted') AND id <= ? "
+                "AND (id > ? OR id IN (SELECT value FROM json_each(?)))",
+                (top, floor, json.dumps(sorted(self.open))))}
+        if self.seen_up_to is None:
+            queued = queue_ended_runs(self.db, None)
+        else:
+            queued = sum(queue_ended_runs(self.db, None, only=i) for i in sorted(self.open))
+            queued += queue_ended_runs(self.db, None, after=floor)
+        self.open, self.seen_up_to = still_open, top
+        return queued
 
 
 def _recording_bytes(db: Database, run_id: int) -> bytes | None:
@@ -134,7 +166,7 @@ def fleet_settings(fleet_url: str, **settings: Any) -> PushSettings:
 def fleet_pusher(db: Database, fleet_url: str, token: str, **settings: Any) -> OutboxPusher:
     return OutboxPusher(db, fleet_settings(fleet_url, **settings),
                         request_for=fleet_request(db, fleet_url, token),
-                        before_pass=lambda: queue_ended_runs(db))
+                        before_pass=EndedRunSweep(db))
 
 
 @contextlib.asynccontextmanager
