@@ -33,6 +33,7 @@ from starlette.concurrency import run_in_threadpool
 from starlette.datastructures import UploadFile
 
 from app.api.cursor import Cursor, CursorError
+from app.api.etag import record_response
 from app.api.problems import ApiProblem, ProblemRoute, not_found
 from fleet import ingest, storage
 from fleet.db import FleetDatabase, FleetDbError, parse_iso
@@ -192,13 +193,7 @@ def create_fleet_app(db: FleetDatabase) -> FastAPI:
         if found is None:
             raise not_found(f"there is no run {run_id} in the fleet")
         record = found.as_dict()
-        etag = record_etag(record)
-        if if_none_match is not None:
-            tags = {t.strip().removeprefix("W/") for t in if_none_match.split(",")}
-            if etag in tags or "*" in tags:
-                return Response(status_code=304, headers={"ETag": etag})
-        response.headers["ETag"] = etag
-        return record
+        return record_response(record, record_etag(record), if_none_match, response)
 
     @api.get("/runs/{run_id}/recording", response_class=Response,
              summary="A run's recording: the bytes its station pushed")

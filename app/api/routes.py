@@ -9,6 +9,7 @@ from fastapi import APIRouter, Depends, Header, Path, Query, Request, Response
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
 from app.api.cursor import Cursor, CursorError
+from app.api.etag import record_response
 from app.api.problems import ApiProblem, ProblemRoute, not_found, problem_responses
 from app.api.schemas import Outcome, RunCoefficients, RunPage, RunRecord, UnitHistory
 from station.mes.coefficient_table import (
@@ -187,13 +188,7 @@ def build_api_router(db: Database) -> APIRouter:
         if_none_match: Annotated[str | None, Header()] = None,
     ) -> Any:
         record = _record(run_id)
-        etag = record_etag(record)
-        if if_none_match is not None:
-            tags = {t.strip().removeprefix("W/") for t in if_none_match.split(",")}
-            if etag in tags or "*" in tags:
-                return Response(status_code=304, headers={"ETag": etag})
-        response.headers["ETag"] = etag
-        return record
+        return record_response(record, record_etag(record), if_none_match, response)
 
     @router.get(
         "/units/{serial}",
