@@ -20,7 +20,7 @@ import ipaddress
 import json
 import tomllib
 from collections.abc import Iterable, Mapping
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -373,9 +373,6 @@ class StationConfig:
     fleet_token: str | None = None  # its push token (`srt-station fleet token create`)
     source: str = ""
     body: dict[str, Any] = field(default_factory=dict, compare=False)
-
-    def site_dict(self) -> dict[str, Any]:
-        return asdict(self.site)
 
 
 def station_config_from_dict(data: Mapping[str, Any], source: str = "station config",

@@ -14,7 +14,7 @@ from station.store import open_database
 from station.store import runs as run_store
 from tests.fleet_support import CLI, FleetProcess, copy_db, create_token
 from tests.pgcluster import free_port
-from tests.test_api_support import _new_run, store_light_run
+from tests.stored_runs import new_run, store_light_run
 
 pytestmark = pytest.mark.timeout(180)
 
@@ -30,7 +30,7 @@ def test_every_ended_run_is_queued_once_and_a_running_one_when_it_ends(tmp_path)
         old = [store_light_run(db, f"SN-{i}", outcome) for i, outcome in
                enumerate(("PASS", "FAIL", "ABORTED"))]
         with db.write() as conn:
-            running = run_store.create_run(conn, _new_run("SN-RUN", 200.0, _site()))
+            running = run_store.create_run(conn, new_run("SN-RUN"))
         sweep = fleet.EndedRunSweep(db)
         assert sweep() == 3  # the back-fill: every ended run, aborted ones too
         assert sweep() == 0 and fleet.queue_ended_runs(db, None) == 0  # never twice
@@ -48,12 +48,6 @@ def test_every_ended_run_is_queued_once_and_a_running_one_when_it_ends(tmp_path)
         assert payload["serial"] == "SN-0" and payload["outcome"] == "PASS"
     finally:
         db.close()
-
-
-def _site():
-    from tests.test_api_support import SITE
-
-    return SITE
 
 
 def _push(db: Path, url: str, token: str) -> tuple[int, dict]:

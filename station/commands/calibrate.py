@@ -25,8 +25,9 @@ from station.cli import CommandError
 if TYPE_CHECKING:
     from station.runner.run import RunOutcome
     from station.runner.service import StationService
+    from station.verdict import VerdictTable
 
-EXIT = {"PASS": 0, "FAIL": 1, "ABORTED": 3}
+EXIT = {"PASS": 0, "FAIL": 1, "ABORTED": 3}  # by Outcome (a StrEnum: its values)
 
 
 def register(p: argparse.ArgumentParser) -> None:
@@ -61,6 +62,7 @@ def run(args: argparse.Namespace) -> int:
 async def _main(args: argparse.Namespace) -> int:
     from station.config import load_profile, load_station_config
     from station.fixture.errors import FixtureError
+    from station.states import RunStatus
     from station.store import open_database
     from station.store import runs as runs_store
 
@@ -77,7 +79,8 @@ async def _main(args: argparse.Namespace) -> int:
     resume_id: int | None = None
     grade, seed = args.grade, args.seed
     if args.resume:
-        interrupted = runs_store.interrupted_runs(db) + runs_store.list_runs(db, status="running")
+        interrupted = (runs_store.interrupted_runs(db)
+                       + runs_store.list_runs(db, status=RunStatus.RUNNING))
         if not interrupted:
             raise CommandError(f"no interrupted run in {db_path} to resume")
         resume_id = int(interrupted[0]["id"])
@@ -100,8 +103,11 @@ async def _main(args: argparse.Namespace) -> int:
         outcome = await _watch(service, run_id, quiet=args.json)
     finally:
         await service.stop()
+    try:
+        verdicts = runs_store.solved_verdicts(db, outcome.run_id)  # as stored, not recomputed
+    finally:
         db.close()
-    return _report(args, outcome, service, db_path)
+    return _report(args, outcome, service, db_path, verdicts)
 
 
 async def _build(args: argparse.Namespace, cfg: Any, db: Any, profile: Any, grade: str,
@@ -144,7 +150,7 @@ async def _watch(service: StationService, run_id: int, quiet: bool) -> RunOutcom
 
 
 def _report(args: argparse.Namespace, o: RunOutcome, service: StationService,
-            db_path: Path) -> int:
+            db_path: Path, verdicts: VerdictTable | None) -> int:
     r = o.result or {}
     out: dict[str, Any] = {
         "run_id": o.run_id, "serial": o.serial, "outcome": o.outcome, "reasons": o.reasons,
@@ -152,6 +158,7 @@ def _report(args: argparse.Namespace, o: RunOutcome, service: StationService,
         "gyro_bias_radps": r.get("gyro_bias_radps"), "coefficients": r.get("coefficients"),
         "residual_rms_mps2": r.get("residual_rms_mps2"), "duration_s": o.duration_s,
         "db": str(db_path),
+        "verdicts": None if verdicts is None else verdicts.as_dict(),
     }
     last = service.current
     if last is not None and last.schedule is not None:

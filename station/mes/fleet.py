@@ -108,22 +108,18 @@ class EndedRunSweep:
 
 
 def _recording_bytes(db: Database, run_id: int) -> bytes | None:
-    """The run's recording as the station's own download serves it; None when the run
-    has no complete raw data (aborted before a sequence completed)."""
-    from station.mes.recording_export import (
-        RecordingDataError,
-        RecordingExportError,
-        recording_from_run,
-    )
+    """The run's recording, the bytes of the station's own download (GET /api/v1/runs/{id}/
+    recording: the one reader, station.store.stored_run); None when the run has no complete
+    raw data (aborted before a sequence completed)."""
     from station.recording import recording_to_bytes
+    from station.store.stored_run import StoredRunDataError, StoredRunError, read_stored_run
 
-    with db.read() as conn:
-        try:
-            rec = recording_from_run(conn, run_id)
-        except RecordingDataError as e:
-            raise UndeliverableRow(f"run {run_id}'s raw data are damaged: {e}") from e
-        except RecordingExportError:
-            return None
+    try:
+        rec = read_stored_run(db, run_id).recording()
+    except StoredRunDataError as e:
+        raise UndeliverableRow(f"run {run_id}'s raw data are damaged: {e}") from e
+    except StoredRunError:
+        return None
     return recording_to_bytes(rec)
 
 
