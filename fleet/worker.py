@@ -144,6 +144,7 @@ class Worker:
         self.stopping = threading.Event()
 
     def run(self, *, exit_when_idle: bool = False, max_jobs: int | None = None) -> list[Done]:
+        """Work until stopped; `exit_when_idle`: until every job is done or failed."""
         done: list[Done] = []
         while not self.stopping.is_set() and (max_jobs is None or len(done) < max_jobs):
             try:
@@ -155,7 +156,7 @@ class Worker:
                 self.stopping.wait(self.poll_s)
                 continue
             if outcome is None:
-                if exit_when_idle:
+                if exit_when_idle and not self._jobs_open():
                     break
                 self.stopping.wait(self.poll_s)
                 continue
@@ -163,6 +164,13 @@ class Worker:
             if self.on_done is not None:
                 self.on_done(outcome)
         return done
+
+    def _jobs_open(self) -> bool:
+        """Whether any job is still queued or running: a running one may be another
+        worker's that died, to be claimed again once its lease runs out."""
+        with self.db.connection() as conn:
+            return bool(conn.execute("SELECT EXISTS (SELECT 1 FROM reprocess_jobs WHERE "
+                                     "state IN ('queued', 'running'))").fetchone()[0])
 
     def run_one(self) -> Done | None:
         """Claim and finish one job; None when there is none to claim."""

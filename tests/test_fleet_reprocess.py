@@ -99,23 +99,37 @@ def test_two_workers_reprocess_a_batch_each_run_once_and_reproduce_the_station(
     assert tr.n_runs == n
 
 
-def test_a_worker_killed_in_the_middle_of_a_job_has_it_redone_once(fleet_with_runs):
+def _wait_for_job(url: str, name: str) -> int:
+    deadline = time.monotonic() + 60
+    with psycopg.connect(url, autocommit=True) as conn:
+        while time.monotonic() < deadline:
+            job = conn.execute("SELECT id FROM reprocess_jobs WHERE worker = %s AND "
+                               "state = 'running'", (name,)).fetchone()
+            if job is not None:
+                return int(job[0])
+            time.sleep(0.02)
+    raise AssertionError(f"worker {name} never took a job")
+
+
+@pytest.mark.parametrize("sig, tries", [(signal.SIGKILL, 2), (signal.SIGTERM, 1)])
+def test_a_worker_stopped_in_the_middle_of_a_job_has_it_done_once(fleet_with_runs, sig,
+                                                                  tries):
+    """SIGKILL: the job waits for its lease to run out and is claimed again (a second
+    try). SIGTERM (or Ctrl-C): the worker hands it back at once, the try not counted."""
     url, n = fleet_with_runs
     batch = json.loads(fleet(url, "reprocess", "--model", MODEL, "--no-wait", "--json",
                              "--max-attempts", "3").stdout)["batch"]
-    doomed = worker(url, "--name", "doomed", "--lease-s", "1.5")
+    stopped = worker(url, "--name", "stopped", "--lease-s", "1.5")
     try:
-        deadline = time.monotonic() + 60
-        job = None
-        with psycopg.connect(url, autocommit=True) as conn:
-            while job is None and time.monotonic() < deadline:
-                job = conn.execute("SELECT id FROM reprocess_jobs WHERE worker = 'doomed' "
-                                   "AND state = 'running'").fetchone()
-                time.sleep(0.02)
-        assert job is not None, "the worker never took a job"
+        job = _wait_for_job(url, "stopped")
     finally:
-        doomed.send_signal(signal.SIGKILL)
-        doomed.communicate(timeout=30)
+        stopped.send_signal(sig)
+        stopped.communicate(timeout=30)
+    if sig == signal.SIGTERM:
+        assert stopped.returncode == 130
+        with psycopg.connect(url) as conn:
+            assert conn.execute("SELECT state, attempts FROM reprocess_jobs WHERE id = %s",
+                                (job,)).fetchone() == ("queued", 0)
     rescuer = worker(url, "--name", "rescuer", "--exit-when-idle")
     out, err = rescuer.communicate(timeout=180)
     assert rescuer.returncode == 0, err
@@ -123,13 +137,13 @@ def test_a_worker_killed_in_the_middle_of_a_job_has_it_redone_once(fleet_with_ru
         states = conn.execute("SELECT state, count(*) FROM reprocess_jobs WHERE batch_id = %s "
                               "GROUP BY state", (batch,)).fetchall()
         attempts, by = conn.execute("SELECT attempts, worker FROM reprocess_jobs WHERE id = %s",
-                                    (job[0],)).fetchone()
+                                    (job,)).fetchone()
         sets = conn.execute("SELECT count(*), count(DISTINCT job_id) FROM coefficient_sets"
                             ).fetchone()
     assert states == [("done", n)]
-    assert (attempts, by) == (2, "rescuer")  # claimed again once, finished by the other
-    assert sets == (n, n)
-    assert f"job {job[0]}: run" in out and "(try 2) done" in out
+    assert (attempts, by) == (tries, "rescuer")  # finished by the other worker
+    assert sets == (n, n)  # one result per job
+    assert f"job {job}: run" in out and f"(try {tries}) done" in out
 
 
 def test_reprocessing_with_another_profile_judges_by_its_limits(fleet_with_runs, tmp_path):

@@ -87,7 +87,7 @@ def register(p: argparse.ArgumentParser) -> None:
     w.add_argument("--poll-s", type=float, default=2.0,
                    help="how often an idle worker looks for jobs (default 2 s)")
     w.add_argument("--exit-when-idle", action="store_true",
-                   help="exit when no job is left instead of waiting for more")
+                   help="exit once every job is done or failed instead of waiting for more")
     w.set_defaults(func=_worker)
 
 
