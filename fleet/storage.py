@@ -151,8 +151,9 @@ class StoredRecording:
 
 
 def recording(conn: psycopg.Connection, run_id: int) -> StoredRecording | None:
+    # Binary results: the bytes as they are, not as twice as many hex digits to decode.
     row = conn.execute("SELECT sha256, data FROM recordings WHERE run_id = %s",
-                       (run_id,)).fetchone()
+                       (run_id,), binary=True).fetchone()
     return None if row is None else StoredRecording(run_id, row[0], bytes(row[1]))
 
 

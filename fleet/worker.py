@@ -42,13 +42,14 @@ def default_name() -> str:
 
 
 def _load(conn: psycopg.Connection, job: jobs.Job) -> tuple[bytes, dict[str, Any], str]:
+    # Binary results: a recording comes as its bytes, not as twice as many hex digits.
     row = conn.execute(
         "SELECT rec.data, coalesce(bp.body, rp.body), u.serial FROM runs r "
         "JOIN units u ON u.id = r.unit_id "
         "LEFT JOIN recordings rec ON rec.run_id = r.id "
         "LEFT JOIN profiles rp ON rp.sha256 = r.profile_sha256 "
         "LEFT JOIN profiles bp ON bp.sha256 = %s WHERE r.id = %s",
-        (job.profile_sha256, job.run_id)).fetchone()
+        (job.profile_sha256, job.run_id), binary=True).fetchone()
     if row is None:
         raise JobError(f"run {job.run_id} is not in the fleet")
     data, profile, serial = row

@@ -364,8 +364,9 @@ def _recordings() -> list[bytes]:
     return out
 
 
-def _workers(url: str, n: int) -> float:
-    """Seconds for `n` `fleet worker` processes to finish one batch of every run."""
+def _workers(url: str, n: int) -> tuple[float, float]:
+    """Seconds for `n` `fleet worker` processes to finish one batch of every run: from
+    their start (imports included), and from the first claim to the last result."""
     import subprocess
 
     from tests.fleet_support import CLI
@@ -386,9 +387,11 @@ def _workers(url: str, n: int) -> float:
     elapsed = time.perf_counter() - t
     with psycopg.connect(url) as conn:
         p_ = jobs.progress(conn, batch.id)
+        span = conn.execute("SELECT extract(epoch FROM max(finished_at) - min(started_at)) "
+                            "FROM reprocess_jobs WHERE batch_id = %s", (batch.id,)).fetchone()[0]
     if p_.done != batch.total:
         raise RuntimeError(f"batch {batch.id}: {p_}")
-    return elapsed
+    return elapsed, float(span)
 
 
 def bench_reprocess(cluster: Any) -> None:
@@ -422,11 +425,12 @@ def bench_reprocess(cluster: Any) -> None:
     finally:
         db.close()
     for workers in (1, 2):
-        el = _workers(url, workers)
-        rate = n / el
-        print(f"  {workers} fleet worker process(es): {rate:.2f} runs/s, "
-              f"{rate / workers:.2f} per worker ({rate / base:.2f}x the baseline, "
-              f"{rate / workers / base:.2f}x per worker)")
+        el, span = _workers(url, workers)
+        rate = n / span
+        print(f"  {workers} fleet worker process(es): {rate:.2f} runs/s from the first claim "
+              f"to the last result, {rate / workers:.2f} per worker ({rate / base:.2f}x the "
+              f"baseline, {rate / workers / base:.2f}x per worker); {n / el:.2f} runs/s "
+              f"counting the processes' start")
     cluster.drop_database(name)
 
 
