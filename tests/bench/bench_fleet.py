@@ -243,19 +243,16 @@ def bench_reads(url: str, fleet: FleetProcess, reader: str) -> None:
 # -- ingest --------------------------------------------------------------------------------
 
 
-async def _push_station(client: httpx.AsyncClient, url: str, token: str, station: str,
-                        base: dict, profile: bytes, serials: list[str], first_id: int,
-                        n: int, lat: list[float]) -> None:
-    t0 = datetime.now(UTC)
-    for i in range(n):
-        rec = _variant(base, station, first_id + i, serials[i % len(serials)],
-                       t0 + timedelta(seconds=i))
-        files = {"record": ("record.json", json.dumps(rec).encode(), "application/json"),
+async def _push_station(client: httpx.AsyncClient, url: str, token: str,
+                        bodies: list[bytes], profile: bytes, lat: list[float]) -> None:
+    """One station's pushes, one after the other, as its outbox pusher sends them."""
+    for i, body in enumerate(bodies):
+        files = {"record": ("record.json", body, "application/json"),
                  "profile": ("profile.json", profile, "application/json")}
         t = time.perf_counter()
         r = await client.post(url + "/ingest/v1/runs", files=files,
                               headers={"Authorization": f"Bearer {token}",
-                                       "Idempotency-Key": f"fleet-run-{first_id + i}"})
+                                       "Idempotency-Key": f"fleet-run-{i + 1}"})
         lat.append(_ms(t))
         if r.status_code != 201:
             raise RuntimeError(f"push answered {r.status_code}: {r.text}")
@@ -272,28 +269,32 @@ def bench_ingest(url: str, fleet: FleetProcess, sample: dict[str, Any]) -> None:
     tokens = {s: create_token(url, s, "push") for s in stations}
     print(f"ingest of full run records ({size / 1024:.0f} kB of JSON each, "
           f"{len(base.get('sequences', []))} sequences) into the 1,000,000-run database:")
-    # Baseline: fleet.ingest in this process, one after another, no HTTP.
+    # Baseline: fleet.ingest in this process, one after another, no HTTP (the records
+    # encoded beforehand, as for the pushes below).
     db = open_fleet(url, max_size=1)
     t0 = datetime.now(UTC)
+    records = [json.dumps(_variant(base, "ingest-base", i + 1, serials[i],
+                                   t0 + timedelta(seconds=i))).encode()
+               for i in range(BASELINE_RECORDS)]
     t = time.perf_counter()
     with db.connection() as conn:
-        for i in range(BASELINE_RECORDS):
-            rec = _variant(base, "ingest-base", i + 1, serials[i], t0 + timedelta(seconds=i))
-            pushed = ingest.parse_push(json.dumps(rec).encode(), profile)
-            ingest.store_run(conn, "ingest-base", pushed)
+        for body in records:
+            ingest.store_run(conn, "ingest-base", ingest.parse_push(body, profile))
     base_rate = BASELINE_RECORDS / (time.perf_counter() - t)
     db.close()
+    # Each station its own units, as on a line (a unit is on one station at a time).
+    bodies = {s: [json.dumps(_variant(base, s, i + 1, serials[k * INGEST_PER_STATION + i],
+                                      t0 + timedelta(seconds=i))).encode()
+                  for i in range(INGEST_PER_STATION)] for k, s in enumerate(stations)}
 
     async def run() -> tuple[float, list[float]]:
         lat: list[float] = []
         limits = httpx.Limits(max_connections=INGEST_STATIONS * 2)
         async with httpx.AsyncClient(timeout=60, limits=limits) as client:
             t = time.perf_counter()
-            # Each station its own units, as on a line (a unit is on one station at a time).
             await asyncio.gather(*(
-                _push_station(client, fleet.url, tokens[s], s, base, profile,
-                              serials[k * INGEST_PER_STATION:(k + 1) * INGEST_PER_STATION],
-                              1, INGEST_PER_STATION, lat) for k, s in enumerate(stations)))
+                _push_station(client, fleet.url, tokens[s], bodies[s], profile, lat)
+                for s in stations))
             return time.perf_counter() - t, lat
 
     elapsed, lat = asyncio.run(run())
