@@ -12,7 +12,7 @@ import pytest
 from station.mes import fleet
 from station.store import open_database
 from station.store import runs as run_store
-from tests.fleet_support import CLI, FleetProcess, copy_db, create_token
+from tests.fleet_support import CLI, FleetProcess, clone_run, copy_db, create_token
 from tests.pgcluster import free_port
 from tests.stored_runs import new_run, store_light_run
 
@@ -97,3 +97,36 @@ def test_a_replaced_station_database_is_refused_not_merged(twin_stations, fleet_
         "SELECT status, last_error FROM outbox WHERE destination = 'fleet'").fetchone()
     con.close()
     assert status == "failed" and "database replaced" in last_error
+
+
+async def test_the_serving_pusher_delivers_runs_as_they_end(twin_stations, fleet_url, tmp_path):
+    """What `serve` runs: the pusher back-fills the station's runs, then delivers each new
+    one as it ends, without being asked."""
+    import asyncio
+
+    import psycopg
+
+    path = copy_db(twin_stations["line-1"], tmp_path)
+    token = create_token(fleet_url, "line-1", "push")
+    db = open_database(path)
+
+    def stored() -> int:
+        with psycopg.connect(fleet_url) as conn:
+            return int(conn.execute("SELECT count(*) FROM runs").fetchone()[0])
+
+    async def until(n: int) -> None:
+        for _ in range(300):
+            if await asyncio.to_thread(stored) == n:
+                return
+            await asyncio.sleep(0.1)
+        raise AssertionError(f"the fleet did not get to {n} runs")
+
+    try:
+        with FleetProcess(fleet_url, free_port()) as server:
+            async with fleet.fleet_push(db, server.url, token, idle_poll_s=0.2):
+                await until(1)  # the run that ended before the pusher started
+                await asyncio.to_thread(clone_run, path, 1, "SN-LATER")
+                await until(2)  # a run that ended while it served
+        assert _fleet_rows(db) == [(1, "delivered"), (2, "delivered")]
+    finally:
+        db.close()
