@@ -21,6 +21,7 @@ from __future__ import annotations
 import asyncio
 import base64
 import contextlib
+import os
 from collections.abc import Callable, Iterator
 from datetime import UTC, datetime
 from typing import Annotated, Any
@@ -265,3 +266,26 @@ def serve_fleet(db: FleetDatabase, host: str, port: int,
         await task
 
     asyncio.run(main())
+
+
+_URL_ENV = "SRT_FLEET_SERVE_DATABASE"
+_POOL_ENV = "SRT_FLEET_SERVE_POOL"
+
+
+def app_from_environment() -> FastAPI:
+    """The app of one of `serve_fleet_processes`' worker processes: each its own pool."""
+    from fleet.db import open_fleet
+
+    return create_fleet_app(open_fleet(os.environ[_URL_ENV],
+                                       max_size=int(os.environ.get(_POOL_ENV, "10")),
+                                       upgrade=False))
+
+
+def serve_fleet_processes(url: str, host: str, port: int, processes: int,
+                          pool_size: int) -> None:
+    """Serve from `processes` worker processes on one port (uvicorn's supervisor), for a
+    host with cores to spare: a request is Python work, one process uses one core."""
+    os.environ[_URL_ENV] = url
+    os.environ[_POOL_ENV] = str(pool_size)
+    uvicorn.run("fleet.server:app_from_environment", factory=True, host=host, port=port,
+                workers=processes, log_level="warning", access_log=False, lifespan="off")

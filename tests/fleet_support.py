@@ -103,9 +103,10 @@ class FleetProcess:
     """`srt-station fleet serve` in a process of its own, on a fixed port (so a restart
     after a kill is found where the stations expect it)."""
 
-    def __init__(self, database_url: str, port: int) -> None:
+    def __init__(self, database_url: str, port: int, *args: str) -> None:
         self.database_url = database_url
         self.port = port
+        self.args = args
         self.proc: subprocess.Popen | None = None
 
     @property
@@ -115,7 +116,7 @@ class FleetProcess:
     def start(self, timeout: float = 30.0) -> FleetProcess:
         self.proc = subprocess.Popen(
             [*CLI, "fleet", "serve", "--database", self.database_url, "--port",
-             str(self.port)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+             str(self.port), *self.args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
             env={**os.environ, "PYTHONUNBUFFERED": "1"})
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:

@@ -35,7 +35,9 @@ def register(p: argparse.ArgumentParser) -> None:
     s.add_argument("--host", default="127.0.0.1", help="address to listen on (127.0.0.1)")
     s.add_argument("--port", type=int, default=8100, help="port (default 8100; 0: any free)")
     s.add_argument("--pool-size", type=int, default=10,
-                   help="most database connections at once (default 10)")
+                   help="most database connections at once, per process (default 10)")
+    s.add_argument("--processes", type=int, default=1,
+                   help="server processes sharing the port, one core each (default 1)")
     s.set_defaults(func=_serve)
 
     d = cmds.add_parser("db", help="the fleet database schema: status or upgrade")
@@ -117,6 +119,19 @@ def _serve(args: argparse.Namespace) -> int:
 
     if args.pool_size < 1:
         raise CommandError(f"--pool-size must be at least 1, got {args.pool_size}")
+    if args.processes < 1:
+        raise CommandError(f"--processes must be at least 1, got {args.processes}")
+    if args.processes > 1:
+        from fleet.server import serve_fleet_processes
+
+        if args.port == 0:
+            raise CommandError("--processes above 1 needs a fixed --port")
+        open_db(args, max_size=1).close()  # migrations once, before the processes start
+        print(f"SRT fleet server at http://{args.host}:{args.port}/ ({args.processes} "
+              f"processes; database {redact(database_url(args))})", flush=True)
+        serve_fleet_processes(database_url(args), args.host, args.port, args.processes,
+                              args.pool_size)
+        return 0
     db = open_db(args, max_size=args.pool_size)
 
     def ready(port: int) -> None:

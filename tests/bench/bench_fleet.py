@@ -282,29 +282,37 @@ def bench_ingest(url: str, fleet: FleetProcess, sample: dict[str, Any]) -> None:
             ingest.store_run(conn, "ingest-base", ingest.parse_push(body, profile))
     base_rate = BASELINE_RECORDS / (time.perf_counter() - t)
     db.close()
-    # Each station its own units, as on a line (a unit is on one station at a time).
-    bodies = {s: [json.dumps(_variant(base, s, i + 1, serials[k * INGEST_PER_STATION + i],
-                                      t0 + timedelta(seconds=i))).encode()
-                  for i in range(INGEST_PER_STATION)] for k, s in enumerate(stations)}
+    print(f"  baseline: fleet.ingest in-process, one by one: {base_rate:.0f} records/s")
 
-    async def run() -> tuple[float, list[float]]:
+    async def run(server: FleetProcess, first_id: int) -> tuple[float, list[float]]:
+        # Each station its own units, as on a line (a unit is on one station at a time).
+        bodies = {s: [json.dumps(_variant(base, s, first_id + i,
+                                          serials[k * INGEST_PER_STATION + i],
+                                          t0 + timedelta(seconds=first_id + i))).encode()
+                      for i in range(INGEST_PER_STATION)] for k, s in enumerate(stations)}
         lat: list[float] = []
         limits = httpx.Limits(max_connections=INGEST_STATIONS * 2)
         async with httpx.AsyncClient(timeout=60, limits=limits) as client:
             t = time.perf_counter()
             await asyncio.gather(*(
-                _push_station(client, fleet.url, tokens[s], bodies[s], profile, lat)
+                _push_station(client, server.url, tokens[s], bodies[s], profile, lat)
                 for s in stations))
             return time.perf_counter() - t, lat
 
-    elapsed, lat = asyncio.run(run())
     n = INGEST_STATIONS * INGEST_PER_STATION
-    rate = n / elapsed
-    print(f"  {n} records from {INGEST_STATIONS} stations at once through POST /ingest/v1/runs:"
-          f" {rate:.0f} records/s (target >= 200: {'met' if rate >= 200 else 'MISSED'}); "
-          f"request p50 {statistics.median(lat):.1f} ms, p95 {_pct(lat, 95):.1f} ms")
-    print(f"  baseline: fleet.ingest in-process, one by one: {base_rate:.0f} records/s "
-          f"(HTTP/in-process {rate / base_rate:.2f}x)")
+    for processes, first_id in ((1, 1), (2, 1 + INGEST_PER_STATION)):
+        server = fleet if processes == 1 else FleetProcess(url, free_port(), "--processes",
+                                                           str(processes)).start()
+        try:
+            elapsed, lat = asyncio.run(run(server, first_id))
+        finally:
+            if server is not fleet:
+                server.stop()
+        rate = n / elapsed
+        print(f"  {n} records from {INGEST_STATIONS} stations at once, POST /ingest/v1/runs, "
+              f"{processes} server process(es): {rate:.0f} records/s (target >= 200: "
+              f"{'met' if rate >= 200 else 'MISSED'}; {rate / base_rate:.2f}x the baseline); "
+              f"request p50 {statistics.median(lat):.1f} ms, p95 {_pct(lat, 95):.1f} ms")
     # With the recording (the bytes a station sends for a full run of this profile).
     rec_bytes = sample["recording"]
     t = time.perf_counter()
