@@ -113,3 +113,15 @@ def test_read_api_pages_records_and_errors(fleet_url):
             assert r.status_code == status, (path, r.text)
             assert r.headers["content-type"] == "application/problem+json"
             assert words in r.json()["detail"], r.json()
+
+
+def test_two_server_processes_share_one_port(fleet_url):
+    push = create_token(fleet_url, "line-1", "push")
+    with FleetProcess(fleet_url, free_port(), "--processes", "2") as fleet:
+        codes = [_push(fleet.url, push, record(i, f"SN-{i}", "line-1", T0)).status_code
+                 for i in range(1, 9)]
+        assert codes == [201] * 8
+        assert _push(fleet.url, push, record(1, "SN-1", "line-1", T0)).status_code == 200
+    r = subprocess.run([*CLI, "fleet", "serve", "--database", fleet_url, "--processes", "2",
+                        "--port", "0"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "needs a fixed --port" in r.stderr
