@@ -35,6 +35,9 @@ COMMANDS: tuple[tuple[str, str, str], ...] = (
     ("serve", "station.commands.serve", "start the web station (add --sim for simulated hardware)"),
     ("user", "station.commands.user", "add and manage station users (operator, engineer, admin)"),
     ("token", "station.commands.token", "create, list and revoke API tokens for the MES"),
+    ("push", "station.commands.push", "deliver every pending run to the fleet server once"),
+    ("fleet", "station.commands.fleet",
+     "the fleet server on PostgreSQL: serve, tokens, re-processing jobs and workers"),
 )
 
 

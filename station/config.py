@@ -369,6 +369,8 @@ class StationConfig:
     web_behind_tls: bool = False
     #: Cookies marked Secure (default: as `web_behind_tls`).
     web_secure_cookies: bool = False
+    fleet_url: str | None = None  # the fleet server this station pushes its runs to
+    fleet_token: str | None = None  # its push token (`srt-station fleet token create`)
     source: str = ""
     body: dict[str, Any] = field(default_factory=dict, compare=False)
 
@@ -401,6 +403,17 @@ def station_config_from_dict(data: Mapping[str, Any], source: str = "station con
     if mes_url is not None and not mes_url.startswith(("http://", "https://")):
         raise mes.error("url", "an http:// or https:// URL", mes_url)
     mes.finish()
+    fleet = root.table("fleet")
+    fleet_url = fleet.opt_string("url")
+    fleet_token = fleet.opt_string("token")
+    if fleet_url is not None and not fleet_url.startswith(("http://", "https://")):
+        raise fleet.error("url", "an http:// or https:// URL", fleet_url)
+    if (fleet_url is None) != (fleet_token is None):
+        raise ConfigError(
+            f"{source}: Config 'fleet.url' and 'fleet.token' go together: the token is the "
+            "station's push token (`srt-station fleet token create NAME --scope push` on the "
+            "fleet).")
+    fleet.finish()
     web = root.table("web")
     host = web.string("host", "127.0.0.1")
     port = web.integer("port", 8000, min=1)
@@ -426,9 +439,18 @@ def station_config_from_dict(data: Mapping[str, Any], source: str = "station con
         imu=imu, fixture=fixture,
         profile=profile if profile.is_absolute() else base / profile,
         mes_url=mes_url, web_host=host, web_port=port, web_trusted_proxies=tuple(proxies),
-        web_behind_tls=behind_tls, web_secure_cookies=secure_cookies, source=source,
-        body=json.loads(json.dumps(dict(data))),
+        web_behind_tls=behind_tls, web_secure_cookies=secure_cookies, fleet_url=fleet_url,
+        fleet_token=fleet_token, source=source, body=_without_secrets(data),
     )
+
+
+def _without_secrets(data: Mapping[str, Any]) -> dict[str, Any]:
+    """The config as recorded with each run (its hash): the fleet token is a credential,
+    not configuration; rotating it must not change the runs' configuration version."""
+    body = json.loads(json.dumps(dict(data)))
+    if isinstance(body.get("fleet"), dict):
+        body["fleet"].pop("token", None)
+    return body
 
 
 def ip_networks(entries: Iterable[str]) -> tuple[IPNetwork, ...]:

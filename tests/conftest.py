@@ -1,8 +1,15 @@
-"""Fixtures several test files share: a fresh database, and one with the three users."""
+"""Fixtures several test files share: a fresh database, and one with the three users.
+
+PostgreSQL (the fleet tests): one throwaway cluster per test session, started only when a
+test asks for it (initdb + pg_ctl in a temporary folder, loopback, a free port; see
+tests/pgcluster.py), a migrated template database, and a fresh copy of it per test.
+"""
 
 from __future__ import annotations
 
+import itertools
 import shutil
+import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -41,3 +48,58 @@ def users_db(tmp_path: Path, users_template: Path) -> Iterator[Database]:
     database = open_database(target)
     yield database
     database.close()
+
+
+# -- the fleet: PostgreSQL ------------------------------------------------------------------
+
+_db_numbers = itertools.count(1)
+
+
+@pytest.fixture(scope="session")
+def pg_cluster() -> Iterator:
+    from tests.pgcluster import PgCluster, PgUnavailable
+
+    # mkdtemp in /tmp, not pytest's tmp_path: as root the server runs as `postgres`, which
+    # cannot enter pytest's private (0700) folders.
+    root = Path(tempfile.mkdtemp(prefix="srt-pg-"))
+    try:
+        cluster = PgCluster(root)
+    except PgUnavailable as e:
+        shutil.rmtree(root, ignore_errors=True)
+        pytest.fail(str(e))
+    cluster.start()
+    try:
+        yield cluster
+    finally:
+        cluster.stop()
+        shutil.rmtree(root, ignore_errors=True)
+
+
+@pytest.fixture(scope="session")
+def fleet_template(pg_cluster) -> str:
+    """A database with the fleet schema applied, copied for each test."""
+    from fleet.db import open_fleet
+
+    url = pg_cluster.create_database("fleet_template")
+    open_fleet(url, max_size=1).close()
+    return "fleet_template"
+
+
+@pytest.fixture
+def fleet_url(pg_cluster, fleet_template) -> Iterator[str]:
+    """The URL of a fresh, migrated fleet database of this test's own."""
+    name = f"fleet_test_{next(_db_numbers)}"
+    url = pg_cluster.create_database(name, template=fleet_template)
+    try:
+        yield url
+    finally:
+        pg_cluster.drop_database(name)
+
+
+@pytest.fixture(scope="session")
+def twin_stations(tmp_path_factory) -> dict[str, Path]:
+    """Two simulated stations' databases (line-1, line-2), each having calibrated the same
+    unit once (tests/fleet_support.py); copy a file before changing it."""
+    from tests.fleet_support import make_twin_stations
+
+    return make_twin_stations(tmp_path_factory.mktemp("twin-stations"))

@@ -22,7 +22,8 @@ from station.sim.physics.scenario import ScenarioConfig, simulate_run
 #: Never needed before a command's own work starts, nor by offline processing.
 HEAVY = ("fastapi", "starlette", "uvicorn", "pymodbus", "jinja2", "scipy")
 #: Commands whose options need no numerical constants (grades, Table 1, codecs) to build.
-NO_NUMPY_HELP = ("", "process", "calibrate", "db", "fixture", "serve", "user", "token")
+NO_NUMPY_HELP = ("", "process", "calibrate", "db", "fixture", "serve", "user", "token", "push",
+                 "fleet")
 
 _LIST_MODULES = r"""
 import contextlib, io, json, sys
@@ -48,7 +49,7 @@ def _modules(*argv: str) -> set[str]:
 def test_every_command_is_guarded() -> None:
     names = {name for name, _, _ in COMMANDS}
     assert names == {"simulate", "process", "design", "imu", "fixture", "sim", "calibrate",
-                     "db", "serve", "user", "token"}
+                     "db", "serve", "user", "token", "push", "fleet"}
 
 
 @pytest.mark.parametrize("command", ["", *(name for name, _, _ in COMMANDS)])
