@@ -54,6 +54,12 @@ class LimitsVersion(BaseModel):
     created_at: str
 
 
+class FixtureIdentity(BaseModel):
+    device_id: int = Field(description="The fixture's DEVICE_ID register.")
+    firmware_version: str = Field(description="Its firmware version, major.minor.")
+    map_version: int = Field(description="The register map version it reported.")
+
+
 class ParameterLimit(BaseModel):
     max_abs: float | None
     max_sigma: float | None
@@ -139,6 +145,10 @@ class RunRecord(RunSummary):
     )
     reasons: Any = Field(description="Why the run passed, failed or was aborted.")
     aborted_by: str | None
+    fixture: FixtureIdentity | None = Field(
+        default=None,
+        description="The fixture as it identified itself when the run homed it (the last "
+                    "homing, for a resumed run); null for runs recorded before it was stored.")
     duration_s: float | None = Field(description="Run duration on the station clock, s.")
     sample_rate_hz: float | None
     resumed_count: int

@@ -251,6 +251,7 @@ def _run_record(conn: sqlite3.Connection, run_id: int) -> dict[str, Any] | None:
             "limits_error": limits.error,
             "reasons": _json(row["reasons"]),
             "aborted_by": row["aborted_by"],
+            "fixture": run_fixture(conn, run_id),
             "duration_s": row["duration_s"],
             "sample_rate_hz": row["sample_rate_hz"],
             "resumed_count": int(row["resumed_count"]),
@@ -262,6 +263,20 @@ def _run_record(conn: sqlite3.Connection, run_id: int) -> dict[str, Any] | None:
         }
     )
     return record
+
+
+def run_fixture(conn: sqlite3.Connection, run_id: int) -> dict[str, Any] | None:
+    """The fixture as it identified itself at the run's last homing (the runner's
+    `fixture` event carrying its DEVICE_ID), or None for runs recorded before that."""
+    row = conn.execute(
+        "SELECT data FROM events WHERE run_id = ? AND kind = 'fixture' "
+        "AND json_extract(data, '$.device_id') IS NOT NULL ORDER BY id DESC LIMIT 1",
+        (run_id,)).fetchone()
+    if row is None:
+        return None
+    d = json.loads(row["data"])
+    return {"device_id": int(d["device_id"]), "firmware_version": str(d["firmware_version"]),
+            "map_version": int(d.get("map_version", 1))}
 
 
 def _window(t0: float | None, t1: float | None) -> list[float] | None:

@@ -318,7 +318,12 @@ class CalibrationRun:
         await self._guard(self.fixture.fault_reset())
         await self._guard(self.fixture.enable())
         await self._guard(self.fixture.home(timeout_s=self.fixture_timeout_s))
-        live.emit("fixture", "fixture homed")
+        # Which fixture calibrated the unit, for its certificate (station/certificate.py).
+        st = await self._guard(self.fixture.status())
+        live.emit("fixture", f"fixture homed (device {st.device_id}, firmware "
+                  f"{st.firmware_version}, register map v{st.map_version})",
+                  device_id=st.device_id, firmware_version=st.firmware_version,
+                  map_version=st.map_version)
 
         keys = p.sequence_keys()
         done = runs_store.completed_sequences(self.db, ctx.run_id)
