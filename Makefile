@@ -4,9 +4,9 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STATION := $(VENV)/bin/srt-station
 
-.PHONY: setup run demo test lint chromium bench clean
+.PHONY: setup run demo test lint chromium pdf-libs bench clean
 
-setup: $(VENV)/.installed
+setup: $(VENV)/.installed pdf-libs
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -31,6 +31,15 @@ chromium:
 	@if [ -x /usr/bin/chromium ]; then :; \
 	elif [ "$$(id -u)" = 0 ]; then apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium; \
 	else echo "browser tests need Debian's chromium: sudo apt-get install chromium" >&2; exit 1; fi
+
+# Pango and a font for the certificate's PDF (WeasyPrint). Without them the station runs
+# and says that PDFs cannot be made; the certificate page still prints from a browser.
+PDF_LIBS := libpango-1.0-0 libpangoft2-1.0-0 libharfbuzz-subset0 fonts-dejavu-core
+pdf-libs:
+	@if ldconfig -p | grep -q 'libpangoft2-1.0.so.0' && ldconfig -p | grep -q 'libharfbuzz-subset.so.0' \
+	    && fc-list 2>/dev/null | grep -qi dejavu; then :; \
+	elif [ "$$(id -u)" = 0 ]; then apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $(PDF_LIBS); \
+	else echo "PDF certificates need: sudo apt-get install $(PDF_LIBS)" >&2; fi
 
 lint: setup
 	$(VENV)/bin/ruff check .

@@ -25,6 +25,15 @@ LABELS = {
 FAILING = (Verdict.FAIL, Verdict.NOT_OBSERVABLE)
 
 
+def verdict_label(verdict: str) -> str:
+    """How a stored verdict reads on a page."""
+    return LABELS[Verdict(verdict)]
+
+
+def group_title(key: str) -> str:
+    return _GROUP_TITLE.get(key, key)
+
+
 @dataclass(frozen=True)
 class CoefficientRow:
     name: str
@@ -42,7 +51,7 @@ class CoefficientRow:
 def coefficient_rows(table: VerdictTable) -> list[CoefficientRow]:
     return [
         CoefficientRow(
-            name=p.name, group=_GROUP_TITLE.get(p.group, p.group), unit=p.display_unit,
+            name=p.name, group=group_title(p.group), unit=p.display_unit,
             value=p.display(p.value), sigma=p.display(p.sigma), max_abs=p.display(p.max_abs),
             max_sigma=p.display(p.max_sigma), verdict=LABELS[p.verdict],
             failing=p.verdict in FAILING, reason=p.reason)

@@ -16,6 +16,7 @@ from fastapi.staticfiles import StaticFiles
 from app.body_limit import BodyLimit
 from app.errors import ErrorPages, install_error_handlers
 from app.incident import UnexpectedErrors
+from app.pdf import PdfRenderer
 from app.ratelimit import LoginLimiter, PasswordGate
 from app.security_headers import SecurityHeaders
 from app.settings import AppSettings
@@ -64,6 +65,7 @@ def create_app(
         {"user": settings.login_max_failures, "ip": settings.login_max_failures_per_address},
         settings.login_window_s)
     app.state.password_gate = PasswordGate(settings.password_check_slots)
+    app.state.pdf = PdfRenderer(settings.static_dir)
 
     pages = ErrorPages(templates)
     install_error_handlers(app, pages)
@@ -76,9 +78,9 @@ def create_app(
     app.add_middleware(SecurityHeaders, hsts=settings.behind_tls)
     app.mount("/static", StaticFiles(directory=settings.static_dir), name="static")
 
-    from app.pages import admin, live, login, operator, runs, trends, units
+    from app.pages import admin, certificate, live, login, operator, runs, trends, units
 
-    for module in (login, operator, live, units, runs, trends, admin):
+    for module in (login, operator, live, units, runs, certificate, trends, admin):
         app.include_router(module.router)
 
     # The MES API is the api engineer's package; imported here so that app/api may depend

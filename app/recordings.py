@@ -3,6 +3,9 @@ station.store.stored_run, the one reader of stored raw data)."""
 
 from __future__ import annotations
 
+import base64
+import hashlib
+
 import numpy as np
 
 
@@ -30,3 +33,9 @@ def decimated_rates(
         "gyro": [np.round(rate[:, i], 6).tolist() for i in range(3)],
         "accel": [np.round(force[:, i], 6).tolist() for i in range(3)],
     }
+
+
+def digest_header(body: bytes) -> dict[str, str]:
+    """`Repr-Digest` (RFC 9530) of a downloaded file: the SHA-256 the certificate names."""
+    sha = base64.b64encode(hashlib.sha256(body).digest()).decode("ascii")
+    return {"Repr-Digest": f"sha-256=:{sha}:"}

@@ -10,11 +10,14 @@ import json
 import math
 from pathlib import Path
 from typing import Any
+from urllib.parse import quote
 
 from fastapi import Request
 from fastapi.responses import HTMLResponse
 from jinja2 import Environment, FileSystemLoader, StrictUndefined, select_autoescape
 from markupsafe import Markup
+
+from app.coefficients import group_title, verdict_label
 
 
 def fmt_num(value: Any, digits: int = 4) -> str:
@@ -43,21 +46,17 @@ def fixed(value: Any, digits: int = 0) -> str:
     return f"{float(value):.{digits}f}"
 
 
-def brief(value: Any) -> str:
-    """A quality figure in a table cell: numbers to 3 figures, short lists of numbers,
-    anything bigger summarised (the whole record is in the run's JSON)."""
-    if isinstance(value, bool) or value is None or isinstance(value, str):
-        return str(value)
-    if isinstance(value, int | float):
-        return fmt_num(value, 3)
-    if isinstance(value, list) and len(value) <= 4 and all(
-        isinstance(v, int | float) and not isinstance(v, bool) for v in value
-    ):
-        return "[" + ", ".join(fmt_num(v, 3) for v in value) + "]"
-    if isinstance(value, dict):
-        return "{" + ", ".join(f"{k}: {brief(v)}" for k, v in list(value.items())[:4]) + (
-            ", …}" if len(value) > 4 else "}")
-    return f"({len(value)} values)" if isinstance(value, list) else str(value)
+def path_segment(value: Any) -> str:
+    """A value as one URL path segment (a serial number in /units/{serial})."""
+    return quote(str(value), safe="")
+
+
+#: Display units as printed: the stored tables say ppm, urad, ug.
+UNIT_LABELS = {"urad": "µrad", "ug": "µg", "m/s^2": "m/s²", "1": ""}
+
+
+def unit_label(value: Any) -> str:
+    return UNIT_LABELS.get(str(value), str(value))
 
 
 def to_json(value: Any) -> Markup:
@@ -79,7 +78,10 @@ class Templates:
         self.env.filters["time"] = fmt_time
         self.env.filters["tojson_script"] = to_json
         self.env.filters["fixed"] = fixed
-        self.env.filters["brief"] = brief
+        self.env.filters["pathseg"] = path_segment
+        self.env.filters["unit"] = unit_label
+        self.env.filters["verdict_label"] = verdict_label
+        self.env.filters["group_title"] = group_title
         self.env.globals.update(globals_ or {})
 
     def render_string(

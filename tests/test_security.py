@@ -339,7 +339,7 @@ def test_every_integer_a_route_takes_is_bounded(tmp_path):
     app = create_app(AppSettings(db_path=tmp_path / "s.db"))
     unbounded, checked = [], []
     routes = list(_api_routes(app.routes))
-    assert len(routes) > 30 and any(r.path == "/units/{unit_id}" for r in routes)
+    assert len(routes) > 30 and any(r.path == "/runs/{run_id}" for r in routes)
     for route in routes:
         for name, field in _int_params(route):
             annotation = str(field.field_info.annotation)
@@ -351,7 +351,8 @@ def test_every_integer_a_route_takes_is_bounded(tmp_path):
             if bounded is None or int(bounded.group(1)) > INT64_MAX:
                 unbounded.append(f"{route.path} {name}")
     assert unbounded == []
-    assert {"/units/{unit_id} unit_id", "/run/resume run_id", "/compare run",
+    assert {"/runs/{run_id} run_id", "/run/resume run_id", "/compare run",
+            "/runs/{run_id}/certificate run_id", "/runs/{run_id}/certificate.pdf run_id",
             "/admin/audit before", "/runs/{run_id}/recording run_id"} <= set(checked)
 
 

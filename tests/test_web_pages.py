@@ -156,7 +156,7 @@ def test_approval_is_recorded_once_and_audited(admin, station_db):
 def test_trends_of_a_unit_and_across_units(engineer):
     r = engineer.get("/trends", params={"param": "lxx", "serial": "SN-0001"})
     assert r.status_code == 200
-    assert "chart-unit" in r.text and "chart-hist" in r.text
+    assert "chart-unit" in r.text and 'data-kind="points"' in r.text  # 2 units: points
     assert "2 units" in text_of(r.text)
     assert engineer.get("/trends", params={"param": "bogus"}).status_code == 400
 

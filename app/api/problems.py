@@ -149,6 +149,7 @@ def problem_responses(*statuses: int) -> dict[int | str, dict[str, Any]]:
         406: "The Accept header asks for a media type this resource does not have.",
         422: "A parameter is not valid.",
         500: "Stored data of the run are damaged, or the station hit an unexpected error.",
+        503: "This station cannot make the document now (e.g. PDF libraries missing).",
     }
     schema = Problem.model_json_schema()
     out: dict[int | str, dict[str, Any]] = {}

@@ -11,6 +11,10 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from app.api.cursor import Cursor, CursorError
 from app.api.problems import ApiProblem, ProblemRoute, not_found, problem_responses
 from app.api.schemas import Outcome, RunCoefficients, RunPage, RunRecord, UnitHistory
+from app.certificate import certificate_pdf, load_certificate, pdf_filename
+from app.pdf import PdfUnavailable
+from app.recordings import digest_header
+from station.certificate import NoCertificate
 from station.mes.coefficient_table import (
     CoefficientTableError,
     coefficient_table,
@@ -18,10 +22,10 @@ from station.mes.coefficient_table import (
 )
 from station.mes.records import RunFilter, list_runs, record_etag, run_record, summary_from_row
 from station.mes.records import unit_history as store_unit_history
-from station.recording import recording_to_bytes
 from station.store import Database
+from station.store.recordings import recording_file
 from station.store.runs import run_exists
-from station.store.stored_run import StoredRunDataError, StoredRunError, stored_run
+from station.store.stored_run import StoredRunDataError, StoredRunError
 from station.store.tokens import ApiToken, authenticate
 
 MAX_LIMIT = 500
@@ -279,19 +283,55 @@ def build_api_router(db: Database) -> APIRouter:
         with db.read() as conn:
             if not run_exists(conn, run_id):
                 raise not_found(f"there is no run {run_id}")
-            try:
-                rec = stored_run(conn, run_id).recording()
-            except StoredRunDataError as e:
-                raise ApiProblem(
-                    500, "bad-recording", "Stored raw data unreadable",
-                    f"{e}; the station's engineer must look at the database",
-                ) from e
-            except StoredRunError as e:
-                raise not_found(str(e)) from e
+        try:
+            rec = recording_file(db, run_id)
+        except StoredRunDataError as e:
+            raise ApiProblem(
+                500, "bad-recording", "Stored raw data unreadable",
+                f"{e}; the station's engineer must look at the database",
+            ) from e
+        except StoredRunError as e:
+            raise not_found(str(e)) from e
         return Response(
-            recording_to_bytes(rec),
+            rec.body,
             media_type="application/octet-stream",
-            headers={"Content-Disposition": f'attachment; filename="run-{run_id}.npz"'},
+            headers={"Content-Disposition": f'attachment; filename="run-{run_id}.npz"',
+                     **digest_header(rec.body)},
         )
+
+    @router.get(
+        "/runs/{run_id}/certificate",
+        operation_id="getRunCertificate",
+        summary="A run's calibration certificate (PDF)",
+        description=(
+            "The calibration certificate of a run that ended with a result (PASS or FAIL), "
+            "as PDF on A4: unit, station, site, fixture, operator and approver, dates, "
+            "profile and limits version, software, the recording's SHA-256, every "
+            "coefficient with sigma, limit and verdict as the run stored them, noise "
+            "figures where measured, the outcome and the approval. The same document as "
+            "the station's page /runs/{id}/certificate. 404 when the run has no result "
+            "(running, interrupted, aborted, or ended before its coefficients were solved): "
+            "`detail` says which."
+        ),
+        response_class=Response,
+        responses={
+            200: {"content": {"application/pdf": {"schema": {"type": "string",
+                                                              "format": "binary"}}}},
+            **problem_responses(401, 404, 422, 503),
+        },
+    )
+    def get_certificate(run_id: Annotated[int, _RUN_ID], request: Request) -> Response:
+        cert = load_certificate(db, run_id)
+        if cert is None:
+            raise not_found(f"there is no run {run_id}")
+        if isinstance(cert, NoCertificate):
+            raise not_found(cert.why)
+        try:
+            body = certificate_pdf(request, cert)
+        except PdfUnavailable as e:
+            raise ApiProblem(503, "unavailable", "PDF not available",
+                             f"this station cannot make PDF files: {e}") from e
+        return Response(body, media_type="application/pdf", headers={
+            "Content-Disposition": f'attachment; filename="{pdf_filename(cert)}"'})
 
     return router

@@ -13,16 +13,21 @@ from app.auth import Engineer, client_address, database
 from app.coefficients import check_rows, coefficient_rows
 from app.errors import BadRequest, Conflict, NotFound
 from app.ids import PathId, QueryIds
-from app.recordings import decimated_rates
+from app.quality import SequenceQuality, sequence_quality
+from app.recordings import decimated_rates, digest_header
 from app.reprocess_form import check_reprocess_options
+from app.run_summary import run_summary
 from station.config import ConfigError, profile_from_dict
-from station.recording import RecordingError, recording_to_bytes
+from station.recording import RecordingError
 from station.runner.reprocess import NothingToReprocess, ReprocessError, reprocess_run
+from station.states import Phase, SequenceStatus
 from station.store import queries
 from station.store import raw as store_raw
 from station.store import runs as store_runs
 from station.store import users as store_users
-from station.store.stored_run import StoredRunDataError, StoredRunError, read_stored_run
+from station.store.data_quality import run_data_quality
+from station.store.recordings import recording_file
+from station.store.stored_run import StoredRunDataError, StoredRunError
 from station.verdict import VerdictTable
 
 router = APIRouter(include_in_schema=False)
@@ -39,6 +44,7 @@ def _load_run(request: Request, run_id: int) -> dict[str, Any]:
         run["events"] = queries.events(conn, run_id)
         run["coefficient_sets"] = queries.coefficient_sets(conn, run_id)
         run["raw_chunks"] = queries.raw_chunk_count(conn, run_id)
+        run["data_quality"] = run_data_quality(conn, run_id)
     return run
 
 
@@ -95,14 +101,29 @@ def run_detail(request: Request, user: Engineer, run_id: PathId) -> Response:
     note, iterations = _profile_note(run)
     if table is not None and not table.judged:
         note = "This coefficient set is not judged: it was recorded before verdicts were stored."
-    ok_keys = {(s["seq_key"], s["attempt"]) for s in run["sequences"] if s["status"] == "ok"}
     return request.app.state.templates.render(request, "run.html", {
         "run": run, "rows": coefficient_rows(table) if table else [],
         "checks": check_rows(table) if table else [], "coefficient_set": cs,
         "limits_note": note, "result": run["result"] or {},
-        "residuals": residual_chart(run["result"]), "ok_keys": ok_keys,
+        "residuals": residual_chart(run["result"]), "quality": sequence_qualities(run),
+        "summary": run_summary(run, table, run["data_quality"]),
         "profile_iterations": iterations,
     })
+
+
+def sequence_qualities(run: dict[str, Any]) -> dict[int, SequenceQuality]:
+    """The readable quality of each attempt (by sequence_results id); the attempt the
+    solution used (the last complete one of each calibration sequence) with its fit
+    residual."""
+    used: dict[str, int] = {}
+    for s in run["sequences"]:
+        if s["phase"] == Phase.CALIBRATION and s["status"] == SequenceStatus.OK:
+            used[s["seq_key"]] = s["id"]
+    residuals = {r.get("key"): r for r in (run["result"] or {}).get("sequences") or []}
+    stillness = (run["profile"] or {}).get("stillness") or {}
+    return {s["id"]: sequence_quality(
+        s, residual=residuals.get(s["seq_key"]) if used.get(s["seq_key"]) == s["id"] else None,
+        stillness=stillness) for s in run["sequences"]}
 
 
 @router.get("/runs/{run_id}/sequences/{seq_key}/{attempt}/plot")
@@ -138,8 +159,7 @@ def sequence_plot(
 @router.get("/runs/{run_id}/recording.npz")
 def download_recording(request: Request, user: Engineer, run_id: PathId) -> Response:
     try:
-        rec = read_stored_run(database(request), run_id).recording()
-        body = recording_to_bytes(rec)
+        rec = recording_file(database(request), run_id)
     except StoredRunDataError as e:
         raise Conflict(f"Run {run_id}'s stored raw data cannot be read: {e}") from e
     except StoredRunError as e:
@@ -147,8 +167,9 @@ def download_recording(request: Request, user: Engineer, run_id: PathId) -> Resp
     except RecordingError as e:
         raise Conflict(f"Run {run_id}'s data do not form a valid recording: {e}") from e
     name = f"{rec.serial}-run{run_id}.npz"
-    return Response(body, media_type="application/octet-stream",
-                    headers={"Content-Disposition": f'attachment; filename="{name}"'})
+    return Response(rec.body, media_type="application/octet-stream",
+                    headers={"Content-Disposition": f'attachment; filename="{name}"',
+                             **digest_header(rec.body)})
 
 
 @router.get("/runs/{run_id}/coefficients.json")

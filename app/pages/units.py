@@ -1,4 +1,9 @@
-"""Engineer pages: unit search (/units) and a unit's history of runs (/units/{id})."""
+"""Engineer pages: unit search (/units) and a unit's history of runs (/units/{serial}).
+
+A unit is addressed by its serial number, as people type, scan and paste it; the numeric
+form of older links (/units/{id}) redirects to the serial when no unit has that number
+as its serial.
+"""
 
 from __future__ import annotations
 
@@ -9,7 +14,8 @@ from fastapi.responses import RedirectResponse, Response
 
 from app.auth import Engineer, database
 from app.errors import BadRequest, NotFound
-from app.ids import PathId
+from app.ids import INT64_MAX
+from app.templating import path_segment
 from station.store import queries
 
 router = APIRouter(include_in_schema=False)
@@ -46,7 +52,7 @@ def units(
         if len(rows) == 1 and q.serial_prefix and rows[0]["serial"] == q.serial_prefix \
                 and request.headers.get("HX-Request") != "true":
             # A scanned serial goes straight to the unit.
-            return RedirectResponse(f"/units/{rows[0]['id']}", 303)
+            return RedirectResponse(unit_path(rows[0]["serial"]), 303)
         model_list = queries.models(conn)
     return request.app.state.templates.page(request, "units.html", "_units_table.html", {
         "rows": rows, "q": q, "models": model_list, "outcomes": queries.OUTCOMES,
@@ -54,11 +60,28 @@ def units(
     })
 
 
-@router.get("/units/{unit_id}")
-def unit(request: Request, user: Engineer, unit_id: PathId) -> Response:
+@router.get("/units/{serial:path}")
+def unit(request: Request, user: Engineer, serial: str) -> Response:
     with database(request).read() as conn:
-        u = queries.unit(conn, unit_id)
+        u = queries.unit_by_serial(conn, serial)
         if u is None:
-            raise NotFound(f"There is no unit {unit_id}.")
-        runs = queries.unit_runs(conn, unit_id)
+            by_id = _unit_id(serial)
+            found = queries.unit(conn, by_id) if by_id is not None else None
+            if found is not None:
+                return RedirectResponse(unit_path(found["serial"]), 308)
+            raise NotFound(f"There is no page at /units/{serial}: no unit has the serial "
+                           f"number “{serial}”. Search for it under Units.")
+        runs = queries.unit_runs(conn, u["id"])
     return request.app.state.templates.render(request, "unit.html", {"unit": u, "runs": runs})
+
+
+def unit_path(serial: str) -> str:
+    return "/units/" + path_segment(serial)
+
+
+def _unit_id(text: str) -> int | None:
+    """The row id of an old numeric link, when `text` is one in range (app/ids.py)."""
+    if not text.isascii() or not text.isdigit():
+        return None
+    value = int(text)
+    return value if 1 <= value <= INT64_MAX else None
