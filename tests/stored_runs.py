@@ -7,7 +7,8 @@ sample clock, events, and at the end the runner's own finishing (station.runner.
 the stored raw data read back by the one reader, processed with the profile's settings,
 judged by station.verdict, coefficient set + verdict table + outcome + outbox in one
 transaction). `store_light_run` writes a finished run without raw data (for listings
-and push tests), still in production's shape: its verdicts come from the same judge.
+and push tests), still in production's shape: its verdicts come from the same judge;
+`store_judged_run` one with a chosen kxx, sigma and start time (trends).
 """
 
 from __future__ import annotations
@@ -154,4 +155,23 @@ def store_light_run(db: Database, serial: str, outcome: str = "PASS", *,
                         "residual_rms_mps2": 1e-6, "sequences": []})
         if outbox:
             store_outbox.enqueue(conn, run_id, run_record(conn, run_id))
+    return run_id
+
+
+def store_judged_run(db: Database, serial: str, kxx: float, sigma: float, *,
+                     started_at: str, profile: Profile | None = None) -> int:
+    """A finished run whose solved set was judged by station.verdict under `profile`."""
+    profile = profile or load_profile()
+    errors = dict.fromkeys(PARAM_NAMES, 1e-6) | {"kxx": kxx}
+    sigmas = dict.fromkeys(PARAM_NAMES, 1e-7) | {"kxx": sigma}
+    table = judge(profile, SimpleNamespace(errors=errors, sigma=sigmas,
+                                           residual_rms_mps2=1e-6))
+    with db.write() as conn:
+        run_id = store_runs.create_run(conn, new_run(serial, profile=profile))
+        conn.execute("UPDATE runs SET started_at = ? WHERE id = ?", (started_at, run_id))
+        store_runs.add_coefficient_set(conn, unit_id=store_runs.unit_id(conn, serial),
+                                       run_id=run_id, kind="solved", values={},
+                                       errors=errors, sigma=sigmas, verdicts=table)
+        store_runs.finish_run(conn, run_id, duration_s=1.0, reasons=table.reasons,
+                              outcome=Outcome.PASS if table.passed else Outcome.FAIL)
     return run_id

@@ -6,7 +6,6 @@ from __future__ import annotations
 import json
 import re
 import shutil
-from types import SimpleNamespace
 
 import pytest
 from fastapi.testclient import TestClient
@@ -15,33 +14,11 @@ from app.main import create_app
 from app.settings import AppSettings
 from app.trend_charts import MAX_POINTS, epoch_s
 from station.config import load_profile, profile_with
-from station.srt.params import PARAM_NAMES
-from station.states import Outcome
 from station.store import open_database
 from station.store import runs as store_runs
 from station.store.trends import latest_per_unit, unit_series
-from station.verdict import judge
-from tests.stored_runs import new_run
+from tests.stored_runs import store_judged_run
 from tests.users import login
-
-
-def store_judged_run(db, serial: str, kxx: float, sigma: float, *, started_at: str,
-                     profile=None) -> int:
-    """A finished run whose solved set was judged by station.verdict under `profile`."""
-    profile = profile or load_profile()
-    errors = dict.fromkeys(PARAM_NAMES, 1e-6) | {"kxx": kxx}
-    sigmas = dict.fromkeys(PARAM_NAMES, 1e-7) | {"kxx": sigma}
-    table = judge(profile, SimpleNamespace(errors=errors, sigma=sigmas,
-                                           residual_rms_mps2=1e-6))
-    with db.write() as conn:
-        run_id = store_runs.create_run(conn, new_run(serial, profile=profile))
-        conn.execute("UPDATE runs SET started_at = ? WHERE id = ?", (started_at, run_id))
-        store_runs.add_coefficient_set(conn, unit_id=store_runs.unit_id(conn, serial),
-                                       run_id=run_id, kind="solved", values={},
-                                       errors=errors, sigma=sigmas, verdicts=table)
-        store_runs.finish_run(conn, run_id, duration_s=1.0, reasons=table.reasons,
-                              outcome=Outcome.PASS if table.passed else Outcome.FAIL)
-    return run_id
 
 
 @pytest.fixture

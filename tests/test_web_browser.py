@@ -1,6 +1,7 @@
 """The web station in Debian's headless Chromium, against uvicorn on loopback and the
 simulated fixture and IMU at high speed: the operator's run from login to PASS, the
-engineer's review of that run, role and CSRF refusals. Screenshots go to tests/artifacts/.
+engineer's review of that run, role and CSRF refusals. Screenshots go to tests/artifacts/
+(tests/browser.py).
 """
 
 from __future__ import annotations
@@ -16,17 +17,13 @@ from station.recording import load_recording
 from station.runner.sim import DEFAULT_SITE
 from station.store import open_database
 from station.store import runs as store_runs
-from tests.users import PASSWORDS
+from tests.browser import CHROMIUM, chromium_browser, login, shot  # noqa: F401 (fixture)
 from tests.web_live import short_profile, start_live_station
 
 pytestmark = [pytest.mark.browser, pytest.mark.slow]
 
-playwright_sync = pytest.importorskip("playwright.sync_api")
+pytest.importorskip("playwright.sync_api")
 
-CHROMIUM = "/usr/bin/chromium"
-ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
-        "--disable-component-update", "--disable-sync"]
-ARTIFACTS = Path(__file__).parent / "artifacts"
 SERIAL = "SN-4711"
 INTERRUPTED_SERIAL = "SN-4700"
 
@@ -52,34 +49,6 @@ def live(tmp_path_factory, users_template):
     station.close()
     db.close()
     assert not station.errors, station.errors
-
-
-@pytest.fixture(scope="module")
-def browser():
-    ARTIFACTS.mkdir(exist_ok=True)
-    with playwright_sync.sync_playwright() as p:
-        b = p.chromium.launch(executable_path=CHROMIUM, args=ARGS, headless=True)
-        yield b
-        b.close()
-
-
-def login(browser, live, name: str):
-    context = browser.new_context(viewport={"width": 1400, "height": 900}, accept_downloads=True)
-    page = context.new_page()
-    # Script errors and CSP refusals show as console errors; the pages must have none.
-    page.console_errors = []  # type: ignore[attr-defined]
-    page.on("console", lambda m: m.type == "error" and page.console_errors.append(m.text))
-    page.goto(live.url + "/")
-    assert "/login" in page.url
-    page.fill("#username", name)
-    page.fill("#password", PASSWORDS[name])
-    page.keyboard.press("Enter")
-    page.wait_for_url(live.url + "/")
-    return context, page
-
-
-def shot(page, name: str) -> None:
-    page.screenshot(path=str(ARTIFACTS / f"{name}.png"), full_page=True)
 
 
 def test_operator_runs_a_unit_to_pass_with_the_keyboard(browser, live):

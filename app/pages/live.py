@@ -5,6 +5,13 @@ and send it as one `panel` event; static/station.js swaps it in. Events that arr
 a frame is being rendered are coalesced into the next frame, and frames are at most
 `MIN_FRAME_INTERVAL_S` apart, so a burst of runner events costs a few renders, not one
 each, while a single event still reaches the browser at once.
+
+Every panel keeps its stream open, the idle one too, so that a run started from another
+screen appears on all of them, and so does its end. While the station is idle nothing is
+sent (the operator may be typing a serial into the idle panel): the first frame goes out
+when a run starts, and the last one shows the run's end. `live=1` says the page shows a
+run in progress; then, and whenever the station is busy, the stream starts with a frame,
+so a change between the page's rendering and the stream's start is not missed.
 """
 
 from __future__ import annotations
@@ -39,7 +46,7 @@ def sse_frame(event: str, data: str, event_id: str = "") -> str:
 
 
 @router.get("/run/events")
-async def run_events(request: Request, user: Operator) -> StreamingResponse:
+async def run_events(request: Request, user: Operator, live: bool = False) -> StreamingResponse:
     station = _station(request)
     templates = request.app.state.templates
 
@@ -59,17 +66,21 @@ async def run_events(request: Request, user: Operator) -> StreamingResponse:
 
         pump_task = asyncio.create_task(pump())
         try:
-            text, active = frame()
-            yield text
+            active = live
+            if live or station.busy:
+                text, active = frame()
+                yield text
             last = time.monotonic()
-            while active:
+            while True:
                 try:
                     first = await asyncio.wait_for(queue.get(), HEARTBEAT_S)
                 except TimeoutError:
                     if pump_task.done():
-                        break
+                        break  # the station stopped
                     yield ": heartbeat\n\n"
                     continue
+                if not (active or station.busy):
+                    continue  # idle before and after: the panel has nothing new to show
                 wait = MIN_FRAME_INTERVAL_S - (time.monotonic() - last)
                 if wait > 0:
                     await asyncio.sleep(wait)
