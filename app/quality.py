@@ -34,6 +34,7 @@ class Figure:
     text: str  # value with its unit
     ok: bool | None = None  # None: shown without a mark
     note: str = ""  # why it is marked
+    hint: str = ""  # what it is compared with (shown on hover)
 
 
 @dataclass(frozen=True)
@@ -64,11 +65,14 @@ def _window(name: str, w: Mapping[str, Any], limits: Mapping[str, Any]) -> Figur
     rate, spread = w.get("max_rate_dps"), w.get("accel_spread_mps2")
     text = f"rate {_g(rate, 2)} °/s, spread {_g(None if spread is None else spread * 1e3, 2)} mm/s²"
     lim_rate, lim_spread = limits.get("max_rate_dps"), limits.get("max_accel_std_mps2")
+    limit = ""
     if lim_rate is not None and lim_spread is not None:
-        text += f" (limits {_g(lim_rate, 2)} °/s, {_g(float(lim_spread) * 1e3, 2)} mm/s²)"
+        limit = f"limits {_g(lim_rate, 2)} °/s, {_g(float(lim_spread) * 1e3, 2)} mm/s²"
     still = w.get("still")
+    moved = still is not None and not still
     return Figure(f"{name} window still", text, None if still is None else bool(still),
-                  "" if still or still is None else f"the unit moved during the {name} window")
+                  f"the unit moved during the {name} window ({limit or 'see the profile'})"
+                  if moved else "", limit)
 
 
 def _residual(residual: Mapping[str, Any] | None) -> Figure | None:

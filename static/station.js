@@ -119,6 +119,8 @@
       const fixed = (r) => (r ? () => r : undefined);
       const opts = {
         title: spec.title, width: width, height: 260,
+        // Times are shown in UTC, as the station stores and labels them.
+        tzDate: (ts) => uPlot.tzDate(new Date(ts * 1e3), "Etc/UTC"),
         scales: { x: { time: !!spec.time, range: fixed(spec.x_range) },
                   y: { range: fixed(spec.y_range) } },
         axes: [{ label: spec.x_label }, { label: spec.y_label || "" }],

@@ -142,7 +142,9 @@ def test_quality_marks_what_deserves_a_warning():
     assert by_label["samples"].text == "1000 (1.0 s at 1000 Hz)"
     assert by_label["fit residual"].text.startswith("5 σ")
     assert by_label["tilt from nominal"].text == "30 mrad"
-    assert "limits 0.05 °/s, 20 mm/s²" in by_label["end window still"].text
+    assert by_label["end window still"].hint == "limits 0.05 °/s, 20 mm/s²"
+    assert by_label["end window still"].note == (
+        "the unit moved during the end window (limits 0.05 °/s, 20 mm/s²)")
     details = dict(q.details)
     assert details["gyro noise per sample (x, y, z)"] == "0.00573, 0.0115, 0.0172 °/s"
     assert details["new figure m"] == "1.5"  # a figure this page does not know: as stored

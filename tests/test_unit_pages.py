@@ -47,7 +47,7 @@ def test_unit_page_by_serial(engineer, station_db):
 
 
 def test_serials_with_any_characters_are_linked_and_found(engineer, station_db):
-    _, db, runs = station_db
+    _, _, runs = station_db
     odd = "IMU/7 #2?"
     path = "/units/" + quote(odd, safe="")
     assert path == "/units/IMU%2F7%20%232%3F"

@@ -56,7 +56,8 @@ def trends(
     stats = spread(across, scale)
     across_chart, outlier_rows = None, []
     if stats is not None:
-        what = f"{param} across {stats.n} units (latest solved set, {shown_unit})"
+        units = "1 unit" if stats.n == 1 else f"{stats.n} units"
+        what = f"{param} across {units} (latest solved set, {shown_unit})"
         if stats.n <= MAX_POINTS:
             across_chart = points_chart(across, title=what + ", ±1 sigma", unit=shown_unit,
                                         scale=scale, x_label="latest run start (UTC)")
