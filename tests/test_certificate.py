@@ -16,9 +16,7 @@ import sys
 
 import pypdf
 import pytest
-from fastapi.testclient import TestClient
 
-from app.main import create_app
 from app.settings import AppSettings
 from station.config import load_profile
 from station.srt.params import PARAM_NAMES
@@ -37,7 +35,7 @@ from station.verdict import (
 )
 from tests.stored_runs import new_run, store_light_run
 from tests.test_api_support import calibrate_sim_run
-from tests.users import csrf_of, login
+from tests.users import csrf_of, page_client
 
 SERIAL = "SN-CERT-1"
 
@@ -53,14 +51,13 @@ def station(tmp_path_factory, users_template):
     db.close()
 
 
-def app_client(station) -> TestClient:
-    return TestClient(create_app(AppSettings(db_path=station["path"]), db=station["db"]))
+def app_client(station, name: str | None = None):
+    return page_client(station["path"], station["db"], name)
 
 
 @pytest.fixture
 def engineer(station):
-    with app_client(station) as c:
-        assert login(c, "erik").status_code == 303
+    with app_client(station, "erik") as c:
         yield c
 
 
@@ -215,8 +212,7 @@ def test_worst_case_certificate_fits_two_a4_pages(engineer, station):
 def test_approval_appears_on_the_certificate(station, users_template):
     db = station["db"]
     run_id = store_light_run(db, "SN-APPROVE-1")
-    with app_client(station) as c:
-        assert login(c, "ada").status_code == 303
+    with app_client(station, "ada") as c:
         assert "not approved" in c.get(f"/runs/{run_id}/certificate").text
         set_id = db.query_one("SELECT id FROM coefficient_sets WHERE run_id = ?",
                               (run_id,))["id"]

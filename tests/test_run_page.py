@@ -11,18 +11,15 @@ import re
 import shutil
 
 import pytest
-from fastapi.testclient import TestClient
 
-from app.main import create_app
 from app.quality import RESIDUAL_WARN_SIGMA, TILT_WARN_RAD, sequence_quality
-from app.settings import AppSettings
 from station.states import Outcome, Phase, SequenceStatus
 from station.store import events as store_events
 from station.store import open_database
 from station.store import runs as store_runs
 from station.store.data_quality import run_data_quality
 from tests.stored_runs import new_run
-from tests.users import login
+from tests.users import page_client
 from tests.web_seed import seed_simulated_run
 
 
@@ -39,8 +36,7 @@ def station_db(tmp_path_factory, users_template):
 @pytest.fixture
 def engineer(station_db):
     path, db, _ = station_db
-    with TestClient(create_app(AppSettings(db_path=path), db=db)) as c:
-        assert login(c, "erik").status_code == 303
+    with page_client(path, db, "erik") as c:
         yield c
 
 

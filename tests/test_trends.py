@@ -8,17 +8,14 @@ import re
 import shutil
 
 import pytest
-from fastapi.testclient import TestClient
 
-from app.main import create_app
-from app.settings import AppSettings
 from app.trend_charts import MAX_POINTS, epoch_s
 from station.config import load_profile, profile_with
 from station.store import open_database
 from station.store import runs as store_runs
 from station.store.trends import latest_per_unit, unit_series
 from tests.stored_runs import store_judged_run
-from tests.users import login
+from tests.users import page_client
 
 
 @pytest.fixture
@@ -26,8 +23,7 @@ def station(tmp_path, users_template):
     path = tmp_path / "station.db"
     shutil.copyfile(users_template, path)
     db = open_database(path)
-    with TestClient(create_app(AppSettings(db_path=path), db=db)) as c:
-        assert login(c, "erik").status_code == 303
+    with page_client(path, db, "erik") as c:
         yield db, c
     db.close()
 

@@ -6,13 +6,10 @@ import shutil
 from urllib.parse import quote
 
 import pytest
-from fastapi.testclient import TestClient
 
-from app.main import create_app
-from app.settings import AppSettings
 from station.store import open_database
 from tests.stored_runs import store_light_run
-from tests.users import login
+from tests.users import page_client
 
 
 @pytest.fixture(scope="module")
@@ -29,8 +26,7 @@ def station_db(tmp_path_factory, users_template):
 @pytest.fixture
 def engineer(station_db):
     path, db, _ = station_db
-    with TestClient(create_app(AppSettings(db_path=path), db=db)) as c:
-        assert login(c, "erik").status_code == 303
+    with page_client(path, db, "erik") as c:
         yield c
 
 
@@ -89,6 +85,5 @@ def test_scanned_serial_search_goes_to_the_serial_page(engineer):
 
 def test_operator_cannot_open_unit_pages(station_db):
     path, db, _ = station_db
-    with TestClient(create_app(AppSettings(db_path=path), db=db)) as c:
-        assert login(c, "olga").status_code == 303
+    with page_client(path, db, "olga") as c:
         assert c.get("/units/IMU-2026-0042").status_code == 403

@@ -65,6 +65,7 @@ def bench_pages(tmp: Path) -> None:
             "/", "/units", "/units?serial=BK-01", "/units?outcome=FAIL&model=M1",
             "/units?date_from=2026-11-10&date_to=2026-11-12", f"/units/{unit_id}",
             "/runs/5000", f"/runs/{sim_run}", f"/runs/{sim_run}/sequences/s0/1/plot",
+            "/runs/5000/certificate", f"/runs/{sim_run}/certificate",
             "/trends?param=kxx&serial=BK-00001", "/trends?param=lz",
             "/admin/users", "/admin/profiles", "/admin/tokens", "/admin/audit",
             "/admin/outbox",
@@ -77,6 +78,11 @@ def bench_pages(tmp: Path) -> None:
             print(f"{path:<48} median {med * 1e3:6.1f} ms  max {mx * 1e3:6.1f} ms  "
                   f"x{med / base:5.1f} baseline  {flag}")
         print(f"slowest page median {worst * 1e3:.1f} ms (target < {PAGE_TARGET_S * 1e3:.0f} ms)")
+        # The certificate's PDF is its page laid out by WeasyPrint: timed against that page.
+        page_s, _ = _timed(c, f"/runs/{sim_run}/certificate")
+        pdf_s, pdf_max = _timed(c, f"/runs/{sim_run}/certificate.pdf")
+        print(f"certificate PDF median {pdf_s * 1e3:.0f} ms, max {pdf_max * 1e3:.0f} ms: "
+              f"x{pdf_s / page_s:.0f} its HTML page ({page_s * 1e3:.1f} ms)")
     db.close()
 
 
