@@ -11,3 +11,7 @@ CREATE TABLE recording_digests (
     software_version  TEXT NOT NULL,
     created_at        TEXT NOT NULL DEFAULT (strftime('%Y-%m-%dT%H:%M:%fZ', 'now'))
 );
+
+-- The trend page's latest solved set of each unit (station/store/trends.py) as a scan of
+-- this index alone, instead of 10,000 table lookups for a station's history.
+CREATE INDEX coefficient_sets_kind_unit ON coefficient_sets (kind, unit_id, id);

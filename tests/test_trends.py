@@ -111,3 +111,17 @@ def test_series_read_the_stored_verdict_rows(station):
         (legacy,) = unit_series(conn, store_runs.unit_id(conn, "SN-R1"), "kxx")
     assert legacy.value == pytest.approx(6e-3) and legacy.max_abs is None
     assert legacy.verdict is None
+
+
+def test_the_fast_read_for_many_units_gives_the_same_points(station):
+    db, _ = station
+    tighter = profile_with(load_profile(), **{"profile.version": 2,
+                                              "limits.groups.gyro_scale.max_abs": 4000})
+    for i in range(6):
+        store_judged_run(db, f"SN-Q{i}", 1e-4 * i, 1e-6, profile=tighter if i % 2 else None,
+                         started_at=f"2026-11-0{i + 1}T10:00:00.000Z")
+    with db.read() as conn:
+        full = latest_per_unit(conn, "kxx")
+        fast = latest_per_unit(conn, "kxx", verdicts=False)
+    assert [p.max_abs for p in fast] == pytest.approx([5e-3, 4e-3] * 3)
+    assert [p.__class__(**{**p.__dict__, "verdict": None}) for p in full] == fast

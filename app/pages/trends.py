@@ -48,7 +48,9 @@ def trends(
             if unit is None:
                 raise NotFound(f"There is no unit {unit_id}.")
         series = unit_series(conn, unit["id"], param) if unit else []
-        across = latest_per_unit(conn, param)
+        across = latest_per_unit(conn, param, verdicts=False)
+        if len(across) <= MAX_POINTS:  # few: each with its stored verdict, for the table
+            across = latest_per_unit(conn, param)
 
     unit_chart = points_chart(
         series, title=f"{param} of {unit['serial']} by run ({shown_unit}), ±1 sigma",

@@ -15,6 +15,8 @@ import json
 import sqlite3
 from dataclasses import dataclass
 
+from station.config import ConfigError, profile_from_dict
+
 
 @dataclass(frozen=True)
 class TrendPoint:
@@ -65,10 +67,51 @@ def unit_series(conn: sqlite3.Connection, unit_id: int, param: str) -> list[Tren
         {"path": f"$.{param}", "name": param, "unit": unit_id})]
 
 
-def latest_per_unit(conn: sqlite3.Connection, param: str) -> list[TrendPoint]:
-    """The newest solved set of each unit, oldest first."""
-    return [_point(r) for r in conn.execute(
-        _SELECT + " WHERE cs.id IN (SELECT max(id) FROM coefficient_sets"
-                  "                 WHERE kind = 'solved' GROUP BY unit_id)"
-                  " ORDER BY r.started_at, cs.id",
-        {"path": f"$.{param}", "name": param})]
+def latest_per_unit(conn: sqlite3.Connection, param: str, *,
+                    verdicts: bool = True) -> list[TrendPoint]:
+    """The newest solved set of each unit, oldest first.
+
+    `verdicts=False` (for thousands of units) reads value and sigma from the set's columns
+    and the limits from the run's profile version (what the judge applied to it),
+    leaving `verdict` None: parsing every unit's whole verdict table costs about 70 us a
+    set.
+    """
+    where = (" WHERE cs.id IN (SELECT max(id) FROM coefficient_sets"
+             "                 WHERE kind = 'solved' GROUP BY unit_id)")
+    if verdicts:
+        return [_point(r) for r in conn.execute(
+            _SELECT + where + " ORDER BY r.started_at, cs.id",
+            {"path": f"$.{param}", "name": param})]
+    limits = _limits_by_version(conn, param)
+    out = []
+    for r in conn.execute(
+            "SELECT cs.run_id, cs.unit_id, u.serial, r.started_at, r.outcome,"
+            " r.limits_version_id AS lv, typeof(cs.verdicts) != 'null' AS judged,"
+            " json_extract(cs.errors, :path) AS value, json_extract(cs.sigma, :path) AS sigma"
+            " FROM coefficient_sets cs JOIN runs r ON r.id = cs.run_id"
+            " JOIN units u ON u.id = cs.unit_id" + where + " ORDER BY r.started_at, cs.id",
+            {"path": f"$.{param}"}):
+        max_abs, max_sigma = limits.get(r["lv"], (None, None)) if r["judged"] else (None, None)
+        out.append(TrendPoint(
+            run_id=int(r["run_id"]), unit_id=int(r["unit_id"]), serial=r["serial"],
+            started_at=r["started_at"], outcome=r["outcome"],
+            value=None if r["value"] is None else float(r["value"]),
+            sigma=None if r["sigma"] is None else float(r["sigma"]),
+            max_abs=max_abs, max_sigma=max_sigma, verdict=None))
+    return out
+
+
+def _limits_by_version(conn: sqlite3.Connection,
+                       param: str) -> dict[int | None, tuple[float | None, float | None]]:
+    """{limits version id: (max_abs, max_sigma)} of `param` (SI): the limits the judge
+    applied to every run of that profile version (station.verdict.judge with the profile
+    stored as limits_versions.body). A version this software cannot read gives none."""
+    out: dict[int | None, tuple[float | None, float | None]] = {}
+    for r in conn.execute("SELECT id, body FROM limits_versions"):
+        try:
+            profile = profile_from_dict(json.loads(r["body"]), f"limits version {r['id']}")
+        except (ConfigError, ValueError):
+            continue
+        lim = profile.limits.get(param)
+        out[int(r["id"])] = (None, None) if lim is None else (lim.max_abs, lim.max_sigma)
+    return out

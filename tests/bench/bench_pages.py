@@ -53,7 +53,8 @@ def bench_pages(tmp: Path) -> None:
         store_users.create_user(conn, "ada", "admin", "admin-pw-1")
         for i in range(2000):
             store_users.audit(conn, "ada", "run.start", f"run:{i}")
-    unit_id = db.query_one("SELECT unit_id FROM runs WHERE id = 5000")["unit_id"]
+    serial = db.query_one("SELECT u.serial FROM runs r JOIN units u ON u.id = r.unit_id"
+                          " WHERE r.id = 5000")["serial"]
     app = create_app(AppSettings(db_path=tmp / "pages.db"), db=db)
     with TestClient(app) as c:
         c.get("/login")
@@ -63,7 +64,7 @@ def bench_pages(tmp: Path) -> None:
         print(f"baseline /login: {base * 1e3:.1f} ms")
         pages = [
             "/", "/units", "/units?serial=BK-01", "/units?outcome=FAIL&model=M1",
-            "/units?date_from=2026-11-10&date_to=2026-11-12", f"/units/{unit_id}",
+            "/units?date_from=2026-11-10&date_to=2026-11-12", f"/units/{serial}",
             "/runs/5000", f"/runs/{sim_run}", f"/runs/{sim_run}/sequences/s0/1/plot",
             "/runs/5000/certificate", f"/runs/{sim_run}/certificate",
             "/trends?param=kxx&serial=BK-00001", "/trends?param=lz",
