@@ -4,9 +4,9 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STATION := $(VENV)/bin/srt-station
 
-.PHONY: setup run demo test lint chromium postgresql bench clean
+.PHONY: setup run demo test lint chromium postgresql pdf-libs bench clean
 
-setup: $(VENV)/.installed
+setup: $(VENV)/.installed pdf-libs
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -39,6 +39,15 @@ postgresql:
 	@if ls /usr/lib/postgresql/*/bin/initdb >/dev/null 2>&1 || command -v initdb >/dev/null; then :; \
 	elif [ "$$(id -u)" = 0 ]; then apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq postgresql; \
 	else echo "fleet tests need Debian's postgresql: sudo apt-get install postgresql" >&2; exit 1; fi
+
+# Pango and a font for the certificate's PDF (WeasyPrint). Without them the station runs
+# and says that PDFs cannot be made; the certificate page still prints from a browser.
+PDF_LIBS := libpango-1.0-0 libpangoft2-1.0-0 libharfbuzz-subset0 fontconfig fonts-dejavu-core
+pdf-libs:
+	@if ldconfig -p | grep -q 'libpangoft2-1.0.so.0' && ldconfig -p | grep -q 'libharfbuzz-subset.so.0' \
+	    && fc-list 2>/dev/null | grep -qi dejavu; then :; \
+	elif [ "$$(id -u)" = 0 ]; then apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $(PDF_LIBS); \
+	else echo "PDF certificates need: sudo apt-get install $(PDF_LIBS)" >&2; fi
 
 lint: setup
 	$(VENV)/bin/ruff check .
