@@ -48,6 +48,9 @@ def test_noise_free_tactical_within_2_units(seed: int) -> None:
     assert np.max(np.abs(diff)) < 2.0, dict(zip(PARAM_NAMES, diff.round(3), strict=True))
     assert np.sqrt(np.mean(diff**2)) < 0.6
     assert res.converged and res.consistent
+    # The ideal case stays where it was before issue 10 (worst 0.003-0.01) or better.
+    assert np.max(np.abs(diff)) < 0.01
+    assert res.warnings == ()
 
 
 @pytest.mark.parametrize("seed", [4, 5])
@@ -68,9 +71,12 @@ def test_slow_rates_and_long_windows_still_recover() -> None:
 
 @pytest.mark.parametrize("grade", ["tactical", "mems"])
 def test_reported_sigma_is_honest(grade: str) -> None:
-    """Over 20 seeds, rms(error / sigma) per group lies in [0.7, 1.5]."""
+    """Over 30 seeds, rms(error / sigma) per group lies in [0.7, 1.5].
+
+    30 rather than 20: a group's rms over 3 correlated parameters and 20 seeds has a
+    standard error of 0.1-0.15, so an honest sigma would leave [0.7, 1.5] too often."""
     ratios = []
-    for seed in range(20):
+    for seed in range(30):
         cfg = ScenarioConfig(grade=grade, seed=1000 + seed, noise=True, sample_rate_hz=100.0)
         rec, truth = simulate_run(cfg)
         res = process(_data(rec), rec.site, ProcessingOptions(max_iterations=4))

@@ -14,6 +14,7 @@ from typing import cast
 from station.config import Profile
 from station.srt.earth import Site
 from station.srt.measurements import Averaging, MeasureOptions
+from station.srt.measurements import GyroBiasMode as GyroBias
 from station.srt.pipeline import ProcessingOptions
 
 
@@ -21,9 +22,12 @@ def processing_options(profile: Profile, *, max_iterations: int | None = None,
                        tolerance: float | None = None) -> ProcessingOptions:
     """The computation's settings from the profile's `[windows]` and `[processing]`
     (docs/formats.md); an engineer's re-processing may override iterations and tolerance."""
+    pr = profile.processing
     options = ProcessingOptions(
         measure=MeasureOptions(averaging=cast(Averaging, profile.averaging)),
-        max_iterations=profile.iterations)
+        max_iterations=profile.iterations, g_sensitivity=pr.g_sensitivity,
+        gyro_bias=cast(GyroBias, pr.gyro_bias), held_prior_sigma=dict(pr.held_prior_sigma),
+        birge=pr.birge)
     if max_iterations is not None:
         options = replace(options, max_iterations=max_iterations)
     if tolerance is not None:

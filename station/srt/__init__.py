@@ -12,6 +12,7 @@ __getattr__, __dir__ = lazy_exports(__name__, {
     "station.srt.earth": ("Site", "normal_gravity"),
     "station.srt.gyro_bias": ("SequenceTiming", "gyro_bias_effect"),
     "station.srt.model": ("Measurement", "observability", "predict", "sensitivity"),
+    "station.srt.observability": ("Observability", "structural"),
     "station.srt.params": ("PARAM_NAMES",),
     "station.srt.pipeline": ("ProcessingOptions", "ProcessResult", "SequenceData",
                              "measure_sequence", "process"),
@@ -25,6 +26,7 @@ __all__ = [
     "TABLE1_ORDER",
     "CoefficientSet",
     "Measurement",
+    "Observability",
     "ProcessResult",
     "ProcessingOptions",
     "Rotation",
@@ -41,4 +43,5 @@ __all__ = [
     "predict",
     "process",
     "sensitivity",
+    "structural",
 ]
