@@ -1,4 +1,4 @@
-"""Recording file format, version 1: load, validate and save (INTERFACES.md section 1).
+"""Recording file format, version 1: load, validate and save (docs/formats.md section 1).
 
 A recording is a NumPy `.npz` archive with a JSON `meta` string and three arrays per
 sequence (`K_t`, `K_dtheta`, `K_dv`). Loading validates everything processing relies on

@@ -39,7 +39,8 @@ def test_kvh_test_vector_decodes_exactly() -> None:
     assert s.counter == 61
     assert s.status == 0x77
     assert s.temperature == 40.0
-    # The DESIGN.md values are rounded to 5 significant digits; the floats are exact f32.
+    # The values of docs/formats.md section 10 are rounded to 5 significant digits; the
+    # floats are exact f32.
     np.testing.assert_allclose(s.gyro, [2.0196e-5, 5.1599e-5, -1.3111e-5], rtol=5e-5)
     np.testing.assert_allclose(s.accel, [-1.0019, -0.0034950, 0.0021090], rtol=5e-5)
     assert s.gyro[0] == float(np.frombuffer(bytes.fromhex("37a96a6e"), ">f4")[0])

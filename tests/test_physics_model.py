@@ -166,7 +166,7 @@ def test_random_unit_and_grades():
     assert random_unit("tactical", 3).errors != random_unit("tactical", 4).errors
     with pytest.raises(ValueError, match="unknown sensor grade"):
         random_unit("military", 1)
-    # section 10 of SRT-MATH.md: navigation ARW 0.002 deg/sqrt(h)
+    # section 10 of docs/srt-math.md: navigation ARW 0.002 deg/sqrt(h)
     assert GRADES["navigation"].noise.arw_rad_per_sqrt_s == pytest.approx(
         0.002 * np.pi / 180 / 60
     )

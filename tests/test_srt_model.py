@@ -1,4 +1,4 @@
-"""The error model against the seed's worked examples (SRT-MATH.md section 9)."""
+"""The error model against the seed's worked examples (docs/srt-math.md section 9)."""
 
 from __future__ import annotations
 
@@ -21,7 +21,7 @@ def errors(request: pytest.FixtureRequest) -> dict[str, float]:
 
 
 def _expected(seq: str, e: dict[str, float], g: float) -> tuple[list[float], float, float]:
-    """The closed forms of SRT-MATH.md section 9, written out independently."""
+    """The closed forms of docs/srt-math.md section 9, written out independently."""
     pi = np.pi
     if seq == "3":
         d = -g * (e["lxx"] - e["lxxx"]) + e["lx"]

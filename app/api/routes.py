@@ -259,7 +259,7 @@ def build_api_router(db: Database) -> APIRouter:
         summary="A run's raw data as a recording (.npz)",
         description=(
             "The raw IMU increments of the run's calibration sequences as a recording file, "
-            "version 1 (a NumPy .npz; see the station's INTERFACES.md section 1). "
+            "version 1 (a NumPy .npz; see the station's docs/formats.md section 1). "
             "`srt-station process FILE` processes it offline."
         ),
         response_class=Response,

@@ -1,4 +1,7 @@
-"""`srt-station process RECORDING.npz`: calibrate offline from a recording (INTERFACES.md 2)."""
+"""`srt-station process RECORDING.npz`: calibrate offline from a recording.
+
+Output and exit codes: docs/formats.md section 2.
+"""
 
 from __future__ import annotations
 
@@ -18,7 +21,7 @@ if TYPE_CHECKING:
 def register(p: argparse.ArgumentParser) -> None:
     p.description = ("Measure every sequence of a recording, solve and iterate; print the "
                      "24 SRT errors of the recorded data with their one-sigma uncertainty.")
-    p.add_argument("recording", help="recording file (INTERFACES.md section 1)")
+    p.add_argument("recording", help="recording file (docs/formats.md section 1)")
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     p.add_argument("--iterations", type=int, default=None, metavar="N",
                    help="re-processing passes at most (1 = the plain linear method; default 6, "

@@ -17,7 +17,7 @@ def register(p: argparse.ArgumentParser) -> None:
     from station.srt.sequences import TABLE1_ORDER
 
     p.description = ("Simulate one unit through the SRT sequences on an imperfect fixture and "
-                     "write the raw increments as a recording (INTERFACES.md section 1).")
+                     "write the raw increments as a recording (docs/formats.md section 1).")
     p.add_argument("--out", required=True, metavar="REC.npz", help="recording file to write")
     p.add_argument("--grade", default="navigation", choices=sorted(GRADES),
                    help="sensor grade of the unit's errors and noise (default navigation)")

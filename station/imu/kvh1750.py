@@ -1,4 +1,4 @@
-"""KVH 1750/1775 "format A" message (DESIGN.md, "IMU serial protocol").
+"""KVH 1750/1775 "format A" message (docs/formats.md section 10).
 
 36 bytes, big-endian: header 0xFE81FF55; gyro x, y, z (f32, rad increment or rad/s by
 device setting); accel x, y, z (f32, g units: velocity increment in g*s or acceleration

@@ -13,7 +13,7 @@ Sample clock: every sample has an index on the IMU's own clock. The first sample
 `start()` has index 0; each later sample's index is the previous one plus one plus the
 number of samples the sequence counter says are missing in between. The time of sample
 k is `t = (k + 1) / sample_rate_hz` seconds: the time at the *end* of its increment
-(increment k covers (k/rate, (k+1)/rate]), as in the recording format (INTERFACES.md).
+(increment k covers (k/rate, (k+1)/rate]), as in the recording format (docs/formats.md section 1).
 Host time is never used for sample times, so a simulator running faster than real time
 gives the same data as real time.
 

@@ -3,7 +3,7 @@
 The set is `CoefficientSet.as_dict()` (station/srt/compensation.py): per triad a 3x3
 matrix M = I + E, an asymmetry vector and a bias vector. Names are `triad.quantity.axes`,
 e.g. `gyro.matrix.xy`, `accel.bias.z`. The sigma of an entry is that of the SRT parameter
-estimated for it (SRT-MATH.md section 5): a gyro off-diagonal entry is nu_ij / 2 [10], so its
+estimated for it (docs/srt-math.md section 5): a gyro off-diagonal entry is nu_ij / 2 [10], so its
 sigma is sigma(n_ij) / 2; gyro biases are not SRT parameters and have no sigma here.
 Values are written with `repr`, the shortest text that parses back to the same float.
 Each entry also names that parameter and carries its verdict from the run's stored verdict

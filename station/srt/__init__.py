@@ -1,4 +1,4 @@
-"""The SRT mathematics (SRT-MATH.md): pure functions on arrays, no I/O.
+"""The SRT mathematics (docs/srt-math.md): pure functions on arrays, no I/O.
 
     from station.srt import SEQUENCES, predict
     m = predict(SEQUENCES["7"], errors={"kxx": 1e-4, "nxy": 2e-5}, g=9.80665)

@@ -1,4 +1,6 @@
-"""Attitude of the IMU in the start frame from its own gyros, equation [2] (SRT-MATH.md 4).
+"""Attitude of the IMU in the start frame from its own gyros, equation [2].
+
+docs/srt-math.md section 4.
 
     C_B^BStrt(t_k) = Exp(-(w_IE^BStrt x) (t_k - t_SeqStrt)) C_B^I(t_k),
     C_B^I(t_k) = C_B^I(t_k-1) Exp((phi_k x)),   phi_k = dtheta_k (+ coning correction)

@@ -1,4 +1,4 @@
-"""Compensation coefficients and their update (SRT-MATH.md section 8).
+"""Compensation coefficients and their update (docs/srt-math.md section 8).
 
 Each sensor triad is described by raw = (M + diag(asym) Sign(x)) x + bias, with M = I + E
 (scale factor on the diagonal, misalignment off it). Compensation applies the exact

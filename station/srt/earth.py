@@ -1,4 +1,4 @@
-"""Earth model of the test site: gravity and earth rate (SRT-MATH.md section 4)."""
+"""Earth model of the test site: gravity and earth rate (docs/srt-math.md section 4)."""
 
 from __future__ import annotations
 
@@ -10,12 +10,12 @@ import numpy as np
 
 from station.srt.rotation import rot_z
 
-#: Earth rotation rate, rad/s (SRT-MATH.md section 4).
+#: Earth rotation rate, rad/s (docs/srt-math.md section 4).
 EARTH_RATE = 7.292115e-5
 
 
 def normal_gravity(latitude_deg: float, height_m: float = 0.0) -> float:
-    """WGS-84 normal gravity with the free-air correction, m/s^2 (SRT-MATH.md section 4)."""
+    """WGS-84 normal gravity with the free-air correction, m/s^2 (docs/srt-math.md section 4)."""
     s2 = np.sin(np.deg2rad(latitude_deg)) ** 2
     g0 = 9.7803253359 * (1.0 + 0.00193185265241 * s2) / np.sqrt(1.0 - 0.00669437999013 * s2)
     return float(g0 - 3.086e-6 * height_m)
@@ -28,13 +28,13 @@ def earth_rate_ned(latitude_deg: float) -> np.ndarray:
 
 
 def c_f_ned(fixture_heading_deg: float) -> np.ndarray:
-    """C_F^NED = Rz(heading): fixture base frame to NED (SRT-MATH.md section 2)."""
+    """C_F^NED = Rz(heading): fixture base frame to NED (docs/srt-math.md section 2)."""
     return rot_z(np.deg2rad(fixture_heading_deg))
 
 
 @dataclass(frozen=True)
 class Site:
-    """The test site: where the fixture stands and how it is turned (INTERFACES.md section 1).
+    """The test site: where the fixture stands and how it is turned (docs/formats.md section 1).
 
     `gravity_mps2` is a surveyed plumb-bob gravity; without it `g` is WGS-84 normal gravity.
     """

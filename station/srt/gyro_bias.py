@@ -1,4 +1,6 @@
-"""The effect of an unmodelled gyro bias on a sequence, equations [12]-[14] (SRT-MATH.md 7).
+"""The effect of an unmodelled gyro bias on a sequence, equations [12]-[14].
+
+docs/srt-math.md section 7.
 
 General form: the attitude error at time t is the integral of C_B^BStrt(tau) K_Bias dtau
 from t_SeqStrt, and the measurement error is g u_Dwn x (end-window average minus

@@ -1,4 +1,4 @@
-"""Measurements of one sequence from its IMU data, equation [1] (SRT-MATH.md section 4).
+"""Measurements of one sequence from its IMU data, equation [1] (docs/srt-math.md section 4).
 
 From the (compensated) increments of one sequence this module finds the start and end
 windows, levels the earth-rate frame with the start window's own accelerometer average,

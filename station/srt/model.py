@@ -1,4 +1,4 @@
-"""The linear SRT error model, equations [3]-[5] of SRT-MATH.md section 6.
+"""The linear SRT error model, equations [3]-[5] of docs/srt-math.md section 6.
 
 `predict` gives the measurements a sequence would show for given sensor errors; because
 the model is linear in the 24 parameters, `sensitivity` builds the measurement-to-parameter
@@ -43,7 +43,7 @@ def horizontal_axes(u_down: np.ndarray) -> np.ndarray:
 
     When down lies along an IMU axis (every Table 1 sequence), these are the other two
     IMU axes in x, y, z order, so the measurement components are the "components along the
-    two B_Strt axes that are nominally horizontal" of SRT-MATH.md section 4.
+    two B_Strt axes that are nominally horizontal" of docs/srt-math.md section 4.
     """
     u = np.asarray(u_down, dtype=float)
     u = u / np.linalg.norm(u)
@@ -103,7 +103,7 @@ def predict(
     Parameters
     ----------
     seq : a Sequence (e.g. ``SEQUENCES["7"]``).
-    errors : {parameter name: value}, SI units (SRT-MATH.md section 5); missing are zero.
+    errors : {parameter name: value}, SI units (docs/srt-math.md section 5); missing are zero.
     g : plumb-bob gravity, m/s^2.
     """
     # The g-sensitivities are not part of this timing-free model (their effect depends on

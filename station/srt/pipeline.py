@@ -1,6 +1,6 @@
 """The whole SRT computation for one run: measure every sequence, solve, iterate.
 
-SRT-MATH.md sections 4-8: each iteration compensates the stored raw increments with the
+docs/srt-math.md sections 4-8: each iteration compensates the stored raw increments with the
 current coefficient set, measures every sequence (eq. [1]), solves the linear model
 (eqs. [3]-[5]) for the errors that remain, and updates the coefficients (section 8) until
 the update is negligible. Arrays in, results out; no I/O.

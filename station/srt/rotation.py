@@ -1,4 +1,6 @@
-"""Rotation matrices, skew matrices and the rotation-vector exponential (SRT-MATH.md section 2).
+"""Rotation matrices, skew matrices and the rotation-vector exponential.
+
+Conventions: docs/srt-math.md section 2.
 
 All functions accept stacked inputs: vectors of shape (..., 3), matrices of shape (..., 3, 3).
 ``C_A2^A1`` transforms a vector from frame A2 to frame A1.

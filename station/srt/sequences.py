@@ -1,8 +1,8 @@
-"""Rotation sequences as data: Table 1 of SRT-MATH.md section 3, and user-defined ones.
+"""Rotation sequences as data: Table 1 of docs/srt-math.md section 3, and user-defined ones.
 
 A sequence is a start orientation of the two-axis fixture (inner and outer angles) and an
 ordered list of turns about IMU axes. Every turn must be about an IMU axis that lies along
-one of the fixture axes at that moment (SRT-MATH.md section 2); `fixture_moves` derives the
+one of the fixture axes at that moment (docs/srt-math.md section 2); `fixture_moves` derives the
 fixture axis motions and `Sequence.from_dict` rejects a sequence that breaks the rule.
 """
 
@@ -176,12 +176,12 @@ class Sequence:
 
 
 def fixture_attitude(inner_deg: float, outer_deg: float) -> np.ndarray:
-    """Nominal C_B^F = Ry(outer) Rz(inner) (SRT-MATH.md section 2)."""
+    """Nominal C_B^F = Ry(outer) Rz(inner) (docs/srt-math.md section 2)."""
     return rot_y(np.deg2rad(outer_deg)) @ rot_z(np.deg2rad(inner_deg))
 
 
 def fixture_moves(seq: Sequence) -> list[FixtureMove]:
-    """The fixture axis motions that execute `seq`, one per rotation (SRT-MATH.md section 2).
+    """The fixture axis motions that execute `seq`, one per rotation (docs/srt-math.md section 2).
 
     A turn about u = +/-z_B is done by the inner axis (inner changes by theta (u . z_B));
     otherwise by the outer axis when C_B^F u = +/-y_F (outer changes by theta (y_F . C_B^F u)).
@@ -230,7 +230,7 @@ _TABLE1: tuple[tuple[str, float, float, tuple[tuple[str, float], ...]], ...] = (
     ("14", 90, 0, (("Z", 180), ("X", 180))),
 )  # fmt: skip
 
-#: Table 1 of SRT-MATH.md section 3, keyed by id ("1" ... "14", "1a", "2a", "3a").
+#: Table 1 of docs/srt-math.md section 3, keyed by id ("1" ... "14", "1a", "2a", "3a").
 SEQUENCES: dict[str, Sequence] = {
     sid: Sequence.from_dict({"id": sid, "inner_deg": i, "outer_deg": o, "rotations": rots})
     for sid, i, o, rots in _TABLE1
@@ -241,5 +241,8 @@ TABLE1_ORDER: tuple[str, ...] = tuple(sid for sid, *_ in _TABLE1)
 
 
 def sequence_from_spec(spec: Mapping[str, Any]) -> Sequence:
-    """A sequence from a recording or profile entry: `rotations` always wins (INTERFACES.md)."""
+    """A sequence from a recording or profile entry: `rotations` always wins.
+
+    docs/formats.md section 1.
+    """
     return Sequence.from_dict(spec)

@@ -1,4 +1,4 @@
-"""The true attitude of the IMU on an imperfect two-axis fixture (SRT-MATH.md section 2).
+"""The true attitude of the IMU on an imperfect two-axis fixture (docs/srt-math.md section 2).
 
 Nominally C_B^F = Ry(outer) Rz(inner). The truth here is
 

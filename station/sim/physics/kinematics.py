@@ -1,4 +1,4 @@
-"""Exact true increments of an IMU on the fixture (SRT-MATH.md sections 2 and 4).
+"""Exact true increments of an IMU on the fixture (docs/srt-math.md sections 2 and 4).
 
 C_B^I(t) = C_E^I(t) C_NED^E C_F^NED C_B^F(t). Over one increment (t0, t1]:
 
