@@ -302,17 +302,22 @@ def _process(
     coef = coefficients or CoefficientSet.nominal()
     g = site.g
     specs = [s.spec for s in sequences]
+    # What the sequences can determine, decided once on the nominal design [21], and the
+    # noise figures of the raw stationary windows: neither depends on the passes, so both
+    # are worked out on the pool while the windows are first looked at.
+    obs_job = pool.submit(structural, specs, g, options.g_sensitivity,
+                          [sequence_timing(s) for s in sequences], options.observability_tol)
+    windows = list(pool.map(_window_indices, sequences))
+    noise_job = pool.submit(_noise_figures, sequences, windows)
     if options.gyro_bias != "none":
         # Start from the run's mean gyro bias, so that the first pass already sees the
         # signs of the rates the later passes see (the asymmetry acts on them).
-        first = _first_look(sequences, site, options, coef)
+        first = _first_look(sequences, windows, site, options, coef, pool)
         coef = coef.updated(np.zeros(len(names_for(options.g_sensitivity))),
                             first.start_bias.mean(axis=0))
     names = names_for(options.g_sensitivity)
     scale = np.array([GROUP_OF[n].display_scale for n in names])
-    # What the sequences can determine, decided once on the nominal design [21].
-    obs = structural(specs, g, options.g_sensitivity, [sequence_timing(s) for s in sequences],
-                     options.observability_tol)
+    obs = obs_job.result()
     prior_sigma = held_prior_sigma(options.held_prior_sigma, names)
     history: list[float] = []
     unsettled = False
@@ -442,7 +447,7 @@ def _process(
         residuals[m.key] = [float(v) for v in sol.residuals[r0 : r0 + 4]]
         srt_rows.extend(residuals[m.key])
         r0 += 4 + (3 if heading is not None and heading.gyro and m.heading_z is not None else 0)
-    noise = _noise_figures(sequences, meas)
+    noise = noise_job.result()
     warnings = []
     if not options.g_sensitivity and heading is not None and heading.gyro:
         hint = _g_sensitivity_evidence(meas, run.drift_q, options.alpha)
@@ -558,30 +563,43 @@ class _Windows:
         return drift_intensity(list(self.change), list(self.var + explain), list(self.span_s))
 
 
-def _first_look(sequences: SeqType[SequenceData], site: Site, options: ProcessingOptions,
-                coef: CoefficientSet) -> _Windows:
+def _window_indices(s: SequenceData) -> tuple[np.ndarray, np.ndarray]:
+    """The increments of the start and end windows of a sequence (eq. [1])."""
+    return (window_indices(s.t, s.start_window_s, f"sequence {s.key}: start"),
+            window_indices(s.t, s.end_window_s, f"sequence {s.key}: end"))
+
+
+def _first_look(sequences: SeqType[SequenceData],
+                windows: SeqType[tuple[np.ndarray, np.ndarray]], site: Site,
+                options: ProcessingOptions, coef: CoefficientSet,
+                pool: ThreadPoolExecutor) -> _Windows:
     """The start and end windows of every sequence after `coef`: their mean rates less the
-    earth rate in the levelled start frame (the end window's turned by the nominal C_End)."""
-    sb, ch, var, span = [], [], [], []
-    for s in sequences:
-        means, noise, centre = [], [], []
-        for window, what in ((s.start_window_s, "start"), (s.end_window_s, "end")):
-            idx = window_indices(s.t, window, f"sequence {s.key}: {what}")
-            k0 = max(int(idx[0]) - 1, 0)
-            sl = slice(k0, int(idx[-1]) + 1)
-            dt = np.diff(s.t[sl], prepend=s.t[sl][0] - (s.t[1] - s.t[0]))
-            dth, dv = coef.apply(s.dtheta[sl], s.dv[sl], dt)
-            w = idx - k0
-            t_w = float(np.sum(dt[w]))
-            means.append((dth[w].sum(axis=0) / t_w, dv[w].sum(axis=0) / t_w))
-            noise.append(np.var(np.diff(dth[w], axis=0), axis=0) / 2.0 / t_w**2 * w.size)
-            centre.append(float(np.mean(s.t[idx])))
-        w_ie = earth_rate_bstrt(s.spec, site, means[0][1], options.measure)
-        sb.append(means[0][0] - w_ie)
-        ch.append(means[1][0] - means[0][0] - (s.spec.c_end_start().T - np.eye(3)) @ w_ie)
-        var.append(noise[0] + noise[1])
-        span.append(centre[1] - centre[0])
-    return _Windows(np.array(sb), np.array(ch), np.array(var), np.array(span))
+    earth rate in the levelled start frame (the end window's turned by the nominal C_End);
+    the sequences are looked at on the pool."""
+    looks = list(pool.map(lambda s, w: _look(s, w, site, options, coef), sequences, windows))
+    sb, ch, var, span = (np.array([look[i] for look in looks]) for i in range(4))
+    return _Windows(sb, ch, var, span)
+
+
+def _look(s: SequenceData, windows: tuple[np.ndarray, np.ndarray], site: Site,
+          options: ProcessingOptions, coef: CoefficientSet
+          ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """One sequence of _first_look: start bias, bias change, its variance, time span."""
+    means, noise, centre = [], [], []
+    for idx in windows:
+        k0 = max(int(idx[0]) - 1, 0)
+        sl = slice(k0, int(idx[-1]) + 1)
+        dt = np.diff(s.t[sl], prepend=s.t[sl][0] - (s.t[1] - s.t[0]))
+        dth, dv = coef.apply(s.dtheta[sl], s.dv[sl], dt)
+        w = idx - k0
+        t_w = float(np.sum(dt[w]))
+        means.append((dth[w].sum(axis=0) / t_w, dv[w].sum(axis=0) / t_w))
+        noise.append(np.var(np.diff(dth[w], axis=0), axis=0) / 2.0 / t_w**2 * w.size)
+        centre.append(float(np.mean(s.t[idx])))
+    w_ie = earth_rate_bstrt(s.spec, site, means[0][1], options.measure)
+    return (means[0][0] - w_ie,
+            means[1][0] - means[0][0] - (s.spec.c_end_start().T - np.eye(3)) @ w_ie,
+            noise[0] + noise[1], centre[1] - centre[0])
 
 
 def sequence_timing(data: SequenceData) -> SequenceTiming:
@@ -596,19 +614,21 @@ def sequence_timing(data: SequenceData) -> SequenceTiming:
     return SequenceTiming((float(rate),) * n, (float(dwell),) * n, float(window))
 
 
-def _noise_figures(sequences: SeqType[SequenceData], meas: SeqType[SequenceMeasurement]
-                   ) -> NoiseFigures | None:
+def _noise_figures(sequences: SeqType[SequenceData],
+                   windows: SeqType[tuple[np.ndarray, np.ndarray]]) -> NoiseFigures | None:
     """Noise figures from the raw data of every stationary window of the run."""
     gyro, accel = [], []
     dts = []
-    for s, m in zip(sequences, meas, strict=True):
-        if m.noise is None:
-            continue
-        for idx in (m.noise.s_idx, m.noise.e_idx):
+    for s, idxs in zip(sequences, windows, strict=True):
+        for idx in idxs:
             gyro.append(s.dtheta[idx])
             accel.append(s.dv[idx])
-        dts.append(float(np.median(np.diff(s.t))))
+            dts.append(float(np.median(np.diff(s.t[idx]))))
     if not gyro:
+        return None
+    try:
+        return noise_figures(gyro, accel, float(np.median(dts)))
+    except ValueError:
         return None
     try:
         return noise_figures(gyro, accel, float(np.median(dts)))
