@@ -255,12 +255,15 @@ async def test_minimal_map_works_and_explains_refusals_from_status():
 
 async def test_idle_watchdog_trips_without_motion_and_latches():
     cfg = SimFixtureConfig(idle_watchdog=True)
-    async with Session(cfg, heartbeat_timeout_ms=2000) as s:
+    # 2 s of fixture time is 0.4 s of wall time at speed 5: a heartbeat every 0.1 s keeps
+    # the watchdog fed even on a loaded machine, until the station stops it.
+    async with Session(cfg, speed=5.0, heartbeat_timeout_ms=2000) as s:
         await s.fx.enable()
         await s.fx.stop_heartbeat()
-        await asyncio.sleep(0.15)  # 2 s of fixture time at speed 50, and some
-        st = await s.fx.status()
-        assert st.watchdog_tripped == ("inner", "outer")
+        deadline = time.monotonic() + 10.0
+        while (st := await s.fx.status()).watchdog_tripped != ("inner", "outer"):
+            assert time.monotonic() < deadline, f"the idle watchdog never tripped: {st}"
+            await asyncio.sleep(0.05)
         assert not st.inner.moving and not st.inner.enabled
         s.fx.start_heartbeat()
         await asyncio.sleep(0.05)

@@ -218,7 +218,11 @@ async def test_wrong_codec_is_named_in_the_error() -> None:
     try:
         await _until(lambda: reader.stats.connected, 5.0, "the port")
         sim.start()
-        await _until(lambda: reader.stats.bytes_received > 8192, 5.0, "bytes")
+        # What arrives while the reader still discards the burst of an opened line
+        # (stats.settling) is stale, not framed: wait for bytes framed after it.
+        await _until(lambda: not reader.stats.settling
+                     and reader.stats.bytes_received - reader.stats.stale_bytes > 8192,
+                     20.0, "bytes after the stale burst")
     finally:
         sim.stop()
         await reader.stop()
