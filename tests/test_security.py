@@ -34,10 +34,13 @@ from app.server import bound_port, serve_station
 from app.settings import AppSettings, station_settings
 from station.commands.serve import ensure_admin, first_admin_message
 from station.config import ConfigError, load_profile, station_config_from_dict
+from station.sim.physics.scenario import ScenarioConfig
 from station.store import Database, open_database
 from station.store import users as store_users
 from station.store.tokens import create_token
+from tests.stored_runs import store_simulated_run
 from tests.test_api_support import store_light_run
+from tests.test_verdict_views import profile_123
 from tests.users import PASSWORDS
 
 HUGE = "99999999999999999999"  # > 2**63 - 1
@@ -410,6 +413,24 @@ def test_reprocess_options_are_checked_before_any_work(station, db):
         r = c.post(f"/runs/{run_id}/reprocess", data={"csrf_token": csrf, "tolerance": "0.5"})
         assert r.status_code == 404  # the check passed, the work found no raw data
     assert audit(db, "run.reprocess") == []
+
+
+def test_a_failed_reprocess_is_audited_with_its_reason(station, db, tmp_path):
+    cfg = ScenarioConfig(sequences=("1", "2", "3"), sample_rate_hz=100.0, window_s=4.0,
+                         noise=False, serial="SN-RE-2")
+    run_id = store_simulated_run(db, cfg, profile=load_profile(profile_123(tmp_path)))
+    # The run's stored profile is damaged: the work must stop with a reason, and say so.
+    with db.write() as conn:
+        conn.execute("UPDATE runs SET profile = ? WHERE id = ?",
+                     (json.dumps({"sequences": {"order": ["no-such-sequence"]}}), run_id))
+    with logged_in(station, "erik") as c:
+        r = c.post(f"/runs/{run_id}/reprocess",
+                   data={"csrf_token": csrf_of(c), "tolerance": "0.5"})
+    assert r.status_code == 409, r.text
+    assert audit(db, "run.reprocess") == []
+    [entry] = audit(db, "run.reprocess.failed")
+    assert entry.username == "erik" and entry.target == f"run:{run_id}"
+    assert "profile" in entry.detail["error"] and entry.detail["tolerance"] == 0.5
 
 
 # -- row 7: database path containing '#' or '?' --------------------------------------

@@ -103,3 +103,28 @@ def test_serve_sim_creates_first_admin_and_serves(tmp_path):
     # A second start finds the admin and creates none.
     with open_database(db) as d:
         assert d.query_one("SELECT count(*) FROM users")[0] == 1
+
+
+def test_serve_on_a_network_address_warns_about_clear_text(tmp_path):
+    proc = subprocess.Popen(
+        [*STATION, "serve", "--sim", "--host", "0.0.0.0", "--port", "0",
+         "--db", str(tmp_path / "s.db"), "--speed", "5"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
+    try:
+        lines: list[str] = []
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and not any("Stop with Ctrl-C" in x for x in lines):
+            line = proc.stdout.readline()
+            if not line:
+                break
+            lines.append(line)
+    finally:
+        proc.send_signal(signal.SIGINT)
+        try:
+            _, stderr = proc.communicate(timeout=60)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            _, stderr = proc.communicate()
+    text = "".join(lines)
+    assert "warning: listening on 0.0.0.0, reachable from the network" in text, text + stderr
+    assert "TLS reverse proxy" in text and "[web] behind_tls" in text

@@ -226,6 +226,11 @@ async def reprocess(
     except NothingToReprocess as e:
         raise NotFound(f"Run {run_id} cannot be re-processed: {e}.") from e
     except ReprocessError as e:
+        # The attempt is audited too: who tried what, and why it failed.
+        detail = {"iterations": iterations, "tolerance": tolerance, "error": str(e)}
+        await db.run_write(lambda conn: store_users.audit(
+            conn, user.name, "run.reprocess.failed", f"run:{run_id}", detail,
+            ip=client_address(request)))
         raise Conflict(f"Re-processing run {run_id} failed: {e}") from e
     await db.run_write(lambda conn: store_users.audit(
         conn, user.name, "run.reprocess", f"run:{run_id}",

@@ -124,7 +124,11 @@ def _serve(args: argparse.Namespace) -> int:
         if created:
             print(first_admin_message(*created), flush=True)
         if host not in ("127.0.0.1", "localhost", "::1"):
-            print(f"warning: listening on {host}, reachable from the network", flush=True)
+            tls = config is not None and config.web_behind_tls
+            print(f"warning: listening on {host}, reachable from the network"
+                  + ("" if tls else ": passwords and session cookies cross it in clear text; "
+                     "put the station behind a TLS reverse proxy and set [web] behind_tls "
+                     "(README, 'Behind TLS')"), flush=True)
         print("Stop with Ctrl-C.", flush=True)
 
     async def main() -> None:
