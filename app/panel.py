@@ -39,6 +39,8 @@ class PanelView:
     imu_health: str = ""
     outcome: Outcome | None = None
     reasons: list[str] = field(default_factory=list)
+    #: The run failed only on checks an engineer may approve: these (the panel says so).
+    needs_approval: list[str] = field(default_factory=list)
     instructions: list[str] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
     interrupted: list[dict[str, Any]] = field(default_factory=list)
@@ -94,6 +96,7 @@ def panel_view(station: StationService | None, *, fresh: bool = False) -> PanelV
         imu_health=health,
         outcome=Outcome(outcome) if show_result else None,
         reasons=list(snap.get("reasons") or []) if show_result else [],
+        needs_approval=list(snap.get("needs_approval") or []) if show_result else [],
         instructions=list(snap.get("instructions") or []),
         warnings=list(snap.get("warnings") or []) if busy else [],
         interrupted=interrupted,

@@ -33,6 +33,11 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_PROFILE = REPO_ROOT / "profiles" / "default.toml"
 IPNetwork = ipaddress.IPv4Network | ipaddress.IPv6Network
 AVERAGING_METHODS = ("mean", "average_of_averages")  # station.srt.measurements
+#: [limits] inconsistent_fit: an inconsistent fit fails the run, or asks for an approval.
+INCONSISTENT_FIT = ("fail", "approval")
+#: [limits.noise] keys (station.verdict.NOISE_LIMITS says what each limits).
+NOISE_LIMIT_KEYS = ("arw_max_deg_rt_h", "vrw_max_mps_rt_h", "gyro_bias_instability_max_deg_h",
+                    "accel_bias_instability_max_ug")
 
 
 class ConfigError(ValueError):
@@ -184,6 +189,10 @@ class Profile:
     verification_max_abs: dict[str, float]  # by parameter name, SI
     body: dict[str, Any] = field(default_factory=dict, compare=False)  # as loaded
     processing: ProcessingSettings = field(default_factory=lambda: ProcessingSettings())
+    #: What an inconsistent fit (chi-square test) does: "fail" or "approval".
+    inconsistent_fit: str = "fail"
+    #: [limits.noise]: station.verdict.NOISE_LIMITS key -> limit in that key's unit.
+    noise_limits: dict[str, float] = field(default_factory=dict)
 
     def as_dict(self) -> dict[str, Any]:
         """The profile as loaded (a JSON-able dict that `profile_from_dict` accepts)."""
@@ -332,7 +341,11 @@ def profile_from_dict(data: Mapping[str, Any], source: str = "profile") -> Profi
     li = root.table("limits")
     residual = li.number("residual_rms_max_mps2", None, positive=True) \
         if "residual_rms_max_mps2" in li.data else None
+    inconsistent_fit = li.choice("inconsistent_fit", INCONSISTENT_FIT, "fail")
     lim = _group_limits(li, "limits")
+    nt = li.table("noise")
+    noise_limits = {k: nt.number(k, positive=True) for k in NOISE_LIMIT_KEYS if k in nt.data}
+    nt.finish()
     li.finish()
     limits = {n: Limit(v.get("max_abs"), v.get("max_sigma")) for n, v in lim.items()}
     held_prior: dict[str, float] = {}
@@ -365,6 +378,7 @@ def profile_from_dict(data: Mapping[str, Any], source: str = "profile") -> Profi
         verification_max_abs={n: v["max_abs"] for n, v in vlim.items() if "max_abs" in v},
         body=json.loads(json.dumps(dict(data))),
         processing=ProcessingSettings(g_sensitivity, gyro_bias, birge, held_prior),
+        inconsistent_fit=inconsistent_fit, noise_limits=noise_limits,
     )
 
 

@@ -11,11 +11,14 @@
 
 One row per parameter present in the result (today the 24 SRT parameters of
 docs/srt-math.md section 5; more when the computation estimates more), and one row per
-run-level check (the fit residual RMS limit, the verification pass). A parameter the
+run-level check (the fit residual RMS limit, the chi-square consistency of the fit, the
+unit's noise figures against the profile's noise limits, the verification pass). A parameter the
 profile's sequences cannot observe (no sigma) is `not_observable` and blocks PASS: its
 coefficient is held at zero, not calibrated. A parameter without any limit is `no_limit`.
 A check's failure either fails the run or, when its `on_fail` says so, asks for an
-engineer's approval. The overall outcome and its reasons are derived from the rows, so
+engineer's approval: the run does not pass until an engineer approves, and approving is
+judging again with `approved_by` (the row keeps its failure and names the approver). The
+overall outcome and its reasons are derived from the rows, so
 they can never disagree with them. Pure: no I/O; values are SI, each row carries its
 display unit and scale so that a reader needs no parameter registry.
 """
@@ -24,7 +27,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from enum import StrEnum
 from typing import TYPE_CHECKING, Any, Protocol
 
@@ -64,6 +67,8 @@ class Solution(Protocol):
     def sigma(self) -> Mapping[str, float | None]: ...
     @property
     def residual_rms_mps2(self) -> float: ...
+    # Also read when present (getattr): chi2, dof, p_value, consistent, birge_ratio,
+    # sigma_scale (the chi-square test of the fit) and noise (NoiseFigures or its dict).
 
 
 @dataclass(frozen=True)
@@ -99,6 +104,12 @@ class CheckVerdict:
     verdict: Verdict
     reason: str
     on_fail: OnFail = OnFail.FAIL
+    approved_by: str | None = None  # who approved this failed `approval` row, if anyone
+
+    @property
+    def awaits_approval(self) -> bool:
+        return self.verdict == Verdict.FAIL and self.on_fail == OnFail.APPROVAL \
+            and not self.approved_by
 
 
 @dataclass(frozen=True)
@@ -125,16 +136,21 @@ class VerdictTable:
 
     @property
     def passed(self) -> bool | None:
-        """True: PASS; False: FAIL; None: not judged (a legacy set)."""
+        """True: PASS; False: FAIL (or waiting for an approval); None: not judged."""
         if not self.judged:
             return None
-        return not self._blocking()
+        return not self._blocking() and not self.needs_approval
 
     @property
     def needs_approval(self) -> list[CheckVerdict]:
-        """Failed checks that an engineer may approve (the run passes only once approved)."""
-        return [c for c in self.checks
-                if c.verdict == Verdict.FAIL and c.on_fail == OnFail.APPROVAL]
+        """Failed checks that an engineer may approve and nobody has yet (the run passes
+        only once approved)."""
+        return [c for c in self.checks if c.awaits_approval]
+
+    @property
+    def awaiting_approval(self) -> bool:
+        """The run fails only on rows an engineer may approve: approving would pass it."""
+        return self.judged and not self._blocking() and bool(self.needs_approval)
 
     @property
     def reasons(self) -> list[str]:
@@ -146,7 +162,8 @@ class VerdictTable:
             out.append("not observable with this profile's sequences (add sequences): "
                        + ", ".join(unobservable))
         out += [p.reason for p in self.parameters if p.verdict == Verdict.FAIL]
-        out += [c.reason for c in self.checks if c.verdict == Verdict.FAIL]
+        out += [c.reason for c in self.checks
+                if c.verdict == Verdict.FAIL and (c.on_fail == OnFail.FAIL or c.awaits_approval)]
         return out
 
     # -- lookups ------------------------------------------------------------------------
@@ -314,13 +331,103 @@ def verification_checks(limits: Mapping[str, float],
     return out
 
 
+def consistency_check(result: Any, on_fail: OnFail) -> CheckVerdict | None:
+    """The chi-square test of the fit against its noise model (docs/srt-math-extensions.md,
+    the Birge ratio of eq. [22]) as a row: value p, failing when the result says the fit
+    is inconsistent. An inconsistent fit means the data hold an error the model lacks (a
+    wrong fixture heading or site, a loose mounting): the values may be off by more than
+    even the widened sigmas say, so `on_fail` (the profile's `limits.inconsistent_fit`)
+    fails the run or asks for an engineer's approval. None: the result holds no test."""
+    name, title = "fit_consistency", "fit consistent with the noise model (chi-square p)"
+    consistent = getattr(result, "consistent", None)
+    p = _number(getattr(result, "p_value", None))
+    if consistent is None:  # a result without the test (stored before it was): no row
+        return None
+    chi2, dof = _number(getattr(result, "chi2", None)), getattr(result, "dof", None)
+    birge = _number(getattr(result, "birge_ratio", None))
+    scale = _number(getattr(result, "sigma_scale", None))
+    size = f"chi2 {chi2:.4g} on {dof} dof" if chi2 is not None and dof else "chi-square"
+    if chi2 is not None and dof:
+        size += f" (chi2/dof {chi2 / dof:.3g}, Birge ratio {birge or (chi2 / dof) ** 0.5:.3g})"
+    if p is not None:
+        size += f", p = {p:.2g}"
+    if consistent:
+        return CheckVerdict(name, title, "1", p, None, Verdict.PASS,
+                            f"the fit is consistent with the noise model: {size}", on_fail)
+    scaled = f"; sigmas widened {scale:.3g}x" if scale is not None and scale != 1.0 else ""
+    then = (" (needs an engineer's approval)" if on_fail == OnFail.APPROVAL else "")
+    return CheckVerdict(
+        name, title, "1", p, None, Verdict.FAIL,
+        f"the fit is inconsistent with the noise model: {size}{scaled}: the data hold an "
+        "error the model lacks (fixture heading or site wrong, loose mounting?)" + then,
+        on_fail)
+
+
+#: The profile's noise limits ([limits.noise]): key -> (figure in the result's `noise`
+#: object, title, unit, its is-an-upper-bound flag or "").
+NOISE_LIMITS: dict[str, tuple[str, str, str, str]] = {
+    "arw_max_deg_rt_h": ("arw_deg_rt_h", "gyro angle random walk", "deg/rt(h)", ""),
+    "vrw_max_mps_rt_h": ("vrw_mps_rt_h", "accelerometer velocity random walk", "m/s/rt(h)",
+                         ""),
+    "gyro_bias_instability_max_deg_h": ("gyro_bias_instability_deg_h",
+                                        "gyro bias instability", "deg/h",
+                                        "gyro_bias_instability_is_bound"),
+    "accel_bias_instability_max_ug": ("accel_bias_instability_ug",
+                                      "accelerometer bias instability", "ug",
+                                      "accel_bias_instability_is_bound"),
+}
+
+
+def _noise_dict(result: Any) -> Mapping[str, Any] | None:
+    noise = getattr(result, "noise", None)
+    if noise is not None and hasattr(noise, "as_dict"):
+        noise = noise.as_dict()
+    return noise if isinstance(noise, Mapping) else None
+
+
+def noise_checks(limits: Mapping[str, float], result: Any) -> list[CheckVerdict]:
+    """The unit's noise figures (docs/srt-math-extensions.md eqs. [24]-[26]) against the
+    profile's `[limits.noise]`: one row per limit, its value the worst axis. A bias
+    instability that is only an upper bound (windows too short to reach the floor) passes
+    only when the bound is within the limit."""
+    noise = _noise_dict(result)
+    out = []
+    for key, lim in limits.items():
+        figure, title, unit, bound_flag = NOISE_LIMITS[key]
+        name = f"noise.{figure}"
+        axes = noise.get(figure) if noise is not None else None
+        vals = {a: _number(v) for a, v in axes.items()} if isinstance(axes, Mapping) else {}
+        vals = {a: v for a, v in vals.items() if v is not None}
+        if not vals:
+            out.append(CheckVerdict(name, title, unit, None, lim, Verdict.FAIL,
+                                    f"{title} was not measured (no stationary data to compute "
+                                    f"it), limit {lim:.3g} {unit}"))
+            continue
+        axis = max(vals, key=lambda a: vals[a])
+        v = vals[axis]
+        bound = bool(bound_flag and noise is not None and noise.get(bound_flag))
+        what = f"{title} {'at most ' if bound else ''}{v:.3g} {unit} (axis {axis})"
+        if v > lim:
+            hint = (": the windows are too short to measure it below the limit (longer "
+                    "stationary windows)") if bound else ""
+            out.append(CheckVerdict(name, title, unit, v, lim, Verdict.FAIL,
+                                    f"{what} exceeds the limit of {lim:.3g} {unit}{hint}"))
+        else:
+            out.append(CheckVerdict(name, title, unit, v, lim, Verdict.PASS,
+                                    f"{what} within {lim:.3g} {unit}"))
+    return out
+
+
 def judge(profile: Profile, result: Solution, *,
-          verification_left: Mapping[str, float] | None = None) -> VerdictTable:
+          verification_left: Mapping[str, float] | None = None,
+          approved_by: str | None = None) -> VerdictTable:
     """The verdict table of a processed run under `profile`'s limits.
 
     Rows follow the result's parameters in its order; limits the profile gives for
     parameters the result lacks are ignored. `verification_left`: the errors left after
     the verification pass, judged against the profile's verification limits.
+    `approved_by`: the engineer who approves the run's failed `approval` rows (the run
+    page's approve action judges the stored result again with it).
     """
     rows = []
     for name, value in result.errors.items():
@@ -329,9 +436,44 @@ def judge(profile: Profile, result: Solution, *,
                                     None if lim is None else lim.max_abs,
                                     None if lim is None else lim.max_sigma))
     checks = [residual_check(result.residual_rms_mps2, profile.residual_rms_max_mps2)]
+    fit = consistency_check(result, OnFail(profile.inconsistent_fit))
+    if fit is not None:
+        checks.append(fit)
+    checks += noise_checks(profile.noise_limits, result)
     if verification_left is not None:
         checks += verification_checks(profile.verification_max_abs, verification_left)
+    if approved_by:
+        checks = [replace(c, approved_by=approved_by) if c.awaits_approval else c
+                  for c in checks]
     return VerdictTable(tuple(rows), tuple(checks))
+
+
+@dataclass(frozen=True)
+class StoredSolution:
+    """A stored processing result (`runs.result`, the `process --json` object) as the
+    judge reads it: the approve action judges a finished run again from what it stored."""
+
+    errors: Mapping[str, float]
+    sigma: Mapping[str, float | None]
+    residual_rms_mps2: float
+    chi2: float | None = None
+    dof: int | None = None
+    p_value: float | None = None
+    consistent: bool | None = None
+    birge_ratio: float | None = None
+    sigma_scale: float | None = None
+    noise: Mapping[str, Any] | None = None
+
+    @classmethod
+    def from_result(cls, d: Mapping[str, Any]) -> StoredSolution:
+        """Raises ValueError when the stored result lacks what the judge needs."""
+        if not isinstance(d, Mapping) or not isinstance(d.get("errors"), Mapping):
+            raise ValueError("the stored result has no errors to judge")
+        return cls(errors=d["errors"], sigma=d.get("sigma") or {},
+                   residual_rms_mps2=d.get("residual_rms_mps2"),  # type: ignore[arg-type]
+                   chi2=d.get("chi2"), dof=d.get("dof"), p_value=d.get("p_value"),
+                   consistent=d.get("consistent"), birge_ratio=d.get("birge_ratio"),
+                   sigma_scale=d.get("sigma_scale"), noise=d.get("noise"))
 
 
 def not_judged(errors: Mapping[str, Any] | None,

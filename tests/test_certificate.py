@@ -296,14 +296,14 @@ def test_verdict_rows_on_the_certificate_keep_their_on_fail(engineer, station):
         (residual_check(1e-6, 2e-3),
          *[c.__class__(**{**c.__dict__, "on_fail": OnFail.APPROVAL})
            for c in verification_checks({"kxx": 1e-6}, {"kxx": 5e-6})]))
-    assert table.passed and table.needs_approval and \
+    assert table.awaiting_approval and table.needs_approval and \
         table.checks[1].verdict == Verdict.FAIL
     with db.write() as conn:
         run_id = store_runs.create_run(conn, new_run("SN-APPROVAL-2"))
         store_runs.add_coefficient_set(
             conn, unit_id=store_runs.unit_id(conn, "SN-APPROVAL-2"), run_id=run_id,
             kind="solved", values={}, errors={}, sigma={}, verdicts=table)
-        store_runs.finish_run(conn, run_id, outcome=Outcome.PASS, reasons=table.reasons,
+        store_runs.finish_run(conn, run_id, outcome=Outcome.FAIL, reasons=table.reasons,
                               duration_s=1.0, result={"iterations": 3})
     html = engineer.get(f"/runs/{run_id}/certificate").text
     assert "FAIL (approval)" in html

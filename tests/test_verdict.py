@@ -160,15 +160,24 @@ def test_verification_limits_join_the_table():
     assert judge(profile, Result()).passed is True  # not judged without the pass
 
 
-def test_approval_checks_do_not_fail_the_run_but_are_listed():
+def test_approval_checks_hold_the_run_until_an_engineer_approves():
+    from dataclasses import replace
+
     from station.verdict import CheckVerdict
 
     table = judge(load_profile(), Result())
     soft = CheckVerdict("consistency", "fit consistency", "", 40.0, 10.0, Verdict.FAIL,
                         "the fit is inconsistent", OnFail.APPROVAL)
-    table = VerdictTable(table.parameters, (*table.checks, soft))
-    assert table.passed is True and table.needs_approval == [soft]
-    assert table.reasons == ["the fit is inconsistent"]
+    waiting = VerdictTable(table.parameters, (*table.checks, soft))
+    assert waiting.passed is False and waiting.awaiting_approval
+    assert waiting.needs_approval == [soft] and waiting.reasons == ["the fit is inconsistent"]
+    approved = VerdictTable(table.parameters, (*table.checks, replace(soft, approved_by="ada")))
+    assert approved.passed is True and not approved.needs_approval and approved.reasons == []
+    assert VerdictTable.from_dict(approved.as_dict()) == approved
+    # A row no approval can lift keeps the run failed, approval rows or not.
+    hard = replace(soft, name="hard", on_fail=OnFail.FAIL, reason="hard")
+    both = VerdictTable(table.parameters, (*table.checks, soft, hard))
+    assert both.passed is False and not both.awaiting_approval
 
 
 def test_table_round_trips_through_json():

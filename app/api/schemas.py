@@ -99,6 +99,9 @@ class Check(BaseModel):
     on_fail: OnFail = Field(
         description="`fail`: a failure fails the run; `approval`: an engineer may approve it."
     )
+    approved_by: str | None = Field(
+        default=None,
+        description="Who approved this failed `approval` check (it no longer holds the run).")
 
 
 class CoefficientSet(BaseModel):
@@ -109,6 +112,10 @@ class CoefficientSet(BaseModel):
     parameters: list[Parameter]
     checks: list[Check] = Field(description="Run-level checks judged with the parameters.")
     passed: bool | None = Field(description="Whether the set passed the run's limits.")
+    awaiting_approval: bool = Field(
+        default=False,
+        description="The set fails only on checks an engineer may approve: the run is FAIL "
+                    "until approved, then PASS (the MES gets the updated record).")
     created_at: str
     approved_by: str | None
     approved_at: str | None
@@ -128,6 +135,19 @@ class SequenceResult(BaseModel):
     failure_reason: str | None
     started_at: str
     ended_at: str | None
+
+
+class FitConsistency(BaseModel):
+    """How well the fit matches its noise model, and by how much the sigmas were widened."""
+
+    chi2: float
+    dof: int
+    chi2_per_dof: float | None
+    p_value: float | None
+    consistent: bool = Field(description="p at or above the significance level (1e-3).")
+    birge_ratio: float | None = Field(description="sqrt(chi2 / dof).")
+    sigma_scale: float | None = Field(
+        description="By how much the sigmas grew beyond the noise model's (1: not widened).")
 
 
 class RunRecord(RunSummary):
@@ -156,6 +176,10 @@ class RunRecord(RunSummary):
     coefficients_in: Any = Field(description="Coefficients applied during the run.")
     coefficient_set: CoefficientSet | None = Field(description="The set the run solved.")
     result: Any = Field(description="Processing result (errors, sigma, iterations, residuals).")
+    fit: FitConsistency | None = Field(
+        default=None,
+        description="The chi-square test of the fit against its noise model; null for runs "
+                    "without a result or stored before the test.")
     sequences: list[SequenceResult]
 
 

@@ -19,6 +19,7 @@ from app.reprocess_form import check_reprocess_options
 from app.run_summary import run_summary
 from station.config import ConfigError, profile_from_dict
 from station.recording import RecordingError
+from station.runner.approval import ApprovalError, approve_run
 from station.runner.reprocess import NothingToReprocess, ReprocessError, reprocess_run
 from station.states import Phase, SequenceStatus
 from station.store import queries
@@ -195,12 +196,12 @@ def download_coefficients(request: Request, user: Engineer, run_id: PathId) -> R
 def approve(request: Request, user: Engineer, run_id: PathId, set_id: PathId) -> Response:
     db = database(request)
     with db.write() as conn:
-        found, approved_by = store_runs.coefficient_set_approval(conn, set_id, run_id)
-        if not found:
-            raise NotFound(f"Run {run_id} has no coefficient set {set_id}.")
-        if approved_by:
-            raise Conflict(f"Coefficient set {set_id} was already approved by {approved_by}.")
-        store_runs.approve_coefficient_set(conn, set_id, user.name)
+        try:
+            approve_run(conn, run_id, set_id, user.name)
+        except LookupError as e:
+            raise NotFound(str(e)) from e
+        except ApprovalError as e:
+            raise Conflict(str(e)) from e
         store_users.audit(conn, user.name, "coefficients.approve", f"coefficient_set:{set_id}",
                           {"run_id": run_id}, ip=client_address(request))
     return run_detail(request, user, run_id)

@@ -151,7 +151,7 @@ def _parameter(p: ParameterVerdict) -> dict[str, Any]:
 def _check(c: CheckVerdict) -> dict[str, Any]:
     return {"name": c.name, "title": c.title, "unit": c.unit, "value": c.value,
             "limit": c.limit, "verdict": str(c.verdict), "reason": c.reason,
-            "on_fail": str(c.on_fail)}
+            "on_fail": str(c.on_fail), "approved_by": c.approved_by}
 
 
 def coefficient_set_from_row(row: sqlite3.Row) -> dict[str, Any]:
@@ -165,6 +165,7 @@ def coefficient_set_from_row(row: sqlite3.Row) -> dict[str, Any]:
         "parameters": coefficient_entries(table),
         "checks": [_check(c) for c in table.checks],
         "passed": None if row["passed"] is None else bool(row["passed"]),
+        "awaiting_approval": table.awaiting_approval,
         "created_at": row["created_at"],
         "approved_by": row["approved_by"],
         "approved_at": row["approved_at"],
@@ -237,6 +238,7 @@ def _run_record(conn: sqlite3.Connection, run_id: int) -> dict[str, Any] | None:
         (run_id,),
     ).fetchall()
     record = summary_from_row(row)
+    result = _json(row["result"])
     record.update(
         {
             "record_version": RECORD_VERSION,
@@ -258,11 +260,26 @@ def _run_record(conn: sqlite3.Connection, run_id: int) -> dict[str, Any] | None:
             "sequences_reused": int(row["sequences_reused"]),
             "coefficients_in": _json(row["coefficients_in"]),
             "coefficient_set": run_coefficient_set(conn, run_id),
-            "result": _json(row["result"]),
+            "result": result,
+            "fit": fit_consistency(result),
             "sequences": [_sequence(s) for s in seqs],
         }
     )
     return record
+
+
+def fit_consistency(result: Any) -> dict[str, Any] | None:
+    """How well the fit matches its noise model, from a stored result (None: no result or
+    one stored before the test): chi2, dof, chi2/dof, p, consistent, the Birge ratio and
+    by how much the sigmas were widened (docs/srt-math-extensions.md eq. [22])."""
+    if not isinstance(result, dict) or result.get("consistent") is None:
+        return None
+    chi2, dof = result.get("chi2"), result.get("dof")
+    return {"chi2": chi2, "dof": dof,
+            "chi2_per_dof": chi2 / dof if isinstance(chi2, int | float) and dof else None,
+            "p_value": result.get("p_value"), "consistent": bool(result["consistent"]),
+            "birge_ratio": result.get("birge_ratio"),
+            "sigma_scale": result.get("sigma_scale", 1.0)}
 
 
 def run_fixture(conn: sqlite3.Connection, run_id: int) -> dict[str, Any] | None:

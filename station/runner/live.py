@@ -36,6 +36,8 @@ class LiveRun:
         self.schedule: Schedule | None = None
         self.outcome: Outcome | None = None
         self.reasons: list[str] = []
+        #: The FAIL waits for an engineer's approval of these reasons (nothing else failed).
+        self.approval: list[str] = []
         self.instructions: list[str] = []
         #: Conditions the operator should know of while they last (e.g. a locked database).
         self.warnings: dict[str, str] = {}

@@ -164,6 +164,7 @@ class CalibrationRun:
                     "last_error": stats.get("last_error")},
             "outcome": live.outcome,
             "reasons": list(live.reasons),
+            "needs_approval": list(live.approval),
             "instructions": list(live.instructions),
             "warnings": list(live.warnings.values()),
             "duration_s": self.duration_s,
@@ -344,7 +345,7 @@ class CalibrationRun:
         if not result.consistent:
             live.emit("fault", "the residual chi-square test flags an inconsistent fit "
                       f"(chi2 {result.chi2:.1f} on {result.dof} dof)", level="warning")
-        if p.verification and table.passed:
+        if p.verification and (table.passed or table.awaiting_approval):
             live.set_state(RunState.VERIFICATION, "verification pass with the new coefficients")
             await self._guard(self.fixture.home(timeout_s=self.fixture_timeout_s))
             await steps.run(Phase.VERIFICATION, list(zip(keys, p.sequences, strict=True)))
@@ -353,6 +354,8 @@ class CalibrationRun:
             table = judge(p, result, verification_left=left)
             await finish.store_verification(ver, left, table)
         outcome = await finish.store_result(result, table)
+        self.live.approval = [c.reason for c in table.needs_approval] \
+            if table.awaiting_approval else []
         return self._end(outcome, table.reasons, table)
 
     def _imu_health(self, block: ImuBlock) -> None:

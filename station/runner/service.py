@@ -28,6 +28,7 @@ SQLite (station.store.writer).
      "fixture": {"inner": deg, "outer": deg},
      "imu": {"rate_hz", "connected", "missing", "crc_errors", "last_error"},
      "outcome": "PASS" | "FAIL" | "ABORTED" | None, "reasons": [str],
+     "needs_approval": [str],                     # a FAIL an engineer may approve: why
      "instructions": [str],                       # what the operator must do now
      "warnings": [str],                           # conditions going on (locked database)
      "schedule": {"duration_s", "naive_duration_s", "shared_windows"} | None,
@@ -214,7 +215,8 @@ class StationService:
                          "imu": {k: stats.get(k) for k in
                                  ("rate_hz", "connected", "missing", "crc_errors",
                                   "last_error")},
-                         "outcome": None, "reasons": [], "instructions": [], "warnings": [],
+                         "outcome": None, "reasons": [], "needs_approval": [],
+                         "instructions": [], "warnings": [],
                          "schedule": None})
             return base
         base.update(run.snapshot())

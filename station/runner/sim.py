@@ -85,7 +85,7 @@ async def build_sim_station(
     speed: float = 50.0, *, site: Site | None = None, sample_rate_hz: float = 1000.0,
     fixture_error_rad: float = 1e-3, noise: bool = True, station_name: str = "sim-station",
     heartbeat_timeout_ms: int | None = None, fixture_config: SimFixtureConfig | None = None,
-    fixture_device: Any = None,
+    fixture_device: Any = None, true_site: Site | None = None,
 ) -> StationService:
     """A StationService on a simulated unit of `grade` drawn with `seed`; call `start()`.
 
@@ -93,14 +93,17 @@ async def build_sim_station(
     are stopped by the service's `stop()`. `service.sim` holds the SimHandles.
     `fixture_config`: behaviours of the simulated fixture (ringing, idle watchdog, ...);
     `fixture_device(truth, time_source)`: another fixture device (with start(), stop()
-    and port) instead of ours.
+    and port) instead of ours. `true_site`: where the simulated fixture really stands
+    (default: `site`, the one the station is configured with); another latitude or
+    fixture heading is a station whose configured site is wrong.
     """
     site = site or DEFAULT_SITE
+    true_site = true_site or site
     g = grade_of(grade)
     unit = random_unit(grade, seed)
     imperfections = FixtureImperfections.random(fixture_error_rad, seed)
-    truth_fixture = FixtureTruth.for_site(site, imperfections)
-    model = PhysicsModel(site, unit, g.noise if noise else None, truth_fixture,
+    truth_fixture = FixtureTruth.for_site(true_site, imperfections)
+    model = PhysicsModel(true_site, unit, g.noise if noise else None, truth_fixture,
                          sample_rate_hz, seed)
     clock = SimClock(speed)
     model.clock = clock

@@ -341,13 +341,28 @@ def coefficient_set_approval(conn: sqlite3.Connection, set_id: int,
     return (False, None) if row is None else (True, row["approved_by"])
 
 
-def approve_coefficient_set(conn: sqlite3.Connection, set_id: int, by: str) -> None:
-    """Record an engineer's approval; the set's verdicts stay as judged (the approval is a
-    decision beside them, and makes the set the unit's current one)."""
+def approve_coefficient_set(conn: sqlite3.Connection, set_id: int, by: str,
+                            verdicts: VerdictTable | None = None) -> None:
+    """Record an engineer's approval (it makes the set the unit's current one), with the
+    verdict table judged again with the approver (station.runner.approval) when given;
+    without one the set's verdicts stay as judged."""
+    if verdicts is None:
+        conn.execute(
+            "UPDATE coefficient_sets SET approved_by = ?, approved_at = ? WHERE id = ?",
+            (by, utcnow(), set_id))
+        return
     conn.execute(
-        "UPDATE coefficient_sets SET approved_by = ?, approved_at = ? WHERE id = ?",
-        (by, utcnow(), set_id),
-    )
+        "UPDATE coefficient_sets SET approved_by = ?, approved_at = ?, verdicts = ?, "
+        "passed = ? WHERE id = ?",
+        (by, utcnow(), _j(verdicts.as_dict()),
+         None if verdicts.passed is None else int(verdicts.passed), set_id))
+
+
+def set_outcome(conn: sqlite3.Connection, run_id: int, outcome: Outcome,
+                reasons: list[str]) -> None:
+    """A finished run's outcome decided again (an engineer's approval passes it)."""
+    conn.execute("UPDATE runs SET outcome = ?, reasons = ? WHERE id = ? AND status = ?",
+                 (str(outcome), _j(reasons), run_id, str(RunStatus.FINISHED)))
 
 
 def _coef_dict(row: sqlite3.Row) -> dict[str, Any]:
