@@ -14,6 +14,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
+from station.mes.records import fit_consistency
 from station.store.data_quality import DataQuality
 from station.verdict import CheckVerdict, ParameterVerdict, VerdictTable
 
@@ -44,6 +45,7 @@ class FitConsistency:
     consistent: bool | None
     sigma_scale: float | None  # None: the result has none (or it is 1)
     residual: CheckVerdict | None  # the table's fit residual RMS check
+    birge_ratio: float | None = None  # sqrt(chi2 / dof), shown when the fit is inconsistent
 
 
 @dataclass(frozen=True)
@@ -79,13 +81,14 @@ def _fit(result: Mapping[str, Any], table: VerdictTable | None) -> FitConsistenc
         if table is not None else None
     if not result and residual is None:
         return None
-    scale = _number(result.get("sigma_scale"))
-    dof = result.get("dof")
+    fit = fit_consistency(dict(result)) or {}  # the MES record's `fit`, from the result
+    scale = _number(fit.get("sigma_scale"))
+    dof = fit.get("dof")
     return FitConsistency(
-        chi2=_number(result.get("chi2")), dof=None if dof is None else int(dof),
-        p_value=_number(result.get("p_value")),
-        consistent=None if result.get("consistent") is None else bool(result["consistent"]),
-        sigma_scale=None if scale is None or scale == 1.0 else scale, residual=residual)
+        chi2=_number(fit.get("chi2")), dof=None if dof is None else int(dof),
+        p_value=_number(fit.get("p_value")), consistent=fit.get("consistent"),
+        sigma_scale=None if scale is None or scale == 1.0 else scale, residual=residual,
+        birge_ratio=_number(fit.get("birge_ratio")))
 
 
 def run_summary(run: Mapping[str, Any], table: VerdictTable | None,

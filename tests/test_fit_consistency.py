@@ -22,16 +22,18 @@ from station.config import profile_with
 from station.runner.sim import DEFAULT_SITE, build_sim_station
 from station.store import open_database
 from station.store import runs as runs_store
+from station.store.tokens import create_token
 from station.verdict import OnFail, Verdict
 from tests.users import csrf_of, login, page_client
 from tests.web_live import short_profile
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(300)]
 
-#: The fixture really stands 8 degrees from the heading the station is configured with:
-#: the earth-rate rows then disagree with the model by about 8 deg x 15 deg/h x cos(lat),
-#: hundreds of times the gyro noise of a 1 s window of a navigation-grade unit.
-TRUE_SITE = replace(DEFAULT_SITE, fixture_heading_deg=DEFAULT_SITE.fixture_heading_deg + 8.0)
+#: The fixture really stands 15 degrees from the heading the station is configured with:
+#: the earth-rate rows then disagree with the model by about sin(15 deg) x 15 deg/h x
+#: cos(lat), far beyond the gyro noise of a 1 s window of a navigation-grade unit
+#: (chi2/dof 5 to 8 seen, against 1 +/- 0.15 for a consistent fit on 95 dof).
+TRUE_SITE = replace(DEFAULT_SITE, fixture_heading_deg=DEFAULT_SITE.fixture_heading_deg + 15.0)
 
 
 async def _run_wrong_heading(db_path: Path, mode: str, operator_page: bool = False):
@@ -60,7 +62,7 @@ def _fit_row(table):
 async def test_inconsistent_fit_fails_the_run(tmp_path: Path) -> None:
     db, rid, out, panel, _ = await _run_wrong_heading(tmp_path / "station.db", "fail")
     try:
-        assert out.outcome == "FAIL"
+        assert out.outcome == "FAIL", (out.result["chi2"], out.result["dof"], out.reasons)
         table = runs_store.solved_verdicts(db, rid)
         row = _fit_row(table)
         assert row.verdict == Verdict.FAIL and row.on_fail == OnFail.FAIL
@@ -79,7 +81,7 @@ async def test_inconsistent_fit_waits_for_an_engineer_who_passes_it(
     db, rid, out, panel, page = await _run_wrong_heading(path, "approval", True)
     try:
         # Not a PASS: FAIL on the panel as "needs engineer approval", with the reason.
-        assert out.outcome == "FAIL"
+        assert out.outcome == "FAIL", (out.result["chi2"], out.result["dof"], out.reasons)
         table = runs_store.solved_verdicts(db, rid)
         row = _fit_row(table)
         assert row.verdict == Verdict.FAIL and row.on_fail == OnFail.APPROVAL
@@ -93,9 +95,19 @@ async def test_inconsistent_fit_waits_for_an_engineer_who_passes_it(
         assert [json.loads(r["payload"])["outcome"] for r in sent] == ["FAIL"]
         assert json.loads(sent[0]["payload"])["coefficient_set"]["awaiting_approval"] is True
 
+        _, secret = create_token(db, "mes")
         with page_client(path, db, "erik") as c:
             page = c.get(f"/runs/{rid}").text
             assert 'id="summary-approval"' in page and 'id="approve"' in page
+            # The size of the inconsistency, on the page and in the API.
+            birge, scale = out.result["birge_ratio"], out.result["sigma_scale"]
+            assert f'id="summary-birge">{birge:.3g}<' in page
+            assert f'id="summary-sigma-scale">{scale:.3g}<' in page
+            api = c.get(f"/api/v1/runs/{rid}", headers={"Authorization": f"Bearer {secret}"})
+            fit = api.json()["fit"]
+            assert fit["consistent"] is False and fit["birge_ratio"] == pytest.approx(birge)
+            assert fit["chi2_per_dof"] == pytest.approx(birge ** 2)
+            assert fit["sigma_scale"] == pytest.approx(scale) and scale > 1.0
             set_id = db.query_one("SELECT id FROM coefficient_sets WHERE run_id = ? AND "
                                   "kind = 'solved'", (rid,))["id"]
             r = c.post(f"/runs/{rid}/coefficients/{set_id}/approve",
