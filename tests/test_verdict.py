@@ -214,3 +214,92 @@ def test_not_judged_table_keeps_values_and_judges_nothing():
     assert {p.verdict for p in table.parameters} == {Verdict.NOT_JUDGED}
     assert table.parameter("kxx").reason == NOT_JUDGED_REASON
     assert table.parameter("kyy").sigma is None
+
+
+@dataclass
+class FitResult(Result):
+    """A result with the chi-square test and the noise figures the judge also reads."""
+
+    chi2: float = 90.0
+    dof: int = 95
+    p_value: float = 0.6
+    consistent: bool = True
+    birge_ratio: float = (90.0 / 95) ** 0.5
+    sigma_scale: float = 1.0
+    noise: dict | None = None
+
+
+def test_consistency_row_follows_the_test_and_the_profile_setting():
+    assert [c.name for c in judge(load_profile(), FitResult()).checks] == [
+        "residual_rms", "fit_consistency"]
+    ok = judge(load_profile(), FitResult()).checks[1]
+    assert ok.verdict == Verdict.PASS and ok.value == 0.6
+    bad = FitResult(chi2=849.0, dof=53, p_value=1e-150, consistent=False,
+                    birge_ratio=(849 / 53) ** 0.5, sigma_scale=4.0)
+    table = judge(load_profile(), bad)
+    row = table.checks[1]
+    assert row.verdict == Verdict.FAIL and row.on_fail == OnFail.FAIL
+    assert table.passed is False and not table.awaiting_approval
+    assert row.reason.startswith("the fit is inconsistent with the noise model: chi2 849 on "
+                                 "53 dof (chi2/dof 16, Birge ratio 4), p = 1e-150; sigmas "
+                                 "widened 4x")
+    soft = profile_with(load_profile(), **{"limits.inconsistent_fit": "approval"})
+    table = judge(soft, bad)
+    assert table.passed is False and table.awaiting_approval
+    assert table.reasons == [table.checks[1].reason]
+    approved = judge(soft, bad, approved_by="ada")
+    assert approved.passed is True and approved.checks[1].approved_by == "ada"
+    assert approved.checks[1].verdict == Verdict.FAIL and approved.reasons == []
+    # An approval lifts only what may be approved.
+    worse = FitResult(**{**bad.__dict__, "residual_rms_mps2": 1.0})
+    assert judge(soft, worse, approved_by="ada").passed is False
+
+
+def _noise(arw=(0.002, 0.003, 0.0025), gbi=(0.01, 0.02, 0.015), bound=False) -> dict:
+    xyz = lambda v: dict(zip("xyz", v, strict=True))  # noqa: E731
+    return {"arw_deg_rt_h": xyz(arw), "vrw_mps_rt_h": xyz((0.01, 0.01, 0.01)),
+            "gyro_bias_instability_deg_h": xyz(gbi),
+            "accel_bias_instability_ug": xyz((5.0, 6.0, 7.0)),
+            "gyro_bias_instability_is_bound": bound, "accel_bias_instability_is_bound": False}
+
+
+def test_noise_limits_judge_the_worst_axis_and_name_it():
+    from station.config import NOISE_LIMIT_KEYS
+    from station.verdict import NOISE_LIMITS
+
+    assert set(NOISE_LIMITS) == set(NOISE_LIMIT_KEYS)
+    profile = profile_with(load_profile(), **{"limits.noise": {
+        "arw_max_deg_rt_h": 0.0028, "accel_bias_instability_max_ug": 10.0}})
+    table = judge(profile, FitResult(noise=_noise()))
+    rows = {c.name: c for c in table.checks}
+    arw, abi = rows["noise.arw_deg_rt_h"], rows["noise.accel_bias_instability_ug"]
+    assert arw.verdict == Verdict.FAIL and arw.value == 0.003 and arw.limit == 0.0028
+    assert arw.reason == ("gyro angle random walk 0.003 deg/rt(h) (axis y) exceeds the limit "
+                          "of 0.0028 deg/rt(h)")
+    assert abi.verdict == Verdict.PASS and abi.value == 7.0
+    assert table.passed is False and table.reasons == [arw.reason]
+    # No noise figures at all while a limit asks for them: FAIL, saying so.
+    missing = judge(profile, FitResult(noise=None)).checks
+    assert all(c.verdict == Verdict.FAIL for c in missing if c.name.startswith("noise."))
+    assert "was not measured" in missing[2].reason
+
+
+def test_a_bias_instability_bound_passes_only_within_the_limit():
+    profile = profile_with(load_profile(), **{"limits.noise": {
+        "gyro_bias_instability_max_deg_h": 0.018}})
+    row = judge(profile, FitResult(noise=_noise(bound=True))).checks[-1]
+    assert row.verdict == Verdict.FAIL and "at most 0.02 deg/h" in row.reason
+    assert "windows are too short" in row.reason
+    row = judge(profile, FitResult(noise=_noise(gbi=(0.01, 0.015, 0.012), bound=True))).checks[-1]
+    assert row.verdict == Verdict.PASS
+
+
+def test_profile_rejects_unknown_noise_limits_and_fit_settings():
+    from station.config import ConfigError
+
+    with pytest.raises(ConfigError, match=r"limits\.inconsistent_fit"):
+        profile_with(load_profile(), **{"limits.inconsistent_fit": "warn"})
+    with pytest.raises(ConfigError, match=r"limits\.noise\.arw_max"):
+        profile_with(load_profile(), **{"limits.noise": {"arw_max": 1.0}})
+    with pytest.raises(ConfigError, match=r"limits\.noise\.vrw_max_mps_rt_h"):
+        profile_with(load_profile(), **{"limits.noise": {"vrw_max_mps_rt_h": -1.0}})
