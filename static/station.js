@@ -73,7 +73,7 @@
   // Charts: <div class="chart" data-src="ID"> with <script type="application/json" id="ID">
   // holding {"title", "x_label", "y_label", "series": [{"label", "color", "points", "bars",
   // "dash", "err"}], "data": [[x...], [y...], ...]} and optionally "time" (x in seconds
-  // since 1970), "x_range", "y_range", "lines_x": [{"value", "label", "color"}]
+  // since 1970), "log" (log-log axes), "x_range", "y_range", "lines_x": [{"value", "label", "color"}]
   // (app/trend_charts.py). `err` is each point's sigma, drawn as a bar; after drawing, the
   // element says how many bars and vertical lines it drew (data-error-bars, data-lines).
   function drawExtras(u, spec, el) {
@@ -121,8 +121,9 @@
         title: spec.title, width: width, height: 260,
         // Times are shown in UTC, as the station stores and labels them.
         tzDate: (ts) => uPlot.tzDate(new Date(ts * 1e3), "Etc/UTC"),
-        scales: { x: { time: !!spec.time, range: fixed(spec.x_range) },
-                  y: { range: fixed(spec.y_range) } },
+        // `log`: both axes logarithmic (the Allan deviation, app/noise_charts.py).
+        scales: { x: { time: !!spec.time, range: fixed(spec.x_range), distr: spec.log ? 3 : 1 },
+                  y: { range: fixed(spec.y_range), distr: spec.log ? 3 : 1 } },
         axes: [{ label: spec.x_label }, { label: spec.y_label || "" }],
         series: [{ label: spec.x_label }].concat(spec.series.map((s) => {
           const one = { label: s.label, stroke: s.color, width: 1,

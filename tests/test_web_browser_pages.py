@@ -110,6 +110,20 @@ def test_run_page_summary_quality_and_collapsing_sections(browser, live):
     context.close()
 
 
+def test_run_page_draws_the_allan_deviation_on_log_axes(browser, live):
+    run_id = run_id_of(live, SERIAL)
+    context, page = login(browser, live, "erik")
+    page.goto(live.url + f"/runs/{run_id}")
+    for chart in ("#allan-gyro-chart", "#allan-accel-chart"):
+        page.wait_for_selector(f"{chart}[data-drawn] canvas")
+        # Measured points, random-walk lines and floors per axis: all nine in the legend.
+        assert page.eval_on_selector_all(f"{chart} .u-legend .u-series",
+                                         "s => s.length") == 10, chart  # x and 9 series
+    page.locator("#section-noise").screenshot(path=str(ARTIFACTS / "run-page-noise.png"))
+    assert page.console_errors == []
+    context.close()
+
+
 def test_certificate_prints_on_at_most_two_a4_pages(browser, live):
     run_id = run_id_of(live, SERIAL)
     context, page = login(browser, live, "erik")

@@ -13,6 +13,7 @@ from app.auth import Engineer, client_address, database
 from app.coefficients import check_rows, coefficient_rows
 from app.errors import BadRequest, Conflict, NotFound
 from app.ids import PathId, QueryIds
+from app.noise_charts import allan_charts
 from app.quality import SequenceQuality, sequence_quality
 from app.recordings import decimated_rates, digest_header
 from app.reprocess_form import check_reprocess_options
@@ -106,7 +107,8 @@ def run_detail(request: Request, user: Engineer, run_id: PathId) -> Response:
         "run": run, "rows": coefficient_rows(table) if table else [],
         "checks": check_rows(table) if table else [], "coefficient_set": cs,
         "limits_note": note, "result": run["result"] or {},
-        "residuals": residual_chart(run["result"]), "quality": sequence_qualities(run),
+        "residuals": residual_chart(run["result"]), "allan": allan_charts(run["result"]),
+        "quality": sequence_qualities(run),
         "summary": run_summary(run, table, run["data_quality"]),
         "profile_iterations": iterations,
     })
