@@ -11,7 +11,14 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from app.api.cursor import Cursor, CursorError
 from app.api.etag import record_response
 from app.api.problems import ApiProblem, ProblemRoute, not_found, problem_responses
-from app.api.schemas import Outcome, RunCoefficients, RunPage, RunRecord, UnitHistory
+from app.api.schemas import (
+    Outcome,
+    RepeatabilityTable,
+    RunCoefficients,
+    RunPage,
+    RunRecord,
+    UnitHistory,
+)
 from app.certificate import certificate_pdf, load_certificate, pdf_filename
 from app.pdf import PdfUnavailable
 from app.recordings import digest_header
@@ -23,9 +30,10 @@ from station.mes.coefficient_table import (
 )
 from station.mes.records import RunFilter, list_runs, record_etag, run_record, summary_from_row
 from station.mes.records import unit_history as store_unit_history
+from station.repeatability import repeatability
 from station.store import Database
 from station.store.recordings import recording_file
-from station.store.runs import run_exists
+from station.store.runs import RunSelectionError, run_exists, unit_solved_tables
 from station.store.stored_run import StoredRunDataError, StoredRunError
 from station.store.tokens import ApiToken, authenticate
 
@@ -207,6 +215,43 @@ def build_api_router(db: Database) -> APIRouter:
         if history is None:
             raise not_found(f"there is no unit with serial {serial!r}")
         return history
+
+    @router.get(
+        "/units/{serial}/repeatability",
+        operation_id="getUnitRepeatability",
+        response_model=RepeatabilityTable,
+        summary="A unit's repeatability over chosen runs",
+        description=(
+            "Per parameter, over the runs given: the mean and the standard deviation of the "
+            "values across the runs, the mean sigma the runs reported and the ratio of the "
+            "two (near 1: the sigma is honest), with the ratio's two-sigma tolerance for that "
+            "many runs, 2 / sqrt(2 (n - 1)). The same table as the engineer's page "
+            "/units/{serial}/repeatability. SI units; each row names its display unit."
+        ),
+        responses=problem_responses(401, 404, 422),
+    )
+    def get_repeatability(
+        serial: Annotated[str, Path(min_length=1, max_length=64, description="Serial number.")],
+        runs: Annotated[str, Query(
+            min_length=1, max_length=4000, pattern=r"^\d{1,19}(,\d{1,19})*$",
+            description="Comma-separated ids of two or more of the unit's runs, e.g. 1,2,3.")],
+    ) -> dict[str, Any]:
+        ids = [int(r) for r in runs.split(",")]
+        if any(not 1 <= i <= 2**63 - 1 for i in ids):
+            raise ApiProblem(422, "invalid-request", "Invalid request",
+                             "runs: every run id must be between 1 and 2**63 - 1")
+        with db.read() as conn:
+            try:
+                tables = unit_solved_tables(conn, serial, ids)
+            except RunSelectionError as e:
+                raise ApiProblem(422, "invalid-request", "Invalid request",
+                                 f"runs: {e}") from e
+        if tables is None:
+            raise not_found(f"there is no unit with serial {serial!r}")
+        try:
+            return repeatability(tables).as_dict()
+        except ValueError as e:
+            raise ApiProblem(422, "invalid-request", "Invalid request", f"runs: {e}") from e
 
     @router.get(
         "/runs/{run_id}/coefficients",

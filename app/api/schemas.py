@@ -209,3 +209,27 @@ class RunCoefficients(BaseModel):
     serial: str
     coefficient_set: CoefficientSet
     table: list[CoefficientRow] = Field(description="The set as the IMU loads it.")
+
+
+class ParameterSpread(BaseModel):
+    """One parameter across the chosen runs (station/repeatability.py)."""
+
+    name: str
+    group: str
+    unit: str = Field(description="SI unit of mean, std and mean_sigma.")
+    display_unit: str
+    display_scale: float = Field(description="value / display_scale is in display_unit.")
+    n: int = Field(description="Runs that estimated the parameter (value and sigma).")
+    mean: float | None
+    std: float | None = Field(description="Standard deviation across the runs (n - 1).")
+    mean_sigma: float | None = Field(description="Mean of the sigmas the runs reported.")
+    ratio: float | None = Field(description="std / mean_sigma: near 1, the sigma is honest.")
+    ratio_tolerance: float | None = Field(
+        description="2 / sqrt(2 (n - 1)): two standard deviations of the ratio if honest.")
+    honest: bool | None = Field(description="|ratio - 1| within ratio_tolerance.")
+
+
+class RepeatabilityTable(BaseModel):
+    runs: list[int] = Field(description="The runs, in the order given.")
+    parameters: list[ParameterSpread]
+

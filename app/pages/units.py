@@ -14,9 +14,11 @@ from fastapi.responses import RedirectResponse, Response
 
 from app.auth import Engineer, database
 from app.errors import BadRequest, NotFound
-from app.ids import INT64_MAX
+from app.ids import INT64_MAX, QueryIds
 from app.templating import path_segment
+from station.repeatability import repeatability
 from station.store import queries
+from station.store import runs as store_runs
 
 router = APIRouter(include_in_schema=False)
 
@@ -58,6 +60,26 @@ def units(
         "rows": rows, "q": q, "models": model_list, "outcomes": queries.OUTCOMES,
         "limit": queries.PAGE_SIZE,
     })
+
+
+@router.get("/units/{serial:path}/repeatability")
+def repeatability_page(request: Request, user: Engineer, serial: str,
+                       run: QueryIds = []) -> Response:  # noqa: B006
+    """Each parameter's spread across the ticked runs against their mean reported sigma
+    (station/repeatability.py; the same as GET /api/v1/units/{serial}/repeatability)."""
+    with database(request).read() as conn:
+        try:
+            tables = store_runs.unit_solved_tables(conn, serial, run)
+        except store_runs.RunSelectionError as e:
+            raise BadRequest(f"{e}.") from e
+    if tables is None:
+        raise NotFound(f"There is no unit with the serial number “{serial}”.")
+    try:
+        rep = repeatability(tables)
+    except ValueError as e:
+        raise BadRequest(f"Tick at least two runs in the unit's history ({e}).") from e
+    return request.app.state.templates.render(request, "repeatability.html", {
+        "serial": serial, "rep": rep})
 
 
 @router.get("/units/{serial:path}")

@@ -1,14 +1,16 @@
 """`srt-station calibrate`: one whole calibration run, headless, with a progress display.
 
     srt-station calibrate --sim --serial SN [--grade G] [--seed N] [--speed X] [--db PATH]
-                          [--profile FILE] [--json] [--resume]
+                          [--profile FILE] [--json] [--resume] [--repeat K]
     srt-station calibrate --config station.toml --serial SN [--operator NAME] ...
 
 With --sim the fixture and IMU are simulators speaking their real protocols on loopback
 and a pseudo-terminal; without it the station config names the real hardware.
 --resume continues the newest interrupted run in the database (its serial, profile and,
-on the simulator, its simulated unit) instead of starting a new one.
-Exit code 0 for PASS, 1 for FAIL, 3 for ABORTED.
+on the simulator, its simulated unit) instead of starting a new one. --repeat K (with
+--sim) calibrates the same simulated unit K times, new noise each run and the same truth,
+and prints the unit's repeatability (station/repeatability.py).
+Exit code 0 for PASS, 1 for FAIL, 3 for ABORTED (the worst of the runs with --repeat).
 """
 
 from __future__ import annotations
@@ -45,6 +47,9 @@ def register(p: argparse.ArgumentParser) -> None:
     p.add_argument("--profile", help="product profile TOML (default profiles/default.toml)")
     p.add_argument("--config", help="station config TOML (required without --sim)")
     p.add_argument("--resume", action="store_true", help="resume the interrupted run")
+    p.add_argument("--repeat", type=int, default=1, metavar="K",
+                   help="with --sim: calibrate the same simulated unit K times (the same "
+                        "truth, new noise each run) and print its repeatability")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=run)
 
@@ -89,6 +94,9 @@ async def _main(args: argparse.Namespace) -> int:
             grade, seed = truth.get("grade", grade), int(truth.get("seed", seed))
     elif not args.serial:
         raise CommandError("give --serial SN (or --resume)")
+    if args.repeat < 1 or (args.repeat > 1 and (not args.sim or args.resume)):
+        raise CommandError("--repeat K takes K >= 1, and K > 1 only with --sim and a new "
+                           "run (not --resume)")
 
     service = await _build(args, cfg, db, profile, grade, seed)
     try:
@@ -96,18 +104,60 @@ async def _main(args: argparse.Namespace) -> int:
             await service.start()
         except FixtureError as e:
             raise CommandError(f"cannot start the station: {e}") from e
+        outcomes = []
         if resume_id is not None:
             run_id = await service.resume(resume_id, args.operator)
+            outcomes.append(await _watch(service, run_id, quiet=args.json))
         else:
-            run_id = await service.start_run(args.serial, args.operator)
-        outcome = await _watch(service, run_id, quiet=args.json)
+            # The same simulated unit again and again: its noise goes on, its truth stays.
+            for _ in range(args.repeat):
+                run_id = await service.start_run(args.serial, args.operator)
+                outcomes.append(await _watch(service, run_id, quiet=args.json))
     finally:
         await service.stop()
     try:
-        verdicts = runs_store.solved_verdicts(db, outcome.run_id)  # as stored, not recomputed
+        # As stored, not recomputed.
+        verdicts = [runs_store.solved_verdicts(db, o.run_id) for o in outcomes]
     finally:
         db.close()
-    return _report(args, outcome, service, db_path, verdicts)
+    if len(outcomes) == 1:
+        return _report(args, outcomes[0], service, db_path, verdicts[0])
+    return _report_repeat(args, outcomes, service, db_path, verdicts)
+
+
+def _report_repeat(args: argparse.Namespace, outcomes: list[RunOutcome],
+                   service: StationService, db_path: Path,
+                   verdicts: list[VerdictTable | None]) -> int:
+    """K runs of one simulated unit and its repeatability (station/repeatability.py)."""
+    from station.repeatability import repeatability
+
+    judged = [(o.run_id, t) for o, t in zip(outcomes, verdicts, strict=True) if t is not None]
+    rep = repeatability(judged) if len(judged) >= 2 else None
+    if args.json:
+        print(json.dumps({
+            "runs": [{"run_id": o.run_id, "outcome": o.outcome, "reasons": o.reasons,
+                      "errors": (o.result or {}).get("errors"),
+                      "sigma": (o.result or {}).get("sigma")} for o in outcomes],
+            "repeatability": rep.as_dict() if rep is not None else None,
+            "truth": service.sim.truth if service.sim is not None else None,
+            "db": str(db_path)}, allow_nan=False))
+    else:
+        for o in outcomes:
+            print(f"run {o.run_id}  unit {o.serial}: {o.outcome}"
+                  + (f" ({'; '.join(o.reasons)})" if o.reasons else ""))
+        if rep is None:
+            print("repeatability: fewer than two runs have a solution")
+        else:
+            print(f"repeatability over {len(rep.run_ids)} runs (ratio = std across runs / "
+                  "mean reported sigma; near 1: honest):")
+            for p in rep.parameters:
+                if p.ratio is not None:
+                    print(f"  {p.name:5s} std {p.std / p.display_scale:10.4g} "  # type: ignore[operator]
+                          f"sigma {p.mean_sigma / p.display_scale:10.4g} {p.display_unit:5s} "  # type: ignore[operator]
+                          f"ratio {p.ratio:5.2f} +/- {p.ratio_tolerance:.2f}")
+        print(f"database {db_path}")
+    sys.stdout.flush()
+    return max(EXIT[o.outcome] for o in outcomes)
 
 
 async def _build(args: argparse.Namespace, cfg: Any, db: Any, profile: Any, grade: str,

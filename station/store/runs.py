@@ -404,3 +404,35 @@ def current_coefficients(db: Database, serial: str) -> dict[str, Any] | None:
         (serial,),
     )
     return None if row is None else _coef_dict(row)
+
+
+class RunSelectionError(ValueError):
+    """A selection of a unit's runs that cannot be used; the message says why."""
+
+
+def unit_solved_tables(conn: sqlite3.Connection, serial: str,
+                       run_ids: list[int]) -> list[tuple[int, VerdictTable]] | None:
+    """The stored verdict tables of the solved sets of `run_ids`, each a run of unit
+    `serial`, in the order given; None: no such unit. Raises RunSelectionError naming a
+    run that is repeated, of another unit, or without a solved set."""
+    unit = conn.execute("SELECT id FROM units WHERE serial = ?", (serial,)).fetchone()
+    if unit is None:
+        return None
+    if len(set(run_ids)) != len(run_ids):
+        raise RunSelectionError("a run is selected twice: select each run once")
+    out = []
+    for rid in run_ids:
+        row = conn.execute(
+            "SELECT r.unit_id, cs.errors, cs.sigma, cs.verdicts FROM runs r LEFT JOIN "
+            "coefficient_sets cs ON cs.id = (SELECT max(id) FROM coefficient_sets "
+            "WHERE run_id = r.id AND kind = 'solved') WHERE r.id = ?", (rid,)).fetchone()
+        if row is None or row["unit_id"] != unit["id"]:
+            raise RunSelectionError(f"run {rid} is not a run of unit {serial}")
+        if row["errors"] is None and row["verdicts"] is None:
+            raise RunSelectionError(f"run {rid} has no solved coefficients (it ended before "
+                                    "a solution): leave it out")
+        out.append((rid, verdict_table({k: row[k] for k in ("errors", "sigma", "verdicts")}
+                                       | {"errors": _load(row["errors"]),
+                                          "sigma": _load(row["sigma"])})))
+    return out
+
