@@ -70,8 +70,9 @@ def _range(lo: float, hi: float, alone: float | None = None) -> list[float]:
 
 
 def points_chart(points: list[TrendPoint], *, title: str, unit: str, scale: float,
-                 x_label: str = "run start (UTC)") -> dict[str, Any]:
-    """Each point at its run's start time with a ±1 sigma bar; the limits as lines."""
+                 x_label: str = "run start (UTC)", one_sided: bool = False) -> dict[str, Any]:
+    """Each point at its run's start time with a ±1 sigma bar; the limits as lines
+    (`one_sided`: a figure that is never negative, such as a noise figure: +limit only)."""
     xs = [epoch_s(p.started_at) for p in points]
     ys = [_scaled(p.value, scale) for p in points]
     sig = [_scaled(p.sigma, scale) for p in points]
@@ -85,10 +86,13 @@ def points_chart(points: list[TrendPoint], *, title: str, unit: str, scale: floa
         {"label": "value ±1σ", "color": POINT_COLOR, "points": True, "err": sig}]
     data: list[list[float | None]] = [xs, ys]
     if show:
-        series += [{"label": "limit", "color": LIMIT_COLOR, "dash": True},
-                   {"label": "−limit", "color": LIMIT_COLOR, "dash": True}]
-        data += [lim, [None if v is None else -v for v in lim]]
-        span += [v for v in lim if v is not None] + [-v for v in lim if v is not None]
+        series += [{"label": "limit", "color": LIMIT_COLOR, "dash": True}]
+        data += [lim]
+        span += [v for v in lim if v is not None]
+        if not one_sided:
+            series += [{"label": "−limit", "color": LIMIT_COLOR, "dash": True}]
+            data += [[None if v is None else -v for v in lim]]
+            span += [-v for v in lim if v is not None]
     return {"kind": "points", "title": title, "x_label": x_label, "y_label": unit,
             "time": True, "series": series, "data": data, "note": note,
             "y_range": _range(min(span), max(span)) if span else None,
@@ -96,7 +100,7 @@ def points_chart(points: list[TrendPoint], *, title: str, unit: str, scale: floa
 
 
 def histogram_chart(points: list[TrendPoint], *, title: str, unit: str,
-                    scale: float) -> dict[str, Any]:
+                    scale: float, one_sided: bool = False) -> dict[str, Any]:
     """Counts per bin; the limits as vertical lines when the values come near them."""
     values = np.array([p.value / scale for p in points if p.value is not None])
     edges = np.histogram_bin_edges(values, bins="auto")
@@ -109,9 +113,10 @@ def histogram_chart(points: list[TrendPoint], *, title: str, unit: str,
     lo, hi = float(edges[0]), float(edges[-1])
     lines = []
     if show:
+        signs = (1,) if one_sided else (1, -1)
         lines = [{"value": s * v, "label": f"{'+' if s > 0 else '−'}limit {v:.4g}",
-                  "color": LIMIT_COLOR} for v in lims for s in (1, -1)]
-        lo, hi = min(lo, -max(lims)), max(hi, max(lims))
+                  "color": LIMIT_COLOR} for v in lims for s in signs]
+        lo, hi = min(lo, -max(lims) if not one_sided else lo), max(hi, max(lims))
     if len(lims) > 1:
         note = (note + "; " if note else "") + (
             f"the runs had different limits ({', '.join(f'±{v:.4g}' for v in lims)})")

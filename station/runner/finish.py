@@ -6,8 +6,9 @@
 
 The processing reads the run's raw data back through the store's one reader
 (station.store.stored_run), exactly as re-processing and the downloads do. The solved
-coefficient set with its verdict table, the run's outcome and reasons and the outbox row
-for the MES are written in one transaction, so a finished run always has all three.
+coefficient set with its verdict table, the run's outcome and reasons, its noise figures
+and the outbox row for the MES are written in one transaction, so a finished run always
+has them all.
 """
 
 from __future__ import annotations
@@ -107,6 +108,8 @@ class Finisher:
                 sigma=jsonable(result.sigma), verdicts=table)
             runs_store.finish_run(conn, ctx.run_id, outcome=outcome, reasons=table.reasons,
                                   duration_s=duration, result=stored_result)
+            runs_store.add_noise_figures(conn, ctx.run_id, unit_id,
+                                         (stored_result or {}).get("noise"))
             _outbox(conn, ctx.run_id)
 
         await self.store.write(write)

@@ -322,6 +322,17 @@ def add_coefficient_set(
     ).lastrowid)
 
 
+def add_noise_figures(conn: sqlite3.Connection, run_id: int, unit_id: int,
+                      noise: dict[str, Any] | None) -> None:
+    """The run's noise figures (its result's `noise`, migration 0008) for the trends: the
+    figures without the Allan curves, which stay in the result. Nothing without noise."""
+    if not noise:
+        return
+    figures = {k: v for k, v in noise.items() if k != "allan"}
+    conn.execute("INSERT OR REPLACE INTO noise_figures (run_id, unit_id, figures) "
+                 "VALUES (?, ?, ?)", (run_id, unit_id, _j(figures)))
+
+
 def verdict_table(coefficient_set: dict[str, Any]) -> VerdictTable:
     """The stored verdict table of a coefficient set (decoded dict of a row); for a set
     stored before verdicts were, a `not_judged` table of its values."""

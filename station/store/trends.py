@@ -2,6 +2,7 @@
 
     points = unit_series(conn, unit_id, "kxx")     # every solved set of the unit, oldest first
     points = latest_per_unit(conn, "kxx")          # the newest solved set of each unit
+    points = unit_series(conn, unit_id, "arw_x")   # a noise figure (NOISE_TRENDS), per run
 
 Each point is the parameter's row of the verdict table stored with the set (value, sigma
 and the limits the run was judged against, SI), so a trend draws the limits each run
@@ -59,8 +60,52 @@ def _point(r: sqlite3.Row) -> TrendPoint:
         verdict=row.get("verdict"))
 
 
+#: The noise figures a trend can follow (migration 0008's `noise_figures`), by trend name:
+#: (figure of the result's `noise` object, axis, title, unit). Values are in that unit.
+NOISE_TRENDS: dict[str, tuple[str, str, str, str]] = {
+    f"{short}_{a}": (figure, a, f"{title}, {a} axis", unit)
+    for short, figure, title, unit in (
+        ("arw", "arw_deg_rt_h", "gyro angle random walk", "deg/√h"),
+        ("vrw", "vrw_mps_rt_h", "velocity random walk", "m/s/√h"),
+        ("gyro_bi", "gyro_bias_instability_deg_h", "gyro bias instability", "deg/h"),
+        ("accel_bi", "accel_bias_instability_ug", "accelerometer bias instability", "µg"))
+    for a in "xyz"}
+
+_NOISE_SELECT = """
+    SELECT nf.run_id, nf.unit_id, u.serial, r.started_at, r.outcome,
+           json_extract(nf.figures, :path) AS value,
+           (SELECT json_extract(c.value, '$.limit') FROM json_each(cs.verdicts, '$.checks') c
+            WHERE json_extract(c.value, '$.name') = :check) AS max_abs,
+           (SELECT json_extract(c.value, '$.verdict') FROM json_each(cs.verdicts, '$.checks') c
+            WHERE json_extract(c.value, '$.name') = :check) AS verdict
+    FROM noise_figures nf
+    JOIN runs r ON r.id = nf.run_id
+    JOIN units u ON u.id = nf.unit_id
+    LEFT JOIN coefficient_sets cs ON cs.id = (SELECT max(id) FROM coefficient_sets
+                                              WHERE run_id = nf.run_id AND kind = 'solved')
+"""
+
+
+def _noise_points(conn: sqlite3.Connection, name: str, where: str,
+                  **params: object) -> list[TrendPoint]:
+    """A noise figure's points: no sigma; the limit (one-sided) and verdict of the run's
+    `noise.<figure>` check row, when its profile had one."""
+    figure, axis, _, _ = NOISE_TRENDS[name]
+    rows = conn.execute(_NOISE_SELECT + where + " ORDER BY r.started_at, nf.run_id",
+                        {"path": f"$.{figure}.{axis}", "check": f"noise.{figure}", **params})
+    return [TrendPoint(
+        run_id=int(r["run_id"]), unit_id=int(r["unit_id"]), serial=r["serial"],
+        started_at=r["started_at"], outcome=r["outcome"],
+        value=None if r["value"] is None else float(r["value"]), sigma=None,
+        max_abs=None if r["max_abs"] is None else float(r["max_abs"]), max_sigma=None,
+        verdict=r["verdict"]) for r in rows]
+
+
 def unit_series(conn: sqlite3.Connection, unit_id: int, param: str) -> list[TrendPoint]:
-    """Every solved set of the unit, oldest run first."""
+    """Every solved set of the unit (every run with noise figures, for a NOISE_TRENDS
+    name), oldest run first."""
+    if param in NOISE_TRENDS:
+        return _noise_points(conn, param, " WHERE nf.unit_id = :unit", unit=unit_id)
     return [_point(r) for r in conn.execute(
         _SELECT + " WHERE cs.unit_id = :unit AND cs.kind = 'solved'"
                   " ORDER BY r.started_at, cs.id",
@@ -76,6 +121,9 @@ def latest_per_unit(conn: sqlite3.Connection, param: str, *,
     leaving `verdict` None: parsing every unit's whole verdict table costs about 70 us a
     set.
     """
+    if param in NOISE_TRENDS:  # the newest run with noise figures of each unit
+        return _noise_points(conn, param, " WHERE nf.run_id IN (SELECT max(run_id) FROM "
+                             "noise_figures GROUP BY unit_id)")
     where = (" WHERE cs.id IN (SELECT max(id) FROM coefficient_sets"
              "                 WHERE kind = 'solved' GROUP BY unit_id)")
     if verdicts:
