@@ -94,3 +94,27 @@ def test_migration_fills_in_the_figures_of_runs_finished_before_it(tmp_path: Pat
             (with_noise, {"arw_deg_rt_h": {"x": 0.1, "y": 0.2, "z": 0.3}})]
     finally:
         db.close()
+
+
+def test_a_unit_noisier_than_the_profile_allows_fails_with_that_reason(tmp_path: Path):
+    db = open_database(tmp_path / "station.db")
+    # Below a tactical unit's 0.125 deg/sqrt(h): every axis is above it.
+    profile = profile_with(load_profile(), **{"limits.noise": {"arw_max_deg_rt_h": 0.06}})
+    try:
+        run_id = store_simulated_run(
+            db, ScenarioConfig(grade="tactical", seed=3, sample_rate_hz=100.0, window_s=2.0,
+                               settle_s=0.5, rate_dps=90.0, accel_dps2=360.0,
+                               serial="SN-NOISY"),
+            profile=profile, operator="olga")
+        run = db.query_one("SELECT outcome, reasons FROM runs WHERE id = ?", (run_id,))
+        reasons = json.loads(run["reasons"])
+        assert run["outcome"] == "FAIL"
+        arw = [r for r in reasons if r.startswith("gyro angle random walk")]
+        assert len(arw) == 1 and "exceeds the limit of 0.06 deg/rt(h)" in arw[0], reasons
+        table = runs_store.solved_verdicts(db, run_id)
+        row = next(c for c in table.checks if c.name == "noise.arw_deg_rt_h")
+        assert row.verdict == "fail" and row.value == pytest.approx(max(
+            json.loads(db.query_one("SELECT figures FROM noise_figures WHERE run_id = ?",
+                                    (run_id,))["figures"])["arw_deg_rt_h"].values()))
+    finally:
+        db.close()
