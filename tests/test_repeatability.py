@@ -96,9 +96,10 @@ def test_repeated_unit_has_honest_sigmas_on_the_page_and_in_the_api(
             api = c.get("/api/v1/units/SN-REP/repeatability",
                         params={"runs": ",".join(map(str, ids))}, headers=auth)
             assert api.status_code == 200 and api.json() == rep
-            for bad, status, says in (("1", 422, "at least 2 runs"), ("x,2", 422, "runs"),
-                                      (f"{ids[0]},{ids[0]}", 422, "selected twice"),
-                                      (f"{ids[0]},999", 422, "not a run of unit SN-REP")):
+            for bad, status, says in (("1", 422, "runs"), ("x,2", 422, "runs"),
+                                      ("0,1", 422, "runs"),
+                                      (f"{ids[0]},{ids[0]}", 409, "selected twice"),
+                                      (f"{ids[0]},999", 404, "not a run of unit SN-REP")):
                 r = c.get("/api/v1/units/SN-REP/repeatability", params={"runs": bad},
                           headers=auth)
                 assert r.status_code == status and \

@@ -147,6 +147,7 @@ def problem_responses(*statuses: int) -> dict[int | str, dict[str, Any]]:
         401: "Missing, wrong or revoked API token.",
         404: "No such resource.",
         406: "The Accept header asks for a media type this resource does not have.",
+        409: "The request conflicts with the stored data, e.g. a run without a solution.",
         422: "A parameter is not valid.",
         500: "Stored data of the run are damaged, or the station hit an unexpected error.",
         503: "This station cannot make the document now (e.g. PDF libraries missing).",

@@ -33,7 +33,7 @@ from station.mes.records import unit_history as store_unit_history
 from station.repeatability import repeatability
 from station.store import Database
 from station.store.recordings import recording_file
-from station.store.runs import RunSelectionError, run_exists, unit_solved_tables
+from station.store.runs import RunNotOfUnit, RunSelectionError, run_exists, unit_solved_tables
 from station.store.stored_run import StoredRunDataError, StoredRunError
 from station.store.tokens import ApiToken, authenticate
 
@@ -228,30 +228,26 @@ def build_api_router(db: Database) -> APIRouter:
             "many runs, 2 / sqrt(2 (n - 1)). The same table as the engineer's page "
             "/units/{serial}/repeatability. SI units; each row names its display unit."
         ),
-        responses=problem_responses(401, 404, 422),
+        responses=problem_responses(401, 404, 409, 422),
     )
     def get_repeatability(
         serial: Annotated[str, Path(min_length=1, max_length=64, description="Serial number.")],
         runs: Annotated[str, Query(
-            min_length=1, max_length=4000, pattern=r"^\d{1,19}(,\d{1,19})*$",
-            description="Comma-separated ids of two or more of the unit's runs, e.g. 1,2,3.")],
+            min_length=3, max_length=4000, pattern=r"^[1-9]\d{0,17}(,[1-9]\d{0,17})+$",
+            description="Comma-separated ids of two or more of the unit's runs, e.g. 1,2,3 "
+                        "(each once).")],
     ) -> dict[str, Any]:
-        ids = [int(r) for r in runs.split(",")]
-        if any(not 1 <= i <= 2**63 - 1 for i in ids):
-            raise ApiProblem(422, "invalid-request", "Invalid request",
-                             "runs: every run id must be between 1 and 2**63 - 1")
+        ids = [int(r) for r in runs.split(",")]  # the pattern keeps them below 2**63
         with db.read() as conn:
             try:
                 tables = unit_solved_tables(conn, serial, ids)
+            except RunNotOfUnit as e:
+                raise not_found(f"runs: {e}") from e
             except RunSelectionError as e:
-                raise ApiProblem(422, "invalid-request", "Invalid request",
-                                 f"runs: {e}") from e
+                raise ApiProblem(409, "conflict", "Conflict", f"runs: {e}") from e
         if tables is None:
             raise not_found(f"there is no unit with serial {serial!r}")
-        try:
-            return repeatability(tables).as_dict()
-        except ValueError as e:
-            raise ApiProblem(422, "invalid-request", "Invalid request", f"runs: {e}") from e
+        return repeatability(tables).as_dict()
 
     @router.get(
         "/runs/{run_id}/coefficients",

@@ -421,6 +421,10 @@ class RunSelectionError(ValueError):
     """A selection of a unit's runs that cannot be used; the message says why."""
 
 
+class RunNotOfUnit(RunSelectionError):
+    """A selected run does not exist or is a run of another unit."""
+
+
 def unit_solved_tables(conn: sqlite3.Connection, serial: str,
                        run_ids: list[int]) -> list[tuple[int, VerdictTable]] | None:
     """The stored verdict tables of the solved sets of `run_ids`, each a run of unit
@@ -438,12 +442,17 @@ def unit_solved_tables(conn: sqlite3.Connection, serial: str,
             "coefficient_sets cs ON cs.id = (SELECT max(id) FROM coefficient_sets "
             "WHERE run_id = r.id AND kind = 'solved') WHERE r.id = ?", (rid,)).fetchone()
         if row is None or row["unit_id"] != unit["id"]:
-            raise RunSelectionError(f"run {rid} is not a run of unit {serial}")
+            raise RunNotOfUnit(f"run {rid} is not a run of unit {serial}")
         if row["errors"] is None and row["verdicts"] is None:
             raise RunSelectionError(f"run {rid} has no solved coefficients (it ended before "
                                     "a solution): leave it out")
-        out.append((rid, verdict_table({k: row[k] for k in ("errors", "sigma", "verdicts")}
-                                       | {"errors": _load(row["errors"]),
-                                          "sigma": _load(row["sigma"])})))
+        out.append((rid, set_verdicts(row)))
     return out
+
+
+def set_verdicts(row: sqlite3.Row) -> VerdictTable:
+    """The verdict table of a coefficient set row read with its `errors`, `sigma` and
+    `verdicts` columns (see verdict_table)."""
+    return verdict_table({"errors": _load(row["errors"]), "sigma": _load(row["sigma"]),
+                          "verdicts": row["verdicts"]})
 
