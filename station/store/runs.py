@@ -322,6 +322,17 @@ def add_coefficient_set(
     ).lastrowid)
 
 
+def add_noise_figures(conn: sqlite3.Connection, run_id: int, unit_id: int,
+                      noise: dict[str, Any] | None) -> None:
+    """The run's noise figures (its result's `noise`, migration 0008) for the trends: the
+    figures without the Allan curves, which stay in the result. Nothing without noise."""
+    if not noise:
+        return
+    figures = {k: v for k, v in noise.items() if k != "allan"}
+    conn.execute("INSERT OR REPLACE INTO noise_figures (run_id, unit_id, figures) "
+                 "VALUES (?, ?, ?)", (run_id, unit_id, _j(figures)))
+
+
 def verdict_table(coefficient_set: dict[str, Any]) -> VerdictTable:
     """The stored verdict table of a coefficient set (decoded dict of a row); for a set
     stored before verdicts were, a `not_judged` table of its values."""
@@ -341,13 +352,28 @@ def coefficient_set_approval(conn: sqlite3.Connection, set_id: int,
     return (False, None) if row is None else (True, row["approved_by"])
 
 
-def approve_coefficient_set(conn: sqlite3.Connection, set_id: int, by: str) -> None:
-    """Record an engineer's approval; the set's verdicts stay as judged (the approval is a
-    decision beside them, and makes the set the unit's current one)."""
+def approve_coefficient_set(conn: sqlite3.Connection, set_id: int, by: str,
+                            verdicts: VerdictTable | None = None) -> None:
+    """Record an engineer's approval (it makes the set the unit's current one), with the
+    verdict table judged again with the approver (station.runner.approval) when given;
+    without one the set's verdicts stay as judged."""
+    if verdicts is None:
+        conn.execute(
+            "UPDATE coefficient_sets SET approved_by = ?, approved_at = ? WHERE id = ?",
+            (by, utcnow(), set_id))
+        return
     conn.execute(
-        "UPDATE coefficient_sets SET approved_by = ?, approved_at = ? WHERE id = ?",
-        (by, utcnow(), set_id),
-    )
+        "UPDATE coefficient_sets SET approved_by = ?, approved_at = ?, verdicts = ?, "
+        "passed = ? WHERE id = ?",
+        (by, utcnow(), _j(verdicts.as_dict()),
+         None if verdicts.passed is None else int(verdicts.passed), set_id))
+
+
+def set_outcome(conn: sqlite3.Connection, run_id: int, outcome: Outcome,
+                reasons: list[str]) -> None:
+    """A finished run's outcome decided again (an engineer's approval passes it)."""
+    conn.execute("UPDATE runs SET outcome = ?, reasons = ? WHERE id = ? AND status = ?",
+                 (str(outcome), _j(reasons), run_id, str(RunStatus.FINISHED)))
 
 
 def _coef_dict(row: sqlite3.Row) -> dict[str, Any]:
@@ -389,3 +415,44 @@ def current_coefficients(db: Database, serial: str) -> dict[str, Any] | None:
         (serial,),
     )
     return None if row is None else _coef_dict(row)
+
+
+class RunSelectionError(ValueError):
+    """A selection of a unit's runs that cannot be used; the message says why."""
+
+
+class RunNotOfUnit(RunSelectionError):
+    """A selected run does not exist or is a run of another unit."""
+
+
+def unit_solved_tables(conn: sqlite3.Connection, serial: str,
+                       run_ids: list[int]) -> list[tuple[int, VerdictTable]] | None:
+    """The stored verdict tables of the solved sets of `run_ids`, each a run of unit
+    `serial`, in the order given; None: no such unit. Raises RunSelectionError naming a
+    run that is repeated, of another unit, or without a solved set."""
+    unit = conn.execute("SELECT id FROM units WHERE serial = ?", (serial,)).fetchone()
+    if unit is None:
+        return None
+    if len(set(run_ids)) != len(run_ids):
+        raise RunSelectionError("a run is selected twice: select each run once")
+    out = []
+    for rid in run_ids:
+        row = conn.execute(
+            "SELECT r.unit_id, cs.errors, cs.sigma, cs.verdicts FROM runs r LEFT JOIN "
+            "coefficient_sets cs ON cs.id = (SELECT max(id) FROM coefficient_sets "
+            "WHERE run_id = r.id AND kind = 'solved') WHERE r.id = ?", (rid,)).fetchone()
+        if row is None or row["unit_id"] != unit["id"]:
+            raise RunNotOfUnit(f"run {rid} is not a run of unit {serial}")
+        if row["errors"] is None and row["verdicts"] is None:
+            raise RunSelectionError(f"run {rid} has no solved coefficients (it ended before "
+                                    "a solution): leave it out")
+        out.append((rid, set_verdicts(row)))
+    return out
+
+
+def set_verdicts(row: sqlite3.Row) -> VerdictTable:
+    """The verdict table of a coefficient set row read with its `errors`, `sigma` and
+    `verdicts` columns (see verdict_table)."""
+    return verdict_table({"errors": _load(row["errors"]), "sigma": _load(row["sigma"]),
+                          "verdicts": row["verdicts"]})
+
