@@ -85,7 +85,7 @@ def create_app(
 
     # The MES API is the api engineer's package; imported here so that app/api may depend
     # on app.* helpers without an import cycle at module load.
-    from app.api import build_api_router
+    from app.api import station_api_router
 
-    app.include_router(build_api_router(database), prefix="/api/v1")
+    app.include_router(station_api_router(database), prefix="/api/v1")
     return app

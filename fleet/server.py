@@ -5,21 +5,21 @@
                                     optional) and `recording_sha256`; 201 stored, 200 already
                                     stored (same content), 409 conflicting content, 403 a
                                     run of another station
-    GET  /api/v1/runs               runs, keyset pages as on the station, plus `station`
-    GET  /api/v1/runs/{id}          a run's record (ETag)
-    GET  /api/v1/runs/{id}/recording  the recording, the very bytes the station pushed
-    GET  /api/v1/units/{serial}     one unit's runs from every station
+    /api/v1/...                     the station's MES API (app/api/routes.py over
+                                    fleet.history): runs with a `station` filter, records
+                                    (ETag), coefficients, recordings (the very bytes the
+                                    station pushed), a unit's runs from every station
     GET  /api/v1/trends             one parameter across the fleet, by station/model/time
     GET  /healthz                   the database answers
 
 Errors are problem+json (the station API's app.api.problems); reads need a `read` token,
-pushes a `push` token. Handlers call fleet.storage / fleet.ingest: no SQL here.
+pushes a `push` token. Handlers call fleet.storage / fleet.ingest / fleet.history: no SQL
+here.
 """
 
 from __future__ import annotations
 
 import asyncio
-import base64
 import contextlib
 import os
 from collections.abc import Callable, Iterator
@@ -28,23 +28,19 @@ from typing import Annotated, Any
 
 import psycopg
 import uvicorn
-from fastapi import APIRouter, Depends, FastAPI, Header, Path, Query, Request, Response
+from fastapi import APIRouter, Depends, FastAPI, Header, Query, Request, Response
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from starlette.concurrency import run_in_threadpool
 from starlette.datastructures import UploadFile
 
-from app.api.cursor import Cursor, CursorError
-from app.api.etag import record_response
-from app.api.problems import ApiProblem, ProblemRoute, not_found
+from app.api.problems import ApiProblem, ProblemRoute
+from app.api.routes import build_api_router
 from fleet import ingest, storage
-from fleet.db import FleetDatabase, FleetDbError, parse_iso
+from fleet.db import FleetDatabase, FleetDbError
+from fleet.history import FleetHistory
 from fleet.tokens import FleetToken, authenticate
 from station import __version__
-from station.mes.records import record_etag
 
-MAX_LIMIT = 500
-DEFAULT_LIMIT = 50
-_RUN_ID = Path(ge=1, le=2**63 - 1, description="The fleet's run id.")
 _bearer = HTTPBearer(auto_error=False, scheme_name="FleetToken",
                      description="`Authorization: Bearer <token>` from "
                                  "`srt-station fleet token create NAME --scope push|read`.")
@@ -143,80 +139,20 @@ def create_fleet_app(db: FleetDatabase) -> FastAPI:
 
     # -- reads --------------------------------------------------------------------------
 
+    # The station's /api/v1, endpoint for endpoint, over the fleet's history.
+    def check_read(secret: str) -> FleetToken | None:
+        with connection() as conn:
+            found = authenticate(conn, secret)
+        if found is not None and found.scope != "read":
+            raise ApiProblem(403, "wrong-scope", "Forbidden",
+                             f"token {found.name!r} has scope {found.scope!r}; reading the "
+                             "fleet's history needs a 'read' token")
+        return found
+
+    mes = build_api_router(FleetHistory(db), check_read, realm="srt-fleet")
+
     api = APIRouter(route_class=ProblemRoute, tags=["fleet"],
                     dependencies=[Depends(read_token)])
-
-    @api.get("/runs", summary="List runs of every station")
-    def get_runs(
-        since: Annotated[datetime | None, Query()] = None,
-        until: Annotated[datetime | None, Query()] = None,
-        outcome: Annotated[str | None, Query(pattern="^(PASS|FAIL|ABORTED)$")] = None,
-        serial: Annotated[str | None, Query(min_length=1, max_length=64)] = None,
-        station: Annotated[str | None, Query(min_length=1, max_length=200)] = None,
-        cursor: Annotated[str | None, Query(max_length=512, pattern=r"^[A-Za-z0-9_-]+$")
-                          ] = None,
-        limit: Annotated[int, Query(ge=1, le=MAX_LIMIT)] = DEFAULT_LIMIT,
-    ) -> dict[str, Any]:
-        direction: storage.Direction = "asc" if since is not None else "desc"
-        after = None
-        if cursor is not None:
-            try:
-                c = Cursor.decode(cursor)
-                after = (parse_iso(c.started_at, "cursor"), c.run_id)
-            except (CursorError, ValueError) as e:
-                raise ApiProblem(400, "bad-cursor", "Bad cursor", str(e)) from e
-            if c.direction != direction:
-                raise ApiProblem(400, "bad-cursor", "Bad cursor",
-                                 "the cursor belongs to a listing "
-                                 + ("with" if c.direction == "asc" else "without")
-                                 + " `since`: repeat the filters of the first page")
-        flt = storage.RunFilter(since=_aware(since, "since"), until=_aware(until, "until"),
-                                outcome=outcome, serial=serial, station=station)
-        with connection() as conn:
-            runs = storage.list_runs(conn, flt, direction=direction, after=after,
-                                     limit=limit + 1)
-        more = len(runs) > limit
-        runs = runs[:limit]
-        next_cursor = None
-        if runs and (more or direction == "asc"):
-            last = runs[-1].as_dict()
-            next_cursor = Cursor(last["started_at"], last["id"], direction).encode()
-        elif not runs and direction == "asc" and cursor is not None:
-            next_cursor = cursor
-        return {"runs": [r.as_dict() for r in runs], "next_cursor": next_cursor,
-                "limit": limit}
-
-    @api.get("/runs/{run_id}", summary="A run's full record, as its station pushed it")
-    def get_run(run_id: Annotated[int, _RUN_ID], response: Response,
-                if_none_match: Annotated[str | None, Header()] = None) -> Any:
-        with connection() as conn:
-            found = storage.run_record(conn, run_id)
-        if found is None:
-            raise not_found(f"there is no run {run_id} in the fleet")
-        record = found.as_dict()
-        return record_response(record, record_etag(record), if_none_match, response)
-
-    @api.get("/runs/{run_id}/recording", response_class=Response,
-             summary="A run's recording: the bytes its station pushed")
-    def get_recording(run_id: Annotated[int, _RUN_ID]) -> Response:
-        with connection() as conn:
-            rec = storage.recording(conn, run_id)
-            exists = rec is not None or storage.run_exists(conn, run_id)
-        if rec is None:
-            raise not_found(f"run {run_id} has no recording in the fleet" if exists
-                            else f"there is no run {run_id} in the fleet")
-        digest = base64.b64encode(bytes.fromhex(rec.sha256)).decode()
-        return Response(rec.data, media_type="application/octet-stream", headers={
-            "ETag": f'"{rec.sha256}"', "Repr-Digest": f"sha-256=:{digest}:",
-            "Content-Disposition": f'attachment; filename="fleet-run-{run_id}.npz"'})
-
-    @api.get("/units/{serial}", summary="A unit's history, merged across stations")
-    def get_unit(serial: Annotated[str, Path(min_length=1, max_length=64)]) -> dict[str, Any]:
-        with connection() as conn:
-            history = storage.unit_history(conn, serial)
-        if history is None:
-            raise not_found(f"there is no unit with serial {serial!r} in the fleet")
-        return history.as_dict()
 
     @api.get("/trends", summary="One parameter across the fleet, by station/model and time")
     def get_trend(
@@ -239,6 +175,7 @@ def create_fleet_app(db: FleetDatabase) -> FastAPI:
                      "mean_sigma": p.mean_sigma} for p in s.points]} for s in tr.series]}
 
     app.include_router(pushes, prefix="/ingest/v1")
+    app.include_router(mes, prefix="/api/v1")
     app.include_router(api, prefix="/api/v1")
 
     @app.get("/healthz", include_in_schema=False)

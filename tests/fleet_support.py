@@ -13,6 +13,7 @@ import socket
 import sqlite3
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from datetime import UTC, datetime, timedelta
@@ -68,10 +69,16 @@ def record(run_id: int, serial: str, station: str | None, started: datetime, *,
         "ended_at": stamp(started + timedelta(minutes=10)),
         "profile": {"name": "default", "version": 1}, "software_version": "0.1.0",
         "record_version": 2, "unit": {"serial": serial, "model": model},
-        "reasons": [], "sequences": [],
+        "station_site": None, "site": {"latitude_deg": 45.0}, "config_hash": "c0ffee",
+        "limits_version": None, "limits": {}, "limits_error": None,
+        "reasons": [], "aborted_by": None, "fixture": None, "duration_s": 600.0,
+        "sample_rate_hz": 200.0, "resumed_count": 0, "sequences_reused": 0,
+        "coefficients_in": None, "result": None, "sequences": [],
         "coefficient_set": None if outcome == "ABORTED" else {
             "id": run_id, "run_id": run_id, "kind": "solved", "values": {},
-            "parameters": params, "checks": [], "passed": outcome == "PASS"},
+            "parameters": params, "checks": [], "passed": outcome == "PASS",
+            "created_at": stamp(started + timedelta(minutes=10)), "approved_by": None,
+            "approved_at": None},
     }
 
 
@@ -114,14 +121,18 @@ class FleetProcess:
         return f"http://127.0.0.1:{self.port}"
 
     def start(self, timeout: float = 30.0) -> FleetProcess:
+        # stderr into a file, not a pipe nobody reads: a long traceback would fill the
+        # pipe and block the server mid-request.
+        self.log = tempfile.TemporaryFile("w+")  # noqa: SIM115 (closed by stop)
         self.proc = subprocess.Popen(
             [*CLI, "fleet", "serve", "--database", self.database_url, "--port",
-             str(self.port), *self.args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+             str(self.port), *self.args], stdout=subprocess.DEVNULL, stderr=self.log,
+            text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:
-                raise RuntimeError(f"fleet serve exited: {self.proc.stderr.read()}")
+                self.log.seek(0)
+                raise RuntimeError(f"fleet serve exited: {self.log.read()}")
             try:
                 if httpx.get(self.url + "/healthz", timeout=1.0).status_code == 200:
                     return self
@@ -144,9 +155,7 @@ class FleetProcess:
             except subprocess.TimeoutExpired:
                 self.kill()
         if self.proc is not None:
-            for stream in (self.proc.stdout, self.proc.stderr):
-                if stream is not None:
-                    stream.close()
+            self.log.close()
         self.proc = None
 
     def __enter__(self) -> FleetProcess:

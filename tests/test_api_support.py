@@ -16,7 +16,7 @@ from typing import Any
 import uvicorn
 from fastapi import FastAPI
 
-from app.api import build_api_router
+from app.api import station_api_router
 from station.config import load_profile
 from station.sim.physics.scenario import ScenarioConfig
 from station.store import Database
@@ -95,7 +95,7 @@ class ServerThread:
 @contextlib.contextmanager
 def api_server(db: Database) -> Iterator[ServerThread]:
     app = FastAPI(title="SRT station API (test)")
-    app.include_router(build_api_router(db), prefix="/api/v1")
+    app.include_router(station_api_router(db), prefix="/api/v1")
     server = ServerThread(app).start()
     try:
         yield server

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import hashlib
+from collections.abc import Callable
 from datetime import UTC, datetime
 from typing import Annotated, Any
 
@@ -16,18 +18,23 @@ from app.certificate import certificate_pdf, load_certificate, pdf_filename
 from app.pdf import PdfUnavailable
 from app.recordings import digest_header
 from station.certificate import NoCertificate
+from station.history import (
+    HistoryError,
+    Missing,
+    RunFilter,
+    RunHistory,
+    StationHistory,
+    Unavailable,
+    Unreadable,
+)
 from station.mes.coefficient_table import (
     CoefficientTableError,
     coefficient_table,
     table_to_csv,
 )
-from station.mes.records import RunFilter, list_runs, record_etag, run_record, summary_from_row
-from station.mes.records import unit_history as store_unit_history
+from station.mes.records import record_etag
 from station.store import Database
-from station.store.recordings import recording_file
-from station.store.runs import run_exists
-from station.store.stored_run import StoredRunDataError, StoredRunError
-from station.store.tokens import ApiToken, authenticate
+from station.store.tokens import authenticate
 
 MAX_LIMIT = 500
 DEFAULT_LIMIT = 50
@@ -35,12 +42,14 @@ _RUN_ID = Path(ge=1, le=2**63 - 1, description="Run id.")
 _bearer = HTTPBearer(
     auto_error=False,
     scheme_name="ApiToken",
-    description="`Authorization: Bearer <token>`; create one with `srt-station token create`.",
+    description="`Authorization: Bearer <token>`; create one with `srt-station token create` "
+                "(on a fleet server: `srt-station fleet token create NAME --scope read`).",
 )
 
 
-def _unauthorized(detail: str, error: str | None = None) -> ApiProblem:
-    challenge = 'Bearer realm="srt-station"'
+def unauthorized(detail: str, error: str | None = None, realm: str = "srt-station"
+                 ) -> ApiProblem:
+    challenge = f'Bearer realm="{realm}"'
     if error:
         challenge += f', error="{error}"'
     return ApiProblem(
@@ -63,21 +72,57 @@ def _utc_text(value: datetime, name: str) -> str:
     return utc.isoformat(timespec="milliseconds").replace("+00:00", "Z")
 
 
-def build_api_router(db: Database) -> APIRouter:
-    """The /api/v1 router (mount with `prefix="/api/v1"`), reading from `db`."""
+def station_api_router(db: Database) -> APIRouter:
+    """The station's /api/v1 (mount with `prefix="/api/v1"`): its history, its API tokens
+    and the certificate, which only a station makes."""
+
+    def check_token(secret: str) -> object | None:
+        return authenticate(db, secret)
+
+    router = build_api_router(StationHistory(db), check_token)
+    _add_certificate(router, db)
+    return router
+
+
+def _history_problem(e: HistoryError) -> ApiProblem:
+    if isinstance(e, Missing):
+        return not_found(str(e))
+    if isinstance(e, Unavailable):
+        return ApiProblem(503, "database-unavailable", "Database unavailable", str(e),
+                          headers={"Retry-After": "5"})
+    if isinstance(e, Unreadable):
+        return ApiProblem(500, "bad-recording", "Stored raw data unreadable", str(e))
+    return ApiProblem(500, "history-error", "Stored history unreadable", str(e))
+
+
+def build_api_router(history: RunHistory, check_token: Callable[[str], object | None],
+                     realm: str = "srt-station") -> APIRouter:
+    """The /api/v1 router over `history` (station.history), the same endpoints on a
+    station and on the fleet server. `check_token(secret)` returns the token or None
+    (401); it may raise an `ApiProblem` of its own (403 for a token of the wrong scope)."""
 
     def require_token(
         credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
-    ) -> ApiToken:
+    ) -> object:
         if credentials is None:
-            raise _unauthorized("an API token is required: send `Authorization: Bearer <token>`")
-        token = authenticate(db, credentials.credentials)
+            raise unauthorized("an API token is required: send `Authorization: Bearer "
+                               "<token>`", realm=realm)
+        try:
+            token = check_token(credentials.credentials)
+        except HistoryError as e:
+            raise _history_problem(e) from e
         if token is None:
-            raise _unauthorized(
+            raise unauthorized(
                 "the API token is wrong or revoked: ask an admin for a valid token",
-                "invalid_token",
+                "invalid_token", realm=realm,
             )
         return token
+
+    def read(fn: Callable[..., Any], *args: Any, **kwargs: Any) -> Any:
+        try:
+            return fn(*args, **kwargs)
+        except HistoryError as e:
+            raise _history_problem(e) from e
 
     # On the router: every endpoint needs the token, and OpenAPI says so for each.
     router = APIRouter(
@@ -116,6 +161,12 @@ def build_api_router(db: Database) -> APIRouter:
         serial: Annotated[
             str | None, Query(min_length=1, max_length=64, description="Only this unit's runs.")
         ] = None,
+        station: Annotated[
+            str | None,
+            Query(min_length=1, max_length=200,
+                  description="Only the runs of the station with this name (on a fleet "
+                              "server: one of its stations)."),
+        ] = None,
         cursor: Annotated[
             str | None,
             Query(
@@ -146,9 +197,9 @@ def build_api_router(db: Database) -> APIRouter:
             until=None if until is None else _utc_text(until, "until"),
             outcome=outcome,
             serial=serial,
+            station=station,
         )
-        with db.read() as conn:
-            rows = list_runs(conn, flt, direction=direction, after=after, limit=limit + 1)
+        rows = read(history.list_runs, flt, direction=direction, after=after, limit=limit + 1)
         more = len(rows) > limit
         rows = rows[:limit]
         next_cursor = None
@@ -158,14 +209,13 @@ def build_api_router(db: Database) -> APIRouter:
         elif not rows and direction == "asc" and cursor is not None:
             next_cursor = cursor  # nothing new yet: poll again from the same place
         return {
-            "runs": [summary_from_row(r) for r in rows],
+            "runs": rows,
             "next_cursor": next_cursor,
             "limit": limit,
         }
 
     def _record(run_id: int) -> dict[str, Any]:
-        with db.read() as conn:
-            record = run_record(conn, run_id)
+        record = read(history.run_record, run_id)
         if record is None:
             raise not_found(f"there is no run {run_id}")
         return record
@@ -196,17 +246,19 @@ def build_api_router(db: Database) -> APIRouter:
         operation_id="getUnit",
         response_model=UnitHistory,
         summary="A unit's history",
-        description="The unit, all its runs (newest first) and its current approved coefficients.",
+        description=(
+            "The unit, all its runs (newest first; on a fleet server, from every station) "
+            "and its current approved coefficients."
+        ),
         responses=problem_responses(401, 404, 422),
     )
     def get_unit(
         serial: Annotated[str, Path(min_length=1, max_length=64, description="Serial number.")],
     ) -> dict[str, Any]:
-        with db.read() as conn:
-            history = store_unit_history(conn, serial)
-        if history is None:
+        unit = read(history.unit_history, serial)
+        if unit is None:
             raise not_found(f"there is no unit with serial {serial!r}")
-        return history
+        return unit
 
     @router.get(
         "/runs/{run_id}/coefficients",
@@ -275,25 +327,19 @@ def build_api_router(db: Database) -> APIRouter:
         },
     )
     def get_recording(run_id: Annotated[int, _RUN_ID]) -> Response:
-        with db.read() as conn:
-            if not run_exists(conn, run_id):
-                raise not_found(f"there is no run {run_id}")
-        try:
-            rec = recording_file(db, run_id)
-        except StoredRunDataError as e:
-            raise ApiProblem(
-                500, "bad-recording", "Stored raw data unreadable",
-                f"{e}; the station's engineer must look at the database",
-            ) from e
-        except StoredRunError as e:
-            raise not_found(str(e)) from e
+        rec = read(history.recording, run_id)
         return Response(
             rec.body,
             media_type="application/octet-stream",
-            headers={"Content-Disposition": f'attachment; filename="run-{run_id}.npz"',
+            headers={"Content-Disposition": f'attachment; filename="{rec.filename}"',
+                     "ETag": f'"{hashlib.sha256(rec.body).hexdigest()}"',
                      **digest_header(rec.body)},
         )
 
+    return router
+
+
+def _add_certificate(router: APIRouter, db: Database) -> None:
     @router.get(
         "/runs/{run_id}/certificate",
         operation_id="getRunCertificate",
@@ -328,5 +374,3 @@ def build_api_router(db: Database) -> APIRouter:
                              f"this station cannot make PDF files: {e}") from e
         return Response(body, media_type="application/pdf", headers={
             "Content-Disposition": f'attachment; filename="{pdf_filename(cert)}"'})
-
-    return router

@@ -16,10 +16,14 @@ class ProfileRef(BaseModel):
 
 
 class RunSummary(BaseModel):
-    id: int = Field(description="Run id, unique in this station's database.")
+    id: int = Field(description="Run id, unique in this server's database (a station's "
+                                "or the fleet's).")
     serial: str = Field(description="Serial number of the unit.")
     model: str | None = Field(description="Model of the unit.")
     station: str | None = Field(description="Name of the station that ran it.")
+    station_run_id: int | None = Field(
+        default=None,
+        description="The run's id at the station that ran it (on a station, `id`).")
     operator: str = Field(description="User who started the run.")
     status: RunStatus
     outcome: Outcome | None = Field(description="Set once the run has ended.")
@@ -163,7 +167,10 @@ class UnitHistory(BaseModel):
     serial: str
     model: str | None
     created_at: str
-    runs: list[RunSummary] = Field(description="All runs of the unit, newest first.")
+    runs: list[RunSummary] = Field(description="All runs of the unit, newest first (on a "
+                                               "fleet server, from every station).")
+    stations: list[str] = Field(default_factory=list,
+                                description="The names of the stations that ran the unit.")
     current_coefficient_set: CoefficientSet | None = Field(
         description="The most recently approved coefficient set, if any."
     )

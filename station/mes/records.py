@@ -46,6 +46,7 @@ class RunFilter:
     until: str | None = None  # started_at < until
     outcome: str | None = None
     serial: str | None = None
+    station: str | None = None  # the station's name (a fleet holds several)
 
 
 def _json(text: str | None) -> Any:
@@ -95,6 +96,9 @@ def list_runs(
     if flt.serial is not None:
         where.append("u.serial = ?")
         params.append(flt.serial)
+    if flt.station is not None:
+        where.append("s.name = ?")
+        params.append(flt.station)
     if after is not None:
         op = "<" if direction == "desc" else ">"
         where.append(f"(r.started_at, r.id) {op} (?, ?)")
