@@ -1,6 +1,7 @@
 """Who is asking, and may they: session cookie, role checks, CSRF, the login rate limit.
 
-Every page route depends on `require(role)`. It loads the session from the cookie (no
+Every page route depends on `require(role)`. It loads the session from the cookie through
+the app's accounts (app/accounts.py: the station's or the fleet's users; no
 session: `NotAuthenticated`, which the error handler turns into a redirect to /login),
 checks the role, and for state-changing methods checks the CSRF token: the session's
 token must come back as the `csrf_token` form field or as the `X-CSRF-Token` header
@@ -18,7 +19,6 @@ from fastapi import Depends, Request
 from app import peer
 from app.errors import CsrfError, Forbidden, NotAuthenticated
 from station.store import Database
-from station.store import users as store_users
 from station.store.users import ROLES, User
 
 SESSION_COOKIE = "srt_session"
@@ -63,8 +63,7 @@ def require(role: str) -> Callable[[Request], Awaitable[User]]:
         token = request.cookies.get(SESSION_COOKIE, "")
         session = None
         if token:
-            with database(request).read() as conn:
-                session = store_users.session_for(conn, token)
+            session = request.app.state.accounts.session_for(token)
         if session is None:
             raise NotAuthenticated("Please log in.")
         request.state.user = session.user

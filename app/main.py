@@ -13,6 +13,7 @@ from typing import TYPE_CHECKING, Any
 from fastapi import FastAPI
 from fastapi.staticfiles import StaticFiles
 
+from app.accounts import Accounts, StationAccounts
 from app.body_limit import BodyLimit
 from app.errors import ErrorPages, install_error_handlers
 from app.incident import UnexpectedErrors
@@ -21,6 +22,7 @@ from app.ratelimit import LoginLimiter, PasswordGate
 from app.security_headers import SecurityHeaders
 from app.settings import AppSettings
 from app.templating import Templates
+from station.history import StationHistory
 from station.store import Database, open_database
 
 if TYPE_CHECKING:
@@ -37,6 +39,8 @@ def create_app(
     available (history and administration still work); without `db` the database at
     `settings.db_path` is opened (and migrated), and closed when the app shuts down."""
     owns_db = db is None
+    if db is None and settings.db_path is None:
+        raise ValueError("create_app needs a station database: give db= or settings.db_path")
     database = db if db is not None else open_database(settings.db_path)
 
     @asynccontextmanager
@@ -56,16 +60,40 @@ def create_app(
         redoc_url=None,
         openapi_url="/api/v1/openapi.json",
     )
-    templates = Templates(settings.templates_dir, {"station_name": settings.station_name})
-    app.state.settings = settings
     app.state.db = database
     app.state.station = station
+    app.state.history = StationHistory(database)
+    app.state.pdf = PdfRenderer(settings.static_dir)
+    install_web(app, settings, StationAccounts(database))
+
+    from app.pages import admin, certificate, live, operator, runs, trends, units
+
+    for module in (operator, live, units, runs, certificate, trends, admin):
+        app.include_router(module.router)
+
+    # The MES API is the api engineer's package; imported here so that app/api may depend
+    # on app.* helpers without an import cycle at module load.
+    from app.api import station_api_router
+
+    app.include_router(station_api_router(database), prefix="/api/v1")
+    return app
+
+
+def install_web(app: FastAPI, settings: AppSettings, accounts: Accounts, *,
+                fleet: bool = False) -> Templates:
+    """What every web server of the project has, the station and the fleet alike: the
+    templates, logins (`accounts`: app/accounts.py) with their rate limits, the error
+    pages and problems, the body limit, the security and no-store headers, /static and
+    /login. `fleet` tells the templates to leave out what only a station has."""
+    templates = Templates(settings.templates_dir,
+                          {"station_name": settings.station_name, "fleet": fleet})
+    app.state.settings = settings
     app.state.templates = templates
+    app.state.accounts = accounts
     app.state.login_limiter = LoginLimiter(
         {"user": settings.login_max_failures, "ip": settings.login_max_failures_per_address},
         settings.login_window_s)
     app.state.password_gate = PasswordGate(settings.password_check_slots)
-    app.state.pdf = PdfRenderer(settings.static_dir)
 
     pages = ErrorPages(templates)
     install_error_handlers(app, pages)
@@ -78,14 +106,7 @@ def create_app(
     app.add_middleware(SecurityHeaders, hsts=settings.behind_tls)
     app.mount("/static", StaticFiles(directory=settings.static_dir), name="static")
 
-    from app.pages import admin, certificate, live, login, operator, runs, trends, units
+    from app.pages import login
 
-    for module in (login, operator, live, units, runs, certificate, trends, admin):
-        app.include_router(module.router)
-
-    # The MES API is the api engineer's package; imported here so that app/api may depend
-    # on app.* helpers without an import cycle at module load.
-    from app.api import station_api_router
-
-    app.include_router(station_api_router(database), prefix="/api/v1")
-    return app
+    app.include_router(login.router)
+    return templates

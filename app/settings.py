@@ -28,7 +28,8 @@ DEFAULT_SERIAL_PATTERN = r"[A-Z0-9][A-Z0-9-]{2,31}"
 class AppSettings:
     """What the web app is built from; `create_app(settings)` reads nothing else.
 
-    `db_path` is the station's SQLite file. Sessions expire `session_ttl_s` after the
+    `db_path` is the station's SQLite file (None on the fleet server, whose database is
+    PostgreSQL: fleet.server.create_fleet_app). Sessions expire `session_ttl_s` after the
     login. `login_max_failures` failed logins for one user name within `login_window_s`
     block that name until the window has passed; `login_max_failures_per_address` do the
     same for a client address. The address limit is higher because the people at one
@@ -36,7 +37,7 @@ class AppSettings:
     the shift.
     """
 
-    db_path: Path
+    db_path: Path | None
     station_name: str = "SRT station"
     session_ttl_s: float = 8 * 3600.0
     cookie_secure: bool = False  # loopback http by default; set True behind TLS

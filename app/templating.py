@@ -82,7 +82,7 @@ class Templates:
         self.env.filters["unit"] = unit_label
         self.env.filters["verdict_label"] = verdict_label
         self.env.filters["group_title"] = group_title
-        self.env.globals.update(globals_ or {})
+        self.env.globals.update({"fleet": False, **(globals_ or {})})
 
     def render_string(
         self, request: Request, name: str, context: dict[str, Any] | None = None

@@ -1,7 +1,8 @@
 """The fleet's history behind the station's interface (station.history.RunHistory).
 
-`FleetHistory(db)` answers the MES API's reads from PostgreSQL through fleet.storage, in
-the very JSON the station's API serves, so app/api/routes.py serves both. Ids are the
+`FleetHistory(db)` answers the MES API's reads and the unit page's from PostgreSQL through
+fleet.storage, in the very forms the station's history gives, so app/api/routes.py and
+app/pages/units.py serve both. Ids are the
 fleet's; each summary carries `station` and `station_run_id`, the run's id at its station.
 """
 
@@ -15,7 +16,7 @@ import psycopg
 
 from fleet import storage
 from fleet.db import FleetDatabase, FleetDbError, parse_iso
-from station.history import Direction, Missing, Recording, RunFilter, Unavailable
+from station.history import Direction, Missing, Recording, RunFilter, Unavailable, UnitRuns
 
 
 class FleetHistory:
@@ -61,3 +62,15 @@ class FleetHistory:
             raise Missing(f"run {run_id} has no recording in the fleet" if exists
                           else f"there is no run {run_id} in the fleet")
         return Recording(rec.data, f"fleet-run-{run_id}.npz")
+
+    def unit_runs(self, serial: str) -> UnitRuns | None:
+        with self.connection() as conn:
+            found = storage.unit_runs(conn, serial)
+        if found is None:
+            return None
+        unit, runs = found
+        return UnitRuns(unit, runs, sorted({r["station"] for r in runs}))
+
+    def unit_serial(self, unit_id: int) -> str | None:
+        with self.connection() as conn:
+            return storage.unit_serial(conn, unit_id)

@@ -11,6 +11,8 @@
                                     station pushed), a unit's runs from every station
     GET  /api/v1/trends             one parameter across the fleet, by station/model/time
     GET  /healthz                   the database answers
+    GET  /login, /, /units/{serial}  the engineer's pages (a fleet user's login): the
+                                    station's unit page with every station's runs
 
 Errors are problem+json (the station API's app.api.problems); reads need a `read` token,
 pushes a `push` token. Handlers call fleet.storage / fleet.ingest / fleet.history: no SQL
@@ -35,10 +37,14 @@ from starlette.datastructures import UploadFile
 
 from app.api.problems import ApiProblem, ProblemRoute
 from app.api.routes import build_api_router
-from fleet import ingest, storage
+from app.main import install_web
+from app.pages import units
+from app.settings import AppSettings
+from fleet import ingest, pages, storage
 from fleet.db import FleetDatabase, FleetDbError
 from fleet.history import FleetHistory
 from fleet.tokens import FleetToken, authenticate
+from fleet.users import FleetAccounts
 from station import __version__
 
 _bearer = HTTPBearer(auto_error=False, scheme_name="FleetToken",
@@ -58,9 +64,27 @@ def _aware(value: datetime | None, name: str) -> datetime | None:
     return value
 
 
-def create_fleet_app(db: FleetDatabase) -> FastAPI:
+#: A push carries a run's recording: tens of MB for a full run.
+PUSH_BODY_LIMIT = 512 * 1024 * 1024
+
+
+def fleet_web_settings(**settings: Any) -> AppSettings:
+    """The web settings of the fleet's pages (logins, cookies, limits: app/settings.py)."""
+    return AppSettings(db_path=None, station_name="SRT fleet",
+                       body_limits={"/ingest/v1/runs": PUSH_BODY_LIMIT}, **settings)
+
+
+def create_fleet_app(db: FleetDatabase, web: AppSettings | None = None) -> FastAPI:
+    """The fleet server: pushes, the station's /api/v1 over the fleet's history, and the
+    engineer's pages with the station's logins, security and templates (`web`:
+    fleet_web_settings() by default)."""
     app = FastAPI(title="SRT fleet server", version=__version__,
                   openapi_url="/api/v1/openapi.json", docs_url=None, redoc_url=None)
+    history = FleetHistory(db)
+    app.state.history = history
+    install_web(app, web or fleet_web_settings(), FleetAccounts(db), fleet=True)
+    app.include_router(units.history_router)
+    app.include_router(pages.router)
 
     @contextlib.contextmanager
     def connection() -> Iterator[psycopg.Connection]:
@@ -149,7 +173,7 @@ def create_fleet_app(db: FleetDatabase) -> FastAPI:
                              "fleet's history needs a 'read' token")
         return found
 
-    mes = build_api_router(FleetHistory(db), check_read, realm="srt-fleet")
+    mes = build_api_router(history, check_read, realm="srt-fleet")
 
     api = APIRouter(route_class=ProblemRoute, tags=["fleet"],
                     dependencies=[Depends(read_token)])

@@ -4,10 +4,11 @@
     run_record(conn, run_id)            # the record as the station pushed it, fleet ids
     recording(conn, run_id)             # the pushed .npz bytes and their sha256
     unit_history(conn, serial)          # every station's runs of one unit, merged
+    unit_runs(conn, serial)             # the same for the unit page, in the page's rows
     trend(conn, "kxx", by="station", bucket="week")   # one parameter across the fleet
 
-Route handlers (and, later, the engineer pages over the same storage interface as the
-station's SQLite) call these and never write SQL. Each query is shaped for an index of
+Route handlers and fleet/history.py (the station's storage interface, behind the API and
+the engineer's pages) call these and never write SQL. Each query is shaped for an index of
 migrations/fleet/0001 (keyset pages on (started_at, id), a unit's runs, the index-only
 trend index), so pages cost the same with a million runs as with ten.
 """
@@ -203,6 +204,41 @@ def _unit_history(conn: psycopg.Connection, serial: str) -> UnitHistory | None:
     return UnitHistory(unit[1], unit[2], unit[3], runs,
                        None if current is None else current[1],
                        None if current is None else int(current[0]))
+
+
+def unit_runs(conn: psycopg.Connection, serial: str
+              ) -> tuple[dict[str, Any], list[dict[str, Any]]] | None:
+    """The unit page's rows (station.history.UnitRuns): the unit and its runs from every
+    station, newest first, in the station's page form (times as ISO text) with `station`
+    and `station_run_id`. One read of the unit's runs by the runs_unit index."""
+    unit = conn.execute("SELECT id, serial, model, created_at FROM units WHERE serial = %s",
+                        (serial,)).fetchone()
+    if unit is None:
+        return None
+    rows = conn.execute(
+        "SELECT r.id, s.name, r.station_run_id, r.operator, r.profile_name, "
+        "r.profile_version, r.status, r.outcome, r.started_at, r.ended_at, "
+        "r.software_version, (r.record -> 'reasons')::text FROM runs r "
+        "JOIN stations s ON s.id = r.station_id WHERE r.unit_id = %s "
+        "ORDER BY r.started_at DESC, r.id DESC", (unit[0],)).fetchall()
+    runs = [{"id": r[0], "station": r[1], "station_run_id": r[2], "serial": unit[1],
+             "model": unit[2], "operator": r[3], "profile_name": r[4],
+             "profile_version": r[5], "status": r[6], "outcome": r[7], "label": r[7],
+             "started_at": iso(r[8]), "ended_at": iso(r[9]), "software_version": r[10],
+             "reasons": json.loads(r[11]) if r[11] else []} for r in rows]
+    return ({"id": unit[0], "serial": unit[1], "model": unit[2], "created_at": iso(unit[3])},
+            runs)
+
+
+def unit_serial(conn: psycopg.Connection, unit_id: int) -> str | None:
+    row = conn.execute("SELECT serial FROM units WHERE id = %s", (unit_id,)).fetchone()
+    return None if row is None else row[0]
+
+
+def stations(conn: psycopg.Connection) -> list[dict[str, Any]]:
+    """Every station that has pushed, by name, with the time of its last push."""
+    return [{"name": n, "last_push_at": iso(t)} for n, t in conn.execute(
+        "SELECT name, last_push_at FROM stations ORDER BY name")]
 
 
 # -- trends ------------------------------------------------------------------------------

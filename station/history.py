@@ -4,8 +4,10 @@
     history.run_record(run_id)      # the run's record (formats.md section 6), or None
     history.unit_history(serial)    # a unit and its runs from every station, or None
     history.recording(run_id)       # the run's recording (.npz bytes)
+    history.unit_runs(serial)       # the unit page's rows: the unit and its runs, merged
 
-`app/api/routes.py` is written against `RunHistory` only, so the station
+`app/api/routes.py` and the engineer's unit page (app/pages/units.py) are written
+against `RunHistory` only, so the station
 (`StationHistory`, its SQLite file through station.mes.records) and the fleet server
 (`fleet.history.FleetHistory`, PostgreSQL through fleet.storage) serve one API with one
 implementation of each endpoint. Every value is the API's JSON form (timestamps as
@@ -23,13 +25,13 @@ from typing import Any, Literal, Protocol
 
 from station.mes import records
 from station.mes.records import RunFilter
-from station.store import Database
+from station.store import Database, queries
 from station.store.recordings import recording_file
 from station.store.runs import run_exists
 from station.store.stored_run import StoredRunDataError, StoredRunError
 
 __all__ = ["HistoryError", "Missing", "Recording", "RunFilter", "RunHistory",
-           "StationHistory", "Unavailable", "Unreadable"]
+           "StationHistory", "Unavailable", "UnitRuns", "Unreadable"]
 
 Direction = Literal["desc", "asc"]
 
@@ -56,6 +58,18 @@ class Recording:
     filename: str
 
 
+@dataclass(frozen=True)
+class UnitRuns:
+    """A unit's page: the unit (serial, model, created_at) and its runs newest first, each
+    a row of station.store.queries.unit_runs (id, started_at, ended_at, operator,
+    profile_name, profile_version, status, outcome, label, reasons, ...) with the
+    `station` that ran it; `stations` are their names."""
+
+    unit: dict[str, Any]
+    runs: list[dict[str, Any]]
+    stations: list[str]
+
+
 class RunHistory(Protocol):
     """Reads of stored runs, in the API's JSON form."""
 
@@ -74,6 +88,12 @@ class RunHistory(Protocol):
 
     def recording(self, run_id: int) -> Recording:
         """The run's recording; `Missing` naming why there is none."""
+        ...
+
+    def unit_runs(self, serial: str) -> UnitRuns | None: ...
+
+    def unit_serial(self, unit_id: int) -> str | None:
+        """The serial of the unit numbered `unit_id` (old numeric links), or None."""
         ...
 
 
@@ -114,6 +134,24 @@ class StationHistory:
         except StoredRunError as e:
             raise Missing(str(e)) from e
         return Recording(rec.body, f"run-{run_id}.npz")
+
+    def unit_runs(self, serial: str) -> UnitRuns | None:
+        with self.db.read() as conn:
+            unit = queries.unit_by_serial(conn, serial)
+            if unit is None:
+                return None
+            runs = queries.unit_runs(conn, unit["id"])
+            names = dict(conn.execute(
+                "SELECT r.id, s.name FROM runs r JOIN stations s ON s.id = r.station_id "
+                "WHERE r.unit_id = ?", (unit["id"],)).fetchall())
+        for r in runs:
+            r["station"] = names.get(r["id"])
+        return UnitRuns(unit, runs, sorted({n for n in names.values() if n}))
+
+    def unit_serial(self, unit_id: int) -> str | None:
+        with self.db.read() as conn:
+            unit = queries.unit(conn, unit_id)
+        return None if unit is None else unit["serial"]
 
 
 def _own(summary: dict[str, Any]) -> dict[str, Any]:

@@ -16,12 +16,11 @@ from app.auth import (
     SESSION_COOKIE,
     Operator,
     client_address,
-    database,
     same_token,
 )
 from app.errors import CsrfError, RateLimited
 from app.ratelimit import GateBusy, TooManyFailures
-from station.store import users as store_users
+from station.store.users import User
 
 router = APIRouter(include_in_schema=False)
 
@@ -79,11 +78,10 @@ async def login(
             f"Too many failed logins; wait {e.retry_after_s:.0f} s before trying again.",
             e.retry_after_s,
         ) from e
-    db = database(request)
+    accounts = request.app.state.accounts
 
-    def check() -> store_users.User | None:
-        with db.read() as conn:
-            return store_users.authenticate(conn, name, password)
+    def check() -> User | None:
+        return accounts.authenticate(name, password)
 
     try:
         user = await request.app.state.password_gate.run(check)
@@ -96,18 +94,13 @@ async def login(
         raise
     if user is None:
         attempt.failed()
-        with db.write() as conn:
-            store_users.audit(conn, name or None, "login.failed", ip=address)
+        accounts.login_failed(name or None, address)
         return _login_page(
             request, next_=safe_next(next), username=username,
             error="Wrong user name or password (or the account is disabled).", status=401,
         )
     attempt.succeeded()
-    with db.write() as conn:
-        token, _ = store_users.create_session(conn, user.id, settings.session_ttl_s)
-        store_users.record_login(conn, user.id)
-        store_users.audit(conn, user.name, "login", f"user:{user.name}", ip=address)
-        store_users.purge_expired_sessions(conn)
+    token = accounts.start_session(user, settings.session_ttl_s, address)
     response = RedirectResponse(safe_next(next), 303)
     response.set_cookie(
         SESSION_COOKIE, token, max_age=max(1, round(settings.session_ttl_s)), httponly=True,
@@ -119,11 +112,8 @@ async def login(
 
 @router.post("/logout")
 def logout(request: Request, user: Operator) -> Response:
-    db = database(request)
-    with db.write() as conn:
-        store_users.delete_session(conn, request.state.session_token)
-        store_users.audit(conn, user.name, "logout", f"user:{user.name}",
-                          ip=client_address(request))
+    request.app.state.accounts.end_session(request.state.session_token, user,
+                                           client_address(request))
     response = RedirectResponse("/login", 303)
     response.delete_cookie(SESSION_COOKIE, path="/")
     return response

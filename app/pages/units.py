@@ -16,9 +16,12 @@ from app.auth import Engineer, database
 from app.errors import BadRequest, NotFound
 from app.ids import INT64_MAX
 from app.templating import path_segment
+from station.history import RunHistory
 from station.store import queries
 
 router = APIRouter(include_in_schema=False)
+#: The pages over the storage interface (station.history), which the fleet mounts too.
+history_router = APIRouter(include_in_schema=False)
 
 _DATE = re.compile(r"\d{4}-\d{2}-\d{2}")
 
@@ -60,19 +63,23 @@ def units(
     })
 
 
-@router.get("/units/{serial:path}")
+@history_router.get("/units/{serial:path}")
 def unit(request: Request, user: Engineer, serial: str) -> Response:
-    with database(request).read() as conn:
-        u = queries.unit_by_serial(conn, serial)
-        if u is None:
-            by_id = _unit_id(serial)
-            found = queries.unit(conn, by_id) if by_id is not None else None
-            if found is not None:
-                return RedirectResponse(unit_path(found["serial"]), 308)
-            raise NotFound(f"There is no page at /units/{serial}: no unit has the serial "
-                           f"number “{serial}”. Search for it under Units.")
-        runs = queries.unit_runs(conn, u["id"])
-    return request.app.state.templates.render(request, "unit.html", {"unit": u, "runs": runs})
+    history: RunHistory = request.app.state.history
+    found = history.unit_runs(serial)
+    if found is None:
+        by_id = _unit_id(serial)
+        old = history.unit_serial(by_id) if by_id is not None else None
+        if old is not None:
+            return RedirectResponse(unit_path(old), 308)
+        raise NotFound(f"There is no page at /units/{serial}: no unit has the serial "
+                       f"number “{serial}”. Search for it under Units.")
+    return request.app.state.templates.render(request, "unit.html", {
+        "unit": found.unit, "runs": found.runs, "stations": found.stations})
+
+
+# The station has both pages; the fleet server mounts the unit page only.
+router.include_router(history_router)
 
 
 def unit_path(serial: str) -> str:

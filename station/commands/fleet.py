@@ -3,6 +3,7 @@
     fleet serve     --database URL [--host --port]     the server stations push to
     fleet db        status|upgrade --database URL      the fleet schema (migrations/fleet)
     fleet token     create NAME --scope push|read | list | revoke ID|NAME
+    fleet user      create NAME --role engineer|admin | list   logins to the fleet's pages
     fleet reprocess --model M [--since DATE] [--profile FILE] [--no-wait] | --watch BATCH
     fleet worker    [--name NAME] [--exit-when-idle]    process re-processing jobs
 
@@ -65,6 +66,18 @@ def register(p: argparse.ArgumentParser) -> None:
     database(r)
     r.add_argument("--json", action="store_true", help="print JSON")
     r.set_defaults(func=_token_revoke)
+
+    u = cmds.add_parser("user", help="logins to the fleet's pages: create and list users")
+    ucmds = u.add_subparsers(dest="user_command", metavar="ACTION", required=True)
+    uc = ucmds.add_parser("create", help="create a user; the password is read from stdin")
+    uc.add_argument("name")
+    uc.add_argument("--role", required=True, choices=("operator", "engineer", "admin"),
+                    help="engineer: the fleet's pages; (operator: no page of the fleet)")
+    database(uc)
+    uc.set_defaults(func=_user_create)
+    ul = ucmds.add_parser("list", help="list users (never their passwords)")
+    database(ul)
+    ul.set_defaults(func=_user_list)
 
     rp = cmds.add_parser("reprocess", help="queue re-processing of stored runs and follow it")
     rp.add_argument("--model", default=None, help="the units' model whose runs to re-process")
@@ -149,6 +162,35 @@ def _serve(args: argparse.Namespace) -> int:
         raise CommandError(f"cannot serve on {args.host}:{args.port}: {e}") from e
     finally:
         db.close()
+    return 0
+
+
+# -- users ------------------------------------------------------------------------------
+
+
+def _user_create(args: argparse.Namespace) -> int:
+    from fleet.users import UserError, create_user
+    from station.commands.user import read_password
+
+    password = read_password()
+    with open_db(args) as db, db.connection() as conn:
+        try:
+            user = create_user(conn, args.name, args.role, password)
+        except UserError as e:
+            raise CommandError(str(e)) from e
+    print(f"fleet user {user.name!r} ({user.role}) created: log in at the fleet server's "
+          "/login", file=sys.stderr, flush=True)
+    return 0
+
+
+def _user_list(args: argparse.Namespace) -> int:
+    from fleet.users import list_users
+
+    with open_db(args) as db, db.connection() as conn:
+        users = list_users(conn)
+    for u in users:
+        print(f"{u.name}\t{u.role}\t{'disabled' if u.disabled else 'enabled'}\t"
+              f"last login {u.last_login_at or 'never'}")
     return 0
 
 

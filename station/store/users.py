@@ -130,16 +130,24 @@ def authenticate(conn: sqlite3.Connection, name: str, password: str) -> User | N
     row = conn.execute(
         f"SELECT {_USER_COLS}, password_hash FROM users WHERE username = ?", (name,)
     ).fetchone()
-    if row is None:
-        _hasher.hash(password)
-        return None
-    try:
-        _hasher.verify(row["password_hash"], password)
-    except (VerificationError, InvalidHashError):
+    if not password_matches(None if row is None else row["password_hash"], password):
         return None
     if row["disabled"]:
         return None
     return _user(row)
+
+
+def password_matches(stored_hash: str | None, password: str) -> bool:
+    """Whether `password` is the one of `stored_hash` (None: no such user, which costs one
+    argon2 computation too, so that timing does not tell which names exist)."""
+    if stored_hash is None:
+        _hasher.hash(password)
+        return False
+    try:
+        _hasher.verify(stored_hash, password)
+    except (VerificationError, InvalidHashError):
+        return False
+    return True
 
 
 def record_login(conn: sqlite3.Connection, user_id: int) -> None:

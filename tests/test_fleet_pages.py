@@ -1,0 +1,139 @@
+"""The fleet's engineer pages, as users reach them: `srt-station fleet user create`, then
+`srt-station fleet serve` on a real PostgreSQL cluster, the station's login (CSRF, rate
+limits, argon2) and the station's unit page with one unit's runs from two stations; in
+Debian's headless Chromium too."""
+
+from __future__ import annotations
+
+import re
+import subprocess
+from datetime import timedelta
+from pathlib import Path
+
+import httpx
+import pytest
+
+from tests.browser import CHROMIUM, chromium_browser, login, shot  # noqa: F401
+from tests.fleet_support import CLI, T0, FleetProcess, record
+from tests.pgcluster import free_port
+from tests.users import PASSWORDS
+
+pytestmark = pytest.mark.timeout(180)
+
+SERIAL = "SN-77"
+
+
+def _store(url: str, station: str, run_id: int, serial: str, hours: int, outcome: str,
+           reasons: list[str]) -> None:
+    import psycopg
+
+    from fleet import ingest
+
+    rec = {**record(run_id, serial, station, T0 + timedelta(hours=hours), outcome=outcome),
+           "reasons": reasons}
+    with psycopg.connect(url, autocommit=True) as conn:
+        ingest.store_run(conn, station, ingest.parse_push(ingest_bytes(rec)))
+
+
+def ingest_bytes(rec: dict) -> bytes:
+    import json
+
+    return json.dumps(rec).encode()
+
+
+def _user(url: str, name: str, role: str) -> subprocess.CompletedProcess:
+    return subprocess.run([*CLI, "fleet", "user", "create", name, "--role", role,
+                           "--database", url], input=PASSWORDS.get(name, "short") + "\n",
+                          capture_output=True, text=True, timeout=60)
+
+
+@pytest.fixture(scope="module")
+def fleet(pg_cluster, fleet_template):
+    url = pg_cluster.create_database("fleet_pages", template=fleet_template)
+    try:
+        for name, role in (("erik", "engineer"), ("olga", "operator")):
+            p = _user(url, name, role)
+            assert p.returncode == 0, p.stderr
+        _store(url, "line-1", 11, SERIAL, 1, "FAIL", ["kxx beyond its limit"])
+        _store(url, "line-2", 4, SERIAL, 5, "PASS", [])
+        _store(url, "line-2", 5, "SN-OTHER", 6, "PASS", [])
+        with FleetProcess(url, free_port()) as server:
+            server.database_url = url
+            yield server
+    finally:
+        pg_cluster.drop_database("fleet_pages")
+
+
+def _login(client: httpx.Client, name: str, password: str) -> httpx.Response:
+    client.get("/login")
+    return client.post("/login", data={"username": name, "password": password,
+                                       "csrf_token": client.cookies.get("srt_login_csrf"),
+                                       "next": "/"})
+
+
+def test_user_create_refuses_what_the_station_refuses(fleet):
+    p = _user(fleet.database_url, "erik", "engineer")
+    assert p.returncode != 0 and "already exists" in p.stderr
+    p = _user(fleet.database_url, "shorty", "engineer")
+    assert p.returncode != 0 and "too short" in p.stderr
+    listing = subprocess.run([*CLI, "fleet", "user", "list", "--database",
+                              fleet.database_url], capture_output=True, text=True, timeout=60)
+    assert listing.returncode == 0 and "erik\tengineer" in listing.stdout
+    assert PASSWORDS["erik"] not in listing.stdout
+
+
+def test_login_and_the_merged_unit_page(fleet):
+    with httpx.Client(base_url=fleet.url, timeout=30) as c:
+        # Anonymous: to the login form; a wrong password is refused as on a station.
+        r = c.get(f"/units/{SERIAL}")
+        assert r.status_code == 303 and r.headers["location"].startswith("/login")
+        assert _login(c, "erik", "wrong-password").status_code == 401
+        assert "srt_session" not in c.cookies
+        r = _login(c, "erik", PASSWORDS["erik"])
+        assert r.status_code == 303 and r.headers["location"] == "/"
+        home = c.get("/")
+        assert home.status_code == 200 and "line-1" in home.text and "line-2" in home.text
+        assert home.headers["cache-control"] == "no-store"
+        assert "script-src 'self'" in home.headers["content-security-policy"]
+        r = c.get("/find", params={"serial": SERIAL})
+        assert r.status_code == 303 and r.headers["location"] == f"/units/{SERIAL}"
+        page = c.get(f"/units/{SERIAL}")
+        assert page.status_code == 200
+        rows = re.findall(r"<tr><td>(line-\d)</td><td>(\d+)</td>", page.text)
+        assert rows == [("line-2", "4"), ("line-1", "11")]  # newest first, both stations
+        assert "kxx beyond its limit" in page.text and "SN-OTHER" not in page.text
+        assert 'href="/runs/' not in page.text  # the run pages are the stations'
+        missing = c.get("/units/NO-SUCH")
+        assert missing.status_code == 404 and "NO-SUCH" in missing.text
+        # State changes need the session's CSRF token: logout without it is refused.
+        assert c.post("/logout").status_code == 403
+        token = re.search(r'name="csrf_token" value="([^"]+)"', home.text).group(1)
+        assert c.post("/logout", data={"csrf_token": token}).status_code == 303
+        assert c.get(f"/units/{SERIAL}").status_code == 303
+
+
+def test_pages_need_an_engineer_and_not_a_token(fleet):
+    with httpx.Client(base_url=fleet.url, timeout=30) as c:
+        assert _login(c, "olga", PASSWORDS["olga"]).status_code == 303
+        assert c.get(f"/units/{SERIAL}").status_code == 403
+    r = httpx.get(fleet.url + f"/units/{SERIAL}", timeout=30,
+                  headers={"Authorization": "Bearer srt_" + "x" * 43})
+    assert r.status_code == 303
+
+
+def test_unit_page_in_a_browser(browser, fleet):
+    if not Path(CHROMIUM).exists():
+        pytest.skip("Debian's chromium is not installed (make chromium)")
+    context, page = login(browser, fleet, "erik")
+    try:
+        page.fill("#find-serial", SERIAL)
+        page.keyboard.press("Enter")
+        page.wait_for_url(fleet.url + f"/units/{SERIAL}")
+        cells = page.locator("tbody tr td:first-child").all_inner_texts()
+        assert cells == ["line-2", "line-1"]
+        assert page.locator("h1").inner_text() == f"Unit {SERIAL}"
+        assert "calibrated at line-1, line-2" in page.inner_text("main")
+        shot(page, "fleet-unit-two-stations")
+        assert page.console_errors == []
+    finally:
+        context.close()
