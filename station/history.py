@@ -120,8 +120,10 @@ class StationHistory:
         if history is None:
             return None
         runs = [_own(r) for r in history["runs"]]
+        current = history["current_coefficient_set"]
         return {**history, "runs": runs,
-                "stations": sorted({r["station"] for r in runs if r["station"]})}
+                "stations": sorted({r["station"] for r in runs if r["station"]}),
+                "current_run_id": None if current is None else current["run_id"]}
 
     def recording(self, run_id: int) -> Recording:
         with self.db.read() as conn:

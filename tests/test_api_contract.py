@@ -144,6 +144,10 @@ def test_unit_history(api, servers):
     assert unit.stations == [STATION]
     assert unit.current_coefficient_set is not None
     assert unit.current_coefficient_set.passed is True
+    newest_passed = max(rid for i, rid in enumerate(servers["light"])
+                        if i % 3 == 0 and OUTCOMES[i] == "PASS")
+    current = next(r for r in unit.runs if r.id == unit.current_run_id)
+    assert current.station_run_id == newest_passed
 
 
 @pytest.mark.parametrize(("path", "params", "status", "words"), [

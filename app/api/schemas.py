@@ -174,6 +174,9 @@ class UnitHistory(BaseModel):
     current_coefficient_set: CoefficientSet | None = Field(
         description="The most recently approved coefficient set, if any."
     )
+    current_run_id: int | None = Field(
+        default=None,
+        description="The id (on this server) of the run that solved the current set.")
 
 
 class CoefficientRow(BaseModel):

@@ -1,4 +1,5 @@
-"""The fleet server with 200 stations and 1,000,000 runs in PostgreSQL (tests/bench/fleet_data.py).
+"""The fleet server with 200 stations and 1,000,000 runs in PostgreSQL (tests/bench/fleet_data.py;
+$SRT_FLEET_BENCH_RUNS=100000 builds a smaller set for a quick look, its size printed).
 
 Figures, each beside a baseline measured in the same run:
 
@@ -8,6 +9,8 @@ Figures, each beside a baseline measured in the same run:
 - GET /api/v1/runs pages (first, deep keyset pages, by station, outcome, serial, since);
   target p95 < 50 ms. Baseline: the bare storage query of the same page.
 - a unit's merged history (GET /api/v1/units/{serial} and the storage query); < 20 ms.
+- the engineer's unit page (GET /units/{serial}, logged in) against its storage query;
+  < 20 ms.
 - a trend of one parameter across the whole fleet (all 1,000,000 runs) by station and
   week, by model and month; < 300 ms. Baseline: counting that parameter's index entries.
 - re-processing throughput: 1 and 2 `fleet worker` processes against one process
@@ -240,6 +243,63 @@ def bench_reads(url: str, fleet: FleetProcess, reader: str) -> None:
     db.close()
 
 
+# -- pages ---------------------------------------------------------------------------------
+
+
+def bench_pages(url: str, fleet: FleetProcess) -> None:
+    """The engineer's unit page (the station's template over fleet.history), rendered over
+    HTTP for a logged-in engineer; baseline: the page's storage query (fleet.storage.
+    unit_runs) alone. Target as for the unit history: < 20 ms."""
+    from fleet.users import create_user
+
+    rng = random.Random(9)
+    password = "bench-engineer-pw"
+    db = open_fleet(url, max_size=2)
+    with db.connection() as conn:
+        conn.execute("DELETE FROM users WHERE username = 'bench-engineer'")
+        create_user(conn, "bench-engineer", "engineer", password)
+        n_units = conn.execute("SELECT max(id) FROM units").fetchone()[0]
+    try:
+        with httpx.Client(base_url=fleet.url, timeout=60) as client:
+            client.get("/login")
+            r = client.post("/login", data={
+                "username": "bench-engineer", "password": password, "next": "/",
+                "csrf_token": client.cookies.get("srt_login_csrf")})
+            assert r.status_code == 303, r.text
+            with db.connection() as conn:
+                serials = [row[0] for row in conn.execute(
+                    "SELECT serial FROM units WHERE id = ANY(%s)",
+                    ([rng.randint(1, n_units) for _ in range(200)],))]
+            client.get(f"/units/{serials[0]}")
+            http_ms, sql_ms, n_runs = [], [], []
+            for serial in serials:
+                t = time.perf_counter()
+                page = client.get(f"/units/{serial}")
+                http_ms.append(_ms(t))
+                assert page.status_code == 200 and serial in page.text, page.status_code
+                t = time.perf_counter()
+                with db.connection() as conn:
+                    found = storage.unit_runs(conn, serial)
+                sql_ms.append(_ms(t))
+                n_runs.append(len(found[1]) if found else 0)
+            print("the engineer's unit page (/units/{serial}, logged in, HTML):")
+            print(_row("GET /units/{serial} (storage)", http_ms, sql_ms))
+            print(f"  units had {statistics.mean(n_runs):.1f} runs on average; page p95 "
+                  f"{_pct(http_ms, 95):.2f} ms (target < 20 ms: "
+                  f"{'met' if _pct(http_ms, 95) < 20 else 'MISSED'}), storage p95 "
+                  f"{_pct(sql_ms, 95):.2f} ms")
+            home = []
+            for _ in range(20):
+                t = time.perf_counter()
+                client.get("/").raise_for_status()
+                home.append(_ms(t))
+            print(_row("GET / (the fleet's home: its stations)", home))
+    finally:
+        with db.connection() as conn:
+            conn.execute("DELETE FROM users WHERE username = 'bench-engineer'")
+        db.close()
+
+
 # -- ingest --------------------------------------------------------------------------------
 
 
@@ -449,11 +509,15 @@ def bench_reprocess(cluster: Any) -> None:
 def main() -> None:
     cluster = fleet_data.start_cluster()
     try:
-        url = fleet_data.ensure_data(cluster)
+        url = fleet_data.ensure_data(cluster, fleet_data.n_runs_wanted())
+        with psycopg.connect(url) as conn:
+            n = conn.execute("SELECT count(*) FROM runs").fetchone()[0]
+        print(f"fleet data: {n:,} runs on {fleet_data.N_STATIONS} stations")
         sample = sample_run()
         reader = create_token(url, "bench-reader", "read")
         with FleetProcess(url, free_port()) as fleet:
             bench_reads(url, fleet, reader)
+            bench_pages(url, fleet)
             bench_ingest(url, fleet, sample)
         with psycopg.connect(url) as conn:
             conn.execute("DELETE FROM tokens WHERE name = 'bench-reader'")

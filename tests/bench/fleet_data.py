@@ -44,7 +44,9 @@ T0 = datetime(2025, 1, 6, tzinfo=UTC)  # a Monday
 # Half a year of a 200-station factory: about 27 runs per station and day (a Table 1 run
 # takes some 9 minutes of station time).
 SPAN_S = 182 * 86400
-DATABASE = "fleet_bench"
+# _2: records of the API's whole shape (app/api/schemas.py), which /api/v1 validates since
+# the fleet serves the station's router; data generated for the first name are not reused.
+DATABASE = "fleet_bench_2"
 BENCH_SETTINGS = {
     "shared_buffers": "'1GB'", "work_mem": "'64MB'", "maintenance_work_mem": "'1GB'",
     "max_wal_size": "'8GB'", "checkpoint_timeout": "'30min'",
@@ -66,6 +68,11 @@ def _exists(cluster: PgCluster, name: str) -> bool:
     with psycopg.connect(cluster.url()) as conn:
         return conn.execute("SELECT 1 FROM pg_database WHERE datname = %s",
                             (name,)).fetchone() is not None
+
+
+def n_runs_wanted() -> int:
+    """N_RUNS, or fewer for a quick look: $SRT_FLEET_BENCH_RUNS (the figures say the size)."""
+    return int(os.environ.get("SRT_FLEET_BENCH_RUNS", N_RUNS))
 
 
 def ensure_data(cluster: PgCluster, n_runs: int = N_RUNS) -> str:
@@ -104,9 +111,14 @@ def _record_format() -> str:
         "record_version": 2, "unit": {"serial": "@SERIAL@", "model": "@MODEL@"},
         "config_hash": "@CFG@", "reasons": "#REASONS#", "aborted_by": None,
         "duration_s": 540.0, "sample_rate_hz": 1000.0, "resumed_count": 0,
-        "sequences_reused": 0, "sequences": [],
-        "coefficient_set": {"kind": "solved", "parameters": params, "checks": [],
-                            "passed": "#PASSED#", "approved_by": None},
+        "sequences_reused": 0, "sequences": [], "station_site": None,
+        "site": {"latitude_deg": 45.0, "height_m": 200.0}, "limits_version": None,
+        "limits": {}, "limits_error": None, "fixture": None, "coefficients_in": None,
+        "result": None,
+        "coefficient_set": {"id": "#ID#", "run_id": "#ID#", "kind": "solved", "values": {},
+                            "parameters": params, "checks": [], "passed": "#PASSED#",
+                            "created_at": "@ENDED@", "approved_by": None,
+                            "approved_at": None},
     }
     text = json.dumps(rec, sort_keys=True, separators=(",", ":"))
     text = re.sub(r'"#(\w+)#"', "\x00\\1\x00", text)
