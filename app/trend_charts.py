@@ -138,3 +138,30 @@ def outliers(points: list[TrendPoint], scale: float, stats: Spread,
     out = [(p, (p.value / scale - stats.mean) / stats.std) for p in points
            if p.value is not None and abs(p.value / scale - stats.mean) > OUTLIER_Z * stats.std]
     return sorted(out, key=lambda pz: -abs(pz[1]))[:limit]
+
+
+#: Series one chart can tell apart; more groups are listed in a table only.
+MAX_GROUPS = 12
+GROUP_COLORS = ("#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#17becf",
+                "#8c564b", "#e377c2", "#7f7f7f", "#bcbd22", "#393b79", "#637939")
+
+
+def groups_chart(groups: list[tuple[str, list[tuple[float, float | None, float | None]]]],
+                 *, title: str, unit: str, scale: float) -> dict[str, Any]:
+    """Time series of groups (a station, a model, the fleet): per group its points
+    (x seconds since 1970, mean, std) in SI, drawn as the mean with ±1 std bars, at most
+    MAX_GROUPS of them."""
+    xs = sorted({x for _, pts in groups for x, _, _ in pts})
+    index = {x: i for i, x in enumerate(xs)}
+    data: list[list[float | None]] = [list(xs)]
+    series = []
+    for (label, pts), color in zip(groups[:MAX_GROUPS], GROUP_COLORS, strict=False):
+        ys: list[float | None] = [None] * len(xs)
+        err: list[float | None] = [None] * len(xs)
+        for x, mean, std in pts:
+            ys[index[x]] = _scaled(mean, scale)
+            err[index[x]] = _scaled(std, scale)
+        data.append(ys)
+        series.append({"label": label, "color": color, "points": True, "err": err})
+    return {"kind": "groups", "title": title, "x_label": "period start (UTC)",
+            "y_label": unit, "time": True, "series": series, "data": data}

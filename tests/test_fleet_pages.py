@@ -24,13 +24,13 @@ SERIAL = "SN-77"
 
 
 def _store(url: str, station: str, run_id: int, serial: str, hours: int, outcome: str,
-           reasons: list[str]) -> None:
+           reasons: list[str], kxx: float = 1e-6) -> None:
     import psycopg
 
     from fleet import ingest
 
-    rec = {**record(run_id, serial, station, T0 + timedelta(hours=hours), outcome=outcome),
-           "reasons": reasons}
+    rec = {**record(run_id, serial, station, T0 + timedelta(hours=hours), outcome=outcome,
+                    values={"kxx": kxx}), "reasons": reasons}
     with psycopg.connect(url, autocommit=True) as conn:
         ingest.store_run(conn, station, ingest.parse_push(ingest_bytes(rec)))
 
@@ -54,9 +54,9 @@ def fleet(pg_cluster, fleet_template):
         for name, role in (("erik", "engineer"), ("olga", "operator")):
             p = _user(url, name, role)
             assert p.returncode == 0, p.stderr
-        _store(url, "line-1", 11, SERIAL, 1, "FAIL", ["kxx beyond its limit"])
-        _store(url, "line-2", 4, SERIAL, 5, "PASS", [])
-        _store(url, "line-2", 5, "SN-OTHER", 6, "PASS", [])
+        _store(url, "line-1", 11, SERIAL, 1, "FAIL", ["kxx beyond its limit"], kxx=7e-6)
+        _store(url, "line-2", 4, SERIAL, 5, "PASS", [], kxx=2e-6)
+        _store(url, "line-2", 5, "SN-OTHER", 30, "PASS", [], kxx=4e-6)
         with FleetProcess(url, free_port()) as server:
             server.database_url = url
             yield server
@@ -112,6 +112,26 @@ def test_login_and_the_merged_unit_page(fleet):
         assert c.get(f"/units/{SERIAL}").status_code == 303
 
 
+def test_trends_by_station_and_by_model(fleet):
+    with httpx.Client(base_url=fleet.url, timeout=30) as c:
+        assert _login(c, "erik", PASSWORDS["erik"]).status_code == 303
+        page = c.get("/trends", params={"param": "kxx", "by": "station", "bucket": "day"})
+        assert page.status_code == 200
+        rows = re.findall(r"<tr><td>(line-\d)</td><td class=\"num\">(\d+)</td>"
+                          r"<td class=\"num\">([^<]+)</td>", page.text)
+        # kxx in ppm: line-2's two runs (2 and 4 ppm) pooled, line-1's one run (7 ppm).
+        assert [(g, int(n), float(m)) for g, n, m in rows] == [("line-2", 2, 3.0),
+                                                                ("line-1", 1, 7.0)]
+        assert 'id="chart-groups"' in page.text and "3 runs in 2 groups" in page.text
+        model = c.get("/trends", params={"param": "kxx", "by": "model", "station": "line-1"})
+        assert re.findall(r"<tr><td>(IMU-A)</td><td class=\"num\">(\d+)</td>", model.text
+                          ) == [("IMU-A", "1")]
+        assert c.get("/trends", params={"by": "colour"}).status_code == 400
+        assert c.get("/trends", params={"date_from": "yesterday"}).status_code == 400
+        empty = c.get("/trends", params={"date_from": "2030-01-01"})
+        assert empty.status_code == 200 and "No run of the fleet" in empty.text
+
+
 def test_pages_need_an_engineer_and_not_a_token(fleet):
     with httpx.Client(base_url=fleet.url, timeout=30) as c:
         assert _login(c, "olga", PASSWORDS["olga"]).status_code == 303
@@ -134,6 +154,12 @@ def test_unit_page_in_a_browser(browser, fleet):
         assert page.locator("h1").inner_text() == f"Unit {SERIAL}"
         assert "calibrated at line-1, line-2" in page.inner_text("main")
         shot(page, "fleet-unit-two-stations")
+        page.click("nav a[href='/trends']")
+        page.select_option("#trend-by", "station")
+        page.click("main form button[type=submit]")
+        page.wait_for_selector("#groups-chart[data-drawn]")
+        assert page.locator("#trend-groups tbody tr").count() == 2
+        shot(page, "fleet-trends-by-station")
         assert page.console_errors == []
     finally:
         context.close()
