@@ -16,6 +16,7 @@ import subprocess
 import httpx
 import pytest
 
+from app.api.cursor import Cursor
 from app.api.schemas import RunPage, RunRecord, UnitHistory
 from station.store import open_database
 from station.store.tokens import create_token as station_token
@@ -171,6 +172,10 @@ def test_a_cursor_keeps_its_direction(api):
     desc = api.get("/runs", params={"limit": 1}).json()["next_cursor"]
     r = api.get("/runs", params={"cursor": desc, "since": "2000-01-01T00:00:00Z"})
     assert r.status_code == 400 and "repeat the filters" in r.json()["detail"]
+    # A cursor of the right shape around a time that is not one: refused, not a 500.
+    forged = Cursor("yesterday", 1, "desc").encode()
+    r = api.get("/runs", params={"cursor": forged})
+    assert r.status_code == 400 and "not a cursor" in r.json()["detail"]
 
 
 def test_tokens(api):

@@ -45,10 +45,10 @@ def test_migrations_apply_once_and_refuse_edited_or_newer_schemas(pg_cluster, tm
     url = pg_cluster.create_database("fleet_migrations")
     try:
         with psycopg.connect(url, autocommit=True) as conn:
-            assert migrate.apply(conn) == [1]
+            assert migrate.apply(conn) == [1, 2]
             assert migrate.apply(conn) == []
             st = migrate.status(conn)
-            assert (st.current, st.pending, st.edited) == (1, [], [])
+            assert (st.current, st.pending, st.edited) == (2, [], [])
             # Edited after release: refused, naming the file.
             edited = tmp_path / "edited"
             shutil.copytree(migrate.fleet_migrations_dir(), edited)

@@ -12,6 +12,7 @@ import base64
 import binascii
 import json
 from dataclasses import dataclass
+from datetime import datetime
 from typing import Literal
 
 from app.ids import INT64_MAX
@@ -48,6 +49,16 @@ class Cursor:
             or isinstance(run_id, bool)
             # SQLite's integers: a larger one would make the page's query overflow.
             or not 1 <= run_id <= INT64_MAX
+            or not _is_time(started_at)
         ):
             raise CursorError(f"cursor {text!r} is not a cursor returned by this API")
         return cls(started_at=started_at, run_id=run_id, direction=direction)
+
+
+def _is_time(text: str) -> bool:
+    """Whether `text` is an ISO-8601 time with a zone, as the stored start times are."""
+    try:
+        t = datetime.fromisoformat(text.replace("Z", "+00:00"))
+    except ValueError:
+        return False
+    return t.tzinfo is not None
