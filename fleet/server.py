@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import json
 import os
 from collections.abc import Callable, Iterator
 from datetime import UTC, datetime
@@ -212,10 +213,15 @@ def create_fleet_app(db: FleetDatabase, web: AppSettings | None = None) -> FastA
 
 
 def serve_fleet(db: FleetDatabase, host: str, port: int,
-                on_ready: Callable[[int], None] | None = None) -> None:
-    """Serve until SIGINT/SIGTERM; `on_ready(port)` once listening (`port=0` picks one)."""
-    config = uvicorn.Config(create_fleet_app(db), host=host, port=port, log_level="warning",
-                            access_log=False, lifespan="off")
+                on_ready: Callable[[int], None] | None = None, *,
+                behind_tls: bool = False, trusted_proxies: tuple[str, ...] = ()) -> None:
+    """Serve until SIGINT/SIGTERM; `on_ready(port)` once listening (`port=0` picks one).
+    `behind_tls`: Secure session cookies and HSTS, for a server behind a TLS proxy, whose
+    address goes in `trusted_proxies` (app/peer.py)."""
+    web = fleet_web_settings(cookie_secure=behind_tls, behind_tls=behind_tls,
+                             trusted_proxies=trusted_proxies)
+    config = uvicorn.Config(create_fleet_app(db, web), host=host, port=port,
+                            log_level="warning", access_log=False, lifespan="off")
     server = uvicorn.Server(config)
 
     async def main() -> None:
@@ -231,21 +237,29 @@ def serve_fleet(db: FleetDatabase, host: str, port: int,
 
 _URL_ENV = "SRT_FLEET_SERVE_DATABASE"
 _POOL_ENV = "SRT_FLEET_SERVE_POOL"
+_WEB_ENV = "SRT_FLEET_SERVE_WEB"
 
 
 def app_from_environment() -> FastAPI:
     """The app of one of `serve_fleet_processes`' worker processes: each its own pool."""
     from fleet.db import open_fleet
 
-    return create_fleet_app(open_fleet(os.environ[_URL_ENV],
-                                       max_size=int(os.environ.get(_POOL_ENV, "10")),
-                                       upgrade=False))
+    web = json.loads(os.environ.get(_WEB_ENV, "{}"))
+    behind_tls = bool(web.get("behind_tls", False))
+    return create_fleet_app(
+        open_fleet(os.environ[_URL_ENV], max_size=int(os.environ.get(_POOL_ENV, "10")),
+                   upgrade=False),
+        fleet_web_settings(cookie_secure=behind_tls, behind_tls=behind_tls,
+                           trusted_proxies=tuple(web.get("trusted_proxies", ()))))
 
 
 def serve_fleet_processes(url: str, host: str, port: int, processes: int,
-                          pool_size: int) -> None:
+                          pool_size: int, *, behind_tls: bool = False,
+                          trusted_proxies: tuple[str, ...] = ()) -> None:
     """Serve from `processes` worker processes on one port (uvicorn's supervisor), for a
     host with cores to spare: a request is Python work, one process uses one core."""
+    os.environ[_WEB_ENV] = json.dumps({"behind_tls": behind_tls,
+                                       "trusted_proxies": list(trusted_proxies)})
     os.environ[_URL_ENV] = url
     os.environ[_POOL_ENV] = str(pool_size)
     uvicorn.run("fleet.server:app_from_environment", factory=True, host=host, port=port,

@@ -141,6 +141,28 @@ def test_pages_need_an_engineer_and_not_a_token(fleet):
     assert r.status_code == 303
 
 
+def test_behind_tls_the_session_cookie_is_secure(fleet):
+    with FleetProcess(fleet.database_url, free_port(), "--behind-tls") as tls, \
+            httpx.Client(base_url=tls.url, timeout=30) as c:
+        # The login form's cookie is Secure too: a browser sends it back over TLS only,
+        # so over this plain loopback connection the test hands it back itself.
+        form = c.get("/login")
+        csrf = form.cookies.get("srt_login_csrf")
+        assert "Secure" in form.headers["set-cookie"]
+        r = c.post("/login", headers={"Cookie": f"srt_login_csrf={csrf}"},
+                   data={"username": "erik", "password": PASSWORDS["erik"],
+                         "csrf_token": csrf, "next": "/"})
+        assert r.status_code == 303
+        cookie = next(v for k, v in r.headers.multi_items()
+                      if k == "set-cookie" and v.startswith("srt_session="))
+        assert "Secure" in cookie and "HttpOnly" in cookie
+        assert r.headers["strict-transport-security"].startswith("max-age=")
+    p = subprocess.run([*CLI, "fleet", "serve", "--database", fleet.database_url,
+                        "--trusted-proxy", "not-an-address"], capture_output=True,
+                       text=True, timeout=60)
+    assert p.returncode == 2 and "--trusted-proxy" in p.stderr
+
+
 def test_unit_page_in_a_browser(browser, fleet):
     if not Path(CHROMIUM).exists():
         pytest.skip("Debian's chromium is not installed (make chromium)")

@@ -1,6 +1,6 @@
 """`srt-station fleet ...`: the fleet server on PostgreSQL and its tools.
 
-    fleet serve     --database URL [--host --port]     the server stations push to
+    fleet serve     --database URL [--host --port --behind-tls]  the server: pushes, API, pages
     fleet db        status|upgrade --database URL      the fleet schema (migrations/fleet)
     fleet token     create NAME --scope push|read | list | revoke ID|NAME
     fleet user      create NAME --role engineer|admin | list   logins to the fleet's pages
@@ -39,6 +39,11 @@ def register(p: argparse.ArgumentParser) -> None:
                    help="most database connections at once, per process (default 10)")
     s.add_argument("--processes", type=int, default=1,
                    help="server processes sharing the port, one core each (default 1)")
+    s.add_argument("--behind-tls", action="store_true",
+                   help="behind a TLS reverse proxy: Secure session cookies and HSTS")
+    s.add_argument("--trusted-proxy", action="append", default=[], metavar="ADDR",
+                   help="a proxy whose X-Forwarded-For is believed (the login limits "
+                        "count per client address); repeatable")
     s.set_defaults(func=_serve)
 
     d = cmds.add_parser("db", help="the fleet database schema: status or upgrade")
@@ -134,6 +139,13 @@ def _serve(args: argparse.Namespace) -> int:
         raise CommandError(f"--pool-size must be at least 1, got {args.pool_size}")
     if args.processes < 1:
         raise CommandError(f"--processes must be at least 1, got {args.processes}")
+    from app.peer import parse_networks
+
+    try:
+        parse_networks(args.trusted_proxy)
+    except ValueError as e:
+        raise CommandError(f"--trusted-proxy: {e}; give an address or network such as "
+                           "127.0.0.1 or 10.0.0.0/24") from e
     if args.processes > 1:
         from fleet.server import serve_fleet_processes
 
@@ -143,7 +155,8 @@ def _serve(args: argparse.Namespace) -> int:
         print(f"SRT fleet server at http://{args.host}:{args.port}/ ({args.processes} "
               f"processes; database {redact(database_url(args))})", flush=True)
         serve_fleet_processes(database_url(args), args.host, args.port, args.processes,
-                              args.pool_size)
+                              args.pool_size, behind_tls=args.behind_tls,
+                              trusted_proxies=tuple(args.trusted_proxy))
         return 0
     db = open_db(args, max_size=args.pool_size)
 
@@ -157,7 +170,8 @@ def _serve(args: argparse.Namespace) -> int:
         print("Stop with Ctrl-C.", flush=True)
 
     try:
-        serve_fleet(db, args.host, args.port, on_ready=ready)
+        serve_fleet(db, args.host, args.port, on_ready=ready, behind_tls=args.behind_tls,
+                    trusted_proxies=tuple(args.trusted_proxy))
     except OSError as e:
         raise CommandError(f"cannot serve on {args.host}:{args.port}: {e}") from e
     finally:
