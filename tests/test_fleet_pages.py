@@ -14,7 +14,7 @@ import httpx
 import pytest
 
 from tests.browser import CHROMIUM, chromium_browser, login, shot  # noqa: F401
-from tests.fleet_support import CLI, T0, FleetProcess, record
+from tests.fleet_support import CLI, T0, FleetProcess, record, record_bytes
 from tests.pgcluster import free_port
 from tests.users import PASSWORDS
 
@@ -32,13 +32,7 @@ def _store(url: str, station: str, run_id: int, serial: str, hours: int, outcome
     rec = {**record(run_id, serial, station, T0 + timedelta(hours=hours), outcome=outcome,
                     values={"kxx": kxx}), "reasons": reasons}
     with psycopg.connect(url, autocommit=True) as conn:
-        ingest.store_run(conn, station, ingest.parse_push(ingest_bytes(rec)))
-
-
-def ingest_bytes(rec: dict) -> bytes:
-    import json
-
-    return json.dumps(rec).encode()
+        ingest.store_run(conn, station, ingest.parse_push(record_bytes(rec)))
 
 
 def _user(url: str, name: str, role: str) -> subprocess.CompletedProcess:

@@ -10,7 +10,7 @@ Figures, each beside a baseline measured in the same run:
   target p95 < 50 ms. Baseline: the bare storage query of the same page.
 - a unit's merged history (GET /api/v1/units/{serial} and the storage query); < 20 ms.
 - the engineer's unit page (GET /units/{serial}, logged in) against its storage query;
-  < 20 ms.
+  < 20 ms; the fleet's trends page against its storage trend; < 300 ms.
 - a trend of one parameter across the whole fleet (all 1,000,000 runs) by station and
   week, by model and month; < 300 ms. Baseline: counting that parameter's index entries.
 - re-processing throughput: 1 and 2 `fleet worker` processes against one process
@@ -294,6 +294,27 @@ def bench_pages(url: str, fleet: FleetProcess) -> None:
                 client.get("/").raise_for_status()
                 home.append(_ms(t))
             print(_row("GET / (the fleet's home: its stations)", home))
+            print("the fleet's trends page (/trends, HTML with its chart); baseline the "
+                  "storage trend alone:")
+            worst = 0.0
+            for label, q in [("by station and week", {"by": "station", "bucket": "week"}),
+                             ("by model and month", {"by": "model", "bucket": "month"}),
+                             ("one station by model, day", {"by": "model", "bucket": "day",
+                                                            "station": "line-001"})]:
+                http_ms, sql_ms = [], []
+                for _ in range(5):
+                    t = time.perf_counter()
+                    page = client.get("/trends", params={"param": "kxx", **q})
+                    http_ms.append(_ms(t))
+                    assert page.status_code == 200, page.status_code
+                    t = time.perf_counter()
+                    with db.connection() as conn:
+                        storage.trend(conn, "kxx", **q)
+                    sql_ms.append(_ms(t))
+                worst = max(worst, _pct(http_ms, 95))
+                print(_row(f"GET /trends {label}", http_ms, sql_ms))
+            print(f"  worst trends page p95 {worst:.0f} ms (target < 300 ms: "
+                  f"{'met' if worst < 300 else 'MISSED'})")
     finally:
         with db.connection() as conn:
             conn.execute("DELETE FROM users WHERE username = 'bench-engineer'")
