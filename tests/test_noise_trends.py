@@ -52,11 +52,14 @@ def test_finished_runs_store_their_figures_and_trends_read_them(stored):
     with db.read() as conn:
         series = unit_series(conn, unit_id, "arw_x")
         latest = latest_per_unit(conn, "arw_x")
+        fast = latest_per_unit(conn, "arw_x", verdicts=False)  # for thousands of units
     assert [p.run_id for p in series] == ids
     assert [p.value for p in series] == [_arw_x(db, i) for i in ids]
     assert all(p.sigma is None and p.max_abs == ARW_LIMIT and p.verdict == "pass"
                for p in series)
     assert [p.run_id for p in latest] == [ids[-1]]
+    assert [(p.run_id, p.value, p.max_abs) for p in fast] == [
+        (p.run_id, p.value, p.max_abs) for p in latest]
     with page_client(path, db, "erik") as c:
         page = c.get("/trends", params={"param": "arw_x", "serial": "SN-NT"})
         assert page.status_code == 200 and "gyro angle random walk, x axis" in page.text

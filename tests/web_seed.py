@@ -44,6 +44,17 @@ def _errors(rng: random.Random) -> tuple[dict[str, float], dict[str, float]]:
     return errors, sigma
 
 
+def _noise(rng: random.Random) -> dict[str, Any]:
+    """Noise figures of a navigation-grade unit (migration 0008's row), a little apart."""
+    def xyz(mean: float) -> dict[str, float]:
+        return {a: mean * rng.uniform(0.8, 1.2) for a in "xyz"}
+
+    return {"arw_deg_rt_h": xyz(0.002), "vrw_mps_rt_h": xyz(0.0025),
+            "gyro_bias_instability_deg_h": xyz(0.25), "accel_bias_instability_ug": xyz(9.0),
+            "gyro_bias_instability_is_bound": True, "accel_bias_instability_is_bound": True,
+            "max_cluster_s": 1.0}
+
+
 def seed_bulk(db: Database, n_runs: int = 10_000, n_units: int = 2_500, seed: int = 7) -> None:
     """`n_runs` finished runs over `n_units` units, each with 17 sequence results, a few
     events and a solved coefficient set (no raw data), written in a few big transactions."""
@@ -94,6 +105,9 @@ def seed_bulk(db: Database, n_runs: int = 10_000, n_units: int = 2_500, seed: in
                 conn.executemany(
                     "INSERT INTO events (run_id, kind, message) VALUES (?, 'state', ?)",
                     [(run_id, m) for m in ("started", "sequences done", "solved")])
+                conn.execute(
+                    "INSERT INTO noise_figures (run_id, unit_id, figures) VALUES (?, ?, ?)",
+                    (run_id, unit_id, json.dumps(_noise(rng))))
                 conn.execute(
                     'INSERT INTO coefficient_sets (unit_id, run_id, kind, "values", errors,'
                     " sigma, verdicts, passed, created_at)"

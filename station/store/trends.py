@@ -17,6 +17,7 @@ import sqlite3
 from dataclasses import dataclass
 
 from station.config import ConfigError, profile_from_dict
+from station.verdict import NOISE_LIMITS
 
 
 @dataclass(frozen=True)
@@ -86,11 +87,25 @@ _NOISE_SELECT = """
 """
 
 
-def _noise_points(conn: sqlite3.Connection, name: str, where: str,
+def _noise_points(conn: sqlite3.Connection, name: str, where: str, verdicts: bool = True,
                   **params: object) -> list[TrendPoint]:
     """A noise figure's points: no sigma; the limit (one-sided) and verdict of the run's
-    `noise.<figure>` check row, when its profile had one."""
+    `noise.<figure>` check row, when its profile had one. `verdicts=False` (thousands of
+    units): the limit from the run's profile version instead, no verdict."""
     figure, axis, _, _ = NOISE_TRENDS[name]
+    if not verdicts:
+        limits = _noise_limits_by_version(conn, figure)
+        return [TrendPoint(
+            run_id=int(r["run_id"]), unit_id=int(r["unit_id"]), serial=r["serial"],
+            started_at=r["started_at"], outcome=r["outcome"],
+            value=None if r["value"] is None else float(r["value"]), sigma=None,
+            max_abs=limits.get(r["lv"]), max_sigma=None, verdict=None)
+            for r in conn.execute(
+                "SELECT nf.run_id, nf.unit_id, u.serial, r.started_at, r.outcome,"
+                " r.limits_version_id AS lv, json_extract(nf.figures, :path) AS value"
+                " FROM noise_figures nf JOIN runs r ON r.id = nf.run_id"
+                " JOIN units u ON u.id = nf.unit_id" + where
+                + " ORDER BY r.started_at, nf.run_id", {"path": f"$.{figure}.{axis}"})]
     rows = conn.execute(_NOISE_SELECT + where + " ORDER BY r.started_at, nf.run_id",
                         {"path": f"$.{figure}.{axis}", "check": f"noise.{figure}", **params})
     return [TrendPoint(
@@ -123,7 +138,7 @@ def latest_per_unit(conn: sqlite3.Connection, param: str, *,
     """
     if param in NOISE_TRENDS:  # the newest run with noise figures of each unit
         return _noise_points(conn, param, " WHERE nf.run_id IN (SELECT max(run_id) FROM "
-                             "noise_figures GROUP BY unit_id)")
+                             "noise_figures GROUP BY unit_id)", verdicts)
     where = (" WHERE cs.id IN (SELECT max(id) FROM coefficient_sets"
              "                 WHERE kind = 'solved' GROUP BY unit_id)")
     if verdicts:
@@ -163,3 +178,20 @@ def _limits_by_version(conn: sqlite3.Connection,
         lim = profile.limits.get(param)
         out[int(r["id"])] = (None, None) if lim is None else (lim.max_abs, lim.max_sigma)
     return out
+
+
+def _noise_limits_by_version(conn: sqlite3.Connection, figure: str) -> dict[int, float]:
+    """{limits version id: the [limits.noise] limit on `figure`} of the versions that set
+    one (what the judge applied, station.verdict.NOISE_LIMITS)."""
+    keys = [k for k, (f, *_) in NOISE_LIMITS.items() if f == figure]
+    out: dict[int, float] = {}
+    for r in conn.execute("SELECT id, body FROM limits_versions"):
+        try:
+            profile = profile_from_dict(json.loads(r["body"]), f"limits version {r['id']}")
+        except (ConfigError, ValueError):
+            continue
+        for k in keys:
+            if k in profile.noise_limits:
+                out[int(r["id"])] = profile.noise_limits[k]
+    return out
+

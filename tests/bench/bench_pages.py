@@ -55,6 +55,9 @@ def bench_pages(tmp: Path) -> None:
             store_users.audit(conn, "ada", "run.start", f"run:{i}")
     serial = db.query_one("SELECT u.serial FROM runs r JOIN units u ON u.id = r.unit_id"
                           " WHERE r.id = 5000")["serial"]
+    unit_runs = [r["id"] for r in db.query(
+        "SELECT r.id FROM runs r JOIN units u ON u.id = r.unit_id WHERE u.serial = ?",
+        (serial,))]
     app = create_app(AppSettings(db_path=tmp / "pages.db"), db=db)
     with TestClient(app) as c:
         c.get("/login")
@@ -68,6 +71,8 @@ def bench_pages(tmp: Path) -> None:
             "/runs/5000", f"/runs/{sim_run}", f"/runs/{sim_run}/sequences/s0/1/plot",
             "/runs/5000/certificate", f"/runs/{sim_run}/certificate",
             "/trends?param=kxx&serial=BK-00001", "/trends?param=lz",
+            "/trends?param=arw_x&serial=BK-00001", "/trends?param=arw_x",
+            f"/units/{serial}/repeatability?" + "&".join(f"run={r}" for r in unit_runs),
             "/admin/users", "/admin/profiles", "/admin/tokens", "/admin/audit",
             "/admin/outbox",
         ]
