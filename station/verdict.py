@@ -94,7 +94,8 @@ class ParameterVerdict:
 
 @dataclass(frozen=True)
 class CheckVerdict:
-    """One run-level check: a figure of the whole run against its limit (SI `unit`)."""
+    """One run-level check: a figure of the whole run against its limit, in `unit` (SI;
+    the noise figures in their customary deg/rt(h), m/s/rt(h), deg/h and ug)."""
 
     name: str  # "residual_rms", "verification.kxx", ...
     title: str  # for people: "fit residual RMS"
