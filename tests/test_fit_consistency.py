@@ -110,9 +110,11 @@ async def test_inconsistent_fit_waits_for_an_engineer_who_passes_it(
             assert fit["sigma_scale"] == pytest.approx(scale) and scale > 1.0
             set_id = db.query_one("SELECT id FROM coefficient_sets WHERE run_id = ? AND "
                                   "kind = 'solved'", (rid,))["id"]
+            assert "FAIL · needs an engineer's approval</td>" in page
             r = c.post(f"/runs/{rid}/coefficients/{set_id}/approve",
                        data={"csrf_token": csrf_of(c, f"/runs/{rid}")})
             assert r.status_code == 200 and "approved by erik" in r.text
+            assert "FAIL · approved by erik</td>" in r.text  # the row keeps its failure
 
         # The approval judged again: the row keeps its failure and names the approver.
         approved = runs_store.solved_verdicts(db, rid)
