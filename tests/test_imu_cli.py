@@ -24,9 +24,11 @@ def test_monitor_json_against_sim_imu(tmp_path: Path) -> None:
         first = sim.stdout.readline()
         assert "simulated stim300 IMU" in first and "tactical" in first
         assert port in sim.stdout.readline()
+        # The rate is that of the last second: 4 s leave what the simulator queued while
+        # the monitor was starting (seconds on a loaded machine) out of it.
         out = subprocess.run(
             [*STATION, "imu", "monitor", "--port", port, "--codec", "stim300", "--rate", "500",
-             "--seconds", "2", "--json"],
+             "--seconds", "4", "--json"],
             capture_output=True, text=True, timeout=30,
         )
     finally:
@@ -37,7 +39,7 @@ def test_monitor_json_against_sim_imu(tmp_path: Path) -> None:
     for key in ("packets", "crc_errors", "missing", "resyncs", "rate_hz", "reconnects"):
         assert key in stats
     # Joining a running device may cut one packet (garbage) but loses nothing after that.
-    assert stats["packets"] > 500 and stats["crc_errors"] == 0 and stats["missing"] == 0
+    assert stats["packets"] > 1000 and stats["crc_errors"] == 0 and stats["missing"] == 0
     assert 400 < stats["rate_hz"] < 600
     assert sim.returncode == 0
     assert "sent" in sim.stdout.read()
