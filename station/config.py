@@ -397,7 +397,7 @@ class StationConfig:
     station_name: str
     site: Site
     database: Path
-    imu: Any  # station.imu.settings.ImuSettings
+    imu: Any  # station.imu.settings.ImuSettings: the first slot's
     fixture: Any  # station.fixture.settings.FixtureSettings
     profile: Path
     mes_url: str | None
@@ -413,6 +413,8 @@ class StationConfig:
     fleet_token: str | None = None  # its push token (`srt-station fleet token create`)
     source: str = ""
     body: dict[str, Any] = field(default_factory=dict, compare=False)
+    #: The fixture's slots, one ImuSettings each (slot 1 first); `[imu]` alone is one slot.
+    slots: tuple[Any, ...] = ()
 
 
 def station_config_from_dict(data: Mapping[str, Any], source: str = "station config",
@@ -434,9 +436,8 @@ def station_config_from_dict(data: Mapping[str, Any], source: str = "station con
         if "gravity_mps2" in si.data else None,
     )
     si.finish()
-    imu_t = root.table("imu", required=True)
+    slots = _slots(root, source)
     fix_t = root.table("fixture", required=True)
-    imu = _imu_settings(dict(imu_t.data), source)
     fixture = _fixture_settings(dict(fix_t.data), source)
     mes = root.table("mes")
     mes_url = mes.opt_string("url")
@@ -476,7 +477,7 @@ def station_config_from_dict(data: Mapping[str, Any], source: str = "station con
     return StationConfig(
         station_name=name, site=site,
         database=db if db.is_absolute() else base / db,
-        imu=imu, fixture=fixture,
+        imu=slots[0], slots=slots, fixture=fixture,
         profile=profile if profile.is_absolute() else base / profile,
         mes_url=mes_url, web_host=host, web_port=port, web_trusted_proxies=tuple(proxies),
         web_behind_tls=behind_tls, web_secure_cookies=secure_cookies, fleet_url=fleet_url,
@@ -506,13 +507,41 @@ def ip_networks(entries: Iterable[str]) -> tuple[IPNetwork, ...]:
     return tuple(out)
 
 
-def _imu_settings(data: dict[str, Any], source: str) -> Any:
+def _slots(root: _Table, source: str) -> tuple[Any, ...]:
+    """The fixture's slots: `[[slots]]` tables (serial port, codec, rate each), or one
+    `[imu]` table meaning one slot (docs/formats.md, the station config)."""
+    if "slots" in root.data and "imu" in root.data:
+        raise ConfigError(f"{source}: Config has both [imu] and [[slots]]: a fixture with "
+                          "several units lists each slot as [[slots]]; remove [imu]")
+    if "slots" not in root.data:
+        imu_t = root.table("imu", required=True)
+        return (_imu_settings(dict(imu_t.data), source, "imu"),)
+    tables = root.get("slots")
+    if not isinstance(tables, list) or not all(isinstance(t, dict) for t in tables):
+        raise root.error("slots", "[[slots]] tables (one per slot, each with its port)",
+                         tables)
+    if not tables:
+        raise ConfigError(f"{source}: Config 'slots' lists no slot: give one [[slots]] "
+                          "table per slot of the fixture (port, codec, sample_rate_hz)")
+    slots = tuple(_imu_settings(dict(t), source, f"slots[{i}]")
+                  for i, t in enumerate(tables, start=1))
+    seen: dict[str, int] = {}
+    for i, s in enumerate(slots, start=1):
+        if s.port in seen:
+            raise ConfigError(f"{source}: Config 'slots[{i}].port': {s.port!r} is already "
+                              f"the port of slot {seen[s.port]}: each slot has its own "
+                              "serial line")
+        seen[s.port] = i
+    return slots
+
+
+def _imu_settings(data: dict[str, Any], source: str, where: str = "imu") -> Any:
     from station.imu.settings import ImuSettings  # written by the imu part
 
     try:
         return ImuSettings.from_dict(data)
     except (ValueError, TypeError) as e:
-        raise ConfigError(f"{source}: Config 'imu': {e}") from None
+        raise ConfigError(f"{source}: Config '{where}': {e}") from None
 
 
 def _fixture_settings(data: dict[str, Any], source: str) -> Any:

@@ -2,13 +2,19 @@
 
     srt-station calibrate --sim --serial SN [--grade G] [--seed N] [--speed X] [--db PATH]
                           [--profile FILE] [--json] [--resume]
+    srt-station calibrate --sim --slots 4 --serial A,B,C,D ...   # four units, one run
     srt-station calibrate --config station.toml --serial SN [--operator NAME] ...
+
+--serial takes one serial number per slot of the fixture, separated by commas (an empty
+entry is an empty slot); the slots are the config's `[[slots]]`, or `--slots N`
+simulated units. With more than one slot --json prints one object with a result per
+unit (`results`, by slot).
 
 With --sim the fixture and IMU are simulators speaking their real protocols on loopback
 and a pseudo-terminal; without it the station config names the real hardware.
 --resume continues the newest interrupted run in the database (its serial, profile and,
 on the simulator, its simulated unit) instead of starting a new one.
-Exit code 0 for PASS, 1 for FAIL, 3 for ABORTED.
+Exit code 0 for PASS, 1 for FAIL, 3 for ABORTED (of several units: the worst).
 """
 
 from __future__ import annotations
@@ -32,7 +38,11 @@ EXIT = {"PASS": 0, "FAIL": 1, "ABORTED": 3}  # by Outcome (a StrEnum: its values
 
 def register(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sim", action="store_true", help="use the simulated fixture and IMU")
-    p.add_argument("--serial", help="serial number of the unit (not needed with --resume)")
+    p.add_argument("--serial", help="serial number of the unit, or one per slot separated "
+                   "by commas (empty for an empty slot); not needed with --resume")
+    p.add_argument("--slots", type=int, default=None,
+                   help="simulated units on the fixture, each on its own pseudo-terminal "
+                   "(--sim only; default 1)")
     p.add_argument("--operator", default="cli", help="who runs it (default: cli)")
     p.add_argument("--grade", default="navigation",
                    help="simulated unit grade: navigation, tactical, mems, consumer")
@@ -89,8 +99,10 @@ async def _main(args: argparse.Namespace) -> int:
             grade, seed = truth.get("grade", grade), int(truth.get("seed", seed))
     elif not args.serial:
         raise CommandError("give --serial SN (or --resume)")
+    slots = _slots(args, cfg)
+    serials = _serials(args.serial, slots) if args.serial and resume_id is None else None
 
-    service = await _build(args, cfg, db, profile, grade, seed)
+    service = await _build(args, cfg, db, profile, grade, seed, slots)
     try:
         try:
             await service.start()
@@ -99,30 +111,61 @@ async def _main(args: argparse.Namespace) -> int:
         if resume_id is not None:
             run_id = await service.resume(resume_id, args.operator)
         else:
-            run_id = await service.start_run(args.serial, args.operator)
-        outcome = await _watch(service, run_id, quiet=args.json)
+            assert serials is not None
+            run_id = await service.start_fixture_run(serials, args.operator)
+        await _watch(service, run_id, quiet=args.json)
+        outcomes = await service.wait_all()
     finally:
         await service.stop()
     try:
-        verdicts = runs_store.solved_verdicts(db, outcome.run_id)  # as stored, not recomputed
+        # The verdicts as stored, not recomputed.
+        verdicts = [runs_store.solved_verdicts(db, o.run_id) for o in outcomes]
     finally:
         db.close()
-    return _report(args, outcome, service, db_path, verdicts)
+    if slots == 1:
+        return _report(args, outcomes[0], service, db_path, verdicts[0])
+    return _report_units(args, outcomes, service, db_path, verdicts)
+
+
+def _slots(args: argparse.Namespace, cfg: Any) -> int:
+    """The fixture's slots: the config's [[slots]], or --slots simulated units."""
+    if args.slots is not None:
+        if not args.sim:
+            raise CommandError("--slots is for the simulator (--sim); a real fixture's slots "
+                               "are the station config's [[slots]]")
+        if not 1 <= args.slots <= 64:
+            raise CommandError(f"--slots {args.slots}: give 1 to 64 simulated units")
+        return int(args.slots)
+    return len(cfg.slots) if cfg is not None and not args.sim else 1
+
+
+def _serials(text: str, slots: int) -> list[str | None]:
+    """`A,B,,D` -> one serial per slot (None for an empty one), checked against `slots`."""
+    serials = [s.strip() or None for s in text.split(",")]
+    if len(serials) != slots:
+        raise CommandError(
+            f"--serial gives {len(serials)} serial number{'s' if len(serials) != 1 else ''} "
+            f"for {slots} slot{'s' if slots != 1 else ''}: give one per slot, separated by "
+            "commas (leave an entry empty for an empty slot, e.g. A,,C,D)")
+    if not any(serials):
+        raise CommandError("--serial names no unit: give the serial number of at least one")
+    return serials
 
 
 async def _build(args: argparse.Namespace, cfg: Any, db: Any, profile: Any, grade: str,
-                 seed: int) -> StationService:
+                 seed: int, slots: int) -> StationService:
     if args.sim:
         from station.runner.sim import build_sim_station
 
         return await build_sim_station(db, profile, grade, seed, args.speed,
                                        sample_rate_hz=args.rate,
-                                       site=cfg.site if cfg else None)
+                                       site=cfg.site if cfg else None, slots=slots)
     from station.fixture.client import ModbusFixture
     from station.imu.reader import SerialImuReader
     from station.runner.service import StationService
 
-    return StationService(db, ModbusFixture(cfg.fixture), SerialImuReader(cfg.imu),
+    return StationService(db, ModbusFixture(cfg.fixture),
+                          [SerialImuReader(s) for s in cfg.slots],
                           station_name=cfg.station_name, site=cfg.site, profile=profile,
                           station_config=cfg.body)
 
@@ -132,12 +175,14 @@ async def _watch(service: StationService, run_id: int, quiet: bool) -> RunOutcom
 
     run = service.current
     assert run is not None
-    total = max(1, len(run.profile.sequences))
+    units = max(1, len(run.units))
+    total = max(1, len(run.profile.sequences)) * units
 
     async def draw() -> None:
         with Progress("calibrating", total, enabled=not quiet) as bar:
             while not run.done.is_set():
-                done = sum(1 for t in run.tiles.values() if t["state"] == "done")
+                done = sum(1 for u in run.units for t in u.live.tiles.values()
+                           if t["state"] == "done")
                 bar.update(done, run.step)
                 await asyncio.sleep(0.2)
             bar.update(total, run.outcome or "")
@@ -149,17 +194,56 @@ async def _watch(service: StationService, run_id: int, quiet: bool) -> RunOutcom
         await task
 
 
-def _report(args: argparse.Namespace, o: RunOutcome, service: StationService,
-            db_path: Path, verdicts: VerdictTable | None) -> int:
+def _unit_result(o: RunOutcome, verdicts: VerdictTable | None) -> dict[str, Any]:
     r = o.result or {}
-    out: dict[str, Any] = {
+    return {
         "run_id": o.run_id, "serial": o.serial, "outcome": o.outcome, "reasons": o.reasons,
         "errors": r.get("errors"), "sigma": r.get("sigma"),
         "gyro_bias_radps": r.get("gyro_bias_radps"), "coefficients": r.get("coefficients"),
         "residual_rms_mps2": r.get("residual_rms_mps2"), "duration_s": o.duration_s,
-        "db": str(db_path),
         "verdicts": None if verdicts is None else verdicts.as_dict(),
     }
+
+
+def _report_units(args: argparse.Namespace, outcomes: list[RunOutcome],
+                  service: StationService, db_path: Path,
+                  verdicts: list[VerdictTable | None]) -> int:
+    """Several units: one result per unit, by slot."""
+    run = service.current
+    assert run is not None
+    slot_of = {u.run_id: u.slot for u in run.units}
+    results = []
+    for o, v in zip(outcomes, verdicts, strict=True):
+        res = {"slot": slot_of.get(o.run_id), **_unit_result(o, v)}
+        if args.sim and service.sim is not None:
+            res["truth"] = service.sim.truths[int(res["slot"]) - 1]
+        if o.resumed:
+            res["resumed"], res["sequences_reused"] = True, o.sequences_reused
+        results.append(res)
+    out: dict[str, Any] = {"fixture_run_id": run.fixture_run_id, "slots": service.slots,
+                           "results": results, "db": str(db_path)}
+    if run.schedule is not None:
+        out["schedule"] = {"duration_s": run.schedule.duration_s,
+                           "naive_duration_s": run.schedule.naive_duration_s,
+                           "shared_windows": run.schedule.shared_windows}
+    if args.json:
+        print(json.dumps(out, allow_nan=False))
+    else:
+        print(f"fixture run {run.fixture_run_id}: {len(results)} units")
+        for res in results:
+            print(f"  slot {res['slot']}  run {res['run_id']}  unit {res['serial']}: "
+                  f"{res['outcome']}")
+            for reason in res["reasons"]:
+                print(f"    - {reason}")
+        print(f"database {db_path}")
+    sys.stdout.flush()
+    return max(EXIT[o.outcome] for o in outcomes)
+
+
+def _report(args: argparse.Namespace, o: RunOutcome, service: StationService,
+            db_path: Path, verdicts: VerdictTable | None) -> int:
+    out: dict[str, Any] = _unit_result(o, verdicts)
+    out["db"] = str(db_path)
     last = service.current
     if last is not None and last.schedule is not None:
         out["schedule"] = {"duration_s": last.schedule.duration_s,

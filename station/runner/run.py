@@ -1,29 +1,37 @@
-"""One calibration run of one unit: the state machine from "start" to PASS/FAIL.
+"""One fixture run: the state machine from "start" to PASS/FAIL of every unit on it.
 
-States (station.states.RunState): starting -> homing -> sequences -> processing
-[-> verification] -> finished, or -> aborted from anywhere. The modules of the runner:
+A fixture run carries the units of the fixture's slots (one on a one-slot station),
+turned by one motion program; each unit has its own run (station.runner.unit.UnitRun:
+its run row, raw data, tiles, coefficients, verdict, outbox and MES record) linked to the
+fixture run (migration 0007). States (station.states.RunState): starting -> homing ->
+sequences -> processing [-> verification] -> finished, or -> aborted from anywhere. The
+modules of the runner:
 
-- context.py  the run's frozen context (ids, profile, site, serial, sample rate), from
-              `prepare()` on: a new run's row, or the interrupted run to resume;
-- step.py     the sequences of a pass, each attempt (move, wait still, measure, check);
-- finish.py   process the stored raw data, store coefficients + verdict table + outcome
-              + outbox in one transaction (the judge is station.verdict);
+- context.py  a unit run's frozen context (ids, profile, site, serial, sample rate);
+- unit.py     one unit's part: its run row (new, or the interrupted run to resume), its
+              recorder, its live view and its ending;
+- step.py     the sequences of a pass, each attempt (move once, then per unit: wait
+              still, measure, check);
+- finish.py   process a unit's stored raw data, store coefficients + verdict table +
+              outcome + outbox in one transaction (the judge is station.verdict);
 - faults.py   what hardware trouble does (abort, repeat, fail);
 - capture.py  the IMU data path (ring of recent samples, captures, raw chunks);
 - storage.py  the writes, on the database's writer thread; live.py what watchers see.
 
-What is stored when (nothing is kept only in memory):
-- the run row at the start (profile, site, software version, config hash, sim truth);
+What is stored when (nothing is kept only in memory), per unit run:
+- the run row at the start (profile, site, software version, config hash, sim truth,
+  fixture run and slot), all units' rows and the fixture run in one transaction;
 - raw IMU samples in chunks of about one second as they arrive (station.runner.capture);
 - each sequence attempt's row when it starts, its measurements when it ends;
 - fixture commands, faults and state changes as events with the IMU sample index;
 - at the end, in one transaction: coefficient set and verdicts, outcome, outbox row.
 
-The emergency stop, a lost fixture link, a heartbeat fault, a lost IMU, a database that
-stays locked until the raw-data buffer is full, and the operator's abort end the run as
-ABORTED with who or what stopped it; the fixture is stopped. A crash leaves the run
-'running'; the station marks it 'interrupted' at the next start and `resume` continues
-with the first sequences without an ok attempt, after re-homing.
+The emergency stop, a lost fixture link, a heartbeat fault, a database that stays locked
+until the raw-data buffer is full, and the operator's abort end every unit's run as
+ABORTED with who or what stopped it; the fixture is stopped. A lost IMU aborts only its
+unit's run; the others go on. A crash leaves the runs 'running'; the station marks them
+'interrupted' at the next start and `resume` continues the fixture run, after re-homing,
+from the first sequence that some unit still lacks (each unit keeps its ok attempts).
 """
 
 from __future__ import annotations
@@ -32,24 +40,19 @@ import asyncio
 import contextlib
 import logging
 from collections.abc import Awaitable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, TypeVar
 
-from station import __version__
-from station.config import Profile, config_hash, profile_from_dict
+from station.config import Profile
 from station.fixture.interface import Fixture
-from station.imu.stream import ImuBlock, ImuStream
-from station.runner.capture import Recorder
-from station.runner.context import RunContext
+from station.imu.stream import ImuStream
 from station.runner.events import EventBus
 from station.runner.faults import RunAborted, RunFailed, SequenceFailed, guard
-from station.runner.finish import Finisher, RunOutcome
-from station.runner.live import LiveRun
-from station.runner.step import SequencePass, jsonable
-from station.runner.storage import RunStore
-from station.srt.compensation import CoefficientSet
+from station.runner.finish import RunOutcome
+from station.runner.step import SequencePass
+from station.runner.unit import RAW_BUFFER_S, UnitRun
 from station.srt.earth import Site
-from station.states import Outcome, Phase, RunState, RunStatus, TileState
+from station.states import Outcome, Phase, RunState, TileState
 from station.store import runs as runs_store
 from station.store.db import Database
 from station.verdict import judge
@@ -58,90 +61,118 @@ log = logging.getLogger(__name__)
 
 T = TypeVar("T")
 
-#: IMU data (s) that may wait in memory while another program locks the database (about
-#: 65 MB at 1 kHz): ten minutes of a real-time run, half a minute of a simulator at 20x.
-RAW_BUFFER_S = 600.0
-
-__all__ = ["CalibrationRun", "RunAborted", "RunOutcome", "RunRequest", "SequenceFailed"]
+__all__ = ["RAW_BUFFER_S", "CalibrationRun", "RunAborted", "RunOutcome", "RunRequest",
+           "SequenceFailed"]
 
 
 @dataclass(frozen=True)
 class RunRequest:
-    serial: str
+    """A new fixture run: `serials` by slot (slot 1 first; None for an empty slot)."""
+
+    serials: tuple[str | None, ...]
     operator: str
     station_name: str
     site: Site
     profile: Profile
     model: str | None = None
-    sim_truth: dict[str, Any] | None = None
+    sim_truths: tuple[dict[str, Any] | None, ...] | None = None  # by slot, simulators only
     station_config: dict[str, Any] | None = None  # body, for the config hash
 
 
 class CalibrationRun:
-    """Executes one run; `await run.execute()` returns the RunOutcome (never raises for
-    hardware trouble: that becomes an ABORTED or FAIL outcome)."""
+    """Executes one fixture run; `await run.execute()` returns the first unit's RunOutcome
+    (`run.finals` has every unit's). Never raises for hardware trouble: that becomes an
+    ABORTED or FAIL outcome."""
 
-    def __init__(self, db: Database, fixture: Fixture, imu: ImuStream, bus: EventBus, *,
+    def __init__(self, db: Database, fixture: Fixture, imus: list[ImuStream], bus: EventBus, *,
                  request: RunRequest | None = None, resume_run_id: int | None = None,
                  resumed_by: str | None = None, fixture_timeout_s: float = 120.0) -> None:
         if (request is None) == (resume_run_id is None):
             raise ValueError("give either a new run request or a run id to resume")
+        if request is not None:
+            if len(request.serials) != len(imus):
+                raise ValueError(f"{len(request.serials)} serial numbers for {len(imus)} "
+                                 "slots: give one per slot (empty for an empty slot)")
+            if not any(request.serials):
+                raise ValueError("no unit to calibrate: scan the serial number of at least "
+                                 "one unit")
         self.db = db
         self.fixture = fixture
-        self.imu = imu
+        self.imus = imus
+        self.bus = bus
         self.request = request
         self.resume_run_id = resume_run_id
         self.resumed_by = resumed_by
         self.fixture_timeout_s = fixture_timeout_s
-        self.store = RunStore(db, on_stall=self._database_stalled)
-        self.live = LiveRun(bus, self.store, self._sample_index)
-        self.ctx: RunContext | None = None
-        self.sequences_reused = 0
+        self.units: list[UnitRun] = []
+        self.fixture_run_id: int | None = None
         self.done = asyncio.Event()
         self.final: RunOutcome | None = None
         self._abort: tuple[str, str] | None = None
-        self._recorder: Recorder | None = None
-        self._duration_before = 0.0
-        self._session_first: int | None = None
-        self._finisher: Finisher | None = None
+        self._prepared = False
 
     # -- what the station, the panel and the CLI read ------------------------------------
 
     @property
+    def lead(self) -> UnitRun | None:
+        """The unit of the lowest occupied slot: the one-unit view of the fixture run."""
+        return self.units[0] if self.units else None
+
+    @property
+    def run_ids(self) -> list[int]:
+        return [u.run_id for u in self.units if u.run_id is not None]
+
+    @property
     def run_id(self) -> int | None:
-        return self.ctx.run_id if self.ctx is not None else self.resume_run_id
+        lead = self.lead
+        return lead.run_id if lead is not None else self.resume_run_id
 
     @property
     def serial(self) -> str:
-        if self.ctx is not None:
-            return self.ctx.serial
-        return self.request.serial if self.request is not None else ""
+        lead = self.lead
+        if lead is not None:
+            return lead.serial
+        return next((s for s in self.request.serials if s), "") if self.request else ""
 
     @property
     def profile(self) -> Profile:
-        if self.ctx is None:
+        lead = self.lead
+        if lead is None or lead.ctx is None:
             raise RuntimeError("the run is not prepared yet: call prepare()")
-        return self.ctx.profile
+        return lead.ctx.profile
+
+    @property
+    def finals(self) -> list[RunOutcome]:
+        return [u.final for u in self.units if u.final is not None]
 
     @property
     def state(self) -> RunState:
-        return self.live.state
+        return self._lead_live("state", RunState.STARTING)
 
     @property
     def step(self) -> str:
-        return self.live.step
+        return self._lead_live("step", "starting")
 
     @property
     def tiles(self) -> dict[str, dict[str, Any]]:
-        return self.live.tiles
+        return self._lead_live("tiles", {})
 
     @property
     def outcome(self) -> Outcome | None:
-        return self.live.outcome
+        return self._lead_live("outcome", None)
 
     @property
     def schedule(self) -> Any:
-        return self.live.schedule
+        return self._lead_live("schedule", None)
+
+    @property
+    def duration_s(self) -> float:
+        lead = self.lead
+        return lead.duration_s if lead is not None else 0.0
+
+    def _lead_live(self, name: str, default: Any) -> Any:
+        lead = self.lead
+        return getattr(lead.live, name) if lead is not None else default
 
     def request_abort(self, by: str, reason: str) -> None:
         """Ask the run to stop; it stops the fixture and ends ABORTED with this reason."""
@@ -149,155 +180,147 @@ class CalibrationRun:
             self._abort = (by, reason)
 
     def snapshot(self) -> dict[str, Any]:
-        stats = self.imu.stats.as_dict()
-        live = self.live
+        """The lead unit's view (the one-slot panel) and `units`, one entry per slot."""
+        lead = self.lead
+        if lead is None:
+            return {"run_id": self.run_id, "serial": self.serial, "state": RunState.STARTING,
+                    "step": "starting", "tiles": [], "time_left_s": 0.0,
+                    "fixture": {"inner": None, "outer": None}, "imu": {}, "outcome": None,
+                    "reasons": [], "instructions": [], "warnings": [], "duration_s": 0.0,
+                    "schedule": None, "fixture_run_id": None, "units": []}
+        live = lead.live
+        unit = lead.snapshot()
+        warnings: dict[str, str] = {}
+        for u in self.units:
+            warnings.update(u.live.warnings)
         return {
-            "run_id": self.run_id,
-            "serial": self.serial,
+            "run_id": lead.run_id,
+            "serial": lead.serial,
             "state": live.state,
             "step": live.step,
-            "tiles": list(live.tiles.values()),
+            "tiles": unit["tiles"],
             "time_left_s": max(0.0, live.time_left_s),
             "fixture": dict(live.fixture_angles),
-            "imu": {"rate_hz": stats.get("rate_hz"), "connected": stats.get("connected"),
-                    "missing": stats.get("missing"), "crc_errors": stats.get("crc_errors"),
-                    "last_error": stats.get("last_error")},
+            "imu": unit["imu"],
             "outcome": live.outcome,
             "reasons": list(live.reasons),
             "instructions": list(live.instructions),
-            "warnings": list(live.warnings.values()),
-            "duration_s": self.duration_s,
+            "warnings": list(warnings.values()),
+            "duration_s": lead.duration_s,
             "schedule": None if live.schedule is None else {
                 "duration_s": live.schedule.duration_s,
                 "naive_duration_s": live.schedule.naive_duration_s,
                 "shared_windows": live.schedule.shared_windows},
+            "fixture_run_id": self.fixture_run_id,
+            "units": [u.snapshot() for u in self.units],
         }
-
-    @property
-    def duration_s(self) -> float:
-        rec = self._recorder
-        if rec is None or self._session_first is None or self.ctx is None:
-            return self._duration_before
-        return self._duration_before + (max(0, rec.end_index - self._session_first)
-                                        / self.ctx.sample_rate_hz)
-
-    def _sample_index(self) -> int | None:
-        return self._recorder.end_index if self._recorder is not None else None
 
     # -- set-up -----------------------------------------------------------------------
 
     async def prepare(self) -> int:
-        """Create the run row (or load the run to resume); returns the run id. Idempotent."""
-        if self.ctx is None:
-            self.ctx = await (self._create() if self.request is not None
-                              else self._load_for_resume())
-            self.live.run_id = self.ctx.run_id
+        """Create the fixture run and its units' run rows (or load the interrupted runs to
+        resume); returns the lead unit's run id. Idempotent."""
+        if not self._prepared:
             if self.request is not None:
-                r = self.request
-                self.live.emit("state", f"run {self.ctx.run_id} started for {r.serial} by "
-                               f"{r.operator}", state=RunState.STARTING)
-        return self.ctx.run_id
+                await self._create(self.request)
+            else:
+                await self._load_for_resume()
+            self._prepared = True
+        run_id = self.run_id
+        assert run_id is not None
+        return run_id
 
-    async def _create(self) -> RunContext:
-        r = self.request
-        assert r is not None
+    async def _create(self, r: RunRequest) -> None:
         p = r.profile
-        rate = float(self.imu.sample_rate_hz)
-        # The unit's current coefficients (nominal for a new unit), recorded with the run:
-        # the raw data are stored uncompensated, so processing does not depend on them.
-        current = runs_store.current_coefficients(self.db, r.serial)
-        coefficients_in = (current["values"] if current is not None
-                           else jsonable(CoefficientSet.nominal().as_dict()))
-        new = runs_store.NewRun(
-            serial=r.serial, model=r.model or p.model, station_name=r.station_name,
-            site=r.site, operator=r.operator, profile_name=p.name,
-            profile_version=p.version, profile=p.as_dict(), profile_sha256=p.sha256(),
-            sample_rate_hz=rate, software_version=__version__,
-            config_hash=config_hash(p.body, r.station_config or {}),
-            sim_truth=r.sim_truth, coefficients_in=coefficients_in)
-        run_id = await self.store.write(lambda conn: runs_store.create_run(conn, new))
-        return RunContext(run_id, r.serial, r.operator, p, r.site, rate, resumed=False)
+        slots = [(i, s.strip()) for i, s in enumerate(r.serials, start=1) if s and s.strip()]
+        units = [UnitRun(i, self.db, self.imus[i - 1], self.bus) for i, _ in slots]
+        truths = r.sim_truths or (None,) * len(r.serials)
+        rows = [u.new_run(serial, r.operator, r.station_name, r.site, p, model=r.model,
+                          sim_truth=truths[i - 1], station_config=r.station_config)
+                for u, (i, serial) in zip(units, slots, strict=True)]
 
-    async def _load_for_resume(self) -> RunContext:
+        def write(conn: Any) -> tuple[int, list[int]]:
+            fid = runs_store.create_fixture_run(conn, r.station_name, r.site, len(r.serials))
+            ids = [runs_store.create_run(conn, _with_fixture_run(row, fid)) for row in rows]
+            return fid, ids
+
+        self.fixture_run_id, ids = await units[0].store.write(write)
+        for u, (_, serial), run_id in zip(units, slots, ids, strict=True):
+            u.created(run_id, serial, r.operator, p, r.site)
+        self.units = units
+
+    async def _load_for_resume(self) -> None:
         run_id = self.resume_run_id
         assert run_id is not None
         run = runs_store.get_run(self.db, run_id)
         if run is None:
             raise ValueError(f"no run {run_id} in {self.db.path}")
-        if run["status"] not in (RunStatus.INTERRUPTED, RunStatus.RUNNING):
+        siblings = runs_store.fixture_run_siblings(self.db, run_id) or [run]
+        todo = [s for s in siblings if s["status"] in ("interrupted", "running")]
+        if not any(s["id"] == run_id for s in todo):
             raise ValueError(f"run {run_id} is {run['status']}, not interrupted: "
                              "only an interrupted run can be resumed")
-        ctx = RunContext(run_id, run["serial"], run["operator"],
-                         profile_from_dict(run["profile"], f"run {run_id} profile"),
-                         Site.from_dict(run["site"]), float(self.imu.sample_rate_hz),
-                         resumed=True)
-        self._duration_before = float(run["duration_s"] or 0.0)
-        done = runs_store.completed_sequences(self.db, run_id)
-        self.sequences_reused = reused = len(done)
-
-        def mark(conn: Any) -> None:
-            runs_store.abandon_running_sequences(conn, run_id,
-                                                 "interrupted (station stopped or crashed)")
-            runs_store.mark_resumed(conn, run_id, reused)
-
-        await self.store.write(mark)
-        self.live.run_id = run_id
-        self.live.emit("state", f"run {run_id} resumed by {self.resumed_by or ctx.operator}: "
-                       f"{reused} completed sequences reused", state=RunState.STARTING,
-                       reused=sorted(done))
-        return ctx
+        units = []
+        for s in todo:
+            slot = int(s.get("slot") or 1)
+            if slot > len(self.imus):
+                raise ValueError(f"run {s['id']} was in slot {slot}, but this station has "
+                                 f"{len(self.imus)} slots: resume it on its own station")
+            u = UnitRun(slot, self.db, self.imus[slot - 1], self.bus)
+            await u.prepare_resume(s, self.resumed_by or "")
+            units.append(u)
+        self.fixture_run_id = run.get("fixture_run_id")
+        self.units = units
 
     # -- main -------------------------------------------------------------------------
 
     async def execute(self) -> RunOutcome:
-        outcome: RunOutcome
         try:
             await self.prepare()
-            ctx = self.ctx
-            assert ctx is not None
-            p = ctx.profile
-            self._finisher = Finisher(ctx, self.store, lambda: self.duration_s)
-            # Enough for a shared window and for data arriving in bursts of minutes when
-            # a simulator runs fast on a loaded machine (about 30 MB at 1 kHz).
-            keep = ctx.samples(2 * p.window_s + p.still_timeout_s + 240.0)
-            self._recorder = Recorder(self.store, ctx.run_id, self.imu,
-                                      chunk_samples=ctx.samples(1.0), keep_samples=keep,
-                                      buffer_samples=ctx.samples(RAW_BUFFER_S),
-                                      sample_rate_hz=ctx.sample_rate_hz,
-                                      on_block=self._imu_health)
-            await self._recorder.start()
-            self.fixture.on_link_event = lambda e: self.live.emit(  # retries: run events
-                "fixture", e.message, level="warning", link_event=e.kind, **e.data)
-            outcome = await self._run(ctx, self._recorder, self._finisher)
+            for u in self.units:
+                await u.start()
+            self.fixture.on_link_event = lambda e: SequencePass.emit(  # retries: run events
+                self._active(), "fixture", e.message, level="warning", link_event=e.kind,
+                **e.data)
+            await self._run()
         except RunAborted as e:
-            outcome = await self._finish_aborted(e.by, e.reason)
+            await self._abort_all(e.by, e.reason)
         except RunFailed as e:
             await self._safe_stop()
-            outcome = await self._fail(str(e))
+            for u in self._active():
+                await u.fail(str(e))
         except SequenceFailed as e:  # a fixture fault outside a sequence (homing, ...)
-            outcome = await self._finish_aborted("fixture", str(e))
+            await self._abort_all("fixture", str(e))
+        except AllUnitsEnded:
+            await self._safe_stop()
         except asyncio.CancelledError:
             if self._abort is not None:
                 task = asyncio.current_task()
                 if task is not None:
                     task.uncancel()  # the abort is handled here: let the clean-up await
-                outcome = await self._finish_aborted(*self._abort)
+                await self._abort_all(*self._abort)
             else:
-                # The station is shutting down: leave the run resumable.
+                # The station is shutting down: leave the runs resumable.
                 await self._safe_stop()
-                self._interrupt()
+                for u in self.units:
+                    u.interrupt()
                 raise
         except Exception as e:  # a bug or an unforeseen failure: never lose the run
-            log.exception("run %s failed", self.run_id)
-            outcome = await self._finish_aborted("station", f"station error: {e}")
+            log.exception("fixture run %s failed", self.fixture_run_id)
+            await self._abort_all("station", f"station error: {e}")
         finally:
             self.fixture.on_link_event = None
-            if self._recorder is not None:
-                with contextlib.suppress(Exception):
-                    await self._recorder.stop()
-        self.final = outcome
+            for u in self.units:
+                await u.stop_recording()
+        lead = self.lead
+        if lead is None or lead.final is None:
+            raise RuntimeError("the fixture run ended without an outcome for its units")
+        self.final = lead.final
         self.done.set()
-        return outcome
+        return lead.final
+
+    def _active(self) -> list[UnitRun]:
+        return [u for u in self.units if u.active]
 
     async def _guard(self, step: Awaitable[T]) -> T:
         """A fixture/IMU step, after checking for an abort request (station.runner.faults)."""
@@ -307,136 +330,117 @@ class CalibrationRun:
             raise RunAborted(*self._abort)
         return await guard(step)
 
-    async def _run(self, ctx: RunContext, rec: Recorder, finish: Finisher) -> RunOutcome:
-        p, live = ctx.profile, self.live
-        live.instruct(f"Mount unit {ctx.serial} on the fixture and close the door.")
-        live.set_state(RunState.STARTING, "waiting for IMU data")
-        await self._guard(rec.wait_first())
-        self._session_first = rec.end_index
-        live.instructions = []
-        live.set_state(RunState.HOMING, "enabling and homing the fixture")
+    async def _drop(self, u: UnitRun, e: BaseException) -> None:
+        """One unit leaves the fixture run: its IMU is lost (ABORTED) or one of its
+        sequences failed too often (FAIL); the others go on."""
+        if not u.active:
+            return
+        if isinstance(e, RunAborted):
+            await u.abort(e.by, e.reason)
+        else:
+            await u.fail(str(e))
+        if not self._active():
+            raise AllUnitsEnded()
+
+    def _set_state(self, state: RunState, step: str) -> None:
+        for u in self._active():
+            u.live.set_state(state, step)
+
+    async def _run(self) -> None:
+        units = self._active()
+        for u in units:
+            u.live.instruct(f"Mount unit {u.serial} in slot {u.slot} of the fixture and close "
+                            "the door.")
+        self._set_state(RunState.STARTING, "waiting for IMU data")
+        steps = SequencePass(self.profile, self.fixture, self._guard, self._drop,
+                             fixture_timeout_s=self.fixture_timeout_s)
+
+        async def first_data(u: UnitRun) -> None:
+            assert u.recorder is not None
+            await self._guard(u.recorder.wait_first())
+            u.session_started()
+            u.live.instructions = []
+
+        await steps.each(units, first_data)
+        self._set_state(RunState.HOMING, "enabling and homing the fixture")
         await self._guard(self.fixture.fault_reset())
         await self._guard(self.fixture.enable())
         await self._guard(self.fixture.home(timeout_s=self.fixture_timeout_s))
         # Which fixture calibrated the unit, for its certificate (station/certificate.py).
         st = await self._guard(self.fixture.status())
-        live.emit("fixture", f"fixture homed (device {st.device_id}, firmware "
-                  f"{st.firmware_version}, register map v{st.map_version})",
-                  device_id=st.device_id, firmware_version=st.firmware_version,
-                  map_version=st.map_version)
-
+        SequencePass.emit(self._active(), "fixture",
+                          f"fixture homed (device {st.device_id}, firmware "
+                          f"{st.firmware_version}, register map v{st.map_version})",
+                          device_id=st.device_id, firmware_version=st.firmware_version,
+                          map_version=st.map_version)
+        p = self.profile
         keys = p.sequence_keys()
-        done = runs_store.completed_sequences(self.db, ctx.run_id)
-        for i, (k, s) in enumerate(zip(keys, p.sequences, strict=True)):
-            live.tiles[k] = {"key": k, "id": s.id, "position": i,
-                             "state": TileState.DONE if k in done else TileState.PENDING,
-                             "attempt": done[k]["attempt"] if k in done else 0,
-                             "reused": k in done}
-        todo = [(k, s) for k, s in zip(keys, p.sequences, strict=True) if k not in done]
-        steps = SequencePass(ctx, self.fixture, rec, self.store, live, self._guard,
-                             lambda: self.duration_s, fixture_timeout_s=self.fixture_timeout_s)
-        if todo:
-            await steps.run(Phase.CALIBRATION, todo)
-        live.set_state(RunState.PROCESSING, "solving for the calibration coefficients")
-        result = await finish.solve()
-        finish.keep(result)
-        table = judge(p, result)
-        if not result.consistent:
-            live.emit("fault", "the residual chi-square test flags an inconsistent fit "
-                      f"(chi2 {result.chi2:.1f} on {result.dof} dof)", level="warning")
-        if p.verification and table.passed:
-            live.set_state(RunState.VERIFICATION, "verification pass with the new coefficients")
+        todo: dict[UnitRun, set[str]] = {}
+        for u in self._active():
+            assert u.ctx is not None
+            done = runs_store.completed_sequences(self.db, u.ctx.run_id)
+            for i, (k, s) in enumerate(zip(keys, p.sequences, strict=True)):
+                u.live.tiles[k] = {"key": k, "id": s.id, "position": i,
+                                   "state": TileState.DONE if k in done else TileState.PENDING,
+                                   "attempt": done[k]["attempt"] if k in done else 0,
+                                   "reused": k in done}
+            todo[u] = {k for k in keys if k not in done}
+        await steps.run(Phase.CALIBRATION, self._active(), todo)
+        self._set_state(RunState.PROCESSING, "solving for the calibration coefficients")
+        solved = {}
+        for u in self._active():
+            assert u.finisher is not None
+            try:
+                result = await u.finisher.solve()
+            except RunFailed as e:
+                await u.fail(str(e))
+                continue
+            u.finisher.keep(result)
+            solved[u] = (result, judge(p, result))
+            if not result.consistent:
+                u.live.emit("fault", "the residual chi-square test flags an inconsistent fit "
+                            f"(chi2 {result.chi2:.1f} on {result.dof} dof)", level="warning")
+        verify = [u for u, (_, table) in solved.items() if p.verification and table.passed]
+        if verify:
+            for u in verify:
+                u.live.set_state(RunState.VERIFICATION,
+                                 "verification pass with the new coefficients")
             await self._guard(self.fixture.home(timeout_s=self.fixture_timeout_s))
-            await steps.run(Phase.VERIFICATION, list(zip(keys, p.sequences, strict=True)))
-            ver = await finish.solve(Phase.VERIFICATION, result.coefficients)
-            left = {n: float(ver.errors[n]) - float(result.errors[n]) for n in result.errors}
-            table = judge(p, result, verification_left=left)
-            await finish.store_verification(ver, left, table)
-        outcome = await finish.store_result(result, table)
-        return self._end(outcome, table.reasons, table)
-
-    def _imu_health(self, block: ImuBlock) -> None:
-        """An event for every break in the IMU data (stored, with its sample index)."""
-        if block.missing_before or block.crc_errors_before or block.reconnected_before:
-            what = []
-            if block.missing_before:
-                what.append(f"{block.missing_before} samples missing")
-            if block.crc_errors_before:
-                what.append(f"{block.crc_errors_before} packets with CRC errors")
-            if block.reconnected_before:
-                what.append("link re-opened")
-            self.live.emit("imu", f"IMU data broken before sample {block.first_index}: "
-                           + ", ".join(what), level="warning", first_index=block.first_index,
-                           missing=block.missing_before, crc_errors=block.crc_errors_before,
-                           reconnected=block.reconnected_before)
-
-    def _database_stalled(self, waited_s: float, over: bool) -> None:
-        """A warning event while another process keeps the database locked."""
-        rec = self._recorder
-        buffered = self.store.buffered_samples
-        if over:
-            self.live.warn("storage", None)
-            self.live.emit("storage", f"database {self.db.path} accepts writes again (they "
-                           f"had waited {waited_s:.0f} s); the buffered IMU data are stored",
-                           waited_s=waited_s)
-            return
-        room = f" of {rec.buffer_samples}" if rec is not None else ""
-        message = (f"database {self.db.path} is locked by another program: writes have waited "
-                   f"{waited_s:.0f} s; {buffered}{room} IMU samples are kept in memory "
-                   "meanwhile (the run goes on)")
-        self.live.warn("storage", message)
-        self.live.emit("storage", message, level="warning", waited_s=waited_s,
-                       buffered_samples=buffered)
+            await steps.run(Phase.VERIFICATION, verify, {u: set(keys) for u in verify})
+        for u, (result, table) in solved.items():
+            if not u.active:
+                continue
+            assert u.finisher is not None
+            if u in verify:
+                try:
+                    ver = await u.finisher.solve(Phase.VERIFICATION, result.coefficients)
+                except RunFailed as e:
+                    await u.fail(str(e))
+                    continue
+                left = {n: float(ver.errors[n]) - float(result.errors[n])
+                        for n in result.errors}
+                table = judge(p, result, verification_left=left)
+                await u.finisher.store_verification(ver, left, table)
+            outcome = await u.finisher.store_result(result, table)
+            u.end(outcome, table.reasons, table)
 
     # -- endings ----------------------------------------------------------------------
-
-    def _end(self, outcome: Outcome, reasons: list[str], verdicts: Any = None) -> RunOutcome:
-        live = self.live
-        live.outcome = outcome
-        live.reasons = reasons
-        live.state = RunState.FINISHED if outcome != Outcome.ABORTED else RunState.ABORTED
-        live.emit("outcome", f"{outcome}" + (f": {'; '.join(reasons)}" if reasons else ""),
-                  level="info" if outcome == Outcome.PASS else "error", outcome=outcome,
-                  reasons=reasons)
-        if outcome == Outcome.ABORTED:
-            live.instructions = [f"Check the fixture and the IMU: {'; '.join(reasons)}",
-                                 "Then start the run again."]
-        run_id = self.run_id
-        assert run_id is not None
-        result = self._finisher.result if self._finisher is not None else None
-        resumed = self.ctx.resumed if self.ctx is not None else self.request is None
-        return RunOutcome(run_id, self.serial, outcome, reasons, result, self.duration_s,
-                          resumed, self.sequences_reused, verdicts)
 
     async def _safe_stop(self) -> None:
         with contextlib.suppress(Exception):
             await asyncio.wait_for(self.fixture.stop(), 5.0)
 
-    def _interrupt(self) -> None:
-        if self.ctx is None:
-            return
-        run_id, duration = self.ctx.run_id, self.duration_s
-
-        def write(conn: Any) -> None:
-            runs_store.update_duration(conn, run_id, duration)
-            runs_store.set_run_status(conn, run_id, RunStatus.INTERRUPTED)
-
-        with contextlib.suppress(Exception):
-            self.store.write_later(write)
-
-    async def _finish_aborted(self, by: str, reason: str) -> RunOutcome:
-        self.live.step = f"aborting: {reason}"
+    async def _abort_all(self, by: str, reason: str) -> None:
         await self._safe_stop()
-        if self._finisher is None:
+        if not self.units:
             raise RunAborted(by, reason)
-        try:
-            await self._finisher.store_abort(by, reason)
-        except Exception:  # the database itself is the trouble: the run stays resumable
-            log.exception("could not store the abort of run %s", self.run_id)
-        self.live.emit("fault", f"run aborted by {by}: {reason}", level="error", by=by)
-        return self._end(Outcome.ABORTED, [reason])
+        for u in self._active():
+            await u.abort(by, reason)
 
-    async def _fail(self, reason: str) -> RunOutcome:
-        assert self._finisher is not None
-        await self._finisher.store_failure(reason)
-        return self._end(Outcome.FAIL, [reason])
+
+class AllUnitsEnded(Exception):
+    """Every unit of the fixture run has ended on its own: the motion stops."""
+
+
+def _with_fixture_run(row: runs_store.NewRun, fixture_run_id: int) -> runs_store.NewRun:
+    return replace(row, fixture_run_id=fixture_run_id)

@@ -1,5 +1,10 @@
 """`StationService`: the station as the web app and the CLI see it. One run at a time.
 
+A run is a fixture run: the units in the fixture's slots (one IMU stream per slot; a
+one-slot station is given one), turned by one motion program, each with its own run
+(station.runner.run). `start_run(serial)` puts a unit in slot 1; `start_fixture_run`
+takes one serial per slot (None for an empty slot).
+
     service = StationService(db, fixture, imu, station_name="bench-1", site=site,
                              profile=load_profile())
     await service.start()                       # connects fixture and IMU, finds
@@ -31,7 +36,12 @@ SQLite (station.store.writer).
      "instructions": [str],                       # what the operator must do now
      "warnings": [str],                           # conditions going on (locked database)
      "schedule": {"duration_s", "naive_duration_s", "shared_windows"} | None,
-     "interrupted_runs": [run ids]}
+     "interrupted_runs": [run ids],
+     "slots": int,                                # the fixture's slots
+     "fixture_run_id": int | None,
+     "units": [{"slot", "run_id", "serial", "state", "tiles", "imu", "outcome",
+                "reasons", "duration_s"}]}         # one per occupied slot
+The top-level run fields are those of the unit in the lowest occupied slot.
 """
 
 from __future__ import annotations
@@ -39,7 +49,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
-from collections.abc import AsyncIterator, Awaitable, Callable
+from collections.abc import AsyncIterator, Awaitable, Callable, Sequence
 from typing import Any
 
 from station.config import Profile
@@ -61,20 +71,29 @@ class StationBusy(Exception):
 
 class StationService:
     def __init__(
-        self, db: Database, fixture: Fixture, imu: ImuStream, *, station_name: str,
-        site: Site, profile: Profile, station_config: dict[str, Any] | None = None,
-        sim_truth: dict[str, Any] | None = None, model: str | None = None,
+        self, db: Database, fixture: Fixture, imu: ImuStream | Sequence[ImuStream], *,
+        station_name: str, site: Site, profile: Profile,
+        station_config: dict[str, Any] | None = None,
+        sim_truth: dict[str, Any] | Sequence[dict[str, Any]] | None = None,
+        model: str | None = None,
         fixture_timeout_s: float = 120.0,
         on_stop: Callable[[], Awaitable[None]] | None = None,
     ) -> None:
         self.db = db
         self.fixture = fixture
-        self.imu = imu
+        #: One IMU stream per slot of the fixture (slot 1 first).
+        self.imus: list[ImuStream] = list(imu) if isinstance(imu, list | tuple) else [imu]
+        if not self.imus:
+            raise ValueError("a station needs at least one slot (one IMU stream)")
+        self.imu = self.imus[0]
         self.station_name = station_name
         self.site = site
         self.profile = profile
         self.station_config = station_config
-        self.sim_truth = sim_truth
+        #: The simulated units' truths by slot (simulators only).
+        self.sim_truths: tuple[dict[str, Any] | None, ...] | None = (
+            None if sim_truth is None else (sim_truth,) if isinstance(sim_truth, dict)
+            else tuple(sim_truth))
         self.model = model
         self.fixture_timeout_s = fixture_timeout_s
         self.bus = EventBus()
@@ -94,7 +113,8 @@ class StationService:
         for rid in found:
             self.bus.publish(Event("state", f"run {rid} was interrupted (station stopped or "
                                    "crashed): it can be resumed", rid, "warning"))
-        await self.imu.start()
+        for imu in self.imus:
+            await imu.start()
         await self.fixture.connect()
         self._started = True
 
@@ -110,8 +130,9 @@ class StationService:
             await asyncio.wait_for(self.fixture.stop(), 5.0)
         with contextlib.suppress(Exception):
             await asyncio.wait_for(self.fixture.close(), 5.0)
-        with contextlib.suppress(Exception):
-            await asyncio.wait_for(self.imu.stop(), 5.0)
+        for imu in self.imus:
+            with contextlib.suppress(Exception):
+                await asyncio.wait_for(imu.stop(), 5.0)
         self.bus.close()
         if self._on_stop is not None:
             try:
@@ -159,41 +180,73 @@ class StationService:
         self.bus.publish(Event("state", "the station is ready for the next unit", run_id,
                                data={"state": RunState.IDLE}))
 
+    @property
+    def slots(self) -> int:
+        return len(self.imus)
+
     async def start_run(self, serial: str, operator: str, profile: Profile | None = None) -> int:
-        """Start calibrating unit `serial`; returns the new run id at once."""
+        """Start calibrating unit `serial` in slot 1; returns the new run id at once."""
         serial = serial.strip()
         if not serial:
             raise ValueError("serial number is empty: scan or type the unit's serial number")
-        req = RunRequest(serial=serial, operator=operator, station_name=self.station_name,
+        return await self.start_fixture_run([serial] + [None] * (self.slots - 1), operator,
+                                            profile)
+
+    async def start_fixture_run(self, serials: Sequence[str | None], operator: str,
+                                profile: Profile | None = None) -> int:
+        """Start one fixture run with the unit `serials[i]` in slot i + 1 (None or "" for
+        an empty slot); returns the run id of the lowest occupied slot at once."""
+        cleaned = tuple((s or "").strip() or None for s in serials)
+        if len(cleaned) != self.slots:
+            raise ValueError(f"{len(cleaned)} serial numbers for the fixture's {self.slots} "
+                             "slots: give one per slot (empty for an empty slot)")
+        if not any(cleaned):
+            raise ValueError("no serial number: scan or type the serial number of the unit "
+                             "in each occupied slot")
+        dup = {s for s in cleaned if s and cleaned.count(s) > 1}
+        if dup:
+            raise ValueError(f"serial number {sorted(dup)[0]} is scanned for two slots: each "
+                             "unit sits in one slot")
+        req = RunRequest(serials=cleaned, operator=operator, station_name=self.station_name,
                          site=self.site, profile=profile or self.profile, model=self.model,
-                         sim_truth=self.sim_truth, station_config=self.station_config)
-        run = CalibrationRun(self.db, self.fixture, self.imu, self.bus, request=req,
+                         sim_truths=self.sim_truths, station_config=self.station_config)
+        run = CalibrationRun(self.db, self.fixture, self.imus, self.bus, request=req,
                              fixture_timeout_s=self.fixture_timeout_s)
         return await self._launch(run)
 
     async def resume(self, run_id: int, by: str) -> int:
         """Resume an interrupted run: re-home, then the sequences not yet complete."""
-        run = CalibrationRun(self.db, self.fixture, self.imu, self.bus, resume_run_id=run_id,
+        run = CalibrationRun(self.db, self.fixture, self.imus, self.bus, resume_run_id=run_id,
                              resumed_by=by, fixture_timeout_s=self.fixture_timeout_s)
         return await self._launch(run)
 
     async def abort(self, run_id: int, by: str, reason: str) -> None:
         """Abort the current run: both axes stopped, run ABORTED by `by` with `reason`."""
         run = self.current
-        if run is None or run.run_id != run_id or not self.busy:
+        if run is None or run_id not in run.run_ids or not self.busy:
             raise ValueError(f"run {run_id} is not in progress on this station")
         run.request_abort(by, reason or "aborted by the operator")
         assert self._task is not None
         self._task.cancel()
 
     async def wait(self, run_id: int | None = None) -> RunOutcome:
-        """The outcome of the current (or given) run once it has ended."""
+        """The outcome of the current (or given) run once its fixture run has ended."""
         run = self.current
-        if run is None or (run_id is not None and run.run_id != run_id):
+        if run is None or (run_id is not None and run_id not in run.run_ids):
             raise ValueError(f"run {run_id} is not the station's current run")
         await run.done.wait()
         assert run.final is not None
-        return run.final
+        if run_id is None:
+            return run.final
+        return next(o for o in run.finals if o.run_id == run_id)
+
+    async def wait_all(self) -> list[RunOutcome]:
+        """Every unit's outcome of the current fixture run (by slot), once it has ended."""
+        run = self.current
+        if run is None:
+            raise ValueError("no run has been started on this station")
+        await run.done.wait()
+        return run.finals
 
     def interrupted_runs(self) -> list[dict[str, Any]]:
         """Interrupted runs (newest first): id, serial, operator, started_at, ..."""
@@ -203,7 +256,8 @@ class StationService:
 
     def snapshot(self) -> dict[str, Any]:
         base: dict[str, Any] = {"station": self.station_name, "busy": self.busy,
-                                "interrupted_runs": [r["id"] for r in self.interrupted_runs()]}
+                                "interrupted_runs": [r["id"] for r in self.interrupted_runs()],
+                                "slots": self.slots}
         run = self.current
         if run is None:
             stats = self.imu.stats.as_dict()
@@ -215,7 +269,7 @@ class StationService:
                                  ("rate_hz", "connected", "missing", "crc_errors",
                                   "last_error")},
                          "outcome": None, "reasons": [], "instructions": [], "warnings": [],
-                         "schedule": None})
+                         "schedule": None, "fixture_run_id": None, "units": []})
             return base
         base.update(run.snapshot())
         return base

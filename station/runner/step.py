@@ -1,12 +1,16 @@
 """The sequences of one pass: schedule, then each attempt (move, wait still, measure, check).
 
-Per attempt (tile states): pending -> moving -> settling -> averaging -> rotating ->
-settling -> averaging -> done, or repeated / failed. An attempt whose data fail a check
-(gap in the IMU counter or CRC errors, bad IMU status, motion in a window, a fixture
-fault that a reset clears) is repeated up to the profile's `max_attempts`, then the run
-FAILs with the reason. The motion (fixture moves and waits) and the unit's data path
-(`Capture`, `measure_capture`) are kept apart so that one motion program could later
-serve several units.
+The pass turns the units of every slot of the fixture run with one motion program: the
+fixture's moves and turns are made once, and every wait on the data (the unit at rest,
+the turn seen in its data, a window complete) is made per unit on its own IMU clock, all
+units at once. Per attempt (tile states): pending -> moving -> settling -> averaging ->
+rotating -> settling -> averaging -> done, or repeated / failed. A unit whose attempt's
+data fail a check (gap in the IMU counter or CRC errors, bad IMU status, motion in a
+window) has the sequence repeated, up to the profile's `max_attempts`, then its run
+FAILs with the reason; units whose attempt was good keep it and wait. A fixture fault
+that a reset clears fails the attempt of every unit in it. A unit whose IMU is lost is
+dropped (its run ABORTED) and the others go on; an e-stop, a fixture fault that is not
+cleared and the operator's abort stop all (raised to the fixture run).
 """
 
 from __future__ import annotations
@@ -14,201 +18,306 @@ from __future__ import annotations
 import asyncio
 import contextlib
 from collections.abc import Awaitable, Callable
-from typing import Any
+from typing import TYPE_CHECKING, Any, TypeVar
 
 import numpy as np
 
+from station.config import Profile
 from station.fixture.interface import Fixture, FixtureStatus
-from station.runner.capture import Capture, Recorder
+from station.runner.capture import Capture
 from station.runner.checks import stillness
 from station.runner.context import RunContext
-from station.runner.faults import RunFailed, SequenceFailed
-from station.runner.live import LiveRun
+from station.runner.faults import RunAborted, RunFailed, SequenceFailed
 from station.runner.schedule import PlannedSequence, Timing, move_time, plan
-from station.runner.storage import RunStore
 from station.srt.pipeline import SequenceData, measure_sequence
 from station.srt.sequences import Sequence, fixture_moves
 from station.states import Phase, RunState, SequenceStatus, TileState
 from station.store import runs as runs_store
 
+if TYPE_CHECKING:
+    from station.runner.unit import UnitRun
+
+T = TypeVar("T")
 Guard = Callable[[Awaitable[Any]], Awaitable[Any]]
 #: What one attempt hands to the next when they share a window: the capture, the end
 #: window's sample indices and its times.
 Shared = tuple[Capture, tuple[int, int], tuple[float, float]]
+#: A unit's end: (unit, the RunAborted or the failure reason) -> stored and shown.
+DropFn = Callable[["UnitRun", BaseException], Awaitable[None]]
 
 
 class SequencePass:
-    def __init__(self, ctx: RunContext, fixture: Fixture, recorder: Recorder, store: RunStore,
-                 live: LiveRun, guard: Guard, duration_s: Callable[[], float], *,
+    def __init__(self, profile: Profile, fixture: Fixture, guard: Guard, drop: DropFn, *,
                  fixture_timeout_s: float) -> None:
-        self.ctx = ctx
+        self.profile = profile
         self.fixture = fixture
-        self.rec = recorder
-        self.store = store
-        self.live = live
         self.guard = guard
-        self.duration_s = duration_s
+        self.drop = drop
         self.fixture_timeout_s = fixture_timeout_s
 
-    def _progress(self, step: str) -> None:
-        self.live.progress(step, self.duration_s())
+    # -- what every unit sees -----------------------------------------------------------
+
+    @staticmethod
+    def _progress(units: list[UnitRun], step: str) -> None:
+        for u in units:
+            u.live.progress(step, u.duration_s)
+
+    @staticmethod
+    def emit(units: list[UnitRun], kind: str, message: str, **data: Any) -> None:
+        for u in units:
+            u.live.emit(kind, message, **data)
+
+    async def each(self, units: list[UnitRun],
+                   fn: Callable[[UnitRun], Awaitable[T]]) -> dict[UnitRun, T | SequenceFailed]:
+        """`fn(u)` for every unit at once: a unit's value, or the SequenceFailed of its
+        attempt. A unit whose IMU is lost is dropped (its run ends ABORTED) and left out;
+        anything else that stops a run (e-stop, operator's abort) stops all."""
+        async def one(u: UnitRun) -> Any:
+            try:
+                return await fn(u)
+            except SequenceFailed as e:
+                return e
+            except RunAborted as e:
+                if e.by != "imu":
+                    raise
+                await self.drop(u, e)
+                return _DROPPED
+
+        values = await _all([one(u) for u in units])
+        return {u: v for u, v in zip(units, values, strict=True) if v is not _DROPPED}
 
     # -- the pass -----------------------------------------------------------------------
 
-    async def run(self, phase: Phase, todo: list[tuple[str, Sequence]]) -> None:
-        """Schedule `todo` ((key, sequence) in profile order) and run every attempt."""
-        p = self.ctx.profile
-        seqs = [s for _, s in todo]
+    async def run(self, phase: Phase, units: list[UnitRun], todo: dict[UnitRun, set[str]]
+                  ) -> None:
+        """Schedule the sequences some unit lacks (`todo`: unit -> keys) once, and run
+        each for the units that lack it."""
+        p = self.profile
+        keys = p.sequence_keys()
+        wanted = set().union(*todo.values()) if todo else set()
+        chosen = [(k, s) for k, s in zip(keys, p.sequences, strict=True) if k in wanted]
+        if not chosen:
+            return
         st = await self.guard(self.fixture.status())
         home = (st.inner.act_pos_deg, st.outer.act_pos_deg)
-        sched = plan(seqs, Timing.from_profile(p), optimise=p.optimise_schedule, home=home)
-        live = self.live
-        if phase == Phase.CALIBRATION:
-            live.schedule = sched
-            live.emit("state", "schedule: " + sched.describe(), state=live.state,
-                      duration_s=sched.duration_s, naive_duration_s=sched.naive_duration_s)
-            live.set_state(RunState.SEQUENCES, f"{len(seqs)} sequences to run ({phase})")
-        else:
-            live.set_state(RunState.VERIFICATION, f"{len(seqs)} sequences to run ({phase})")
-        # PlannedSequence keys are s<i> of `todo`; map them to the run's keys.
-        real_key = {f"s{i}": k for i, (k, _) in enumerate(todo)}
-        live.time_left_s = sched.duration_s
-        prev: Shared | None = None
+        sched = plan([s for _, s in chosen], Timing.from_profile(p),
+                     optimise=p.optimise_schedule, home=home)
+        for u in units:
+            live = u.live
+            if phase == Phase.CALIBRATION:
+                live.schedule = sched
+                live.emit("state", "schedule: " + sched.describe(), state=live.state,
+                          duration_s=sched.duration_s, naive_duration_s=sched.naive_duration_s)
+                live.set_state(RunState.SEQUENCES, f"{len(todo[u])} sequences to run ({phase})")
+            else:
+                live.set_state(RunState.VERIFICATION,
+                               f"{len(todo[u])} sequences to run ({phase})")
+            live.time_left_s = sched.duration_s
+        # PlannedSequence keys are s<i> of `chosen`; map them to the run's keys.
+        real_key = {f"s{i}": k for i, (k, _) in enumerate(chosen)}
+        prev: dict[UnitRun, Shared] = {}
         for item in sched.items:
             key = real_key[item.key]
-            prev = await self._sequence(phase, key, item, prev)
-            live.time_left_s = max(0.0, live.time_left_s - item.duration_s)
+            need = [u for u in units if u.active and key in todo[u]]
+            prev = await self._sequence(phase, key, item, need, prev) if need else {}
+            for u in units:
+                u.live.time_left_s = max(0.0, u.live.time_left_s - item.duration_s)
 
     async def _sequence(self, phase: Phase, key: str, item: PlannedSequence,
-                        prev: Shared | None) -> Shared | None:
-        """One sequence, repeated until an attempt succeeds or the attempts run out."""
-        p = self.ctx.profile
+                        units: list[UnitRun], prev: dict[UnitRun, Shared]
+                        ) -> dict[UnitRun, Shared]:
+        """One sequence for `units`, repeated for the units whose attempt failed until
+        each has a good one or has run out of attempts (its run FAILs)."""
+        p = self.profile
         tile = phase == Phase.CALIBRATION
-        attempts = runs_store.attempts_so_far(self.store.db, self.ctx.run_id, phase, key)
-        last_reason = ""
-        while True:
-            attempt = attempts + 1
-            if attempt > p.max_attempts:
+        attempts = {u: runs_store.attempts_so_far(u.db, u.run_id, phase, key) for u in units}
+        last_reason: dict[UnitRun, str] = {}
+        good: dict[UnitRun, Shared] = {}
+        need, rounds = list(units), 0
+        while need:
+            for u in [u for u in need if attempts[u] + 1 > p.max_attempts]:
+                need.remove(u)
                 if tile:
-                    self.live.tile(key, TileState.FAILED, attempt=attempts, reason=last_reason)
-                raise RunFailed(f"sequence {item.sequence.id} ({key}) failed {p.max_attempts} "
-                                f"times; last: {last_reason}")
-            share = prev if (item.shares_start_window and prev is not None) else None
-            try:
-                return await self.attempt(phase, key, item, attempt, share)
-            except SequenceFailed as e:
-                last_reason = str(e)
-                attempts = attempt
-                prev = None
-                self.live.emit("fault", f"sequence {item.sequence.id} ({key}) attempt "
-                               f"{attempt} failed: {e}; repeating", level="warning")
-                if tile:
-                    self.live.tile(key, TileState.REPEATED, attempt=attempt, reason=str(e))
-                await self.recover_fixture()
+                    u.live.tile(key, TileState.FAILED, attempt=attempts[u],
+                                reason=last_reason.get(u, ""))
+                await self.drop(u, RunFailed(
+                    f"sequence {item.sequence.id} ({key}) failed {p.max_attempts} times; "
+                    f"last: {last_reason.get(u, '')}"))
+            if not need:
+                break
+            # The start window is shared only on a first attempt that follows a sequence
+            # every unit passed at once: after a repeat the fixture went elsewhere.
+            share = (prev if rounds == 0 and item.shares_start_window
+                     and all(u in prev for u in need) else None)
+            results = await self.attempt(phase, key, item,
+                                         {u: attempts[u] + 1 for u in need}, share)
+            rounds += 1
+            retry = []
+            for u in need:
+                if u not in results:  # dropped (IMU lost)
+                    continue
+                attempts[u] += 1
+                r = results[u]
+                if isinstance(r, SequenceFailed):
+                    last_reason[u] = str(r)
+                    retry.append(u)
+                    u.live.emit("fault", f"sequence {item.sequence.id} ({key}) attempt "
+                                f"{attempts[u]} failed: {r}; repeating", level="warning")
+                    if tile:
+                        u.live.tile(key, TileState.REPEATED, attempt=attempts[u],
+                                    reason=str(r))
+                else:
+                    good[u] = r
+            need = [u for u in retry if u.active]
+            if need:
+                await self.recover_fixture(need)
+        return good if rounds == 1 else {}
 
-    async def recover_fixture(self) -> None:
-        """After a fixture fault: stop, reset, enable again (an e-stop aborts instead)."""
+    async def recover_fixture(self, units: list[UnitRun]) -> None:
+        """After a failed attempt: stop, reset, enable again (an e-stop aborts instead)."""
         await self.guard(self.fixture.stop())
         await self.guard(self.fixture.fault_reset())
         await self.guard(self.fixture.enable())
-        self.live.emit("fixture", "fixture fault reset and drives enabled")
+        self.emit(units, "fixture", "fixture fault reset and drives enabled")
 
     # -- one attempt --------------------------------------------------------------------
 
-    async def attempt(self, phase: Phase, key: str, item: PlannedSequence, attempt: int,
-                      share: Shared | None) -> Shared:
-        """Move, wait still, average, rotate, settle, average, check; store the result."""
-        ctx, p, rec = self.ctx, self.ctx.profile, self.rec
-        seq = item.sequence
-        n_win = ctx.samples(p.window_s)
-        spec = {**seq.as_dict(), "rate_dps": p.rate_dps, "shared_start_window": share is not None}
-        rid = await self.store.write(lambda conn: runs_store.start_sequence(
-            conn, ctx.run_id, phase=phase, seq_key=key, seq_id=seq.id,
-            position=item.position, attempt=attempt, spec=spec))
+    async def attempt(self, phase: Phase, key: str, item: PlannedSequence,
+                      attempts: dict[UnitRun, int], share: dict[UnitRun, Shared] | None
+                      ) -> dict[UnitRun, Shared | SequenceFailed]:
+        """Move, wait still, average, rotate, settle, average, check, for every unit of
+        `attempts` (unit -> its attempt number); store each unit's result."""
+        p, seq = self.profile, item.sequence
         tile = phase == Phase.CALIBRATION
-        live = self.live
-        capture: Capture | None = None
+        units = list(attempts)
+        spec = {**seq.as_dict(), "rate_dps": p.rate_dps, "shared_start_window": share is not None}
+        rows: dict[UnitRun, int] = {}
+        for u in units:
+            ctx = _ctx(u)
+            rows[u] = await u.store.write(lambda conn, ctx=ctx, a=attempts[u]:
+                                          runs_store.start_sequence(
+                conn, ctx.run_id, phase=phase, seq_key=key, seq_id=seq.id,
+                position=item.position, attempt=a, spec=spec))
+        captures: dict[UnitRun, Capture] = {}
+        starts: dict[UnitRun, tuple[int, int]] = {}
+        out: dict[UnitRun, Shared | SequenceFailed] = {}
+
+        def set_tile(state: TileState, **extra: Any) -> None:
+            if tile:
+                for u in units:
+                    if u.active and u not in out:
+                        u.live.tile(key, state, **extra)
+
+        def going() -> list[UnitRun]:
+            return [u for u in units if u.active and u not in out]
+
+        def keep(results: dict[UnitRun, Any]) -> None:
+            for u in list(units):
+                if u not in results:
+                    continue
+                if isinstance(results[u], SequenceFailed):
+                    out[u] = results[u]
+
         try:
             if share is not None:
-                _, (w0, w1), _ = share
-                capture = rec.begin(phase, key, attempt, w0)
-                self._progress(f"sequence {seq.id}: start window shared with the previous one")
+                for u in units:
+                    _, (w0, w1), _ = share[u]
+                    captures[u] = _rec(u).begin(phase, key, attempts[u], w0)
+                    starts[u] = (w0, w1)
+                self._progress(units, f"sequence {seq.id}: start window shared with the "
+                               "previous one")
             else:
                 if tile:
-                    live.tile(key, TileState.MOVING, attempt=attempt)
-                self._progress(f"sequence {seq.id}: moving to inner {seq.inner_deg:g}, "
+                    for u in units:
+                        u.live.tile(key, TileState.MOVING, attempt=attempts[u])
+                self._progress(units, f"sequence {seq.id}: moving to inner {seq.inner_deg:g}, "
                                f"outer {seq.outer_deg:g} deg")
-                st = await self.guard(self.fixture.status())
-                tgt_i = _nearest(st.inner.act_pos_deg, seq.inner_deg)
-                tgt_o = _nearest(st.outer.act_pos_deg, seq.outer_deg)
-                await self._move_to(tgt_i, tgt_o, (st.inner.act_pos_deg, st.outer.act_pos_deg))
-                if tile:
-                    live.tile(key, TileState.SETTLING)
-                w0 = await self._wait_still("before the start window")
-                capture = rec.begin(phase, key, attempt, w0)
-                if tile:
-                    live.tile(key, TileState.AVERAGING)
-                self._progress(f"sequence {seq.id}: averaging the start window")
-                w1 = w0 + n_win
-                await self.guard(rec.wait_for_index(w1))
-            if tile:
-                live.tile(key, TileState.ROTATING, attempt=attempt)
-            self._progress(f"sequence {seq.id}: rotating {seq.describe()}")
-            await self._rotate(seq)
-            if tile:
-                live.tile(key, TileState.SETTLING)
-            e0 = await self._wait_still("after the rotations")
-            if tile:
-                live.tile(key, TileState.AVERAGING)
-            self._progress(f"sequence {seq.id}: averaging the end window")
-            e1 = e0 + n_win
-            await self.guard(rec.wait_for_index(e1))
-            rec.end(capture, e1)
-            measurement, quality, windows = measure_capture(ctx, capture, seq, (w0, w1),
-                                                            (e0, e1))
-        except SequenceFailed as e:
-            if capture is not None:
-                rec.discard(capture)
-            reason = str(e)
-            await self.store.write(lambda conn: runs_store.end_sequence(
-                conn, rid, status=SequenceStatus.FAILED, failure_reason=reason))
-            raise
+                keep(await self._move_to(units, seq.inner_deg, seq.outer_deg))
+                set_tile(TileState.SETTLING)
+
+                async def start_window(u: UnitRun) -> tuple[int, int]:
+                    w0 = await self._wait_still(u, "before the start window")
+                    captures[u] = _rec(u).begin(phase, key, attempts[u], w0)
+                    if tile:
+                        u.live.tile(key, TileState.AVERAGING)
+                    await self.guard(_rec(u).wait_for_index(w0 + _ctx(u).samples(p.window_s)))
+                    return w0, w0 + _ctx(u).samples(p.window_s)
+
+                self._progress(units, f"sequence {seq.id}: averaging the start window")
+                got = await self.each(going(), start_window)
+                keep(got)
+                starts.update({u: v for u, v in got.items() if not isinstance(v, BaseException)})
+            if going():
+                set_tile(TileState.ROTATING)
+                self._progress(going(), f"sequence {seq.id}: rotating {seq.describe()}")
+                keep(await self._rotate(going(), seq))
+            if going():
+                set_tile(TileState.SETTLING)
+
+                async def end_window(u: UnitRun) -> Shared:
+                    e0 = await self._wait_still(u, "after the rotations")
+                    if tile:
+                        u.live.tile(key, TileState.AVERAGING)
+                    e1 = e0 + _ctx(u).samples(p.window_s)
+                    await self.guard(_rec(u).wait_for_index(e1))
+                    c = captures[u]
+                    _rec(u).end(c, e1)
+                    m, quality, windows = measure_capture(_ctx(u), c, seq, starts[u], (e0, e1))
+                    duration = u.duration_s
+
+                    def ok(conn: Any) -> None:
+                        runs_store.end_sequence(conn, rows[u], status=SequenceStatus.OK,
+                                                windows=windows, measurements=m,
+                                                quality=quality)
+                        runs_store.update_duration(conn, _ctx(u).run_id, duration)
+
+                    await u.store.write(ok)
+                    if tile:
+                        u.live.tile(key, TileState.DONE, attempt=attempts[u])
+                    u.live.emit("sequence", f"sequence {seq.id} ({key}) done, attempt "
+                                f"{attempts[u]}", key=key, attempt=attempts[u], phase=phase)
+                    return c, (e0, e1), (windows[2], windows[3])
+
+                self._progress(going(), f"sequence {seq.id}: averaging the end window")
+                out.update(await self.each(going(), end_window))
+        except SequenceFailed as e:  # a fixture fault: the attempt failed for every unit
+            for u in going():
+                out[u] = e
         except BaseException as e:
-            if capture is not None:
-                rec.discard(capture)
-            # Queued, not awaited: the task may be cancelled (abort, station stop).
             stopped = f"stopped: {e}"
-            with contextlib.suppress(Exception):
-                self.store.write_later(lambda conn: runs_store.end_sequence(
-                    conn, rid, status=SequenceStatus.FAILED, failure_reason=stopped))
+            for u in units:
+                if u in captures:
+                    _rec(u).discard(captures[u])
+                # Queued, not awaited: the task may be cancelled (abort, station stop).
+                with contextlib.suppress(Exception):
+                    u.store.write_later(lambda conn, rid=rows[u]: runs_store.end_sequence(
+                        conn, rid, status=SequenceStatus.FAILED, failure_reason=stopped))
             raise
-        duration = self.duration_s()
-
-        def ok(conn: Any) -> None:
-            runs_store.end_sequence(conn, rid, status=SequenceStatus.OK, windows=windows,
-                                    measurements=measurement, quality=quality)
-            runs_store.update_duration(conn, ctx.run_id, duration)
-
-        await self.store.write(ok)
-        if tile:
-            live.tile(key, TileState.DONE, attempt=attempt)
-        live.emit("sequence", f"sequence {seq.id} ({key}) done, attempt {attempt}",
-                  key=key, attempt=attempt, phase=phase)
-        return capture, (e0, e1), (windows[2], windows[3])
+        for u in units:
+            r = out.get(u)
+            if (not u.active or isinstance(r, SequenceFailed)) and u in captures:
+                _rec(u).discard(captures[u])
+            if u.active and isinstance(r, SequenceFailed):
+                reason = str(r)
+                await u.store.write(lambda conn, rid=rows[u], reason=reason:
+                                    runs_store.end_sequence(
+                    conn, rid, status=SequenceStatus.FAILED, failure_reason=reason))
+        return {u: r for u, r in out.items() if u.active}
 
     # -- motion -------------------------------------------------------------------------
 
-    async def _rotate(self, seq: Sequence) -> None:
-        """The sequence's rotations, then until the IMU data show the whole turn."""
-        p = self.ctx.profile
+    async def _rotate(self, units: list[UnitRun], seq: Sequence
+                      ) -> dict[UnitRun, SequenceFailed | None]:
+        """The sequence's rotations, then until each unit's IMU data show the whole turn."""
+        p = self.profile
         # Rotations follow one another as soon as the fixture reports each done; the
         # IMU data must then show the whole turn before the end window is looked for
         # (the data arrive later than the fixture's status, on another link).
-        i_first = self.rec.end_index
+        first = {u: _rec(u).end_index for u in units}
         total_deg = total_s = 0.0
         for m in fixture_moves(seq):
-            self.live.emit("fixture", f"rotate {m.axis} by {m.delta_deg:+g} deg at "
-                           f"{p.rate_dps:g} deg/s", axis=m.axis, delta_deg=m.delta_deg)
+            self.emit(units, "fixture", f"rotate {m.axis} by {m.delta_deg:+g} deg at "
+                      f"{p.rate_dps:g} deg/s", axis=m.axis, delta_deg=m.delta_deg)
             await self.guard(self.fixture.move_relative(m.axis, m.delta_deg, p.rate_dps,
                                                         p.acc_dps2))
             mt = move_time(m.delta_deg, p.rate_dps, p.acc_dps2)
@@ -216,12 +325,13 @@ class SequencePass:
             total_s += mt
             st = await self.guard(self.fixture.wait_in_position(
                 m.axis, self.fixture_timeout_s + 3 * mt))
-            self._fixture_status(st)
-        await self._wait_motion_seen(i_first, total_deg, total_s)
+            _fixture_status(units, st)
+        return await self.each(units, lambda u: self._wait_motion_seen(
+            u, first[u], total_deg, total_s))
 
-    async def _wait_still(self, what: str) -> int:
+    async def _wait_still(self, u: UnitRun, what: str) -> int:
         """Settle, then wait for a still block of data; returns the first index after it."""
-        ctx, p, rec = self.ctx, self.ctx.profile, self.rec
+        ctx, p, rec = _ctx(u), self.profile, _rec(u)
         i = rec.end_index + ctx.samples(p.settle_s)
         await self.guard(rec.wait_for_index(i))
         still_n = ctx.samples(p.still_window_s)
@@ -238,12 +348,17 @@ class SequencePass:
                                      f"{p.still_timeout_s:g} s ({s.describe()})")
             i += still_n
 
-    async def _move_to(self, inner: float, outer: float, frm: tuple[float, float]) -> None:
-        p = self.ctx.profile
-        f = self.fixture
-        i_cmd = self.rec.end_index
-        self.live.emit("fixture", f"move to inner {inner:g}, outer {outer:g} deg",
-                       inner_deg=inner, outer_deg=outer)
+    async def _move_to(self, units: list[UnitRun], inner_deg: float, outer_deg: float
+                       ) -> dict[UnitRun, SequenceFailed | None]:
+        """Both axes to the nearest equivalent of the angles; then until each unit's data
+        show the turn (a unit whose data do not fails its attempt)."""
+        p, f = self.profile, self.fixture
+        st = await self.guard(f.status())
+        frm = (st.inner.act_pos_deg, st.outer.act_pos_deg)
+        inner, outer = _nearest(frm[0], inner_deg), _nearest(frm[1], outer_deg)
+        first = {u: _rec(u).end_index for u in units}
+        self.emit(units, "fixture", f"move to inner {inner:g}, outer {outer:g} deg",
+                  inner_deg=inner, outer_deg=outer)
         await self.guard(f.move_absolute("inner", inner, p.travel_rate_dps, p.travel_acc_dps2))
         await self.guard(f.move_absolute("outer", outer, p.travel_rate_dps, p.travel_acc_dps2))
         # The axes turn about perpendicular axes at once: the IMU turns at least by the
@@ -251,22 +366,23 @@ class SequencePass:
         angle = max(abs(inner - frm[0]), abs(outer - frm[1]))
         t = max(move_time(inner - frm[0], p.travel_rate_dps, p.travel_acc_dps2),
                 move_time(outer - frm[1], p.travel_rate_dps, p.travel_acc_dps2))
-        st, _ = await _both(self.guard(f.wait_in_position("both", self.fixture_timeout_s)),
-                            self._wait_motion_seen(i_cmd, angle, t))
-        self._fixture_status(st)
+        st = await self.guard(f.wait_in_position("both", self.fixture_timeout_s))
+        _fixture_status(units, st)
+        return await self.each(units, lambda u: self._wait_motion_seen(u, first[u], angle, t))
 
-    async def _wait_motion_seen(self, i_from: int, angle_deg: float, move_s: float) -> None:
-        """Wait until the IMU data from sample `i_from` show the fixture's turn by (about)
-        `angle_deg`: the fixture's "in position" and the IMU samples travel on different
-        links with different delays, and windows must come after the motion *in the
-        data*, on the IMU clock."""
+    async def _wait_motion_seen(self, u: UnitRun, i_from: int, angle_deg: float,
+                                move_s: float) -> None:
+        """Wait until the unit's IMU data from sample `i_from` show the fixture's turn by
+        (about) `angle_deg`: the fixture's "in position" and the IMU samples travel on
+        different links with different delays, and windows must come after the motion
+        *in the data*, on the IMU clock."""
         if angle_deg < 1.0:
             return
-        ctx, rec = self.ctx, self.rec
+        ctx, rec = _ctx(u), _rec(u)
         need = angle_deg * 0.95 - 0.5
         seen = 0.0
         i = i_from
-        limit = i_from + ctx.samples(3.0 * move_s + ctx.profile.still_timeout_s + 120.0)
+        limit = i_from + ctx.samples(3.0 * move_s + self.profile.still_timeout_s + 120.0)
         step = ctx.samples(0.05)
         while seen < need:
             if i >= limit:
@@ -281,8 +397,23 @@ class SequencePass:
             seen += float(np.degrees(np.linalg.norm(g, axis=1).sum()))
             i = j
 
-    def _fixture_status(self, st: FixtureStatus) -> None:
-        self.live.fixture_angles = {"inner": st.inner.act_pos_deg, "outer": st.outer.act_pos_deg}
+
+_DROPPED = object()
+
+
+def _ctx(u: UnitRun) -> RunContext:
+    assert u.ctx is not None
+    return u.ctx
+
+
+def _rec(u: UnitRun) -> Any:
+    assert u.recorder is not None
+    return u.recorder
+
+
+def _fixture_status(units: list[UnitRun], st: FixtureStatus) -> None:
+    for u in units:
+        u.live.fixture_angles = {"inner": st.inner.act_pos_deg, "outer": st.outer.act_pos_deg}
 
 
 def measure_capture(ctx: RunContext, c: Capture, seq: Sequence, w: tuple[int, int],
@@ -326,15 +457,15 @@ def measure_capture(ctx: RunContext, c: Capture, seq: Sequence, w: tuple[int, in
     return md, quality, windows
 
 
-async def _both(a: Awaitable[Any], b: Awaitable[Any]) -> list[Any]:
-    """Await two coroutines concurrently; if one fails, cancel the other and raise."""
-    ta, tb = asyncio.ensure_future(a), asyncio.ensure_future(b)
+async def _all(coros: list[Awaitable[Any]]) -> list[Any]:
+    """Await coroutines concurrently; if one fails, cancel the others and raise."""
+    tasks = [asyncio.ensure_future(c) for c in coros]
     try:
-        return await asyncio.gather(ta, tb)
+        return await asyncio.gather(*tasks)
     except BaseException:
-        for t in (ta, tb):
+        for t in tasks:
             t.cancel()
-        for t in (ta, tb):
+        for t in tasks:
             with contextlib.suppress(BaseException):
                 await t
         raise

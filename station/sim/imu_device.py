@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import math
 import os
 import random
 import socket
@@ -227,6 +228,10 @@ class SimulatedImu:
     """
 
     tick_s = 0.002
+    #: Samples are computed in batches at most this often (wall s) and sent every tick:
+    #: the physics costs per call more than per sample, so a fast simulation (several
+    #: units at speed 20) computes hundreds of samples per call instead of tens.
+    produce_every_s = 0.02
 
     def __init__(
         self,
@@ -344,13 +349,15 @@ class SimulatedImu:
         try:
             assert self.clock is not None
             produced = 0
+            last = -math.inf
             while not self._stop.is_set():
                 now = time.monotonic()
                 self._link_faults(now)
                 due = int(self.clock.now() * self.rate)
-                if due > produced:
+                if due > produced and now - last >= self.produce_every_s:
                     self._produce(due - produced, produced)
                     produced = due
+                    last = now
                 self._flush(now)
                 time.sleep(self.tick_s)
         except BaseException as e:  # the test or command shows it; the thread must not vanish

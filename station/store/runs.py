@@ -105,6 +105,25 @@ class NewRun:
     config_hash: str
     coefficients_in: dict[str, Any] | None = None
     sim_truth: dict[str, Any] | None = None
+    fixture_run_id: int | None = None  # the fixture run carrying it (migration 0007)
+    slot: int | None = None  # its slot on the fixture, from 1
+
+
+def create_fixture_run(conn: sqlite3.Connection, station_name: str, site: Site,
+                       slots: int) -> int:
+    """One motion program carrying the units of `slots` slots (docs/architecture.md)."""
+    station_id = ensure_station(conn, station_name, site.as_dict())
+    return int(conn.execute(
+        "INSERT INTO fixture_runs (station_id, slots, started_at) VALUES (?, ?, ?)",
+        (station_id, int(slots), utcnow())).lastrowid)
+
+
+def fixture_run_siblings(db: Database, run_id: int) -> list[dict[str, Any]]:
+    """The runs of the fixture run that `run_id` belongs to, by slot (itself included);
+    [] for a run without a fixture run."""
+    return [_run_dict(r) for r in db.query(
+        _RUN_SELECT + "WHERE runs.fixture_run_id = (SELECT fixture_run_id FROM runs "
+        "WHERE id = ?) ORDER BY runs.slot, runs.id", (run_id,))]
 
 
 def create_run(conn: sqlite3.Connection, r: NewRun) -> int:
@@ -116,13 +135,13 @@ def create_run(conn: sqlite3.Connection, r: NewRun) -> int:
     return int(conn.execute(
         "INSERT INTO runs (unit_id, station_id, operator, profile_name, profile_version, "
         "profile, site, sample_rate_hz, status, started_at, software_version, config_hash, "
-        "limits_version_id, coefficients_in, sim_truth) "
-        "VALUES (?, ?, ?, ?, ?, ?, ?, ?, 'running', ?, ?, ?, ?, ?, ?)",
+        "limits_version_id, coefficients_in, sim_truth, fixture_run_id, slot) "
+        "VALUES (?, ?, ?, ?, ?, ?, ?, ?, 'running', ?, ?, ?, ?, ?, ?, ?, ?)",
         (unit_id, station_id, r.operator, r.profile_name, r.profile_version, _j(r.profile),
          _j(r.site.as_dict()), r.sample_rate_hz, utcnow(), r.software_version, r.config_hash,
          limits_id,
          None if r.coefficients_in is None else _j(r.coefficients_in),
-         None if r.sim_truth is None else _j(r.sim_truth)),
+         None if r.sim_truth is None else _j(r.sim_truth), r.fixture_run_id, r.slot),
     ).lastrowid)
 
 

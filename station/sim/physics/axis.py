@@ -62,6 +62,18 @@ class Axis:
                 self._arrays = tuple(np.array(x) for x in (self._t, self._p, self._v, self._a))
             return self._arrays
 
+    def snapshot(self) -> Axis:
+        """A copy of the motion planned so far: later commands do not change it."""
+        with self._lock:
+            copy = Axis.__new__(Axis)
+            copy._t, copy._p = list(self._t), list(self._p)
+            copy._v, copy._a = list(self._v), list(self._a)
+            copy._end, copy._target = self._end, self._target
+            copy._last_command = self._last_command
+            copy._arrays = self._arrays
+            copy._lock = threading.RLock()
+            return copy
+
     def evaluate(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Commanded angle (deg) and rate (deg/s) at times t, arrays of the shape of t."""
         t = np.asarray(t, dtype=float)

@@ -103,6 +103,11 @@ class FixtureTruth:
     ) -> FixtureTruth:
         return cls(imperfections, heading_deg=site.fixture_heading_deg)
 
+    def snapshot(self) -> FixtureTruth:
+        """The fixture with a copy of the axes' motion planned so far."""
+        return FixtureTruth(self.imperfections, self.heading_deg, self.inner.snapshot(),
+                            self.outer.snapshot())
+
     def true_angles_rad(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """True (inner, outer) axis angles, rad, shape of t, from the commanded angles."""
         im = self.imperfections

@@ -8,6 +8,7 @@ because a command never takes effect before `model.time`.
 from __future__ import annotations
 
 import threading
+from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
@@ -27,6 +28,14 @@ from station.srt.earth import Site
 
 class Clock(Protocol):
     def now(self) -> float: ...
+
+
+@dataclass(frozen=True)
+class Reserved:
+    """Sample times (n + 1 edges) and the fixture motion they are computed with."""
+
+    times: np.ndarray
+    fixture: FixtureTruth
 
 
 class PhysicsModel:
@@ -105,6 +114,12 @@ class PhysicsModel:
 
     def generate(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Next n samples: t (n,) s, dtheta (n, 3) rad, dv (n, 3) m/s, as the IMU outputs them."""
+        return self.compute(self.reserve(n))
+
+    def reserve(self, n: int) -> Reserved:
+        """The times of the next n samples, with a copy of the fixture's motion so far:
+        `compute` needs no lock against commands, which take effect after these times
+        (`command_time`). Reservations of one model are computed in order."""
         n = int(n)
         if n < 0:
             raise ValueError(f"cannot generate a negative number of samples ({n})")
@@ -112,7 +127,13 @@ class PhysicsModel:
             k = self.count + np.arange(n + 1)
             times = self.t0 + k / self.sample_rate_hz
             self._reserved_until = float(times[-1])
-        dtheta_true, dv_true = true_increments(self.site, self.fixture, times)
+        return Reserved(times, self.fixture.snapshot())
+
+    def compute(self, r: Reserved) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The samples of a reservation: t, dtheta, dv (see `generate`)."""
+        times = r.times
+        n = len(times) - 1
+        dtheta_true, dv_true = true_increments(self.site, r.fixture, times)
         gyro_bias: np.ndarray = self.unit.gyro_bias_radps
         accel_bias: np.ndarray | None = None
         if self._noise is not None:
