@@ -204,3 +204,34 @@ def test_data_quality_counts_breaks_retries_and_repeats(engineer, station_db):
             "sequences, repeated: s0 (seq. 1) 3×: IMU data broken inside the sequence") \
         in summary
     assert "no solution" in summary and "too few sequences" in summary
+
+
+def test_run_page_links_the_sibling_units_of_its_fixture_run(engineer, station_db):
+    # Issue 13: the runs of one fixture run (migration 0007) link one another, and the
+    # MES record names the fixture run with every unit on it.
+    from dataclasses import replace
+
+    from station.mes.records import run_record
+    from tests.stored_runs import SITE
+
+    _, db, single = station_db
+    with db.write() as conn:
+        fid = store_runs.create_fixture_run(conn, "station-1", SITE, 3)
+        ids = [store_runs.create_run(conn, replace(new_run(serial), fixture_run_id=fid,
+                                                   slot=slot))
+               for serial, slot in (("SN-S1", 1), ("SN-S3", 3))]
+        store_runs.finish_run(conn, ids[1], outcome=Outcome.ABORTED, reasons=["lost the IMU"],
+                              duration_s=1.0, aborted_by="imu")
+    html = engineer.get(f"/runs/{ids[0]}").text
+    facts = text(section(html, "fixture-run"))
+    assert f"Fixture run {fid}, slot 1" in facts
+    assert re.search(rf'<a href="/runs/{ids[1]}" class="sibling-run">slot 3 SN-S3</a>', html)
+    assert "ABORTED" in facts
+    # A run without a fixture run has no such row.
+    assert 'id="fixture-run"' not in engineer.get(f"/runs/{single}").text
+    with db.read() as conn:
+        link = run_record(conn, ids[1])["fixture_run"]
+        assert run_record(conn, single)["fixture_run"] is None
+    assert link == {"id": fid, "slot": 3, "slots": 3, "runs": [
+        {"run_id": ids[0], "slot": 1, "serial": "SN-S1"},
+        {"run_id": ids[1], "slot": 3, "serial": "SN-S3"}]}

@@ -75,7 +75,7 @@ async def test_run_survives_a_database_locked_longer_than_the_busy_timeout(tmp_p
     try:
         rid = await svc.start_run("SN-STALL", "tester")
         outcome = await asyncio.wait_for(svc.wait(rid), 200)
-        recorder = svc.current._recorder
+        recorder = svc.current.lead.recorder
     finally:
         await svc.stop()
         watcher.cancel()

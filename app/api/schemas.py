@@ -60,6 +60,20 @@ class FixtureIdentity(BaseModel):
     map_version: int = Field(description="The register map version it reported.")
 
 
+class FixtureRunSibling(BaseModel):
+    run_id: int
+    slot: int | None
+    serial: str
+
+
+class FixtureRunLink(BaseModel):
+    id: int = Field(description="The fixture run: one motion program for every unit on it.")
+    slot: int | None = Field(description="The slot of this run's unit, from 1.")
+    slots: int = Field(description="The slots of the fixture.")
+    runs: list[FixtureRunSibling] = Field(
+        description="The runs of the fixture run by slot, this one included.")
+
+
 class ParameterLimit(BaseModel):
     max_abs: float | None
     max_sigma: float | None
@@ -149,6 +163,10 @@ class RunRecord(RunSummary):
         default=None,
         description="The fixture as it identified itself when the run homed it (the last "
                     "homing, for a resumed run); null for runs recorded before it was stored.")
+    fixture_run: FixtureRunLink | None = Field(
+        default=None,
+        description="The fixture run this run's unit was calibrated in, with its sibling "
+                    "units; null for runs recorded before fixture runs were stored.")
     duration_s: float | None = Field(description="Run duration on the station clock, s.")
     sample_rate_hz: float | None
     resumed_count: int

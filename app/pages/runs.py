@@ -108,6 +108,7 @@ def run_detail(request: Request, user: Engineer, run_id: PathId) -> Response:
         "residuals": residual_chart(run["result"]), "quality": sequence_qualities(run),
         "summary": run_summary(run, table, run["data_quality"]),
         "profile_iterations": iterations,
+        "siblings": store_runs.fixture_run_siblings(database(request), run_id),
     })
 
 

@@ -252,6 +252,7 @@ def _run_record(conn: sqlite3.Connection, run_id: int) -> dict[str, Any] | None:
             "reasons": _json(row["reasons"]),
             "aborted_by": row["aborted_by"],
             "fixture": run_fixture(conn, run_id),
+            "fixture_run": run_fixture_run(conn, run_id),
             "duration_s": row["duration_s"],
             "sample_rate_hz": row["sample_rate_hz"],
             "resumed_count": int(row["resumed_count"]),
@@ -263,6 +264,22 @@ def _run_record(conn: sqlite3.Connection, run_id: int) -> dict[str, Any] | None:
         }
     )
     return record
+
+
+def run_fixture_run(conn: sqlite3.Connection, run_id: int) -> dict[str, Any] | None:
+    """The fixture run that carried the run's unit (migration 0007): its id, the unit's
+    slot, the fixture's slots and every run of it by slot; None for older runs."""
+    row = conn.execute(
+        "SELECT f.id, f.slots, r.slot FROM runs r JOIN fixture_runs f "
+        "ON f.id = r.fixture_run_id WHERE r.id = ?", (run_id,)).fetchone()
+    if row is None:
+        return None
+    runs = conn.execute(
+        "SELECT r.id, r.slot, u.serial FROM runs r JOIN units u ON u.id = r.unit_id "
+        "WHERE r.fixture_run_id = ? ORDER BY r.slot, r.id", (row["id"],)).fetchall()
+    return {"id": int(row["id"]), "slot": row["slot"], "slots": int(row["slots"]),
+            "runs": [{"run_id": int(r["id"]), "slot": r["slot"], "serial": r["serial"]}
+                     for r in runs]}
 
 
 def run_fixture(conn: sqlite3.Connection, run_id: int) -> dict[str, Any] | None:

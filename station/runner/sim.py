@@ -158,8 +158,11 @@ async def build_sim_station(
         truth_fixture, serial.command_time)
     await server.start()
     device = ImuSettings(port="sim", sample_rate_hz=sample_rate_hz)
+    # Several units: samples computed every 20 ms of wall time, not every 2 ms tick.
+    batch_s = 0.02 if slots > 1 else 0.0
     imu_devs = [SimulatedImu(serial.source(slot), PtyLink(), device, clock=clock,
-                             seed=slot_seed(seed, slot)) for slot in range(1, slots + 1)]
+                             seed=slot_seed(seed, slot), produce_every_s=batch_s)
+                for slot in range(1, slots + 1)]
     readers = [SerialImuReader(ImuSettings(port=d.start(), sample_rate_hz=sample_rate_hz))
                for d in imu_devs]
     fixture = ModbusFixture(FixtureSettings(

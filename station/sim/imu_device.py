@@ -228,10 +228,6 @@ class SimulatedImu:
     """
 
     tick_s = 0.002
-    #: Samples are computed in batches at most this often (wall s) and sent every tick:
-    #: the physics costs per call more than per sample, so a fast simulation (several
-    #: units at speed 20) computes hundreds of samples per call instead of tens.
-    produce_every_s = 0.02
 
     def __init__(
         self,
@@ -244,6 +240,7 @@ class SimulatedImu:
         max_pending_bytes: int = 8 << 20,
         seed: int = 0,
         latency_us: float = 480.0,
+        produce_every_s: float = 0.0,
     ) -> None:
         self.source = source
         self.link = link
@@ -254,6 +251,10 @@ class SimulatedImu:
         # so it steps by 2000 / rate per datagram; the KVH's by one per message.
         self.counter_step = self.device.counter_step
         self.latency_us = latency_us
+        #: Samples are computed at most this often (wall s; 0: every tick) and sent every
+        #: tick: the physics costs more per call than per sample, so several units at a
+        #: high speed are cheaper computed hundreds of samples per call than tens.
+        self.produce_every_s = float(produce_every_s)
         self.speed = float(speed)
         self.clock = clock
         self.max_pending_bytes = max_pending_bytes

@@ -126,6 +126,12 @@ class RingingAxis:
             vel += np.where(on, env * (wd * np.cos(wd * d) - sigma * np.sin(wd * d)), 0.0)
         return pos, vel
 
+    def snapshot(self) -> RingingAxis:
+        """A copy of the motion and rings so far: later commands do not change it."""
+        copy = RingingAxis(self.axis.snapshot(), self.ring)
+        copy._rings = self._rings
+        return copy
+
     def evaluate(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         t = np.asarray(t, dtype=float)
         pos, vel = self.axis.evaluate(t)
