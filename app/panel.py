@@ -24,6 +24,18 @@ class Tile:
 
 
 @dataclass(frozen=True)
+class UnitPanel:
+    """One slot's unit in a fixture run of several: its tiles and its own result."""
+
+    slot: int
+    serial: str
+    run_id: int | None
+    tiles: list[Tile]
+    outcome: Outcome | None = None
+    reasons: list[str] = field(default_factory=list)
+
+
+@dataclass(frozen=True)
 class PanelView:
     available: bool
     active: bool = False
@@ -42,6 +54,10 @@ class PanelView:
     instructions: list[str] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
     interrupted: list[dict[str, Any]] = field(default_factory=list)
+    #: The fixture's slots; with more than one the panel scans a serial per slot and
+    #: shows a row of tiles and a result per unit (`units`).
+    slots: int = 1
+    units: list[UnitPanel] = field(default_factory=list)
 
 
 def imu_health(imu: dict[str, Any]) -> tuple[bool, str]:
@@ -65,12 +81,7 @@ def panel_view(station: StationService | None, *, fresh: bool = False) -> PanelV
             "This server runs without a station: runs cannot be started here."])
     snap = station.snapshot()
     busy = bool(snap["busy"])
-    tiles = [
-        Tile(key=str(t["key"]), label=str(t.get("id") or t["key"]), state=TileState(t["state"]),
-             attempt=int(t.get("attempt") or 1))
-        # In the order the fixture runs them (the schedule may reorder the profile's list).
-        for t in sorted(snap.get("tiles") or [], key=lambda t: t.get("position", 0))
-    ]
+    tiles = _tiles(snap.get("tiles"))
     interrupted = [
         {"run_id": r["id"], "serial": r.get("serial"), "started_at": r.get("started_at")}
         for r in station.interrupted_runs()
@@ -79,6 +90,12 @@ def panel_view(station: StationService | None, *, fresh: bool = False) -> PanelV
     fixture = snap.get("fixture") or {}
     outcome = snap.get("outcome")
     show_result = not busy and outcome is not None and not fresh
+    slots = int(snap.get("slots") or 1)
+    units = [UnitPanel(slot=int(u["slot"]), serial=str(u["serial"]), run_id=u.get("run_id"),
+                       tiles=_tiles(u.get("tiles")),
+                       outcome=Outcome(u["outcome"]) if u.get("outcome") else None,
+                       reasons=list(u.get("reasons") or []))
+             for u in snap.get("units") or []] if slots > 1 and (busy or show_result) else []
     return PanelView(
         available=True,
         active=busy,
@@ -97,4 +114,15 @@ def panel_view(station: StationService | None, *, fresh: bool = False) -> PanelV
         instructions=list(snap.get("instructions") or []),
         warnings=list(snap.get("warnings") or []) if busy else [],
         interrupted=interrupted,
+        slots=slots,
+        units=units,
     )
+
+
+def _tiles(tiles: list[dict[str, Any]] | None) -> list[Tile]:
+    return [
+        Tile(key=str(t["key"]), label=str(t.get("id") or t["key"]), state=TileState(t["state"]),
+             attempt=int(t.get("attempt") or 1))
+        # In the order the fixture runs them (the schedule may reorder the profile's list).
+        for t in sorted(tiles or [], key=lambda t: t.get("position", 0))
+    ]

@@ -57,7 +57,7 @@ class LiveStation:
 
 
 def start_live_station(db: Database, db_path: Path, *, speed: float = 10.0,
-                       sample_rate_hz: float = 1000.0) -> LiveStation:
+                       sample_rate_hz: float = 1000.0, slots: int = 1) -> LiveStation:
     ready = threading.Event()
     box: dict[str, Any] = {}
     errors: list[BaseException] = []
@@ -75,7 +75,8 @@ def start_live_station(db: Database, db_path: Path, *, speed: float = 10.0,
 
         async def make() -> StationService:
             return await build_sim_station(db, short_profile(), grade="navigation", seed=5,
-                                           speed=speed, sample_rate_hz=sample_rate_hz)
+                                           speed=speed, sample_rate_hz=sample_rate_hz,
+                                           slots=slots)
         try:
             loop.run_until_complete(serve_station(
                 AppSettings(db_path=db_path, station_name="browser-test"), db, make,

@@ -64,7 +64,7 @@ def render_panel(
     request: Request, status_code: int = 200, *, fresh: bool = False, **extra: object
 ) -> Response:
     ctx = {"panel": panel_view(request.app.state.station, fresh=fresh), "confirm_serial": "",
-           "serial_value": "", "serial_error": ""}
+           "serial_value": "", "serial_error": "", "confirm_serials": [], "serial_values": []}
     ctx.update(extra)
     return request.app.state.templates.page(
         request, "operator.html", "_panel.html", ctx, status_code=status_code
@@ -84,32 +84,71 @@ async def panel(request: Request, user: Operator, new: bool = False) -> Response
     return render_panel(request, fresh=new)
 
 
+def slot_serials_problem(serials: list[str], slots: int, pattern: str) -> str | None:
+    """None when `serials` (one per slot, "" for an empty slot) can start a fixture run."""
+    if len(serials) != slots:
+        return f"Give one serial number per slot ({slots} slots, {len(serials)} given)."
+    if not any(serials):
+        return "Scan or type the serial number of the unit in each occupied slot."
+    for i, s in enumerate(serials, start=1):
+        problem = serial_problem(s, pattern) if s else None
+        if problem:
+            return f"Slot {i}: {problem}"
+    seen = [s for s in serials if s]
+    dup = next((s for s in seen if seen.count(s) > 1), None)
+    if dup:
+        return f"“{dup}” is scanned for two slots: each unit sits in one slot."
+    return None
+
+
+def _slots(request: Request) -> int:
+    station = request.app.state.station
+    return station.slots if station is not None else 1
+
+
 @router.post("/run/confirm")
 async def confirm(
-    request: Request, user: Operator, serial: Annotated[str, Form()] = ""
+    request: Request, user: Operator, serial: Annotated[list[str] | None, Form()] = None
 ) -> Response:
-    serial = serial.strip()
-    problem = serial_problem(serial, request.app.state.settings.serial_pattern)
+    serials = [s.strip() for s in serial or [""]]
+    pattern = request.app.state.settings.serial_pattern
+    if _slots(request) > 1:
+        problem = slot_serials_problem(serials, _slots(request), pattern)
+        if problem:
+            return render_panel(request, 422, fresh=True, serial_values=serials,
+                                serial_error=problem)
+        return render_panel(request, fresh=True, confirm_serials=serials)
+    problem = serial_problem(serials[0], pattern)
     if problem:
-        return render_panel(request, 422, fresh=True, serial_value=serial, serial_error=problem)
-    return render_panel(request, fresh=True, confirm_serial=serial)
+        return render_panel(request, 422, fresh=True, serial_value=serials[0],
+                            serial_error=problem)
+    return render_panel(request, fresh=True, confirm_serial=serials[0])
 
 
 @router.post("/run/start")
-async def start(request: Request, user: Operator, serial: Annotated[str, Form()] = "") -> Response:
-    serial = serial.strip()
-    problem = serial_problem(serial, request.app.state.settings.serial_pattern)
+async def start(
+    request: Request, user: Operator, serial: Annotated[list[str] | None, Form()] = None
+) -> Response:
+    serials = [s.strip() for s in serial or [""]]
+    pattern = request.app.state.settings.serial_pattern
+    slots = _slots(request)
+    problem = (slot_serials_problem(serials, slots, pattern) if slots > 1
+               else serial_problem(serials[0], pattern))
     if problem:
-        return render_panel(request, 422, fresh=True, serial_value=serial, serial_error=problem)
+        return render_panel(request, 422, fresh=True, serial_value=serials[0],
+                            serial_values=serials, serial_error=problem)
     station = _station(request)
     profile = current_profile(request, station)
     try:
-        run_id = await station.start_run(serial, user.name, profile)
+        run_id = await station.start_fixture_run(
+            [s or None for s in serials] if slots > 1 else serials[:1], user.name, profile)
     except (StationBusy, ValueError, RuntimeError) as e:  # a run is active, not started, ...
         raise Conflict(f"The run could not start: {e}") from e
     used = profile or station.profile
-    await _audit(request, user, "run.start", f"run:{run_id}",
-           {"serial": serial, "profile": used.name, "version": used.version})
+    detail: dict = {"serial": serials[0], "profile": used.name, "version": used.version}
+    if slots > 1:
+        detail["serials"] = serials
+    await _audit(request, user, "run.start", f"run:{run_id}", detail)
     return render_panel(request)
 
 

@@ -41,6 +41,9 @@ def register(p: argparse.ArgumentParser) -> None:
     p.add_argument("--grade", default="tactical", choices=("navigation", "tactical", "mems"),
                    help="with --sim: grade of the simulated unit (default tactical)")
     p.add_argument("--seed", type=int, default=1, help="with --sim: seed of the simulated unit")
+    p.add_argument("--slots", type=int, default=1,
+                   help="with --sim: simulated units on the fixture, each on its own "
+                   "pseudo-terminal (default 1)")
     p.set_defaults(func=_serve)
 
 
@@ -91,6 +94,9 @@ def _serve(args: argparse.Namespace) -> int:
     port = args.port if args.port is not None else (config.web_port if config else 8000)
     if args.sim and args.speed <= 0:
         raise CommandError(f"--speed must be positive, got {args.speed}")
+    if not 1 <= args.slots <= 64 or (args.slots != 1 and not args.sim):
+        raise CommandError(f"--slots {args.slots}: give 1 to 64 simulated units with --sim "
+                           "(a real fixture's slots are the station config's [[slots]])")
     try:
         db_path.parent.mkdir(parents=True, exist_ok=True)
         db = open_database(db_path)
@@ -107,19 +113,23 @@ def _serve(args: argparse.Namespace) -> int:
 
             return await build_sim_station(
                 db, profile, grade=args.grade, seed=args.seed, speed=args.speed,
-                site=config.site if config else None, station_name=station_name)
+                site=config.site if config else None, station_name=station_name,
+                slots=args.slots)
         from station.fixture.client import ModbusFixture
         from station.imu.reader import SerialImuReader
         from station.runner.service import StationService
 
         assert config is not None
-        return StationService(db, ModbusFixture(config.fixture), SerialImuReader(config.imu),
+        return StationService(db, ModbusFixture(config.fixture),
+                              [SerialImuReader(s) for s in config.slots],
                               station_name=station_name, site=config.site, profile=profile,
                               station_config=config.body)
 
     def ready(server: Any, station: Any) -> None:
         url = f"http://{host}:{bound_port(server)}/"
-        mode = f"simulated {args.grade} unit, speed x{args.speed:g}" if args.sim else "hardware"
+        units = f"{args.slots} simulated {args.grade} units" if args.slots > 1 else \
+            f"simulated {args.grade} unit"
+        mode = f"{units}, speed x{args.speed:g}" if args.sim else "hardware"
         print(f"SRT station at {url} ({mode}; database {db_path})", flush=True)
         if created:
             print(first_admin_message(*created), flush=True)
