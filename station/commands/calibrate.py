@@ -97,6 +97,8 @@ async def _main(args: argparse.Namespace) -> int:
         truth = interrupted[0].get("sim_truth")
         if args.sim and truth:
             grade, seed = truth.get("grade", grade), int(truth.get("seed", seed))
+            if args.slots is None:  # the simulated fixture the run was made on
+                args.slots = int(truth.get("slots", 1))
     elif not args.serial:
         raise CommandError("give --serial SN (or --resume)")
     slots = _slots(args, cfg)
