@@ -121,3 +121,34 @@ def test_sigkill_mid_run_then_resume_reuses_completed_sequences(tmp_path: Path) 
     total_ok = con.execute("SELECT COUNT(DISTINCT seq_key) FROM sequence_results "
                            "WHERE status = 'ok'").fetchone()[0]
     assert total_ok == 17
+
+
+def test_four_slots_each_unit_passes_against_its_own_truth(tmp_path: Path) -> None:
+    # Issue 13's acceptance run: four simulated units with different truths on one
+    # simulated fixture, all 17 sequences at speed 20; at 200 Hz (LOW_RATE), the same
+    # accuracy for a fifth of the CPU, so four IMUs keep up on a shared 2-core machine.
+    db = tmp_path / "station.db"
+    p = subprocess.run([sys.executable, "-m", "station.cli", "calibrate", "--sim", "--slots",
+                        "4", "--serial", "A,B,C,D", "--grade", "navigation", "--speed", "20",
+                        "--seed", "1", *LOW_RATE, "--db", str(db), "--json"],
+                       capture_output=True, text=True, timeout=280)
+    assert p.stdout.strip(), p.stderr
+    out = json.loads(p.stdout)
+    results = out["results"]
+    assert [r["serial"] for r in results] == ["A", "B", "C", "D"]
+    assert [r["slot"] for r in results] == [1, 2, 3, 4]
+    assert p.returncode == 0, [r["reasons"] for r in results]
+    assert len({r["truth"]["errors"]["kxx"] for r in results}) == 4
+    for r in results:
+        assert r["outcome"] == "PASS", r["reasons"]
+        worst, name = worst_error(r)
+        # The single-slot acceptance tolerance: as good as a one-unit run.
+        assert worst < TOLERANCE, f"slot {r['slot']}: {name} is {worst:.2f} units off"
+    con = sqlite3.connect(db)
+    per_run = con.execute("SELECT run_id, COALESCE(SUM(missing), 0), SUM(crc_errors) "
+                          "FROM raw_chunks GROUP BY run_id ORDER BY run_id").fetchall()
+    assert [(m, c) for _, m, c in per_run] == [(0, 0)] * 4
+    assert con.execute("SELECT COUNT(DISTINCT fixture_run_id), COUNT(*) FROM runs "
+                       "WHERE outcome = 'PASS'").fetchone() == (1, 4)
+    print(f"\n4-slot nav run: station time {results[0]['duration_s']:.0f} s, worst errors "
+          + ", ".join(f"{worst_error(r)[0]:.2f}" for r in results))
