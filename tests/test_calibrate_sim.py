@@ -125,11 +125,15 @@ def test_sigkill_mid_run_then_resume_reuses_completed_sequences(tmp_path: Path) 
 
 def test_four_slots_each_unit_passes_against_its_own_truth(tmp_path: Path) -> None:
     # Issue 13's acceptance run: four simulated units with different truths on one
-    # simulated fixture, all 17 sequences at speed 20; at 200 Hz (LOW_RATE), the same
-    # accuracy for a fifth of the CPU, so four IMUs keep up on a shared 2-core machine.
+    # simulated fixture, all 17 sequences, at 200 Hz (LOW_RATE: the same accuracy for a
+    # fifth of the CPU). Speed 10, not 20: every wall second the loaded station takes to
+    # react (Modbus handshakes, four readers on one loop) is `speed` seconds of rest on
+    # the IMU clock; at 20 on a machine loaded 3-4 times over the runs took twice the
+    # single-slot station time and the gyro drift widened their sigma (worst error 5 units
+    # instead of 2-3); at 10 they take the single-slot time and are as accurate.
     db = tmp_path / "station.db"
     p = subprocess.run([sys.executable, "-m", "station.cli", "calibrate", "--sim", "--slots",
-                        "4", "--serial", "A,B,C,D", "--grade", "navigation", "--speed", "20",
+                        "4", "--serial", "A,B,C,D", "--grade", "navigation", "--speed", "10",
                         "--seed", "1", *LOW_RATE, "--db", str(db), "--json"],
                        capture_output=True, text=True, timeout=280)
     assert p.stdout.strip(), p.stderr
