@@ -48,3 +48,27 @@ def test_unreachable_fixture_is_one_line(tmp_path: Path,
     err = capsys.readouterr().err.strip()
     assert err.startswith("srt-station calibrate: cannot start the station:")
     assert "\n" not in err
+
+
+@pytest.mark.parametrize(("args", "words"), [
+    (["--slots", "4", "--serial", "A,B"], "--serial gives 2 serial numbers for 4 slots"),
+    (["--serial", "A,B"], "--serial gives 2 serial numbers for 1 slot:"),
+    (["--slots", "3", "--serial", ",,"], "--serial names no unit"),
+    (["--slots", "0", "--serial", "A"], "--slots 0: give 1 to 64 simulated units"),
+])
+def test_slots_and_serials_must_agree(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                      args: list[str], words: str) -> None:
+    # Issue 13: one serial per slot, refused before any simulator or fixture is started.
+    db = tmp_path / "s.db"
+    assert main(["calibrate", "--sim", *args, "--db", str(db)]) == 2
+    err = capsys.readouterr().err
+    assert words in err and "Traceback" not in err
+
+
+def test_slots_need_the_simulator(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    cfg = tmp_path / "station.toml"
+    cfg.write_text((REPO_ROOT / "station.example.toml").read_text())
+    assert main(["calibrate", "--config", str(cfg), "--slots", "2", "--serial", "A,B",
+                 "--db", str(tmp_path / "s.db"),
+                 "--profile", str(REPO_ROOT / "profiles" / "default.toml")]) == 2
+    assert "--slots is for the simulator" in capsys.readouterr().err
