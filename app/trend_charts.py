@@ -70,8 +70,9 @@ def _range(lo: float, hi: float, alone: float | None = None) -> list[float]:
 
 
 def points_chart(points: list[TrendPoint], *, title: str, unit: str, scale: float,
-                 x_label: str = "run start (UTC)") -> dict[str, Any]:
-    """Each point at its run's start time with a ±1 sigma bar; the limits as lines."""
+                 x_label: str = "run start (UTC)", one_sided: bool = False) -> dict[str, Any]:
+    """Each point at its run's start time with a ±1 sigma bar; the limits as lines
+    (`one_sided`: a figure that is never negative, such as a noise figure: +limit only)."""
     xs = [epoch_s(p.started_at) for p in points]
     ys = [_scaled(p.value, scale) for p in points]
     sig = [_scaled(p.sigma, scale) for p in points]
@@ -85,10 +86,13 @@ def points_chart(points: list[TrendPoint], *, title: str, unit: str, scale: floa
         {"label": "value ±1σ", "color": POINT_COLOR, "points": True, "err": sig}]
     data: list[list[float | None]] = [xs, ys]
     if show:
-        series += [{"label": "limit", "color": LIMIT_COLOR, "dash": True},
-                   {"label": "−limit", "color": LIMIT_COLOR, "dash": True}]
-        data += [lim, [None if v is None else -v for v in lim]]
-        span += [v for v in lim if v is not None] + [-v for v in lim if v is not None]
+        series += [{"label": "limit", "color": LIMIT_COLOR, "dash": True}]
+        data += [lim]
+        span += [v for v in lim if v is not None]
+        if not one_sided:
+            series += [{"label": "−limit", "color": LIMIT_COLOR, "dash": True}]
+            data += [[None if v is None else -v for v in lim]]
+            span += [-v for v in lim if v is not None]
     return {"kind": "points", "title": title, "x_label": x_label, "y_label": unit,
             "time": True, "series": series, "data": data, "note": note,
             "y_range": _range(min(span), max(span)) if span else None,
@@ -96,7 +100,7 @@ def points_chart(points: list[TrendPoint], *, title: str, unit: str, scale: floa
 
 
 def histogram_chart(points: list[TrendPoint], *, title: str, unit: str,
-                    scale: float) -> dict[str, Any]:
+                    scale: float, one_sided: bool = False) -> dict[str, Any]:
     """Counts per bin; the limits as vertical lines when the values come near them."""
     values = np.array([p.value / scale for p in points if p.value is not None])
     edges = np.histogram_bin_edges(values, bins="auto")
@@ -109,9 +113,10 @@ def histogram_chart(points: list[TrendPoint], *, title: str, unit: str,
     lo, hi = float(edges[0]), float(edges[-1])
     lines = []
     if show:
+        signs = (1,) if one_sided else (1, -1)
         lines = [{"value": s * v, "label": f"{'+' if s > 0 else '−'}limit {v:.4g}",
-                  "color": LIMIT_COLOR} for v in lims for s in (1, -1)]
-        lo, hi = min(lo, -max(lims)), max(hi, max(lims))
+                  "color": LIMIT_COLOR} for v in lims for s in signs]
+        lo, hi = min(lo, -max(lims) if not one_sided else lo), max(hi, max(lims))
     if len(lims) > 1:
         note = (note + "; " if note else "") + (
             f"the runs had different limits ({', '.join(f'±{v:.4g}' for v in lims)})")
@@ -138,3 +143,30 @@ def outliers(points: list[TrendPoint], scale: float, stats: Spread,
     out = [(p, (p.value / scale - stats.mean) / stats.std) for p in points
            if p.value is not None and abs(p.value / scale - stats.mean) > OUTLIER_Z * stats.std]
     return sorted(out, key=lambda pz: -abs(pz[1]))[:limit]
+
+
+#: Series one chart can tell apart; more groups are listed in a table only.
+MAX_GROUPS = 12
+GROUP_COLORS = ("#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#17becf",
+                "#8c564b", "#e377c2", "#7f7f7f", "#bcbd22", "#393b79", "#637939")
+
+
+def groups_chart(groups: list[tuple[str, list[tuple[float, float | None, float | None]]]],
+                 *, title: str, unit: str, scale: float) -> dict[str, Any]:
+    """Time series of groups (a station, a model, the fleet): per group its points
+    (x seconds since 1970, mean, std) in SI, drawn as the mean with ±1 std bars, at most
+    MAX_GROUPS of them."""
+    xs = sorted({x for _, pts in groups for x, _, _ in pts})
+    index = {x: i for i, x in enumerate(xs)}
+    data: list[list[float | None]] = [list(xs)]
+    series = []
+    for (label, pts), color in zip(groups[:MAX_GROUPS], GROUP_COLORS, strict=False):
+        ys: list[float | None] = [None] * len(xs)
+        err: list[float | None] = [None] * len(xs)
+        for x, mean, std in pts:
+            ys[index[x]] = _scaled(mean, scale)
+            err[index[x]] = _scaled(std, scale)
+        data.append(ys)
+        series.append({"label": label, "color": color, "points": True, "err": err})
+    return {"kind": "groups", "title": title, "x_label": "period start (UTC)",
+            "y_label": unit, "time": True, "series": series, "data": data}

@@ -16,10 +16,14 @@ class ProfileRef(BaseModel):
 
 
 class RunSummary(BaseModel):
-    id: int = Field(description="Run id, unique in this station's database.")
+    id: int = Field(description="Run id, unique in this server's database (a station's "
+                                "or the fleet's).")
     serial: str = Field(description="Serial number of the unit.")
     model: str | None = Field(description="Model of the unit.")
     station: str | None = Field(description="Name of the station that ran it.")
+    station_run_id: int | None = Field(
+        default=None,
+        description="The run's id at the station that ran it (on a station, `id`).")
     operator: str = Field(description="User who started the run.")
     status: RunStatus
     outcome: Outcome | None = Field(description="Set once the run has ended.")
@@ -113,6 +117,9 @@ class Check(BaseModel):
     on_fail: OnFail = Field(
         description="`fail`: a failure fails the run; `approval`: an engineer may approve it."
     )
+    approved_by: str | None = Field(
+        default=None,
+        description="Who approved this failed `approval` check (it no longer holds the run).")
 
 
 class CoefficientSet(BaseModel):
@@ -123,6 +130,10 @@ class CoefficientSet(BaseModel):
     parameters: list[Parameter]
     checks: list[Check] = Field(description="Run-level checks judged with the parameters.")
     passed: bool | None = Field(description="Whether the set passed the run's limits.")
+    awaiting_approval: bool = Field(
+        default=False,
+        description="The set fails only on checks an engineer may approve: the run is FAIL "
+                    "until approved, then PASS (the MES gets the updated record).")
     created_at: str
     approved_by: str | None
     approved_at: str | None
@@ -142,6 +153,19 @@ class SequenceResult(BaseModel):
     failure_reason: str | None
     started_at: str
     ended_at: str | None
+
+
+class FitConsistency(BaseModel):
+    """How well the fit matches its noise model, and by how much the sigmas were widened."""
+
+    chi2: float
+    dof: int
+    chi2_per_dof: float | None
+    p_value: float | None
+    consistent: bool = Field(description="p at or above the significance level (1e-3).")
+    birge_ratio: float | None = Field(description="sqrt(chi2 / dof).")
+    sigma_scale: float | None = Field(
+        description="By how much the sigmas grew beyond the noise model's (1: not widened).")
 
 
 class RunRecord(RunSummary):
@@ -174,6 +198,10 @@ class RunRecord(RunSummary):
     coefficients_in: Any = Field(description="Coefficients applied during the run.")
     coefficient_set: CoefficientSet | None = Field(description="The set the run solved.")
     result: Any = Field(description="Processing result (errors, sigma, iterations, residuals).")
+    fit: FitConsistency | None = Field(
+        default=None,
+        description="The chi-square test of the fit against its noise model; null for runs "
+                    "without a result or stored before the test.")
     sequences: list[SequenceResult]
 
 
@@ -181,10 +209,16 @@ class UnitHistory(BaseModel):
     serial: str
     model: str | None
     created_at: str
-    runs: list[RunSummary] = Field(description="All runs of the unit, newest first.")
+    runs: list[RunSummary] = Field(description="All runs of the unit, newest first (on a "
+                                               "fleet server, from every station).")
+    stations: list[str] = Field(default_factory=list,
+                                description="The names of the stations that ran the unit.")
     current_coefficient_set: CoefficientSet | None = Field(
         description="The most recently approved coefficient set, if any."
     )
+    current_run_id: int | None = Field(
+        default=None,
+        description="The id (on this server) of the run that solved the current set.")
 
 
 class CoefficientRow(BaseModel):
@@ -203,3 +237,27 @@ class RunCoefficients(BaseModel):
     serial: str
     coefficient_set: CoefficientSet
     table: list[CoefficientRow] = Field(description="The set as the IMU loads it.")
+
+
+class ParameterSpread(BaseModel):
+    """One parameter across the chosen runs (station/repeatability.py)."""
+
+    name: str
+    group: str
+    unit: str = Field(description="SI unit of mean, std and mean_sigma.")
+    display_unit: str
+    display_scale: float = Field(description="value / display_scale is in display_unit.")
+    n: int = Field(description="Runs that estimated the parameter (value and sigma).")
+    mean: float | None
+    std: float | None = Field(description="Standard deviation across the runs (n - 1).")
+    mean_sigma: float | None = Field(description="Mean of the sigmas the runs reported.")
+    ratio: float | None = Field(description="std / mean_sigma: near 1, the sigma is honest.")
+    ratio_tolerance: float | None = Field(
+        description="2 / sqrt(2 (n - 1)): two standard deviations of the ratio if honest.")
+    honest: bool | None = Field(description="|ratio - 1| within ratio_tolerance.")
+
+
+class RepeatabilityTable(BaseModel):
+    runs: list[int] = Field(description="The runs, in the order given.")
+    parameters: list[ParameterSpread]
+

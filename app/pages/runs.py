@@ -13,12 +13,14 @@ from app.auth import Engineer, client_address, database
 from app.coefficients import check_rows, coefficient_rows
 from app.errors import BadRequest, Conflict, NotFound
 from app.ids import PathId, QueryIds
+from app.noise_charts import allan_charts
 from app.quality import SequenceQuality, sequence_quality
 from app.recordings import decimated_rates, digest_header
 from app.reprocess_form import check_reprocess_options
 from app.run_summary import run_summary
 from station.config import ConfigError, profile_from_dict
 from station.recording import RecordingError
+from station.runner.approval import ApprovalError, approve_run
 from station.runner.reprocess import NothingToReprocess, ReprocessError, reprocess_run
 from station.states import Phase, SequenceStatus
 from station.store import queries
@@ -105,7 +107,8 @@ def run_detail(request: Request, user: Engineer, run_id: PathId) -> Response:
         "run": run, "rows": coefficient_rows(table) if table else [],
         "checks": check_rows(table) if table else [], "coefficient_set": cs,
         "limits_note": note, "result": run["result"] or {},
-        "residuals": residual_chart(run["result"]), "quality": sequence_qualities(run),
+        "residuals": residual_chart(run["result"]), "allan": allan_charts(run["result"]),
+        "quality": sequence_qualities(run),
         "summary": run_summary(run, table, run["data_quality"]),
         "profile_iterations": iterations,
         "siblings": store_runs.fixture_run_siblings(database(request), run_id),
@@ -196,12 +199,12 @@ def download_coefficients(request: Request, user: Engineer, run_id: PathId) -> R
 def approve(request: Request, user: Engineer, run_id: PathId, set_id: PathId) -> Response:
     db = database(request)
     with db.write() as conn:
-        found, approved_by = store_runs.coefficient_set_approval(conn, set_id, run_id)
-        if not found:
-            raise NotFound(f"Run {run_id} has no coefficient set {set_id}.")
-        if approved_by:
-            raise Conflict(f"Coefficient set {set_id} was already approved by {approved_by}.")
-        store_runs.approve_coefficient_set(conn, set_id, user.name)
+        try:
+            approve_run(conn, run_id, set_id, user.name)
+        except LookupError as e:
+            raise NotFound(str(e)) from e
+        except ApprovalError as e:
+            raise Conflict(str(e)) from e
         store_users.audit(conn, user.name, "coefficients.approve", f"coefficient_set:{set_id}",
                           {"run_id": run_id}, ip=client_address(request))
     return run_detail(request, user, run_id)
@@ -227,6 +230,11 @@ async def reprocess(
     except NothingToReprocess as e:
         raise NotFound(f"Run {run_id} cannot be re-processed: {e}.") from e
     except ReprocessError as e:
+        # The attempt is audited too: who tried what, and why it failed.
+        detail = {"iterations": iterations, "tolerance": tolerance, "error": str(e)}
+        await db.run_write(lambda conn: store_users.audit(
+            conn, user.name, "run.reprocess.failed", f"run:{run_id}", detail,
+            ip=client_address(request)))
         raise Conflict(f"Re-processing run {run_id} failed: {e}") from e
     await db.run_write(lambda conn: store_users.audit(
         conn, user.name, "run.reprocess", f"run:{run_id}",

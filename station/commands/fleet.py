@@ -1,8 +1,9 @@
 """`srt-station fleet ...`: the fleet server on PostgreSQL and its tools.
 
-    fleet serve     --database URL [--host --port]     the server stations push to
+    fleet serve     --database URL [--host --port --behind-tls]  the server: pushes, API, pages
     fleet db        status|upgrade --database URL      the fleet schema (migrations/fleet)
     fleet token     create NAME --scope push|read | list | revoke ID|NAME
+    fleet user      create NAME --role engineer|admin | list   logins to the fleet's pages
     fleet reprocess --model M [--since DATE] [--profile FILE] [--no-wait] | --watch BATCH
     fleet worker    [--name NAME] [--exit-when-idle]    process re-processing jobs
 
@@ -38,6 +39,11 @@ def register(p: argparse.ArgumentParser) -> None:
                    help="most database connections at once, per process (default 10)")
     s.add_argument("--processes", type=int, default=1,
                    help="server processes sharing the port, one core each (default 1)")
+    s.add_argument("--behind-tls", action="store_true",
+                   help="behind a TLS reverse proxy: Secure session cookies and HSTS")
+    s.add_argument("--trusted-proxy", action="append", default=[], metavar="ADDR",
+                   help="a proxy whose X-Forwarded-For is believed (the login limits "
+                        "count per client address); repeatable")
     s.set_defaults(func=_serve)
 
     d = cmds.add_parser("db", help="the fleet database schema: status or upgrade")
@@ -65,6 +71,18 @@ def register(p: argparse.ArgumentParser) -> None:
     database(r)
     r.add_argument("--json", action="store_true", help="print JSON")
     r.set_defaults(func=_token_revoke)
+
+    u = cmds.add_parser("user", help="logins to the fleet's pages: create and list users")
+    ucmds = u.add_subparsers(dest="user_command", metavar="ACTION", required=True)
+    uc = ucmds.add_parser("create", help="create a user; the password is read from stdin")
+    uc.add_argument("name")
+    uc.add_argument("--role", required=True, choices=("operator", "engineer", "admin"),
+                    help="engineer: the fleet's pages; (operator: no page of the fleet)")
+    database(uc)
+    uc.set_defaults(func=_user_create)
+    ul = ucmds.add_parser("list", help="list users (never their passwords)")
+    database(ul)
+    ul.set_defaults(func=_user_list)
 
     rp = cmds.add_parser("reprocess", help="queue re-processing of stored runs and follow it")
     rp.add_argument("--model", default=None, help="the units' model whose runs to re-process")
@@ -121,6 +139,13 @@ def _serve(args: argparse.Namespace) -> int:
         raise CommandError(f"--pool-size must be at least 1, got {args.pool_size}")
     if args.processes < 1:
         raise CommandError(f"--processes must be at least 1, got {args.processes}")
+    from app.peer import parse_networks
+
+    try:
+        parse_networks(args.trusted_proxy)
+    except ValueError as e:
+        raise CommandError(f"--trusted-proxy: {e}; give an address or network such as "
+                           "127.0.0.1 or 10.0.0.0/24") from e
     if args.processes > 1:
         from fleet.server import serve_fleet_processes
 
@@ -130,7 +155,8 @@ def _serve(args: argparse.Namespace) -> int:
         print(f"SRT fleet server at http://{args.host}:{args.port}/ ({args.processes} "
               f"processes; database {redact(database_url(args))})", flush=True)
         serve_fleet_processes(database_url(args), args.host, args.port, args.processes,
-                              args.pool_size)
+                              args.pool_size, behind_tls=args.behind_tls,
+                              trusted_proxies=tuple(args.trusted_proxy))
         return 0
     db = open_db(args, max_size=args.pool_size)
 
@@ -144,11 +170,41 @@ def _serve(args: argparse.Namespace) -> int:
         print("Stop with Ctrl-C.", flush=True)
 
     try:
-        serve_fleet(db, args.host, args.port, on_ready=ready)
+        serve_fleet(db, args.host, args.port, on_ready=ready, behind_tls=args.behind_tls,
+                    trusted_proxies=tuple(args.trusted_proxy))
     except OSError as e:
         raise CommandError(f"cannot serve on {args.host}:{args.port}: {e}") from e
     finally:
         db.close()
+    return 0
+
+
+# -- users ------------------------------------------------------------------------------
+
+
+def _user_create(args: argparse.Namespace) -> int:
+    from fleet.users import UserError, create_user
+    from station.commands.user import read_password
+
+    password = read_password()
+    with open_db(args) as db, db.connection() as conn:
+        try:
+            user = create_user(conn, args.name, args.role, password)
+        except UserError as e:
+            raise CommandError(str(e)) from e
+    print(f"fleet user {user.name!r} ({user.role}) created: log in at the fleet server's "
+          "/login", file=sys.stderr, flush=True)
+    return 0
+
+
+def _user_list(args: argparse.Namespace) -> int:
+    from fleet.users import list_users
+
+    with open_db(args) as db, db.connection() as conn:
+        users = list_users(conn)
+    for u in users:
+        print(f"{u.name}\t{u.role}\t{'disabled' if u.disabled else 'enabled'}\t"
+              f"last login {u.last_login_at or 'never'}")
     return 0
 
 

@@ -186,8 +186,8 @@ class CalibrationRun:
             return {"run_id": self.run_id, "serial": self.serial, "state": RunState.STARTING,
                     "step": "starting", "tiles": [], "time_left_s": 0.0,
                     "fixture": {"inner": None, "outer": None}, "imu": {}, "outcome": None,
-                    "reasons": [], "instructions": [], "warnings": [], "duration_s": 0.0,
-                    "schedule": None, "fixture_run_id": None, "units": []}
+                    "reasons": [], "needs_approval": [], "instructions": [], "warnings": [],
+                    "duration_s": 0.0, "schedule": None, "fixture_run_id": None, "units": []}
         live = lead.live
         unit = lead.snapshot()
         warnings: dict[str, str] = {}
@@ -204,6 +204,7 @@ class CalibrationRun:
             "imu": unit["imu"],
             "outcome": live.outcome,
             "reasons": list(live.reasons),
+            "needs_approval": list(live.approval),
             "instructions": list(live.instructions),
             "warnings": list(warnings.values()),
             "duration_s": lead.duration_s,
@@ -400,7 +401,8 @@ class CalibrationRun:
             if not result.consistent:
                 u.live.emit("fault", "the residual chi-square test flags an inconsistent fit "
                             f"(chi2 {result.chi2:.1f} on {result.dof} dof)", level="warning")
-        verify = [u for u, (_, table) in solved.items() if p.verification and table.passed]
+        verify = [u for u, (_, table) in solved.items()
+                  if p.verification and (table.passed or table.awaiting_approval)]
         if verify:
             for u in verify:
                 u.live.set_state(RunState.VERIFICATION,
@@ -422,6 +424,8 @@ class CalibrationRun:
                 table = judge(p, result, verification_left=left)
                 await u.finisher.store_verification(ver, left, table)
             outcome = await u.finisher.store_result(result, table)
+            u.live.approval = [c.reason for c in table.needs_approval] \
+                if table.awaiting_approval else []
             u.end(outcome, table.reasons, table)
 
     # -- endings ----------------------------------------------------------------------

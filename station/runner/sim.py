@@ -112,7 +112,7 @@ async def build_sim_station(
     speed: float = 50.0, *, site: Site | None = None, sample_rate_hz: float = 1000.0,
     fixture_error_rad: float = 1e-3, noise: bool = True, station_name: str = "sim-station",
     heartbeat_timeout_ms: int | None = None, fixture_config: SimFixtureConfig | None = None,
-    fixture_device: Any = None, slots: int = 1,
+    fixture_device: Any = None, true_site: Site | None = None, slots: int = 1,
 ) -> StationService:
     """A StationService on a simulated unit of `grade` drawn with `seed`; call `start()`.
 
@@ -123,14 +123,17 @@ async def build_sim_station(
     are stopped by the service's `stop()`. `service.sim` holds the SimHandles.
     `fixture_config`: behaviours of the simulated fixture (ringing, idle watchdog, ...);
     `fixture_device(truth, time_source)`: another fixture device (with start(), stop()
-    and port) instead of ours.
+    and port) instead of ours. `true_site`: where the simulated fixture really stands
+    (default: `site`, the one the station is configured with); another latitude or
+    fixture heading is a station whose configured site is wrong.
     """
     if slots < 1:
         raise ValueError(f"a fixture has at least one slot, not {slots}")
     site = site or DEFAULT_SITE
+    true_site = true_site or site
     g = grade_of(grade)
     imperfections = FixtureImperfections.random(fixture_error_rad, seed)
-    truth_fixture = FixtureTruth.for_site(site, imperfections)
+    truth_fixture = FixtureTruth.for_site(true_site, imperfections)
     clock = SimClock(speed)
     models, units, mountings = [], [], []
     for slot in range(1, slots + 1):
@@ -142,7 +145,7 @@ async def build_sim_station(
         fixture_of_slot = truth_fixture if slot == 1 else FixtureTruth(
             mounted, truth_fixture.heading_deg, truth_fixture.inner, truth_fixture.outer)
         unit = random_unit(grade, s)
-        m = PhysicsModel(site, unit, g.noise if noise else None, fixture_of_slot,
+        m = PhysicsModel(true_site, unit, g.noise if noise else None, fixture_of_slot,
                          sample_rate_hz, s)
         m.clock = clock
         models.append(m)
