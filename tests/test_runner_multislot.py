@@ -119,6 +119,19 @@ async def test_unplugged_imu_aborts_only_its_slot(tmp_path: Path) -> None:
         assert attempts(db, o.run_id) == [("s0", 1, "ok"), ("s1", 1, "ok")]
 
 
+async def test_estop_aborts_every_slot(tmp_path: Path) -> None:
+    async def estop(svc: StationService) -> None:
+        svc.sim.fixture_server.set_estop(True)
+
+    _, db, outcomes = await fixture_run(tmp_path, 3, ["A", "B", "C"], inject=estop,
+                                        when=(1, "s0", "rotating"))
+    assert [o.outcome for o in outcomes] == ["ABORTED"] * 3
+    for o in outcomes:
+        run = runs_store.get_run(db, o.run_id)
+        assert run["aborted_by"] == "estop" and "emergency stop" in o.reasons[0]
+        assert raw_store.chunk_count(db, o.run_id) > 0  # the data so far are kept
+
+
 async def test_sequence_repeated_only_for_the_slot_whose_checks_failed(tmp_path: Path) -> None:
     async def corrupt(svc: StationService) -> None:
         svc.sim.imu_devices[1].corrupt(5)

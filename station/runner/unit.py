@@ -90,7 +90,7 @@ class UnitRun:
                     "missing": stats.get("missing"), "crc_errors": stats.get("crc_errors"),
                     "last_error": stats.get("last_error")},
             "outcome": live.outcome, "reasons": list(live.reasons),
-            "duration_s": self.duration_s,
+            "needs_approval": list(live.approval), "duration_s": self.duration_s,
         }
 
     # -- set-up -------------------------------------------------------------------------
