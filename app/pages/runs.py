@@ -111,6 +111,7 @@ def run_detail(request: Request, user: Engineer, run_id: PathId) -> Response:
         "quality": sequence_qualities(run),
         "summary": run_summary(run, table, run["data_quality"]),
         "profile_iterations": iterations,
+        "siblings": store_runs.fixture_run_siblings(database(request), run_id),
     })
 
 

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import math
 import os
 import random
 import socket
@@ -239,6 +240,7 @@ class SimulatedImu:
         max_pending_bytes: int = 8 << 20,
         seed: int = 0,
         latency_us: float = 480.0,
+        produce_every_s: float = 0.0,
     ) -> None:
         self.source = source
         self.link = link
@@ -249,6 +251,10 @@ class SimulatedImu:
         # so it steps by 2000 / rate per datagram; the KVH's by one per message.
         self.counter_step = self.device.counter_step
         self.latency_us = latency_us
+        #: Samples are computed at most this often (wall s; 0: every tick) and sent every
+        #: tick: the physics costs more per call than per sample, so several units at a
+        #: high speed are cheaper computed hundreds of samples per call than tens.
+        self.produce_every_s = float(produce_every_s)
         self.speed = float(speed)
         self.clock = clock
         self.max_pending_bytes = max_pending_bytes
@@ -344,13 +350,15 @@ class SimulatedImu:
         try:
             assert self.clock is not None
             produced = 0
+            last = -math.inf
             while not self._stop.is_set():
                 now = time.monotonic()
                 self._link_faults(now)
                 due = int(self.clock.now() * self.rate)
-                if due > produced:
+                if due > produced and now - last >= self.produce_every_s:
                     self._produce(due - produced, produced)
                     produced = due
+                    last = now
                 self._flush(now)
                 time.sleep(self.tick_s)
         except BaseException as e:  # the test or command shows it; the thread must not vanish
