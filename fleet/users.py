@@ -24,6 +24,7 @@ from station.store.users import (
     UserError,
     check_password_rules,
     check_role,
+    checked_user_name,
     hash_password,
     password_matches,
 )
@@ -40,9 +41,7 @@ def _user(row: tuple) -> User:
 
 def create_user(conn: psycopg.Connection, name: str, role: str, password: str) -> User:
     """A new fleet user (the station's rules for names, roles and passwords)."""
-    name = name.strip()
-    if not name or len(name) > 64 or any(c.isspace() for c in name):
-        raise UserError("user name must be 1 to 64 characters without spaces")
+    name = checked_user_name(name)
     check_role(role)
     check_password_rules(password)
     row = conn.execute(

@@ -67,6 +67,14 @@ def check_password_rules(password: str) -> None:
         raise UserError(f"password is too short: use at least {MIN_PASSWORD_LENGTH} characters")
 
 
+def checked_user_name(name: str) -> str:
+    """The user name as stored (trimmed), or UserError when it breaks the rules."""
+    name = name.strip()
+    if not name or len(name) > 64 or any(c.isspace() for c in name):
+        raise UserError("user name must be 1 to 64 characters without spaces")
+    return name
+
+
 def check_role(role: str) -> None:
     if role not in ROLES:
         raise UserError(f"unknown role {role!r}; choose one of {', '.join(ROLES)}")
@@ -87,9 +95,7 @@ _USER_COLS = "id, username, role, disabled, created_at, last_login_at"
 
 
 def create_user(conn: sqlite3.Connection, name: str, role: str, password: str) -> User:
-    name = name.strip()
-    if not name or len(name) > 64 or any(c.isspace() for c in name):
-        raise UserError("user name must be 1 to 64 characters without spaces")
+    name = checked_user_name(name)
     check_role(role)
     check_password_rules(password)
     if conn.execute("SELECT 1 FROM users WHERE username = ?", (name,)).fetchone():
