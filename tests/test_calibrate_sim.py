@@ -44,8 +44,12 @@ def run_cli(*args: str, timeout: float = 240) -> tuple[int, dict]:
 def test_navigation_unit_all_sequences_passes_within_tolerance(tmp_path: Path) -> None:
     db = tmp_path / "station.db"
     t0 = time.monotonic()
+    # 500 Hz at speed 50: 25,000 samples/s of wall time through one process that also
+    # simulates them and calibrates. At 1 kHz the reader fell behind the simulator (about
+    # 44x real time against 50x), and the data of a move arrived more than the motion
+    # check's 150 s of samples after its command.
     rc, out = run_cli("--serial", "NAV-1", "--grade", "navigation", "--seed", "1",
-                      "--db", str(db))
+                      "--rate", "500", "--db", str(db))
     wall = time.monotonic() - t0
     assert rc == 0 and out["outcome"] == "PASS", out["reasons"]
     assert wall < 120
@@ -60,9 +64,9 @@ def test_navigation_unit_all_sequences_passes_within_tolerance(tmp_path: Path) -
     statuses = dict(con.execute(
         "SELECT status, COUNT(*) FROM sequence_results GROUP BY status").fetchall())
     assert statuses.get("ok") == 17
-    # Known simulator defect (README, What it does not do): now and then a travel move
-    # reaches the simulated fixture but not the simulated IMU's motion, and the station
-    # rightly repeats the sequence. Anything else repeated is a failure of this test.
+    # On a loaded machine the reader can still fall behind the simulator (README, What it
+    # does not do): a move then shows in the data too late, and the station rightly
+    # repeats the sequence. Anything else repeated is a failure of this test.
     failed = con.execute("SELECT failure_reason FROM sequence_results WHERE status != 'ok'"
                          ).fetchall()
     assert len(failed) <= 1 and all("the IMU saw only" in r for (r,) in failed), failed
