@@ -25,7 +25,7 @@ from station.mes.records import run_record
 from station.runner.checks import stillness
 from station.runner.context import RunContext, processing_options
 from station.runner.finish import Finisher
-from station.runner.step import jsonable
+from station.runner.jsonable import jsonable
 from station.runner.storage import RunStore
 from station.sim.physics.scenario import ScenarioConfig, simulate_run
 from station.srt.compensation import CoefficientSet

@@ -7,7 +7,7 @@ import pytest
 
 from station.srt import SEQUENCES, TABLE1_ORDER, predict
 from station.srt.gyro_bias import SequenceTiming, gyro_bias_effect
-from station.srt.model import sequence_observability
+from station.srt.observability import structural
 from station.srt.params import PARAM_NAMES
 from station.srt.sequences import Sequence, SequenceError, fixture_moves
 
@@ -89,9 +89,9 @@ def test_gyro_bias_effect_reproduces_the_closed_forms(f_meas: float) -> None:
 
 
 def test_table1_observes_all_24_and_asymmetry_needs_1a_to_3a() -> None:
-    full = sequence_observability([SEQUENCES[k] for k in TABLE1_ORDER])
+    full = structural([SEQUENCES[k] for k in TABLE1_ORDER], 9.80665)
     assert full.rank == 24 and full.complete and full.n_measurements == 68
-    without = sequence_observability([SEQUENCES[k] for k in TABLE1_ORDER if "a" not in k])
+    without = structural([SEQUENCES[k] for k in TABLE1_ORDER if "a" not in k], 9.80665)
     assert without.rank == 21
     assert set(without.unobservable) == {"kxx", "kyy", "kzz", "kxxx", "kyyy", "kzzz"}
     assert "cannot separate" in without.describe()

@@ -21,7 +21,7 @@ from typing import Any
 from station.mes.records import run_record
 from station.runner.context import RunContext
 from station.runner.faults import RunFailed
-from station.runner.step import jsonable
+from station.runner.jsonable import jsonable
 from station.runner.storage import RunStore
 from station.srt.compensation import CoefficientSet
 from station.srt.pipeline import ProcessResult, process

@@ -28,6 +28,7 @@ from station.runner.capture import Capture
 from station.runner.checks import stillness
 from station.runner.context import RunContext
 from station.runner.faults import RunAborted, RunFailed, SequenceFailed
+from station.runner.jsonable import jsonable
 from station.runner.schedule import PlannedSequence, Timing, move_time, plan
 from station.srt.pipeline import SequenceData, measure_sequence
 from station.srt.sequences import Sequence, fixture_moves
@@ -473,18 +474,3 @@ async def _all(coros: list[Awaitable[Any]]) -> list[Any]:
 
 def _nearest(current: float, target: float) -> float:
     return target + 360.0 * round((current - target) / 360.0)
-
-
-def jsonable(x: Any) -> Any:
-    """Numpy scalars/arrays and NaN made JSON-safe (NaN -> None)."""
-    if isinstance(x, dict):
-        return {str(k): jsonable(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [jsonable(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return jsonable(x.tolist())
-    if isinstance(x, np.generic):
-        return jsonable(x.item())
-    if isinstance(x, float) and not np.isfinite(x):
-        return None
-    return x

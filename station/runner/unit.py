@@ -20,8 +20,8 @@ from station.runner.capture import Recorder
 from station.runner.context import RunContext
 from station.runner.events import EventBus
 from station.runner.finish import Finisher, RunOutcome
+from station.runner.jsonable import jsonable
 from station.runner.live import LiveRun
-from station.runner.step import jsonable
 from station.runner.storage import RunStore
 from station.srt.compensation import CoefficientSet
 from station.srt.earth import Site

@@ -2,24 +2,20 @@
 
 `predict` gives the measurements a sequence would show for given sensor errors; because
 the model is linear in the 24 parameters, `sensitivity` builds the measurement-to-parameter
-matrix column by column, and `sequence_observability` tells which parameters a set of
-sequences cannot separate (station.srt.observability, docs/srt-math-extensions.md [21]).
+matrix column by column; which parameters a set of sequences cannot separate is decided
+from it in station.srt.observability (docs/srt-math-extensions.md [21]).
 """
 
 from __future__ import annotations
 
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import numpy as np
 
-from station.srt.params import N_PARAMS, PARAM_NAMES, ErrorMatrices, vector_from_dict
+from station.srt.params import N_PARAMS, ErrorMatrices, vector_from_dict
 from station.srt.rotation import skew
 from station.srt.sequences import Sequence
-
-if TYPE_CHECKING:
-    from station.srt.observability import Observability
 
 #: Names of the four measurements a sequence yields, in the order of `measurement_vector`.
 MEASUREMENT_NAMES = ("dA_H_1", "dA_H_2", "down_start", "down_end")
@@ -135,24 +131,6 @@ def sequence_sensitivity(
 def sensitivity(sequences: Iterable[Sequence], g: float) -> np.ndarray:
     """Stacked sensitivity matrix of several sequences, shape (4 n, 24) (eq. [5] stacked)."""
     return np.vstack([sequence_sensitivity(s, g) for s in sequences])
-
-
-def observability(h: np.ndarray, tol: float | None = None) -> Observability:
-    """Observability of the 24 parameters from a sensitivity matrix `h`, shape (m, 24):
-    `observability.decide` (the structural decision processing makes), kept here for
-    callers of the first version."""
-    from station.srt.observability import OBSERVABILITY_TOL, decide
-
-    return decide(np.asarray(h, dtype=float), PARAM_NAMES,
-                  OBSERVABILITY_TOL if tol is None else tol)
-
-
-def sequence_observability(sequences: Iterable[Sequence], g: float = 9.80665) -> Observability:
-    """Observability report for a chosen set of sequences (e.g. Table 1 without 1a-3a):
-    `observability.structural`, the function processing and test design use."""
-    from station.srt.observability import structural
-
-    return structural(list(sequences), g)
 
 
 def predict_vector(seq: Sequence, x: np.ndarray, g: float) -> np.ndarray:

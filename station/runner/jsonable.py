@@ -1,0 +1,22 @@
+"""Values made JSON-safe for the run's stored records (measurements, quality, results)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+
+def jsonable(x: Any) -> Any:
+    """Numpy scalars/arrays and NaN made JSON-safe (NaN -> None)."""
+    if isinstance(x, dict):
+        return {str(k): jsonable(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return jsonable(x.tolist())
+    if isinstance(x, np.generic):
+        return jsonable(x.item())
+    if isinstance(x, float) and not np.isfinite(x):
+        return None
+    return x
