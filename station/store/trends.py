@@ -95,12 +95,7 @@ def _noise_points(conn: sqlite3.Connection, name: str, where: str, verdicts: boo
     figure, axis, _, _ = NOISE_TRENDS[name]
     if not verdicts:
         limits = _noise_limits_by_version(conn, figure)
-        return [TrendPoint(
-            run_id=int(r["run_id"]), unit_id=int(r["unit_id"]), serial=r["serial"],
-            started_at=r["started_at"], outcome=r["outcome"],
-            value=None if r["value"] is None else float(r["value"]), sigma=None,
-            max_abs=limits.get(r["lv"]), max_sigma=None, verdict=None)
-            for r in conn.execute(
+        return [_noise_point(r, limits.get(r["lv"]), None) for r in conn.execute(
                 "SELECT nf.run_id, nf.unit_id, u.serial, r.started_at, r.outcome,"
                 " r.limits_version_id AS lv, json_extract(nf.figures, :path) AS value"
                 " FROM noise_figures nf JOIN runs r ON r.id = nf.run_id"
@@ -108,12 +103,17 @@ def _noise_points(conn: sqlite3.Connection, name: str, where: str, verdicts: boo
                 + " ORDER BY r.started_at, nf.run_id", {"path": f"$.{figure}.{axis}"})]
     rows = conn.execute(_NOISE_SELECT + where + " ORDER BY r.started_at, nf.run_id",
                         {"path": f"$.{figure}.{axis}", "check": f"noise.{figure}", **params})
-    return [TrendPoint(
+    return [_noise_point(r, None if r["max_abs"] is None else float(r["max_abs"]),
+                         r["verdict"]) for r in rows]
+
+
+def _noise_point(r: sqlite3.Row, max_abs: float | None, verdict: str | None) -> TrendPoint:
+    """One run's noise figure as a trend point (no sigma; a one-sided limit)."""
+    return TrendPoint(
         run_id=int(r["run_id"]), unit_id=int(r["unit_id"]), serial=r["serial"],
         started_at=r["started_at"], outcome=r["outcome"],
         value=None if r["value"] is None else float(r["value"]), sigma=None,
-        max_abs=None if r["max_abs"] is None else float(r["max_abs"]), max_sigma=None,
-        verdict=r["verdict"]) for r in rows]
+        max_abs=max_abs, max_sigma=None, verdict=verdict)
 
 
 def unit_series(conn: sqlite3.Connection, unit_id: int, param: str) -> list[TrendPoint]:
