@@ -15,12 +15,17 @@ from __future__ import annotations
 
 import asyncio
 import json
+import sqlite3
+from dataclasses import replace
 from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
 
 from station.config import Profile, load_profile
+from station.imu.codec import SampleBatch
+from station.imu.packets import decode_packets
+from station.imu.settings import ImuSettings
 from station.mes.records import run_record
 from station.runner.checks import stillness
 from station.runner.context import RunContext, processing_options
@@ -57,9 +62,45 @@ def new_run(serial: str, *, profile: Profile | None = None, site: Site = SITE,
         coefficients_in=jsonable(CoefficientSet.nominal().as_dict()))
 
 
+def imu_packets(imu: ImuSettings, dtheta: np.ndarray, dv: np.ndarray, first_index: int
+                ) -> tuple[bytes, dict[str, np.ndarray]]:
+    """The packets an IMU with settings `imu` sends for these increments (the simulated
+    device's encoding), and the arrays the reader makes of them (t, dtheta, dv, counter,
+    status), for sample indices from `first_index`."""
+    gyro, accel = imu.from_increments(dtheta, dv)
+    codec = imu.make_codec()
+    n = len(dtheta)
+    packets = codec.encode_batch(SampleBatch(
+        counter=(first_index + np.arange(n)) * imu.counter_step % codec.counter_modulus,
+        status=np.full(n, codec.all_ok_status), gyro=gyro, accel=accel,
+        temperature=np.full(n, 25.0)))
+    arrays = dict(zip(("t", "dtheta", "dv", "counter", "status"),
+                      decode_packets(imu, packets, first_index), strict=True))
+    return packets, arrays
+
+
+def add_first_format_chunk(conn: sqlite3.Connection, *, run_id: int, seq_key: str,
+                           attempt: int, first_sample_index: int, arrays: dict[str, np.ndarray],
+                           packets: bytes | None, phase: str = "calibration") -> None:
+    """A raw chunk as the station's first format stored it (before migration 0009): the
+    decoded arrays as float64 .npz beside the packets as received."""
+    conn.execute(
+        "INSERT INTO raw_chunks (run_id, phase, seq_key, attempt, first_sample_index, n, "
+        "codec, arrays, packets) VALUES (?, ?, ?, ?, ?, ?, 'npz', ?, ?)",
+        (run_id, phase, seq_key, attempt, first_sample_index, len(arrays["t"]),
+         store_raw.encode_arrays(*(arrays[k] for k in ("t", "dtheta", "dv", "counter",
+                                                        "status"))), packets))
+
+
 def store_simulated_run(db: Database, cfg: ScenarioConfig, *, profile: Profile | None = None,
+                        imu: ImuSettings | None = None, first_format: bool = False,
                         **run: Any) -> int:
-    """Simulate `cfg` and store the run as the runner would; returns the run id."""
+    """Simulate `cfg` and store the run as the runner would; returns the run id.
+
+    With `imu` (settings at the scenario's rate) the chunks hold the packets that IMU
+    sends and the arrays the reader decodes from them, as a station stores them; without,
+    the simulated arrays only. `first_format`: chunks as the first format stored them
+    (`add_first_format_chunk`), for the conversion of existing databases."""
     profile = profile or load_profile()
     rec, truth = simulate_run(cfg)
     rate = float(cfg.sample_rate_hz)
@@ -76,15 +117,34 @@ def store_simulated_run(db: Database, cfg: ScenarioConfig, *, profile: Profile |
             rid = store_runs.start_sequence(conn, run_id, phase=Phase.CALIBRATION,
                                             seq_key=s.key, seq_id=s.spec.id, position=pos,
                                             attempt=1, spec=spec)
+        if imu is not None:  # on the simulation's own sample clock, as the IMU's
+            clock0 = round(float(s.t[0]) * rate) - 1
+            packets, arrays = imu_packets(imu, s.dtheta, s.dv, clock0)
+            s = replace(s, t=arrays["t"], dtheta=arrays["dtheta"], dv=arrays["dv"])
         for i in range(0, len(s.t), chunk):
             sl = slice(i, i + chunk)
             n = len(s.t[sl])
             with db.write() as conn:
-                store_raw.add_chunk(
-                    conn, run_id=run_id, phase=Phase.CALIBRATION, seq_key=s.key, attempt=1,
-                    first_sample_index=first_index + i, t=s.t[sl], dtheta=s.dtheta[sl],
-                    dv=s.dv[sl], counter=np.arange(first_index + i, first_index + i + n) % 128,
-                    status=np.full(n, 0x77))
+                if imu is None:
+                    store_raw.add_chunk(
+                        conn, run_id=run_id, phase=Phase.CALIBRATION, seq_key=s.key,
+                        attempt=1, first_sample_index=first_index + i, t=s.t[sl],
+                        dtheta=s.dtheta[sl], dv=s.dv[sl],
+                        counter=np.arange(first_index + i, first_index + i + n) % 128,
+                        status=np.full(n, 0x77))
+                    continue
+                size = imu.make_codec().packet_size
+                part = {k: v[sl] for k, v in arrays.items()}
+                raw = packets[i * size:(i + n) * size]
+                if first_format:
+                    add_first_format_chunk(conn, run_id=run_id, seq_key=s.key, attempt=1,
+                                           first_sample_index=clock0 + i, arrays=part,
+                                           packets=raw)
+                else:
+                    store_raw.add_chunk(conn, run_id=run_id, phase=Phase.CALIBRATION,
+                                        seq_key=s.key, attempt=1,
+                                        first_sample_index=clock0 + i, packets=raw,
+                                        imu=imu, **part)
         first_index += len(s.t)
         data = SequenceData(s.key, s.spec, s.t, s.dtheta, s.dv, s.start_window_s,
                             s.end_window_s, s.rate_dps)

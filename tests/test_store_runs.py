@@ -116,7 +116,7 @@ def test_raw_chunks_round_trip_in_sample_order(db: Database) -> None:
         with db.write() as conn:
             raw_store.add_chunk(conn, run_id=rid, phase="calibration", seq_key="s0", attempt=1,
                                 first_sample_index=a, t=t[a:b], dtheta=dth[a:b], dv=dv[a:b],
-                                counter=counter[a:b], status=status[a:b], packets=b"x" * (b - a),
+                                counter=counter[a:b], status=status[a:b],
                                 missing=1 if a == 200 else 0)
     got = raw_store.read_sequence(db, rid, "calibration", "s0", 1)
     assert np.array_equal(got.index, np.arange(n)) and np.array_equal(got.t, t)

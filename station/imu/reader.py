@@ -38,7 +38,7 @@ from station.imu import startcheck
 from station.imu.codec import SampleBatch
 from station.imu.framer import Framer
 from station.imu.settings import ImuSettings
-from station.imu.stream import ImuBlock, ImuConfigError, ImuStats, ImuStream
+from station.imu.stream import ImuBlock, ImuConfigError, ImuStats, ImuStream, sample_time
 
 READ_SIZE = 65536
 QUIET_S = 0.02  # at open: the line quiet this long means the stale burst is over
@@ -383,7 +383,7 @@ class SerialImuReader(ImuStream):
             gaps[0] = step - 1
         index = self._last_index + np.arange(1, n + 1) + np.cumsum(gaps)
         dtheta, dv = self.settings.to_increments(batch.gyro, batch.accel)
-        t = (index + 1) / self.sample_rate_hz
+        t = sample_time(index, self.sample_rate_hz)
         status_ok = codec.status_ok(batch.status)
         self._bad_status += int(n - np.count_nonzero(status_ok))
         starts = np.flatnonzero((gaps > 0) | (crc_before > 0))

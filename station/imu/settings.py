@@ -108,6 +108,19 @@ class ImuSettings:
                 values[name] = float(values[name])
         return cls(**values)
 
+    #: The settings that decide how packets decode (not how the link is opened).
+    DECODING = ("codec", "sample_rate_hz", "gyro_output", "accel_output", "accel_unit",
+                "gravity_mps2", "accel_range_g", "termination")
+
+    def decoding(self) -> dict[str, Any]:
+        """The settings packets need to be decoded again, stored with raw data."""
+        return {name: getattr(self, name) for name in self.DECODING}
+
+    @classmethod
+    def from_decoding(cls, d: dict[str, Any]) -> ImuSettings:
+        """Settings that decode stored packets (no link: the port is a placeholder)."""
+        return cls.from_dict({**{k: d[k] for k in cls.DECODING}, "port": "stored-packets"})
+
     @property
     def sample_interval_s(self) -> float:
         return 1.0 / self.sample_rate_hz

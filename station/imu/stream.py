@@ -38,6 +38,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from station.imu.settings import ImuSettings
+
 
 @dataclass(frozen=True)
 class ImuBlock:
@@ -147,6 +149,11 @@ class ImuStats:
         return dataclasses.asdict(self)
 
 
+def sample_time(index: np.ndarray, sample_rate_hz: float) -> np.ndarray:
+    """Seconds on the sample clock at the end of increment `index` (see the docstring)."""
+    return (np.asarray(index, dtype=np.int64) + 1) / sample_rate_hz
+
+
 _END = object()
 
 
@@ -218,6 +225,8 @@ class ImuStream(ABC):
     """
 
     sample_rate_hz: float
+    #: The IMU's settings: they decode the packets again (station.imu.packets).
+    settings: ImuSettings
 
     def __init__(self) -> None:
         self._subscribers: list[BlockSubscription] = []

@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from station.imu.settings import ImuSettings
 from station.imu.stream import ImuBlock, ImuStream
 from station.runner.storage import RunStore
 from station.store import raw as raw_store
@@ -52,6 +53,7 @@ class RawChunk:
     counter: np.ndarray
     status: np.ndarray
     packets: bytes | None
+    imu: ImuSettings | None  # the settings that decode `packets`
     missing: int
     crc_errors: int
 
@@ -85,6 +87,7 @@ class Capture:
     attempt: int
     start_index: int
     chunk_samples: int
+    imu: ImuSettings | None = None  # the settings that decode the packets
     end_index: int | None = None  # exclusive; None while recording
     blocks: list[ImuBlock] = field(default_factory=list)
     gaps: list[Gap] = field(default_factory=list)
@@ -136,7 +139,7 @@ class Capture:
             dv=np.concatenate([p.dv for p in parts]),
             counter=np.concatenate([p.counter for p in parts]),
             status=np.concatenate([p.status for p in parts]),
-            packets=b"".join(p.raw for p in parts) or None,
+            packets=b"".join(p.raw for p in parts) or None, imu=self.imu,
             missing=self._pending_missing, crc_errors=self._pending_crc,
         ))
         self._pending = []
@@ -315,7 +318,8 @@ class Recorder:
 
     def begin(self, phase: str, seq_key: str, attempt: int, start_index: int) -> Capture:
         """Start recording from `start_index` (backfilled from memory if already past)."""
-        c = Capture(self.run_id, phase, seq_key, attempt, start_index, self.chunk_samples)
+        c = Capture(self.run_id, phase, seq_key, attempt, start_index, self.chunk_samples,
+                    imu=self.stream.settings)
         oldest = self.ring[0].first_index if self.ring else self.end_index
         if self.ring and start_index < oldest:
             raise ImuLost(f"samples from {start_index} are no longer in memory (oldest "
