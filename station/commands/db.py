@@ -1,4 +1,9 @@
-"""`srt-station db upgrade|status`: apply or show the database schema migrations."""
+"""`srt-station db upgrade|status|export|reprocess|backup|restore`: the station database.
+
+`upgrade` applies the schema migrations and then converts raw data still in the first
+format (station.store.repack), run by run: interrupted, it goes on where it stopped when
+run again. `backup` copies the database while the station runs; `restore` puts a backup
+in place on a stopped station (station.store.backup); both check the copy first."""
 
 from __future__ import annotations
 
@@ -35,6 +40,17 @@ def register(p: argparse.ArgumentParser) -> None:
     rp.add_argument("--db", default=DEFAULT_DB, help=f"database file (default {DEFAULT_DB})")
     rp.add_argument("--json", action="store_true", help="print the result as JSON")
     rp.set_defaults(func=_reprocess)
+    bk = cmds.add_parser("backup", help="copy the database while the station runs, checked")
+    bk.add_argument("--out", required=True, help="backup file to write (replaced if present)")
+    bk.add_argument("--db", default=DEFAULT_DB, help=f"database file (default {DEFAULT_DB})")
+    bk.add_argument("--json", action="store_true", help="print the result as JSON")
+    bk.set_defaults(func=_backup)
+    rs = cmds.add_parser("restore", help="put a backup in place of the database (station "
+                         "stopped); the database it replaces is kept beside it")
+    rs.add_argument("file", help="the backup file")
+    rs.add_argument("--db", default=DEFAULT_DB, help=f"database file (default {DEFAULT_DB})")
+    rs.add_argument("--json", action="store_true", help="print the result as JSON")
+    rs.set_defaults(func=_restore)
 
 
 def _upgrade(args: argparse.Namespace) -> int:
@@ -45,16 +61,40 @@ def _upgrade(args: argparse.Namespace) -> int:
         with Database(args.db) as db:
             applied = db.migrate()
             version = db.schema_version()
+            report = _repack(db, quiet=args.json)
     except SchemaError as e:
         raise CommandError(str(e)) from e
     if args.json:
-        print(json.dumps({"db": args.db, "applied": applied, "schema_version": version}))
+        print(json.dumps({"db": args.db, "applied": applied, "schema_version": version,
+                          "raw_data": vars(report)}))
     elif applied:
         print(f"{args.db}: applied {', '.join(f'{v:04d}' for v in applied)}; "
               f"schema version {version}")
     else:
         print(f"{args.db}: up to date at schema version {version}")
+    if report.chunks and not args.json:
+        print(f"{args.db}: raw data of {report.runs} runs stored once ({report.chunks} chunks, "
+              f"each run's recording SHA-256 unchanged); {report.bytes_before / 1e6:.1f} MB "
+              f"-> {report.bytes_after / 1e6:.1f} MB")
+    if report.kept and not args.json:
+        print(f"{args.db}: {report.kept} chunks kept as they were (no IMU setting decodes "
+              "their packets to their arrays exactly); they stay readable")
+    if report.failed:
+        raise CommandError("; ".join(report.failed))
     return 0
+
+
+def _repack(db: Database, *, quiet: bool):  # -> repack.Report
+    from station.progress import Progress
+    from station.store import repack
+
+    with db.read() as conn:
+        runs, samples = repack.pending(conn)
+    if not runs:
+        return repack.Report()
+    with Progress(f"storing the raw data of {len(runs)} runs once", samples,
+                  enabled=not quiet) as bar:
+        return repack.repack(db, on_samples=bar.advance)
 
 
 def _status(args: argparse.Namespace) -> int:
@@ -67,15 +107,69 @@ def _status(args: argparse.Namespace) -> int:
             st = migrate.status(conn)
     except (SchemaError, migrate.MigrationError) as e:
         raise CommandError(str(e)) from e
+    repack_runs = _first_format_runs(args.db) if not st.pending else []
     if args.json:
         print(json.dumps({
             "db": args.db, "schema_version": st.current, "latest": st.latest,
             "applied": st.applied, "pending": st.pending,
             "newer_than_code": st.newer_than_code, "edited": st.edited,
+            "first_format_runs": repack_runs,
         }))
     else:
         print(f"{args.db}: {st.describe()}")
-    return 1 if (st.pending or st.newer_than_code or st.edited) else 0
+        if repack_runs:
+            print(f"{args.db}: {len(repack_runs)} runs hold raw data in the first format "
+                  "(twice the space): run `srt-station db upgrade` to store them once")
+    return 1 if (st.pending or st.newer_than_code or st.edited or repack_runs) else 0
+
+
+def _first_format_runs(path: str) -> list[int]:
+    from station.store import Database, repack
+
+    with Database(path) as db, db.read() as conn:
+        return repack.pending(conn)[0]
+
+
+def _backup(args: argparse.Namespace) -> int:
+    from station.progress import Progress
+    from station.store.backup import BackupError, backup
+
+    if not Path(args.db).exists():
+        raise CommandError(f"database {args.db} does not exist")
+    with Progress(f"backing up {args.db}", 1.0, enabled=not args.json) as bar:
+        try:
+            result = backup(args.db, args.out,
+                            on_progress=lambda done, total: bar.update(done / max(total, 1)))
+        except BackupError as e:
+            raise CommandError(str(e)) from e
+    _print_copy(args, "backup", result)
+    return 0
+
+
+def _restore(args: argparse.Namespace) -> int:
+    from station.store.backup import BackupError, restore
+
+    try:
+        result = restore(args.file, args.db)
+    except BackupError as e:
+        raise CommandError(str(e)) from e
+    _print_copy(args, "restore", result)
+    return 0
+
+
+def _print_copy(args: argparse.Namespace, what: str, result) -> None:  # backup.Result
+    c = result.check
+    if args.json:
+        print(json.dumps({"db": args.db, what: result.path, "bytes": result.bytes,
+                          "seconds": round(result.seconds, 3), "replaced": result.replaced,
+                          "check": c.as_dict()}))
+        return
+    digest = ("no run with raw data to compare" if c.run_id is None else
+              f"run {c.run_id}'s recording SHA-256 {c.sha256[:16]}... equal")
+    print(f"{what} {result.path} done: {result.bytes / 1e6:.1f} MB in {result.seconds:.1f} s; "
+          f"checked: integrity ok, {c.runs} runs, {digest}")
+    if result.replaced:
+        print(f"the database it replaced is kept as {result.replaced}")
 
 
 def _open_existing(path: str) -> Database:

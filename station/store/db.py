@@ -253,6 +253,15 @@ class Database:
         with self._lock:
             return str(self._writer.execute("PRAGMA integrity_check").fetchone()[0])
 
+    def vacuum(self) -> None:
+        """Give free pages back to the file system: VACUUM (a copy of the database is
+        written, so it needs as much free space again) with auto_vacuum set to
+        incremental, then the WAL truncated. Holds the write lock while it runs."""
+        with self._lock:
+            self._writer.execute("PRAGMA auto_vacuum = INCREMENTAL")
+            self._writer.execute("VACUUM")
+            self._writer.execute("PRAGMA wal_checkpoint(TRUNCATE)")
+
     def close(self) -> None:
         """Finish the writes already queued for the writer thread, then close."""
         self._thread.close()
