@@ -199,7 +199,9 @@ def _facts(conn: sqlite3.Connection, run_id: int | None = None) -> Check:
 
 
 def holders(db_path: Path) -> bool:
-    """Whether another process has the database open (see the module docstring)."""
+    """Whether another process has the database open (see the module docstring). Call it
+    while this process has no connection to the database open: closing the file here
+    would drop the POSIX locks SQLite holds on it in this process."""
     shm = Path(f"{db_path}-shm")
     try:
         fd = os.open(shm, os.O_RDWR)
