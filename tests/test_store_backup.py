@@ -10,6 +10,7 @@ original's.
 
 from __future__ import annotations
 
+import itertools
 import json
 import sqlite3
 import subprocess
@@ -21,7 +22,7 @@ import pytest
 
 from station.cli import main
 from station.store import Database, open_database
-from station.store.backup import BackupError, backup, holders
+from station.store.backup import BackupError, backup, holders, restore
 from station.store.repack import recording_sha256
 from tests.test_api_support import store_calibrated_run
 
@@ -96,7 +97,7 @@ def test_backup_during_a_calibration_restores_to_the_same_database(
             chunks = db.query(
                 "SELECT first_sample_index, n FROM raw_chunks WHERE run_id = 2 AND seq_key = ? "
                 "AND attempt = ? ORDER BY first_sample_index", (row[0], row[1]))
-            assert all(a[0] + a[1] == b[0] for a, b in zip(chunks, chunks[1:], strict=False))
+            assert all(a[0] + a[1] == b[0] for a, b in itertools.pairwise(chunks))
     original = _facts(path)
 
     # The copy made during the run: the run before it whole, the running one as it was.
@@ -122,12 +123,6 @@ def test_a_damaged_backup_is_refused(tmp_path: Path) -> None:
     open_database(path).close()
     bad = tmp_path / "bad.db"
     bad.write_bytes(b"SQLite format 3\x00" + b"\x00" * 200)
-    with pytest.raises(BackupError, match="bad.db"):
-        main_restore(bad, path)
-    assert path.exists()
-
-
-def main_restore(backup_file: Path, path: Path) -> None:
-    from station.store.backup import restore
-
-    restore(backup_file, path)
+    with pytest.raises(BackupError, match=r"bad\.db"):
+        restore(bad, path)
+    assert path.exists() and not list(tmp_path.glob("station.db.replaced-*"))
