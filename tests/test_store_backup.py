@@ -126,3 +126,50 @@ def test_a_damaged_backup_is_refused(tmp_path: Path) -> None:
     with pytest.raises(BackupError, match=r"bad\.db"):
         restore(bad, path)
     assert path.exists() and not list(tmp_path.glob("station.db.replaced-*"))
+
+
+def test_the_writer_goes_on_committing_while_the_backup_copies(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """In process, without a station: a writer thread commits a raw chunk after every step
+    of the copy; each commit returns at once, and the copy is the snapshot it started on."""
+    import numpy as np
+
+    from station.imu.settings import ImuSettings
+    from station.store import backup as backup_store
+    from station.store import raw as raw_store
+    from tests.stored_runs import imu_packets, store_light_run
+
+    kvh = ImuSettings(port="sim", sample_rate_hz=1000.0)
+    path = tmp_path / "station.db"
+    db = open_database(path)
+    run_id = store_light_run(db, "SN-BUSY")
+
+    def write_chunk(first: int) -> None:
+        noise = np.random.default_rng(first).standard_normal((2, 1000, 3))
+        packets, arrays = imu_packets(kvh, 1e-5 + 1e-6 * noise[0], 1e-2 + 1e-5 * noise[1],
+                                      first)
+        db.submit(lambda conn: raw_store.add_chunk(
+            conn, run_id=run_id, phase="calibration", seq_key="s0", attempt=1,
+            first_sample_index=first, packets=packets, imu=kvh, **arrays)).result(timeout=5)
+
+    for i in range(100):  # a few MB to copy
+        write_chunk(1000 * i)
+    committed: list[int] = []
+
+    def step(done: int, total: int) -> None:  # between two steps of the copy
+        write_chunk(1000 * (100 + len(committed)))
+        committed.append(done)
+
+    monkeypatch.setattr(backup_store, "STEP_PAGES", 16)
+    try:
+        result = backup(path, tmp_path / "copy.db", on_progress=step)
+        assert len(committed) > 20 and committed == sorted(committed)  # never restarted
+        copy = Database(tmp_path / "copy.db")
+        try:
+            assert copy.query_one("SELECT count(*) FROM raw_chunks")[0] == 100
+        finally:
+            copy.close()
+        assert db.query_one("SELECT count(*) FROM raw_chunks")[0] == 100 + len(committed)
+        assert result.check.runs == 1
+    finally:
+        db.close()
