@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -55,13 +56,22 @@ def register(p: argparse.ArgumentParser) -> None:
 
 def _upgrade(args: argparse.Namespace) -> int:
     from station.store import Database, SchemaError
+    from station.store.backup import holders
+    from station.store.repack import Report
 
     Path(args.db).parent.mkdir(parents=True, exist_ok=True)  # upgrade creates the database
+    # Asked before this process opens it (see `holders`): a running station keeps its
+    # database open, and the conversion's VACUUM would hold its writes for the whole file.
+    in_use = Path(args.db).exists() and holders(Path(args.db))
     try:
         with Database(args.db) as db:
             applied = db.migrate()
             version = db.schema_version()
-            report = _repack(db, quiet=args.json)
+            report = Report() if in_use else _repack(db, quiet=args.json)
+            if in_use and _first_format_runs_of(db):
+                print(f"srt-station db: {args.db} is open in another process (the station?): "
+                      "its raw data are converted when it is stopped and `srt-station db "
+                      "upgrade` runs again", file=sys.stderr)
     except SchemaError as e:
         raise CommandError(str(e)) from e
     if args.json:
@@ -124,9 +134,16 @@ def _status(args: argparse.Namespace) -> int:
 
 
 def _first_format_runs(path: str) -> list[int]:
-    from station.store import Database, repack
+    from station.store import Database
 
-    with Database(path) as db, db.read() as conn:
+    with Database(path) as db:
+        return _first_format_runs_of(db)
+
+
+def _first_format_runs_of(db: Database) -> list[int]:
+    from station.store import repack
+
+    with db.read() as conn:
         return repack.pending(conn)[0]
 
 
