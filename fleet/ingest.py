@@ -27,6 +27,7 @@ from typing import Any
 import psycopg
 from psycopg.types.json import Jsonb
 
+from fleet import storage
 from fleet.db import parse_iso
 from fleet.parameters import Parameter, parameter_args, parameter_ctes
 from station.recording import RecordingError, recording_from_bytes
@@ -277,8 +278,9 @@ run AS (
     RETURNING id, station_id, unit_id, started_at, model),
 """ + parameter_ctes("run", "0", "0") + """,
 recording AS (
-    INSERT INTO recordings (run_id, sha256, size, data)
-    SELECT run.id, %(recording_sha256)s, %(recording_size)s, %(recording)s FROM run
+    INSERT INTO recordings (run_id, sha256, size, codec, data)
+    SELECT run.id, %(recording_sha256)s, %(recording_size)s, %(recording_codec)s,
+           %(recording)s FROM run
     WHERE %(recording)s::bytea IS NOT NULL)
 SELECT station.id, (SELECT id FROM run) FROM station
 """
@@ -293,6 +295,8 @@ def store_run(conn: psycopg.Connection, station: str, pushed: PushedRun,
             f"this push token belongs to station {station!r}; run {pushed.station_run_id} "
             f"is from station {pushed.claimed_station!r}: each station pushes with a token "
             "named after it (`srt-station fleet token create NAME --scope push`)")
+    codec, packed = (None, None) if pushed.recording is None else \
+        storage.pack_recording(pushed.recording)
     args = {
         "station": station, "serial": pushed.serial, "model": pushed.model,
         "profile_sha256": pushed.profile_sha256, "profile_name": pushed.profile_name,
@@ -305,7 +309,7 @@ def store_run(conn: psycopg.Connection, station: str, pushed: PushedRun,
         "passed": pushed.passed, "record": pushed.record_text,
         "record_sha256": pushed.record_sha256, "recording_sha256": pushed.recording_sha256,
         "recording_size": None if pushed.recording is None else len(pushed.recording),
-        "recording": pushed.recording, "idempotency_key": idempotency_key,
+        "recording_codec": codec, "recording": packed, "idempotency_key": idempotency_key,
         **parameter_args(pushed.parameters),
     }
     station_id, run_id = conn.execute(_STORE, args).fetchone()

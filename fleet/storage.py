@@ -22,6 +22,7 @@ from datetime import UTC, datetime
 from typing import Any, Literal
 
 import psycopg
+import zstandard
 from psycopg import sql
 
 from fleet.db import iso
@@ -151,11 +152,38 @@ class StoredRecording:
     data: bytes
 
 
+#: How recordings are kept (migrations/fleet/0003): zstd over the pushed .npz, whose arrays
+#: are deflated already, saves 5-6 % (level 3; higher levels gain < 0.1 %) and gives the
+#: pushed bytes back exactly, whichever zlib the fleet has.
+RECORDING_CODEC = "zstd"
+_ZSTD_LEVEL = 3
+
+
+def pack_recording(data: bytes) -> tuple[str, bytes]:
+    """(codec, stored bytes) of a pushed recording."""
+    return RECORDING_CODEC, zstandard.ZstdCompressor(level=_ZSTD_LEVEL).compress(data)
+
+
+def unpack_recording(codec: str, stored: bytes, size: int) -> bytes:
+    """The recording as pushed, from a `recordings` row's codec, data and size."""
+    if codec == "identity":
+        return bytes(stored)
+    if codec == "zstd":
+        data = zstandard.ZstdDecompressor().decompress(bytes(stored), max_output_size=size)
+        if len(data) != size:
+            raise ValueError(f"a stored recording gives {len(data)} bytes, not {size}")
+        return data
+    raise ValueError(f"recording codec {codec!r} is not known to this fleet software: "
+                     "use the version that stored it")
+
+
 def recording(conn: psycopg.Connection, run_id: int) -> StoredRecording | None:
     # Binary results: the bytes as they are, not as twice as many hex digits to decode.
-    row = conn.execute("SELECT sha256, data FROM recordings WHERE run_id = %s",
+    row = conn.execute("SELECT sha256, codec, data, size FROM recordings WHERE run_id = %s",
                        (run_id,), binary=True).fetchone()
-    return None if row is None else StoredRecording(run_id, row[0], bytes(row[1]))
+    if row is None:
+        return None
+    return StoredRecording(run_id, row[0], unpack_recording(row[1], row[2], row[3]))
 
 
 def run_exists(conn: psycopg.Connection, run_id: int) -> bool:

@@ -25,7 +25,7 @@ from typing import Any
 
 import psycopg
 
-from fleet import jobs
+from fleet import jobs, storage
 from fleet.db import FleetDatabase
 from fleet.parameters import Parameter
 
@@ -44,7 +44,8 @@ def default_name() -> str:
 def _load(conn: psycopg.Connection, job: jobs.Job) -> tuple[bytes, dict[str, Any], str]:
     # Binary results: a recording comes as its bytes, not as twice as many hex digits.
     row = conn.execute(
-        "SELECT rec.data, coalesce(bp.body, rp.body), u.serial FROM runs r "
+        "SELECT rec.codec, rec.data, rec.size, coalesce(bp.body, rp.body), u.serial "
+        "FROM runs r "
         "JOIN units u ON u.id = r.unit_id "
         "LEFT JOIN recordings rec ON rec.run_id = r.id "
         "LEFT JOIN profiles rp ON rp.sha256 = r.profile_sha256 "
@@ -52,13 +53,13 @@ def _load(conn: psycopg.Connection, job: jobs.Job) -> tuple[bytes, dict[str, Any
         (job.profile_sha256, job.run_id), binary=True).fetchone()
     if row is None:
         raise JobError(f"run {job.run_id} is not in the fleet")
-    data, profile, serial = row
+    codec, data, size, profile, serial = row
     if data is None:
         raise JobError(f"run {job.run_id} has no recording to re-process")
     if profile is None:
         raise JobError(f"run {job.run_id} was pushed without its profile: queue the batch "
                        "with --profile FILE")
-    return bytes(data), profile, serial
+    return storage.unpack_recording(codec, data, size), profile, serial
 
 
 def reprocess_recording(data: bytes, profile_body: dict[str, Any], where: str

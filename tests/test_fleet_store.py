@@ -45,10 +45,10 @@ def test_migrations_apply_once_and_refuse_edited_or_newer_schemas(pg_cluster, tm
     url = pg_cluster.create_database("fleet_migrations")
     try:
         with psycopg.connect(url, autocommit=True) as conn:
-            assert migrate.apply(conn) == [1, 2]
+            assert migrate.apply(conn) == [1, 2, 3]
             assert migrate.apply(conn) == []
             st = migrate.status(conn)
-            assert (st.current, st.pending, st.edited) == (2, [], [])
+            assert (st.current, st.pending, st.edited) == (3, [], [])
             # Edited after release: refused, naming the file.
             edited = tmp_path / "edited"
             shutil.copytree(migrate.fleet_migrations_dir(), edited)
@@ -178,6 +178,29 @@ def test_a_recording_is_checked_against_its_sha256_and_its_unit(tmp_path):
         ingest.parse_push(other, None, data, None)
     ok = ingest.parse_push(rec, None, data, hashlib.sha256(data).hexdigest())
     assert ok.recording_sha256 == hashlib.sha256(data).hexdigest()
+
+
+def test_a_recording_is_kept_compressed_and_served_as_pushed(fleet):
+    rng = np.random.default_rng(1)
+    t = np.arange(1, 2001) / 100.0
+    seq = SequenceRecord("s0", SEQUENCES["1"], 30.0, (0.0, 1.0), (3.0, 4.0), t,
+                         rng.standard_normal((2000, 3)).astype(np.float32).astype(float),
+                         np.zeros((2000, 3)))
+    data = recording_to_bytes(Recording(Site(45.0), 100.0, "SN-1", (seq,)))
+    run = push(fleet, "line-1", record(1, "SN-1", "line-1", T0), data)
+    older = push(fleet, "line-1", record(2, "SN-1", "line-1", T0 + timedelta(hours=1)), data)
+    with fleet.connection() as conn:
+        # A recording stored before migration 0003: the bytes as pushed.
+        conn.execute("UPDATE recordings SET codec = 'identity', data = %s WHERE run_id = %s",
+                     (data, older.run_id))
+        codec, stored, size = conn.execute(
+            "SELECT codec, octet_length(data), size FROM recordings WHERE run_id = %s",
+            (run.run_id,)).fetchone()
+        assert (codec, size) == ("zstd", len(data)) and stored < 0.97 * len(data)
+        for rid in (run.run_id, older.run_id):
+            got = storage.recording(conn, rid)
+            assert got is not None and got.data == data
+            assert got.sha256 == hashlib.sha256(data).hexdigest()
 
 
 # -- reads --------------------------------------------------------------------------------

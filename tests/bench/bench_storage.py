@@ -24,6 +24,7 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
+from fleet.storage import pack_recording
 from station.config import load_profile
 from station.imu.settings import ImuSettings
 from station.recording import recording_to_bytes
@@ -112,8 +113,11 @@ def main() -> None:
         _, a = imu_packets(IMU, s.dtheta, s.dv, clock0)
         pushed.append(replace(s, t=a["t"], dtheta=a["dtheta"], dv=a["dv"]))
     body = recording_to_bytes(replace(rec, sequences=tuple(pushed)))
+    kept = len(pack_recording(body)[1])
     runs_per_year = SLOTS * UNITS_PER_HOUR * 16 * 250
     print(f"  recording file (download, export, fleet push): {len(body) / samples:.1f} "
-          f"bytes/sample, {len(body) / 1e6:.1f} MB per run; the fleet, a line of {SLOTS} "
-          f"slots ({runs_per_year:,.0f} runs a year): {len(body) * runs_per_year / 1e12:.2f} "
-          "TB a year")
+          f"bytes/sample, {len(body) / 1e6:.1f} MB per run")
+    print(f"  the fleet keeps it compressed: {kept / samples:.1f} bytes/sample, "
+          f"{kept / 1e6:.1f} MB per run (as pushed: {len(body) / 1e6:.1f} MB); a line of "
+          f"{SLOTS} slots ({runs_per_year:,.0f} runs a year): {kept * runs_per_year / 1e12:.2f} "
+          f"TB a year (as pushed: {len(body) * runs_per_year / 1e12:.2f} TB)")
