@@ -143,7 +143,7 @@ def packed_chunk(imu: ImuSettings, packets: bytes, first_sample_index: int,
         raise RawDataError(f"raw chunk from sample {first_sample_index}: {e}") from None
     for name, got in zip(_FIELDS, derived, strict=True):
         want = np.asarray(arrays[name])
-        if got.shape != want.shape or not np.array_equal(got, want.astype(got.dtype)):
+        if got.shape != want.shape or not np.array_equal(got, want):
             raise RawDataError(
                 f"raw chunk from sample {first_sample_index}: its packets decode to other "
                 f"{name} values than the reader gave with the IMU settings {decoding}")

@@ -134,7 +134,7 @@ def recording_sha256(conn: sqlite3.Connection, run_id: int) -> str | None:
 def infer_decoding(packets: bytes, n: int, first: int, arrays: dict[str, np.ndarray],
                    rate: float | None, hint: ImuSettings | None) -> ImuSettings | None:
     """Settings under which `packets` decode to exactly `arrays`; None if none tried do."""
-    if not rate or len(packets) != n * (len(packets) // max(n, 1)):
+    if not rate or n <= 0 or len(packets) % n:
         return None
     size = len(packets) // n
     tried = [hint] if hint is not None else []
