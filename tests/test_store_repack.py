@@ -92,6 +92,8 @@ def test_upgrade_converts_run_by_run_resumes_after_an_interruption_and_gives_spa
         assert db.integrity_check() == "ok"
         assert _digest(db, 1) == before[1] and _digest(db, 2) == before[2]
 
+    assert main(["db", "status", "--db", str(path)]) == 1
+    assert "1 runs hold raw data in the first format" in capsys.readouterr().out
     assert main(["db", "upgrade", "--db", str(path)]) == 0  # resumed where it stopped
     out = capsys.readouterr().out
     assert "raw data of 1 runs stored once" in out
@@ -112,6 +114,7 @@ def test_upgrade_converts_run_by_run_resumes_after_an_interruption_and_gives_spa
         assert _digest(db, again) == before[1]
     assert main(["db", "upgrade", "--db", str(path)]) == 0  # nothing left to do
     assert "stored once" not in capsys.readouterr().out
+    assert main(["db", "status", "--db", str(path)]) == 0
 
 
 def test_a_chunk_no_setting_decodes_exactly_is_kept_readable(db: Database) -> None:

@@ -36,7 +36,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 
 from station.recording import recording_to_bytes
-from station.store.db import FILE_MODE, _readonly_uri
+from station.store.db import FILE_MODE, readonly_uri
 from station.store.stored_run import StoredRunError, stored_run
 
 #: Pages per backup step (4 KiB pages: 4 MiB); the copy sleeps STEP_SLEEP_S between steps
@@ -88,7 +88,7 @@ def backup(db_path: str | Path, out: str | Path, *,
     partial = out.with_name(out.name + ".partial")
     partial.unlink(missing_ok=True)
     started = time.monotonic()
-    src = sqlite3.connect(_readonly_uri(str(db_path)), uri=True, isolation_level=None)
+    src = sqlite3.connect(readonly_uri(str(db_path)), uri=True, isolation_level=None)
     src.row_factory = sqlite3.Row
     try:
         src.execute("BEGIN")  # one snapshot for the copy and for what it is checked against
@@ -154,7 +154,7 @@ def check_file(path: Path, expected: Check | None) -> Check:
     """Check the database file at `path`; with `expected`, also that it holds the same runs
     and the same recording digest. Raises BackupError naming what differs."""
     try:
-        conn = sqlite3.connect(_readonly_uri(str(path)), uri=True, isolation_level=None)
+        conn = sqlite3.connect(readonly_uri(str(path)), uri=True, isolation_level=None)
     except sqlite3.Error as e:
         raise BackupError(f"{path} cannot be opened as a database: {e}") from e
     conn.row_factory = sqlite3.Row

@@ -58,7 +58,7 @@ def utcnow() -> str:
     return datetime.now(UTC).isoformat(timespec="milliseconds").replace("+00:00", "Z")
 
 
-def _readonly_uri(path: str) -> str:
+def readonly_uri(path: str) -> str:
     """A `file:` URI of `path` for a read-only connection; `as_uri` percent-escapes the
     characters a URI gives meaning to (`#`, `?`, `%`), which SQLite would otherwise take
     as the end of the file name (and then open or create another file)."""
@@ -94,7 +94,7 @@ def _restrict(path: str) -> None:
 def _connect(path: str, *, readonly: bool) -> sqlite3.Connection:
     if readonly:
         conn = sqlite3.connect(
-            _readonly_uri(path), uri=True, isolation_level=None, check_same_thread=False
+            readonly_uri(path), uri=True, isolation_level=None, check_same_thread=False
         )
     else:
         _create_private(path)
