@@ -104,6 +104,9 @@ def main() -> None:
             print(f"  {name:24s} {size / samples:6.1f} bytes/sample ({size / 1e6:6.1f} MB); "
                   f"writer CPU {cpu / seconds * SLOTS * 100:5.2f} % of a core "
                   f"for {SLOTS} slots at {RATE:g} Hz")
+        cpu = figures["today"][0]
+        print(f"  today at a simulator's speed 50, one slot at {RATE:g} Hz (50,000 samples/s): "
+              f"writer CPU {cpu / seconds * 50 * 100:.1f} % of a core")
         base, now = figures["first format (baseline)"][1], figures["today"][1]
         print(f"  today / first format: {now / base:.3f} of the bytes "
               f"(target <= 40 bytes/sample, <= 10 % of a core)")
