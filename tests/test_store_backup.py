@@ -173,3 +173,30 @@ def test_the_writer_goes_on_committing_while_the_backup_copies(
         assert result.check.runs == 1
     finally:
         db.close()
+
+
+HOLDER = """
+import sqlite3, sys
+conn = sqlite3.connect(sys.argv[1])
+conn.execute("SELECT count(*) FROM runs").fetchone()  # open, idle, as a station between writes
+print("open", flush=True)
+sys.stdin.readline()
+"""
+
+
+def test_restore_is_refused_while_another_process_has_the_database_open(tmp_path: Path) -> None:
+    path = tmp_path / "station.db"
+    open_database(path).close()
+    copy = tmp_path / "copy.db"
+    backup(path, copy)
+    holder = subprocess.Popen([sys.executable, "-c", HOLDER, str(path)], text=True,
+                              stdin=subprocess.PIPE, stdout=subprocess.PIPE)
+    try:
+        assert holder.stdout is not None and holder.stdout.readline().strip() == "open"
+        assert holders(path)
+        with pytest.raises(BackupError, match="open in another process"):
+            restore(copy, path)
+    finally:
+        holder.communicate("\n", timeout=30)
+    assert not holders(path)
+    assert restore(copy, path).replaced is not None
