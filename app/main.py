@@ -13,15 +13,15 @@ from typing import TYPE_CHECKING, Any
 from fastapi import FastAPI
 from fastapi.staticfiles import StaticFiles
 
-from app.accounts import Accounts, StationAccounts
-from app.body_limit import BodyLimit
-from app.errors import ErrorPages, install_error_handlers
-from app.incident import UnexpectedErrors
-from app.pdf import PdfRenderer
-from app.ratelimit import LoginLimiter, PasswordGate
-from app.security_headers import SecurityHeaders
+from app.middleware.accounts import Accounts, StationAccounts
+from app.middleware.body_limit import BodyLimit
+from app.middleware.errors import ErrorPages, install_error_handlers
+from app.middleware.incident import UnexpectedErrors
+from app.middleware.ratelimit import LoginLimiter, PasswordGate
+from app.middleware.security_headers import SecurityHeaders
+from app.presenters.pdf import PdfRenderer
+from app.presenters.templating import Templates
 from app.settings import AppSettings
-from app.templating import Templates
 from station.history import StationHistory
 from station.store import Database, open_database
 
@@ -82,7 +82,7 @@ def create_app(
 def install_web(app: FastAPI, settings: AppSettings, accounts: Accounts, *,
                 fleet: bool = False) -> Templates:
     """What every web server of the project has, the station and the fleet alike: the
-    templates, logins (`accounts`: app/accounts.py) with their rate limits, the error
+    templates, logins (`accounts`: app/middleware/accounts.py) with their rate limits, the error
     pages and problems, the body limit, the security and no-store headers, /static and
     /login. `fleet` tells the templates to leave out what only a station has."""
     templates = Templates(settings.templates_dir,

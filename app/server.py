@@ -50,7 +50,7 @@ async def serve_station(
         # without a graceful-shutdown timeout Ctrl-C would wait for the run to finish.
         # proxy_headers off: uvicorn would believe X-Forwarded-For from 127.0.0.1, so any
         # local client could name itself; the app decides whom to believe ([web]
-        # trusted_proxies, app/peer.py).
+        # trusted_proxies, app/middleware/peer.py).
         config = uvicorn.Config(app, host=host, port=port, log_level=log_level,
                                 lifespan="on", access_log=False, timeout_graceful_shutdown=3,
                                 proxy_headers=False, server_header=False)

@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from app.peer import parse_networks
+from app.middleware.peer import parse_networks
 
 if TYPE_CHECKING:
     from station.config import StationConfig

@@ -11,10 +11,10 @@ from datetime import UTC, datetime, timedelta
 from fastapi import APIRouter, Request
 from fastapi.responses import RedirectResponse, Response
 
-from app.auth import Engineer
-from app.errors import BadRequest
+from app.middleware.auth import Engineer
+from app.middleware.errors import BadRequest
 from app.pages.units import unit_path
-from app.trend_charts import MAX_GROUPS, groups_chart
+from app.presenters.trend_charts import MAX_GROUPS, groups_chart
 from fleet import storage
 from station.srt.params import GROUP_OF, PARAM_NAMES
 

@@ -217,7 +217,7 @@ def serve_fleet(db: FleetDatabase, host: str, port: int,
                 behind_tls: bool = False, trusted_proxies: tuple[str, ...] = ()) -> None:
     """Serve until SIGINT/SIGTERM; `on_ready(port)` once listening (`port=0` picks one).
     `behind_tls`: Secure session cookies and HSTS, for a server behind a TLS proxy, whose
-    address goes in `trusted_proxies` (app/peer.py)."""
+    address goes in `trusted_proxies` (app/middleware/peer.py)."""
     web = fleet_web_settings(cookie_secure=behind_tls, behind_tls=behind_tls,
                              trusted_proxies=trusted_proxies)
     config = uvicorn.Config(create_fleet_app(db, web), host=host, port=port,

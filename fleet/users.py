@@ -1,12 +1,12 @@
 """Engineers' logins on the fleet (migrations/fleet/0002): the station's rules on PostgreSQL.
 
     create_user(conn, "erin", "engineer", password)   # `srt-station fleet user create`
-    FleetAccounts(db)                                  # app/accounts.py's interface
+    FleetAccounts(db)                                  # app/middleware/accounts.py's interface
 
 Users, roles, argon2id hashes, the password rules and the constant-time refusal of an
 unknown name are the station's (station.store.users: `User`, `Session`,
 `password_matches`); sessions store only the SHA-256 of their cookie token. The pages'
-session, CSRF and rate-limit code (app/auth.py, app/pages/login.py) is the station's own.
+session, CSRF and rate-limit code (app/middleware/auth.py, app/pages/login.py) is the station's own.
 """
 
 from __future__ import annotations
@@ -58,7 +58,7 @@ def list_users(conn: psycopg.Connection) -> list[User]:
 
 
 class FleetAccounts:
-    """app/accounts.py's `Accounts` on the fleet database."""
+    """app/middleware/accounts.py's `Accounts` on the fleet database."""
 
     def __init__(self, db: FleetDatabase) -> None:
         self.db = db

@@ -261,7 +261,7 @@ def test_without_the_pdf_library_the_answer_says_what_to_install(engineer, api, 
 
 
 def test_the_pdf_loads_nothing_from_outside_the_station(station, monkeypatch):
-    import app.pdf as pdf_module
+    import app.presenters.pdf as pdf_module
 
     html = ('<html><head><link rel="stylesheet" href="/static/certificate.css">'
             '<link rel="stylesheet" href="https://cdn.example/x.css">'

@@ -16,7 +16,7 @@ from fastapi.testclient import TestClient
 from markupsafe import escape
 
 from app.main import create_app
-from app.panel import panel_view
+from app.presenters.panel import panel_view
 from app.settings import AppSettings
 from station.config import profile_with
 from station.runner.sim import DEFAULT_SITE, build_sim_station

@@ -1,5 +1,5 @@
 """The unit's noise on its run page: figures per axis and the Allan deviation with its
-fitted lines (app/noise_charts.py), from the result the runner stored."""
+fitted lines (app/presenters/noise_charts.py), from the result the runner stored."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import shutil
 
 import pytest
 
-from app.noise_charts import allan_charts
+from app.presenters.noise_charts import allan_charts
 from station.store import open_database
 from tests.users import page_client
 from tests.web_seed import seed_simulated_run

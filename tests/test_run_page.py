@@ -12,7 +12,7 @@ import shutil
 
 import pytest
 
-from app.quality import RESIDUAL_WARN_SIGMA, TILT_WARN_RAD, sequence_quality
+from app.presenters.quality import RESIDUAL_WARN_SIGMA, TILT_WARN_RAD, sequence_quality
 from station.states import Outcome, Phase, SequenceStatus
 from station.store import events as store_events
 from station.store import open_database

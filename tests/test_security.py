@@ -27,9 +27,9 @@ import httpx
 import pytest
 from fastapi.routing import APIRoute
 
-from app.ids import INT64_MAX
 from app.main import create_app
-from app.ratelimit import LoginLimiter, TooManyFailures
+from app.middleware.ids import INT64_MAX
+from app.middleware.ratelimit import LoginLimiter, TooManyFailures
 from app.server import bound_port, serve_station
 from app.settings import AppSettings, station_settings
 from station.commands.serve import ensure_admin, first_admin_message
@@ -493,7 +493,7 @@ def test_error_pages_show_a_reference_not_internals(station, db, caplog):
     _, secret = create_token(db, "mes")
     with db.write() as conn:
         conn.execute("DROP TABLE sequence_results")  # what a damaged database looks like
-    caplog.set_level(logging.ERROR, logger="app.incident")
+    caplog.set_level(logging.ERROR, logger="app.middleware.incident")
     with logged_in(station, "erik") as c:
         r = c.get(f"/runs/{run_id}")
     assert r.status_code == 500

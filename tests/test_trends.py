@@ -9,7 +9,7 @@ import shutil
 
 import pytest
 
-from app.trend_charts import MAX_POINTS, epoch_s
+from app.presenters.trend_charts import MAX_POINTS, epoch_s
 from station.config import load_profile, profile_with
 from station.store import open_database
 from station.store import runs as store_runs

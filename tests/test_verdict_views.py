@@ -30,7 +30,7 @@ from tests.users import PASSWORDS, login
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(240)]
 
-#: The run page's labels (app/coefficients.py) back to the stored verdicts.
+#: The run page's labels (app/presenters/coefficients.py) back to the stored verdicts.
 PAGE = {"PASS": "pass", "FAIL": "fail", "NOT OBSERVABLE": "not_observable",
         "no limit": "no_limit", "not judged": "not_judged"}
 

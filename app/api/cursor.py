@@ -15,7 +15,7 @@ from dataclasses import dataclass
 from datetime import datetime
 from typing import Literal
 
-from app.ids import INT64_MAX
+from app.middleware.ids import INT64_MAX
 
 Direction = Literal["desc", "asc"]
 

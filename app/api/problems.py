@@ -3,7 +3,7 @@
 The API's routes use `ProblemRoute`, which turns `ApiProblem`, request validation errors
 and unexpected errors into problem responses inside the route itself, so the router gives
 machine clients problem+json in any app it is mounted in. In the web station the app's own
-handlers (app/errors.py) answer with problems too for what never reaches a route under
+handlers (app/middleware/errors.py) answer with problems too for what never reaches a route under
 /api/: unknown paths and methods, refused bodies.
 """
 
@@ -19,7 +19,7 @@ from fastapi.routing import APIRoute
 from pydantic import BaseModel, Field
 from starlette.responses import JSONResponse
 
-from app.incident import log_incident
+from app.middleware.incident import log_incident
 
 PROBLEM_MEDIA_TYPE = "application/problem+json"
 PROBLEM_BASE = "https://srt-station.invalid/problems/"

@@ -21,9 +21,9 @@ from app.api.schemas import (
     RunRecord,
     UnitHistory,
 )
-from app.certificate import certificate_pdf, load_certificate, pdf_filename
-from app.pdf import PdfUnavailable
-from app.recordings import digest_header
+from app.presenters.certificate import certificate_pdf, load_certificate, pdf_filename
+from app.presenters.pdf import PdfUnavailable
+from app.presenters.recordings import digest_header
 from station.certificate import NoCertificate
 from station.history import (
     HistoryError,

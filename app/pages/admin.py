@@ -10,9 +10,9 @@ from typing import Annotated, Any
 from fastapi import APIRouter, Form, Request
 from fastapi.responses import RedirectResponse, Response
 
-from app.auth import Admin, client_address, database
-from app.errors import BadRequest, NotFound
-from app.ids import INT64_MAX, PathId, QueryId
+from app.middleware.auth import Admin, client_address, database
+from app.middleware.errors import BadRequest, NotFound
+from app.middleware.ids import INT64_MAX, PathId, QueryId
 from station.config import DEFAULT_PROFILE, ConfigError, load_profile, profile_from_dict
 from station.store import runs as store_runs
 from station.store import tokens as store_tokens

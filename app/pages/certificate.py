@@ -5,11 +5,16 @@ from __future__ import annotations
 from fastapi import APIRouter, Request
 from fastapi.responses import HTMLResponse, Response
 
-from app.auth import Engineer, database
-from app.certificate import certificate_html, certificate_pdf, load_certificate, pdf_filename
-from app.errors import AppError, NotFound
-from app.ids import PathId
-from app.pdf import PdfUnavailable
+from app.middleware.auth import Engineer, database
+from app.middleware.errors import AppError, NotFound
+from app.middleware.ids import PathId
+from app.presenters.certificate import (
+    certificate_html,
+    certificate_pdf,
+    load_certificate,
+    pdf_filename,
+)
+from app.presenters.pdf import PdfUnavailable
 from station.certificate import Certificate, NoCertificate
 
 router = APIRouter(include_in_schema=False)

@@ -25,9 +25,9 @@ from typing import Any
 from fastapi import APIRouter, Request
 from fastapi.responses import StreamingResponse
 
-from app.auth import Operator
+from app.middleware.auth import Operator
 from app.pages.operator import _station
-from app.panel import panel_view
+from app.presenters.panel import panel_view
 
 router = APIRouter(include_in_schema=False)
 

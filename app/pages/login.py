@@ -11,15 +11,15 @@ import secrets
 from fastapi import APIRouter, Form, Request
 from fastapi.responses import RedirectResponse, Response
 
-from app.auth import (
+from app.middleware.auth import (
     LOGIN_CSRF_COOKIE,
     SESSION_COOKIE,
     Operator,
     client_address,
     same_token,
 )
-from app.errors import CsrfError, RateLimited
-from app.ratelimit import GateBusy, TooManyFailures
+from app.middleware.errors import CsrfError, RateLimited
+from app.middleware.ratelimit import GateBusy, TooManyFailures
 from station.store.users import User
 
 router = APIRouter(include_in_schema=False)

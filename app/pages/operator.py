@@ -9,10 +9,10 @@ from typing import Annotated
 from fastapi import APIRouter, Form, Request
 from fastapi.responses import Response
 
-from app.auth import Operator, client_address, database
-from app.errors import Conflict, StationUnavailable
-from app.ids import FormId
-from app.panel import panel_view
+from app.middleware.auth import Operator, client_address, database
+from app.middleware.errors import Conflict, StationUnavailable
+from app.middleware.ids import FormId
+from app.presenters.panel import panel_view
 from station.config import ConfigError, Profile, profile_from_dict
 from station.runner.service import StationBusy, StationService
 from station.store import users as store_users

@@ -9,15 +9,15 @@ from typing import Annotated, Any
 from fastapi import APIRouter, Form, Request
 from fastapi.responses import Response
 
-from app.auth import Engineer, client_address, database
-from app.coefficients import check_rows, coefficient_rows
-from app.errors import BadRequest, Conflict, NotFound
-from app.ids import PathId, QueryIds
-from app.noise_charts import allan_charts
-from app.quality import SequenceQuality, sequence_quality
-from app.recordings import decimated_rates, digest_header
-from app.reprocess_form import check_reprocess_options
-from app.run_summary import run_summary
+from app.middleware.auth import Engineer, client_address, database
+from app.middleware.errors import BadRequest, Conflict, NotFound
+from app.middleware.ids import PathId, QueryIds
+from app.presenters.coefficients import check_rows, coefficient_rows
+from app.presenters.noise_charts import allan_charts
+from app.presenters.quality import SequenceQuality, sequence_quality
+from app.presenters.recordings import decimated_rates, digest_header
+from app.presenters.reprocess_form import check_reprocess_options
+from app.presenters.run_summary import run_summary
 from station.config import ConfigError, profile_from_dict
 from station.recording import RecordingError
 from station.runner.approval import ApprovalError, approve_run

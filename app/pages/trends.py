@@ -1,6 +1,6 @@
 """/trends: one coefficient over the runs of a unit, and its spread across units.
 
-The charts fit the data (app/trend_charts.py): a unit's runs are a time series with
+The charts fit the data (app/presenters/trend_charts.py): a unit's runs are a time series with
 ±1 sigma bars; across units, the latest value of each is a point with its bar while
 there are few units, a histogram when there are many; the limits each run was judged
 against are drawn in both. The unit's noise figures (station.store.trends.NOISE_TRENDS)
@@ -12,10 +12,10 @@ from __future__ import annotations
 from fastapi import APIRouter, Request
 from fastapi.responses import Response
 
-from app.auth import Engineer, database
-from app.errors import BadRequest, NotFound
-from app.ids import QueryId
-from app.trend_charts import (
+from app.middleware.auth import Engineer, database
+from app.middleware.errors import BadRequest, NotFound
+from app.middleware.ids import QueryId
+from app.presenters.trend_charts import (
     MAX_POINTS,
     histogram_chart,
     outliers,

@@ -12,10 +12,10 @@ import re
 from fastapi import APIRouter, Request
 from fastapi.responses import RedirectResponse, Response
 
-from app.auth import Engineer, database
-from app.errors import BadRequest, NotFound
-from app.ids import INT64_MAX, QueryIds
-from app.templating import path_segment
+from app.middleware.auth import Engineer, database
+from app.middleware.errors import BadRequest, NotFound
+from app.middleware.ids import INT64_MAX, QueryIds
+from app.presenters.templating import path_segment
 from station.history import RunHistory
 from station.repeatability import repeatability
 from station.store import queries
@@ -109,7 +109,7 @@ def unit_path(serial: str) -> str:
 
 
 def _unit_id(text: str) -> int | None:
-    """The row id of an old numeric link, when `text` is one in range (app/ids.py)."""
+    """The row id of an old numeric link, when `text` is one in range (app/middleware/ids.py)."""
     if not text.isascii() or not text.isdigit():
         return None
     value = int(text)

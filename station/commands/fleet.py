@@ -139,7 +139,7 @@ def _serve(args: argparse.Namespace) -> int:
         raise CommandError(f"--pool-size must be at least 1, got {args.pool_size}")
     if args.processes < 1:
         raise CommandError(f"--processes must be at least 1, got {args.processes}")
-    from app.peer import parse_networks
+    from app.middleware.peer import parse_networks
 
     try:
         parse_networks(args.trusted_proxy)

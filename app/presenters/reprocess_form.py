@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import math
 
-from app.errors import Unprocessable
+from app.middleware.errors import Unprocessable
 
 MAX_ITERATIONS = 20
 #: ppm / micro-radian / micro-g: a larger tolerance would stop after the first pass.

@@ -2,7 +2,7 @@
 
     cert = load_certificate(db, run_id)        # Certificate | NoCertificate; None: no run
     html = certificate_html(request, cert)     # templates/certificate.html
-    pdf = certificate_pdf(request, cert)       # that same HTML laid out by app.pdf
+    pdf = certificate_pdf(request, cert)       # that same HTML laid out by app.presenters.pdf
 
 The certificate itself is `station.certificate.certificate` of the run's record (the
 MES record), the verdict table stored with its coefficient set and the digest of its
@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from fastapi import Request
 
-from app.pdf import PdfRenderer
+from app.presenters.pdf import PdfRenderer
 from station.certificate import Certificate, NoCertificate, certificate
 from station.mes.records import run_record
 from station.recording import RecordingError
@@ -49,7 +49,7 @@ def certificate_html(request: Request, cert: Certificate | NoCertificate) -> str
 
 
 def certificate_pdf(request: Request, cert: Certificate) -> bytes:
-    """Raises app.pdf.PdfUnavailable when this machine cannot make PDFs."""
+    """Raises app.presenters.pdf.PdfUnavailable when this machine cannot make PDFs."""
     renderer: PdfRenderer = request.app.state.pdf
     return renderer.render(certificate_html(request, cert))
 

@@ -1,6 +1,6 @@
 """Logins behind one interface: the station's SQLite users and the fleet's PostgreSQL ones.
 
-app/auth.py (sessions, roles, CSRF) and app/pages/login.py (the login form, its rate
+app/middleware/auth.py (sessions, roles, CSRF) and app/pages/login.py (the login form, its rate
 limits) are written against `Accounts`, found as `request.app.state.accounts`, so the
 station and the fleet server (fleet/users.py: `FleetAccounts`) log engineers in with
 the same code. User management (app/pages/admin.py) stays the station's.

@@ -4,7 +4,7 @@ Routes raise these; `install_error_handlers` renders them with `ErrorPages`:
 problem+json under /api/ (for unknown paths and methods too), an HTML error page
 elsewhere (a bare fragment for htmx requests, so a failed swap shows the message in
 place), and a redirect to /login for a missing session on a page. An unexpected error is
-rendered by `ErrorPages.unexpected` from the middleware in app/incident.py: a reference
+rendered by `ErrorPages.unexpected` from the middleware in app/middleware/incident.py: a reference
 id, never its internals.
 """
 
@@ -22,7 +22,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from app.api.problems import ApiProblem, problem_response
 
 if TYPE_CHECKING:
-    from app.templating import Templates
+    from app.presenters.templating import Templates
 
 
 class AppError(Exception):

@@ -1,7 +1,7 @@
 """Who is asking, and may they: session cookie, role checks, CSRF, the login rate limit.
 
 Every page route depends on `require(role)`. It loads the session from the cookie through
-the app's accounts (app/accounts.py: the station's or the fleet's users; no
+the app's accounts (app/middleware/accounts.py: the station's or the fleet's users; no
 session: `NotAuthenticated`, which the error handler turns into a redirect to /login),
 checks the role, and for state-changing methods checks the CSRF token: the session's
 token must come back as the `csrf_token` form field or as the `X-CSRF-Token` header
@@ -16,8 +16,8 @@ from typing import Annotated
 
 from fastapi import Depends, Request
 
-from app import peer
-from app.errors import CsrfError, Forbidden, NotAuthenticated
+from app.middleware import peer
+from app.middleware.errors import CsrfError, Forbidden, NotAuthenticated
 from station.store import Database
 from station.store.users import ROLES, User
 
@@ -33,7 +33,7 @@ def database(request: Request) -> Database:
 
 
 def client_address(request: Request) -> str:
-    """The client's address for rate limits and the audit log (see app/peer.py)."""
+    """The client's address for rate limits and the audit log (see app/middleware/peer.py)."""
     return peer.client_address(request, request.app.state.settings.trusted_proxies)
 
 

@@ -3,7 +3,7 @@
 SQLite stores signed 64-bit integers; a larger Python int makes every query that binds it
 raise OverflowError (a 500). Every id a route takes is one of these types, so a number out
 of range is refused as invalid input (a 404 for a path, a 422 for a query or form field,
-app/errors.py) before any query runs. tests/test_security.py checks that every route's
+app/middleware/errors.py) before any query runs. tests/test_security.py checks that every route's
 integers are bounded, so a new page cannot forget.
 """
 

@@ -17,7 +17,7 @@ from fastapi.responses import HTMLResponse
 from jinja2 import Environment, FileSystemLoader, StrictUndefined, select_autoescape
 from markupsafe import Markup
 
-from app.coefficients import group_title, verdict_label
+from app.presenters.coefficients import group_title, verdict_label
 
 
 def fmt_num(value: Any, digits: int = 4) -> str:
