@@ -27,6 +27,7 @@ from typing import Any
 import psycopg
 from psycopg.types.json import Jsonb
 
+from app.middleware.errors import Unprocessable
 from fleet.db import parse_iso
 from fleet.parameters import Parameter, parameter_args, parameter_ctes
 from station.recording import RecordingError, recording_from_bytes
@@ -37,11 +38,11 @@ _ENDED = ("finished", "aborted")
 _OUTCOMES = ("PASS", "FAIL", "ABORTED")
 
 
-class IngestError(ValueError):
-    """A push the fleet refuses: `status` is the HTTP status to answer, `kind` names it."""
+class IngestError(Unprocessable):
+    """A push the fleet refuses, answered as a problem of its kind (422 by default)."""
 
-    status = 422
     kind = "invalid-push"
+    title = "Push refused"
 
 
 class IngestForbidden(IngestError):

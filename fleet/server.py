@@ -36,9 +36,16 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from starlette.concurrency import run_in_threadpool
 from starlette.datastructures import UploadFile
 
-from app.api.problems import ApiProblem, ProblemRoute
+from app.api.problems import ProblemRoute
 from app.api.routes import build_api_router
 from app.main import install_web
+from app.middleware.errors import (
+    Forbidden,
+    NotAuthenticated,
+    ServiceUnavailable,
+    Unprocessable,
+    UnsupportedMediaType,
+)
 from app.pages import units
 from app.settings import AppSettings
 from fleet import ingest, pages, storage
@@ -53,15 +60,14 @@ _bearer = HTTPBearer(auto_error=False, scheme_name="FleetToken",
                                  "`srt-station fleet token create NAME --scope push|read`.")
 
 
-def _unauthorized(detail: str) -> ApiProblem:
-    return ApiProblem(401, "unauthorized", "Unauthorized", detail,
-                      headers={"WWW-Authenticate": 'Bearer realm="srt-fleet"'})
+def _unauthorized(detail: str) -> NotAuthenticated:
+    return NotAuthenticated(detail, title="Unauthorized",
+                            headers={"WWW-Authenticate": 'Bearer realm="srt-fleet"'})
 
 
 def _aware(value: datetime | None, name: str) -> datetime | None:
     if value is not None and (value.tzinfo is None or value.utcoffset() is None):
-        raise ApiProblem(422, "invalid-request", "Invalid request",
-                         f"{name} must carry a time zone, e.g. 2026-12-13T19:00:00Z")
+        raise Unprocessable(f"{name} must carry a time zone, e.g. 2026-12-13T19:00:00Z")
     return value
 
 
@@ -93,9 +99,10 @@ def create_fleet_app(db: FleetDatabase, web: AppSettings | None = None) -> FastA
             with db.connection() as conn:
                 yield conn
         except (FleetDbError, psycopg.OperationalError) as e:
-            raise ApiProblem(503, "database-unavailable", "Fleet database unavailable",
-                             f"{str(e).strip()}; retry later", headers={"Retry-After": "5"}
-                             ) from e
+            raise ServiceUnavailable(f"{str(e).strip()}; retry later",
+                                     kind="database-unavailable",
+                                     title="Fleet database unavailable",
+                                     headers={"Retry-After": "5"}) from e
 
     def token(credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
               ) -> FleetToken:
@@ -114,9 +121,8 @@ def create_fleet_app(db: FleetDatabase, web: AppSettings | None = None) -> FastA
         # annotations in the module's globals, where these closures do not exist.
         def check(t: FleetToken = Depends(token)) -> FleetToken:  # noqa: B008
             if t.scope != scope:
-                raise ApiProblem(403, "wrong-scope", "Forbidden",
-                                 f"token {t.name!r} has scope {t.scope!r}; {doing} needs a "
-                                 f"{scope!r} token")
+                raise Forbidden(f"token {t.name!r} has scope {t.scope!r}; {doing} needs a "
+                                f"{scope!r} token", kind="wrong-scope", title="Forbidden")
             return t
         return check
 
@@ -143,9 +149,8 @@ def create_fleet_app(db: FleetDatabase, web: AppSettings | None = None) -> FastA
         idempotency_key: Annotated[str | None, Header(max_length=200)] = None,
     ) -> dict[str, Any]:
         if not request.headers.get("content-type", "").startswith("multipart/form-data"):
-            raise ApiProblem(415, "unsupported-media-type", "Unsupported media type",
-                             "a push is multipart/form-data with parts record, profile and "
-                             "recording (what `srt-station push` sends)")
+            raise UnsupportedMediaType("a push is multipart/form-data with parts record, "
+                                       "profile and recording (what `srt-station push` sends)")
         async with request.form(max_files=3, max_fields=3) as form:
             parts: dict[str, bytes | None] = {}
             for name in ("record", "profile", "recording"):
@@ -153,12 +158,9 @@ def create_fleet_app(db: FleetDatabase, web: AppSettings | None = None) -> FastA
                 parts[name] = (await v.read() if isinstance(v, UploadFile)
                                else v.encode() if isinstance(v, str) else None)
             sha = form.get("recording_sha256")
-        try:
-            result = await run_in_threadpool(store, t.name, parts,
-                                             sha if isinstance(sha, str) else None,
-                                             idempotency_key)
-        except ingest.IngestError as e:
-            raise ApiProblem(e.status, e.kind, "Push refused", str(e)) from e
+        # A refused push raises ingest.IngestError, answered as its problem.
+        result = await run_in_threadpool(store, t.name, parts,
+                                         sha if isinstance(sha, str) else None, idempotency_key)
         response.status_code = 201 if result.created else 200
         return result.as_dict()
 
@@ -169,9 +171,9 @@ def create_fleet_app(db: FleetDatabase, web: AppSettings | None = None) -> FastA
         with connection() as conn:
             found = authenticate(conn, secret)
         if found is not None and found.scope != "read":
-            raise ApiProblem(403, "wrong-scope", "Forbidden",
-                             f"token {found.name!r} has scope {found.scope!r}; reading the "
-                             "fleet's history needs a 'read' token")
+            raise Forbidden(f"token {found.name!r} has scope {found.scope!r}; reading the "
+                            "fleet's history needs a 'read' token",
+                            kind="wrong-scope", title="Forbidden")
         return found
 
     mes = build_api_router(history, check_read, realm="srt-fleet")

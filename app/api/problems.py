@@ -1,10 +1,11 @@
 """Errors of /api/v1 as RFC 9457 problem details (`application/problem+json`).
 
-The API's routes use `ProblemRoute`, which turns `ApiProblem`, request validation errors
+The API's routes use `ProblemRoute`, which turns the app's errors (`AppError`,
+app/middleware/errors.py, the one vocabulary of pages and API), request validation errors
 and unexpected errors into problem responses inside the route itself, so the router gives
 machine clients problem+json in any app it is mounted in. In the web station the app's own
-handlers (app/middleware/errors.py) answer with problems too for what never reaches a route under
-/api/: unknown paths and methods, refused bodies.
+handlers (app/middleware/errors.py) answer with problems too for what never reaches a route
+under /api/: unknown paths and methods, refused bodies.
 """
 
 from __future__ import annotations
@@ -16,60 +17,15 @@ from fastapi import Request, Response
 from fastapi.dependencies.models import Dependant
 from fastapi.exceptions import RequestValidationError
 from fastapi.routing import APIRoute
-from pydantic import BaseModel, Field
-from starlette.responses import JSONResponse
 
+from app.middleware.errors import (
+    PROBLEM_MEDIA_TYPE,
+    AppError,
+    Problem,
+    Unprocessable,
+    problem_response,
+)
 from app.middleware.incident import log_incident
-
-PROBLEM_MEDIA_TYPE = "application/problem+json"
-PROBLEM_BASE = "https://srt-station.invalid/problems/"
-
-
-class Problem(BaseModel):
-    """An error: `type` names the kind, `detail` says what is wrong and what to do."""
-
-    type: str = Field(description="URI naming the kind of problem.")
-    title: str = Field(description="Short summary of the kind of problem.")
-    status: int = Field(description="HTTP status code.")
-    detail: str = Field(description="What is wrong in this request, and what to do about it.")
-
-
-class ApiProblem(Exception):
-    """Raised by API code to answer with a problem response."""
-
-    def __init__(
-        self,
-        status: int,
-        kind: str,
-        title: str,
-        detail: str,
-        headers: dict[str, str] | None = None,
-    ) -> None:
-        super().__init__(detail)
-        self.status = status
-        self.kind = kind
-        self.title = title
-        self.detail = detail
-        self.headers = headers or {}
-
-
-def problem_response(problem: ApiProblem) -> JSONResponse:
-    body = Problem(
-        type=PROBLEM_BASE + problem.kind,
-        title=problem.title,
-        status=problem.status,
-        detail=problem.detail,
-    )
-    return JSONResponse(
-        body.model_dump(),
-        status_code=problem.status,
-        media_type=PROBLEM_MEDIA_TYPE,
-        headers=problem.headers,
-    )
-
-
-def not_found(what: str) -> ApiProblem:
-    return ApiProblem(404, "not-found", "Not found", what)
 
 
 def _validation_detail(exc: RequestValidationError) -> str:
@@ -101,40 +57,26 @@ class ProblemRoute(APIRoute):
             if unknown:
                 names = ", ".join(repr(u) for u in unknown)
                 allowed = ", ".join(sorted(known)) or "none"
-                return problem_response(
-                    ApiProblem(
-                        422, "invalid-request", "Invalid request",
-                        f"unknown query parameter(s) {names}; this endpoint takes: {allowed}",
-                    )
-                )
+                return problem_response(Unprocessable(
+                    f"unknown query parameter(s) {names}; this endpoint takes: {allowed}"))
             repeated = sorted(k for k in known if len(request.query_params.getlist(k)) > 1)
             if repeated:
-                return problem_response(
-                    ApiProblem(
-                        422, "invalid-request", "Invalid request",
-                        f"query parameter(s) {', '.join(repeated)} given more than once; "
-                        "give each at most once",
-                    )
-                )
+                return problem_response(Unprocessable(
+                    f"query parameter(s) {', '.join(repeated)} given more than once; "
+                    "give each at most once"))
             try:
                 return await handler(request)
-            except ApiProblem as e:
+            except AppError as e:
                 return problem_response(e)
             except RequestValidationError as e:
-                return problem_response(
-                    ApiProblem(422, "invalid-request", "Invalid request", _validation_detail(e))
-                )
+                return problem_response(Unprocessable(_validation_detail(e)))
             except Exception as e:
                 # Machine clients get a problem body for this too, with a reference; the
                 # traceback goes to the log under it, where the station's engineer finds it.
                 reference = log_incident(request.method, request.url.path, e)
-                return problem_response(
-                    ApiProblem(
-                        500, "internal-error", "Internal error",
-                        f"the station hit an unexpected error (reference {reference}); retry "
-                        "later, and give the reference to the station's engineer if it persists",
-                    )
-                )
+                return problem_response(AppError(
+                    f"the station hit an unexpected error (reference {reference}); retry "
+                    "later, and give the reference to the station's engineer if it persists"))
 
         return route_handler
 

@@ -12,7 +12,7 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
 from app.api.cursor import Cursor, CursorError
 from app.api.etag import record_response
-from app.api.problems import ApiProblem, ProblemRoute, not_found, problem_responses
+from app.api.problems import ProblemRoute, problem_responses
 from app.api.schemas import (
     Outcome,
     RepeatabilityTable,
@@ -20,6 +20,15 @@ from app.api.schemas import (
     RunPage,
     RunRecord,
     UnitHistory,
+)
+from app.middleware.errors import (
+    AppError,
+    BadRequest,
+    Conflict,
+    NotAuthenticated,
+    NotFound,
+    ServiceUnavailable,
+    Unprocessable,
 )
 from app.presenters.certificate import certificate_pdf, load_certificate, pdf_filename
 from app.presenters.pdf import PdfUnavailable
@@ -57,27 +66,20 @@ _bearer = HTTPBearer(
 
 
 def unauthorized(detail: str, error: str | None = None, realm: str = "srt-station"
-                 ) -> ApiProblem:
+                 ) -> NotAuthenticated:
     challenge = f'Bearer realm="{realm}"'
     if error:
         challenge += f', error="{error}"'
-    return ApiProblem(
-        401, "unauthorized", "Unauthorized", detail, headers={"WWW-Authenticate": challenge}
-    )
+    return NotAuthenticated(detail, title="Unauthorized", headers={"WWW-Authenticate": challenge})
 
 
 def _utc_text(value: datetime, name: str) -> str:
     if value.tzinfo is None or value.utcoffset() is None:
-        raise ApiProblem(
-            422, "invalid-request", "Invalid request",
-            f"{name} must carry a time zone, e.g. 2026-12-13T19:00:00Z",
-        )
+        raise Unprocessable(f"{name} must carry a time zone, e.g. 2026-12-13T19:00:00Z")
     try:
         utc = value.astimezone(UTC)
     except (OverflowError, ValueError) as e:
-        raise ApiProblem(
-            422, "invalid-request", "Invalid request", f"{name} is out of range: {e}"
-        ) from e
+        raise Unprocessable(f"{name} is out of range: {e}") from e
     return utc.isoformat(timespec="milliseconds").replace("+00:00", "Z")
 
 
@@ -94,22 +96,22 @@ def station_api_router(db: Database) -> APIRouter:
     return router
 
 
-def _history_problem(e: HistoryError) -> ApiProblem:
+def _history_problem(e: HistoryError) -> AppError:
     if isinstance(e, Missing):
-        return not_found(str(e))
+        return NotFound(str(e))
     if isinstance(e, Unavailable):
-        return ApiProblem(503, "database-unavailable", "Database unavailable", str(e),
-                          headers={"Retry-After": "5"})
+        return ServiceUnavailable(str(e), kind="database-unavailable",
+                                  title="Database unavailable", headers={"Retry-After": "5"})
     if isinstance(e, Unreadable):
-        return ApiProblem(500, "bad-recording", "Stored raw data unreadable", str(e))
-    return ApiProblem(500, "history-error", "Stored history unreadable", str(e))
+        return AppError(str(e), kind="bad-recording", title="Stored raw data unreadable")
+    return AppError(str(e), kind="history-error", title="Stored history unreadable")
 
 
 def build_api_router(history: RunHistory, check_token: Callable[[str], object | None],
                      realm: str = "srt-station") -> APIRouter:
     """The /api/v1 router over `history` (station.history), the same endpoints on a
     station and on the fleet server. `check_token(secret)` returns the token or None
-    (401); it may raise an `ApiProblem` of its own (403 for a token of the wrong scope)."""
+    (401); it may raise an `AppError` of its own (403 for a token of the wrong scope)."""
 
     def require_token(
         credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
@@ -193,13 +195,13 @@ def build_api_router(history: RunHistory, check_token: Callable[[str], object | 
             try:
                 c = Cursor.decode(cursor)
             except CursorError as e:
-                raise ApiProblem(400, "bad-cursor", "Bad cursor", str(e)) from e
+                raise BadRequest(str(e), kind="bad-cursor", title="Bad cursor") from e
             if c.direction != direction:
-                raise ApiProblem(
-                    400, "bad-cursor", "Bad cursor",
+                raise BadRequest(
                     "the cursor belongs to a listing "
                     + ("with" if c.direction == "asc" else "without")
                     + " `since`: repeat the filters of the first page",
+                    kind="bad-cursor", title="Bad cursor",
                 )
             after = (c.started_at, c.run_id)
         flt = RunFilter(
@@ -227,7 +229,7 @@ def build_api_router(history: RunHistory, check_token: Callable[[str], object | 
     def _record(run_id: int) -> dict[str, Any]:
         record = read(history.run_record, run_id)
         if record is None:
-            raise not_found(f"there is no run {run_id}")
+            raise NotFound(f"there is no run {run_id}")
         return record
 
     @router.get(
@@ -267,7 +269,7 @@ def build_api_router(history: RunHistory, check_token: Callable[[str], object | 
     ) -> dict[str, Any]:
         unit = read(history.unit_history, serial)
         if unit is None:
-            raise not_found(f"there is no unit with serial {serial!r}")
+            raise NotFound(f"there is no unit with serial {serial!r}")
         return unit
 
     @router.get(
@@ -292,16 +294,14 @@ def build_api_router(history: RunHistory, check_token: Callable[[str], object | 
         record = _record(run_id)
         cset = record["coefficient_set"]
         if cset is None:
-            raise not_found(f"run {run_id} has no coefficient set (status {record['status']})")
+            raise NotFound(f"run {run_id} has no coefficient set (status {record['status']})")
         sigma = {p["name"]: p["sigma"] for p in cset["parameters"]}
         verdicts = {p["name"]: p["verdict"] for p in cset["parameters"]}
         try:
             table = coefficient_table(cset["values"], sigma, verdicts)
         except CoefficientTableError as e:
-            raise ApiProblem(
-                500, "bad-coefficients", "Stored coefficients unreadable",
-                f"run {run_id}: {e}",
-            ) from e
+            raise AppError(f"run {run_id}: {e}", kind="bad-coefficients",
+                           title="Stored coefficients unreadable") from e
         if "text/csv" in request.headers.get("accept", ""):
             return Response(
                 table_to_csv(table),
@@ -374,14 +374,14 @@ def _add_certificate(router: APIRouter, db: Database) -> None:
     def get_certificate(run_id: Annotated[int, _RUN_ID], request: Request) -> Response:
         cert = load_certificate(db, run_id)
         if cert is None:
-            raise not_found(f"there is no run {run_id}")
+            raise NotFound(f"there is no run {run_id}")
         if isinstance(cert, NoCertificate):
-            raise not_found(cert.why)
+            raise NotFound(cert.why)
         try:
             body = certificate_pdf(request, cert)
         except PdfUnavailable as e:
-            raise ApiProblem(503, "unavailable", "PDF not available",
-                             f"this station cannot make PDF files: {e}") from e
+            raise ServiceUnavailable(f"this station cannot make PDF files: {e}",
+                                     title="PDF not available") from e
         return Response(body, media_type="application/pdf", headers={
             "Content-Disposition": f'attachment; filename="{pdf_filename(cert)}"'})
 
@@ -413,9 +413,9 @@ def _add_repeatability(router: APIRouter, db: Database) -> None:
             try:
                 tables = unit_solved_tables(conn, serial, ids)
             except RunNotOfUnit as e:
-                raise not_found(f"runs: {e}") from e
+                raise NotFound(f"runs: {e}") from e
             except RunSelectionError as e:
-                raise ApiProblem(409, "conflict", "Conflict", f"runs: {e}") from e
+                raise Conflict(f"runs: {e}") from e
         if tables is None:
-            raise not_found(f"there is no unit with serial {serial!r}")
+            raise NotFound(f"there is no unit with serial {serial!r}")
         return repeatability(tables).as_dict()

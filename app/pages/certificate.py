@@ -6,7 +6,7 @@ from fastapi import APIRouter, Request
 from fastapi.responses import HTMLResponse, Response
 
 from app.middleware.auth import Engineer, database
-from app.middleware.errors import AppError, NotFound
+from app.middleware.errors import NotFound, ServiceUnavailable
 from app.middleware.ids import PathId
 from app.presenters.certificate import (
     certificate_html,
@@ -18,11 +18,6 @@ from app.presenters.pdf import PdfUnavailable
 from station.certificate import Certificate, NoCertificate
 
 router = APIRouter(include_in_schema=False)
-
-
-class PdfNotAvailable(AppError):
-    status = 503
-    title = "PDF not available"
 
 
 def _load(request: Request, run_id: int) -> Certificate | NoCertificate:
@@ -48,9 +43,9 @@ def certificate_pdf_download(request: Request, user: Engineer, run_id: PathId) -
     try:
         body = certificate_pdf(request, cert)
     except PdfUnavailable as e:
-        raise PdfNotAvailable(
+        raise ServiceUnavailable(
             f"This station cannot make PDF files: {e}. Meanwhile open "
             f"/runs/{run_id}/certificate and print it from the browser (it has a print "
-            "style sheet for A4).") from e
+            "style sheet for A4).", title="PDF not available") from e
     return Response(body, media_type="application/pdf", headers={
         "Content-Disposition": f'attachment; filename="{pdf_filename(cert)}"'})
