@@ -8,7 +8,7 @@ from typing import TextIO
 
 
 class Progress:
-    """`with Progress("processing", total=17) as p: p.advance()`; draws on stderr.
+    """`with Progress("processing", total=17) as p: p.update(done)`; draws on stderr.
 
     Draws only when `enabled` and the stream is a terminal, so `--json` output and logs
     stay clean. Redraws at most every 0.1 s.
@@ -34,9 +34,6 @@ class Progress:
             self._draw(force=True)
             self.stream.write("\n")
             self.stream.flush()
-
-    def advance(self, amount: float = 1.0, note: str = "") -> None:
-        self.update(self.done + amount, note)
 
     def update(self, done: float, note: str = "") -> None:
         self.done = min(float(done), self.total)

@@ -142,10 +142,6 @@ class Capture:
         self._pending = []
         self._pending_n = self._pending_missing = self._pending_crc = 0
 
-    @property
-    def next_index(self) -> int:
-        return self._next_index if self._next_index is not None else self.start_index
-
     def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """index (N,), t (N,), dtheta (N, 3), dv (N, 3) of everything captured."""
         if not self.blocks:

@@ -92,7 +92,3 @@ class EventBus:
         self._closed = True
         for s in list(self._subs):
             s.put(None)
-
-    @property
-    def subscribers(self) -> int:
-        return len(self._subs)

@@ -9,7 +9,6 @@ engineer can shorten a test and see what it costs before running it.
 from __future__ import annotations
 
 from collections.abc import Mapping
-from collections.abc import Sequence as SeqType
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -179,7 +178,3 @@ def predicted_sigma(
              for n, s in zip(names, sol.sigma, strict=True)}
     duration = plan.repeats * sum(sequence_duration(s, plan) + plan.move_s for s in plan.sequences)
     return DesignResult(sigma, duration, len(plan.sequences) * plan.repeats, sol.fixed, obs)
-
-
-def compare_plans(plans: SeqType[TestPlan], noise: NoiseSpec, site: Site) -> list[DesignResult]:
-    return [predicted_sigma(p, noise, site) for p in plans]

@@ -100,7 +100,7 @@ class DriftShape:
 
     mu : (M, 3) the bias change's profile per axis.  s0 : (M, 3) rad/s, the shape the
     windows show.  The conditional covariance of what remains on axis a is
-    prior - gain[a] @ hc, (M, M) (rad/s)^2, kept as its factors (`posterior`).
+    prior - gain[a] @ hc, (M, M) (rad/s)^2, kept as its factors.
     """
 
     mu: np.ndarray
@@ -108,10 +108,6 @@ class DriftShape:
     prior: np.ndarray  # (M, M) covariance of b - <b>_start
     gain: np.ndarray  # (3, M, n_obs)
     hc: np.ndarray  # (n_obs, M)
-
-    def posterior(self, a: int) -> np.ndarray:
-        """The conditional covariance (M, M) on bias axis a."""
-        return self.prior - self.gain[a] @ self.hc
 
 
 def drift_shape(grid: DriftGrid, q: float) -> DriftShape:

@@ -17,9 +17,6 @@ from station.srt.params import N_PARAMS, ErrorMatrices, vector_from_dict
 from station.srt.rotation import skew
 from station.srt.sequences import Sequence
 
-#: Names of the four measurements a sequence yields, in the order of `measurement_vector`.
-MEASUREMENT_NAMES = ("dA_H_1", "dA_H_2", "down_start", "down_end")
-
 
 @dataclass(frozen=True)
 class Measurement:
@@ -131,13 +128,3 @@ def sequence_sensitivity(
 def sensitivity(sequences: Iterable[Sequence], g: float) -> np.ndarray:
     """Stacked sensitivity matrix of several sequences, shape (4 n, 24) (eq. [5] stacked)."""
     return np.vstack([sequence_sensitivity(s, g) for s in sequences])
-
-
-def predict_vector(seq: Sequence, x: np.ndarray, g: float) -> np.ndarray:
-    """measurement_vector of `predict` for a parameter vector x, shape (24,)."""
-    u = seq.u_down_start()
-    return measurement_vector(predict_matrices(seq, ErrorMatrices.from_vector(x), g, u), u)
-
-
-def errors_vector(errors: Mapping[str, float] | None) -> np.ndarray:
-    return vector_from_dict(errors)

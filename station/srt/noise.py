@@ -81,7 +81,7 @@ def _design(tau: np.ndarray) -> np.ndarray:
                             tau / 3.0])
 
 
-def cluster_sizes(n_min: int, n_max: int, per_decade: int = 8) -> np.ndarray:
+def cluster_sizes(n_max: int, per_decade: int = 8) -> np.ndarray:
     """Log-spaced cluster lengths m from 1 to n_max // 2 (unique integers)."""
     top = max(1, n_max // 2)
     m = np.unique(np.round(np.logspace(0, np.log10(top), max(2, int(
@@ -106,7 +106,7 @@ def allan_deviation(segments: SeqType[np.ndarray], dt: float,
               for s in segs]
     dt = dt * f
     n_max = max(th.shape[0] - 1 for th in thetas)
-    ms = cluster_sizes(1, n_max, per_decade)
+    ms = cluster_sizes(n_max, per_decade)
     sums = np.zeros((ms.size, 3))
     counts = np.zeros(ms.size)
     pairs = np.zeros(ms.size)

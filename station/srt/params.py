@@ -36,7 +36,6 @@ G_NAMES: tuple[str, ...] = ("gxx", "gxy", "gxz", "gyx", "gyy", "gyz", "gzx", "gz
 #: The 24 SRT parameters followed by the 9 g-sensitivities: the estimated vector when the
 #: g-sensitivity group is switched on (its first 24 entries are always PARAM_NAMES).
 ALL_NAMES: tuple[str, ...] = PARAM_NAMES + G_NAMES
-ALL_INDEX: dict[str, int] = {name: i for i, name in enumerate(ALL_NAMES)}
 
 #: rad/s per m/s^2 of one deg/h/g: (pi / 180) / 3600 / G0.
 DEG_H_G = np.pi / 180.0 / 3600.0 / G0
@@ -75,8 +74,6 @@ GROUP_OF: dict[str, ParamGroup] = {n: g for g in ALL_GROUPS for n in g.names}
 
 #: Per-parameter scale that turns an SI value into ppm / micro-radian / micro-g.
 DISPLAY_SCALE = np.array([GROUP_OF[n].display_scale for n in PARAM_NAMES])
-#: The same for ALL_NAMES (g-sensitivities in deg/h/g).
-ALL_DISPLAY_SCALE = np.array([GROUP_OF[n].display_scale for n in ALL_NAMES])
 
 
 def names_for(g_sensitivity: bool) -> tuple[str, ...]:

@@ -31,10 +31,6 @@ def axis_angle(u: np.ndarray, theta: float | np.ndarray) -> np.ndarray:
     return np.eye(3) + np.sin(theta) * ux + (1.0 - np.cos(theta)) * (ux @ ux)
 
 
-def rot_x(angle: float) -> np.ndarray:
-    return axis_angle(np.array([1.0, 0.0, 0.0]), angle)
-
-
 def rot_y(angle: float) -> np.ndarray:
     return axis_angle(np.array([0.0, 1.0, 0.0]), angle)
 
@@ -60,22 +56,3 @@ def exp_so3(phi: np.ndarray) -> np.ndarray:
     return np.eye(3) + a[..., None, None] * px + b[..., None, None] * (px @ px)
 
 
-def log_so3(c: np.ndarray) -> np.ndarray:
-    """Rotation vector (..., 3) of rotation matrices (..., 3, 3), for angles below pi."""
-    c = np.asarray(c, dtype=float)
-    tr = np.clip((np.trace(c, axis1=-2, axis2=-1) - 1.0) / 2.0, -1.0, 1.0)
-    th = np.arccos(tr)
-    w = np.stack(
-        [c[..., 2, 1] - c[..., 1, 2], c[..., 0, 2] - c[..., 2, 0], c[..., 1, 0] - c[..., 0, 1]],
-        axis=-1,
-    )
-    small = th < 1e-4
-    s = np.where(small, 1.0, np.sin(np.where(small, 1.0, th)))
-    f = np.where(small, 0.5 + th * th / 12.0, th / (2.0 * s))
-    return f[..., None] * w
-
-
-def orthonormalize(c: np.ndarray) -> np.ndarray:
-    """Nearest rotation matrix (polar decomposition via SVD)."""
-    u, _, vt = np.linalg.svd(c)
-    return u @ vt

@@ -64,10 +64,6 @@ class Solution:
         return np.sqrt(np.clip(np.diag(self.cov), 0.0, None))
 
     @property
-    def residual_rms(self) -> float:
-        return float(np.sqrt(np.mean(self.residuals**2))) if self.residuals.size else 0.0
-
-    @property
     def birge_ratio(self) -> float:
         """sqrt(chi^2 / dof), 1 without degrees of freedom [22]."""
         return float(np.sqrt(self.chi2 / self.dof)) if self.dof > 0 else 1.0

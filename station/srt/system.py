@@ -25,11 +25,6 @@ from station.srt.params import N_PARAMS, PARAM_NAMES
 from station.srt.sequences import Sequence
 from station.srt.solver import RowBlock, Solution, free_parameters, solve_blocks
 
-#: Random-walk intensity of the gyro bias the first pass allows, rad^2/s^3: a Gauss-Markov
-#: drift of 1 deg/h over 100 s, 2 sigma^2 / tau (tactical grade; later passes use the
-#: run's own figure, eq. [20]).
-FIRST_PASS_DRIFT_Q = 2.0 * (np.pi / 180.0 / 3600.0) ** 2 / 100.0
-
 #: Floor on the prior sigma of a sequence's gyro-bias change, rad/s (keeps its prior
 #: covariance positive definite when the run shows no drift at all).
 DRIFT_FLOOR_RADPS = 2e-10
