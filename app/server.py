@@ -10,6 +10,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import signal
+import socket
 import threading
 from collections.abc import Awaitable, Callable, Generator
 
@@ -33,12 +34,14 @@ async def serve_station(
     on_ready: Callable[[uvicorn.Server, StationService | None], None] | None = None,
     should_exit: asyncio.Event | None = None,
     log_level: str = "warning",
+    sock: socket.socket | None = None,
 ) -> None:
     """Build and start the station, serve the app until stopped, then stop the station.
 
     `port=0` picks a free port; `on_ready(server, station)` is called once listening (the
     bound port is in `server.servers[0].sockets[0]`). Setting `should_exit` stops the
-    server, as does SIGINT/SIGTERM.
+    server, as does SIGINT/SIGTERM. `sock`: a socket the caller has bound already (to
+    report an address in use before anything starts); it replaces `host` and `port`.
     """
     server: _Server | None = None
     station = await make_station()
@@ -67,7 +70,7 @@ async def serve_station(
 
         watcher = asyncio.create_task(watch())
         try:
-            await server.serve()
+            await server.serve(sockets=[sock] if sock is not None else None)
         finally:
             watcher.cancel()
             with contextlib.suppress(asyncio.CancelledError):

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 
 from station import __version__
@@ -39,6 +40,10 @@ COMMANDS: tuple[tuple[str, str, str], ...] = (
     ("fleet", "station.commands.fleet",
      "the fleet server on PostgreSQL: serve, tokens, re-processing jobs and workers"),
 )
+
+
+#: Exit code when stdout's reader has gone (`| head`): 128 + SIGPIPE, as the shell reports.
+EXIT_BROKEN_PIPE = 141
 
 
 class CommandError(Exception):
@@ -80,7 +85,14 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 2
     try:
-        return int(args.func(args) or 0)
+        code = int(args.func(args) or 0)
+        sys.stdout.flush()  # a closed pipe is found here, not at the interpreter's exit
+        return code
+    except BrokenPipeError:
+        # The reader of stdout has gone (`srt-station design | head`): nothing more can be
+        # said there. Quiet, like any Unix tool killed by SIGPIPE, and its exit code.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return EXIT_BROKEN_PIPE
     except CommandError as e:
         print(f"srt-station {args.command}: {e}", file=sys.stderr)
         return e.code

@@ -210,9 +210,12 @@ async def _build(args: argparse.Namespace, cfg: Any, db: Any, profile: Any, grad
     if args.sim:
         from station.runner.sim import build_sim_station
 
+        # With --config the simulated station is that station: its site and its name
+        # (the name runs are stored under, and the fleet checks against the push token).
         return await build_sim_station(db, profile, grade, seed, args.speed,
                                        sample_rate_hz=args.rate,
-                                       site=cfg.site if cfg else None, slots=slots)
+                                       site=cfg.site if cfg else None, slots=slots,
+                                       **({"station_name": cfg.station_name} if cfg else {}))
     from station.fixture.client import ModbusFixture
     from station.imu.reader import SerialImuReader
     from station.runner.service import StationService

@@ -9,8 +9,10 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import errno
 import os
 import secrets
+import socket
 import sys
 from pathlib import Path
 from typing import Any
@@ -97,10 +99,12 @@ def _serve(args: argparse.Namespace) -> int:
     if not 1 <= args.slots <= 64 or (args.slots != 1 and not args.sim):
         raise CommandError(f"--slots {args.slots}: give 1 to 64 simulated units with --sim "
                            "(a real fixture's slots are the station config's [[slots]])")
+    sock = listen(host, port)  # before anything starts: an address in use is one line
     try:
         db_path.parent.mkdir(parents=True, exist_ok=True)
         db = open_database(db_path)
     except (SchemaError, OSError) as e:
+        sock.close()
         raise CommandError(str(e)) from e
 
     created = ensure_admin(db)
@@ -152,7 +156,7 @@ def _serve(args: argparse.Namespace) -> int:
                         fleet_push(db, config.fleet_url if config else None,
                                    config.fleet_token if config else None)):
                 await serve_station(settings, db, make_station, host=host, port=port,
-                                    on_ready=ready)
+                                    on_ready=ready, sock=sock)
         finally:
             _exit_watchdog(SHUTDOWN_LIMIT_S)
 
@@ -161,8 +165,32 @@ def _serve(args: argparse.Namespace) -> int:
     except OSError as e:
         raise CommandError(f"cannot serve on {host}:{port}: {e}") from e
     finally:
+        sock.close()
         db.close()
     return 0
+
+
+def listen(host: str, port: int) -> socket.socket:
+    """A TCP socket bound to host:port for the server (it listens when serving starts);
+    CommandError when the address is taken or not this machine's."""
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM,
+                                   flags=socket.AI_PASSIVE)
+    except socket.gaierror as e:
+        raise CommandError(f"cannot serve on {host}:{port}: {e.strerror}: give an address "
+                           "of this machine (--host or [web] host)") from None
+    family, kind, proto, _, address = infos[0]
+    sock = socket.socket(family, kind, proto)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    try:
+        sock.bind(address)
+    except OSError as e:
+        sock.close()
+        hint = ("another program listens there: stop it or choose another --port ([web] port)"
+                if e.errno == errno.EADDRINUSE else "give an address of this machine")
+        raise CommandError(f"cannot serve on {host}:{port}: {e.strerror}; {hint}") from None
+    sock.set_inheritable(False)
+    return sock
 
 
 #: Longest the process may take to exit once the server has stopped, s.
