@@ -8,6 +8,8 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
+
 # The installed entry point (`python -m station.cli` would load a second CommandError).
 STATION = [str(Path(sys.executable).parent / "srt-station")]
 
@@ -72,8 +74,14 @@ def test_monitor_names_a_stim300_setting_the_data_contradict(tmp_path: Path) -> 
         assert "--termination crlf" in sim.stdout.readline()
         monitor = [*STATION, "imu", "monitor", "--port", port, "--codec", "stim300",
                    "--seconds", "1.5", "--json"]
-        good = subprocess.run([*monitor, "--rate", "500", "--termination", "crlf"],
-                              capture_output=True, text=True, timeout=30)
+        # The simulator's first second or two can reach no reader on a loaded machine
+        # (seen with and without the changes of issue 19): take the good settings again
+        # until packets come, then judge the wrong ones.
+        for _ in range(4):
+            good = subprocess.run([*monitor, "--rate", "500", "--termination", "crlf"],
+                                  capture_output=True, text=True, timeout=30)
+            if good.returncode == 0:
+                break
         wrong_rate = subprocess.run([*monitor, "--rate", "1000", "--termination", "crlf"],
                                     capture_output=True, text=True, timeout=30)
         no_crlf = subprocess.run([*monitor, "--rate", "500"], capture_output=True, text=True,
@@ -85,8 +93,18 @@ def test_monitor_names_a_stim300_setting_the_data_contradict(tmp_path: Path) -> 
     stats = json.loads(good.stdout)
     assert stats["packets"] > 300 and stats["missing"] == 0 and stats["resyncs"] == 0
     assert stats["latency_us"] == 506.0 and stats["config_error"] is None
+    # Issue 19: the monitor is the diagnostic for wrong settings: it shows what arrives
+    # and names the setting the data contradict as a warning (the calibration refuses).
     for out, words in ((wrong_rate, "the unit outputs 500 samples/s, but sample_rate_hz is 1000"),
                        (no_crlf, "termination = 'crlf'")):
-        assert out.returncode == 2 and out.stdout == ""
+        assert out.returncode == 0, out.stderr
+        stats = json.loads(out.stdout)
+        assert stats["packets"] > 300 and stats["config_error"] is None
+        assert words in stats["config_warning"]
         lines = out.stderr.strip().splitlines()
-        assert len(lines) == 1 and words in lines[0], out.stderr
+        assert len(lines) == 1 and lines[0].startswith("srt-station imu: warning:")
+        assert words in lines[0]
+    # What the wrong rate does to the data is what a technician sees: every other sample
+    # of the 1000/s clock missing.
+    wrong = json.loads(wrong_rate.stdout)
+    assert wrong["missing"] == pytest.approx(wrong["packets"], rel=0.05)

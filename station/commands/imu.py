@@ -77,7 +77,9 @@ def _line(s: ImuStats) -> str:
         text += f"  latency {s.latency_us:.0f} us"
     if s.stale_bytes:
         text += f"  discarded at open {s.stale_bytes} B"
-    if s.last_error and (not s.connected or s.config_error):
+    if s.config_warning:
+        text += f"  | warning: {s.config_warning}"
+    elif s.last_error and not s.connected:
         text += f"  | {s.last_error}"
     return text
 
@@ -85,7 +87,9 @@ def _line(s: ImuStats) -> str:
 async def _run(settings: ImuSettings, seconds: float | None, live: bool) -> ImuStats:
     from station.imu.reader import SerialImuReader
 
-    reader = SerialImuReader(settings)
+    # A diagnostic: data that contradict the settings are shown, with the contradiction
+    # as a warning (the calibration's reader refuses them).
+    reader = SerialImuReader(settings, refuse_mismatch=False)
     await reader.start()
     start = time.monotonic()
     tty = sys.stdout.isatty()
@@ -114,8 +118,8 @@ def _monitor(args: argparse.Namespace) -> int:
     if seconds is not None and seconds <= 0:
         raise CommandError(f"--seconds must be positive, got {seconds}")
     stats = asyncio.run(_run(settings, seconds, live=not args.json))
-    if stats.config_error:
-        raise CommandError(stats.config_error)
+    if stats.config_warning and stats.packets:  # without packets, the line below says it
+        print(f"srt-station imu: warning: {stats.config_warning}", file=sys.stderr)
     if stats.packets == 0 and stats.reconnects == 0 and not stats.connected:
         # The reader's message ends with its retry plan, which is over now.
         message = (stats.last_error or f"cannot open IMU port {args.port}").split("; retrying")[0]

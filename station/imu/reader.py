@@ -19,7 +19,9 @@ Each connection begins with two guards:
   (`stats.stale_bytes`): the sample clock starts with fresh data.
 - Settings against the data. The first START_PACKETS packets are held back and checked
   (station.imu.startcheck: counter step, framing, 1 g at start); a contradiction is one
-  `ImuConfigError` naming the setting, and nothing is published.
+  `ImuConfigError` naming the setting, and nothing is published. A diagnostic reader
+  (`refuse_mismatch=False`, `imu monitor`) publishes what arrives all the same and keeps
+  the contradiction as `stats.config_warning`: finding wrong settings is what it is for.
 """
 
 from __future__ import annotations
@@ -77,6 +79,8 @@ class SerialImuReader(ImuStream):
 
     reconnect_initial_s / reconnect_max_s: back-off between attempts to (re)open the port,
     doubled after each failure. rate_window_s: window of `stats.rate_hz`.
+    refuse_mismatch: data that contradict the settings end the stream (the station's
+    reader); False: they are published anyway with a warning (the technician's monitor).
     """
 
     def __init__(
@@ -86,6 +90,7 @@ class SerialImuReader(ImuStream):
         reconnect_initial_s: float = 0.1,
         reconnect_max_s: float = 2.0,
         rate_window_s: float = 1.0,
+        refuse_mismatch: bool = True,
     ) -> None:
         super().__init__()
         self.settings = settings
@@ -96,6 +101,8 @@ class SerialImuReader(ImuStream):
         self.reconnect_initial_s = reconnect_initial_s
         self.reconnect_max_s = reconnect_max_s
         self.rate_window_s = rate_window_s
+        self.refuse_mismatch = refuse_mismatch
+        self._config_warning: str | None = None
         self._framer = Framer(self.codec)
         self._task: asyncio.Task[None] | None = None
         self._transport: asyncio.BaseTransport | None = None
@@ -188,6 +195,7 @@ class SerialImuReader(ImuStream):
             stale_bytes_last=self._stale_last,
             settling=self._settling,
             config_error=self._config_error,
+            config_warning=self._config_warning,
             latency_us=self._latency,
         )
 
@@ -302,7 +310,8 @@ class SerialImuReader(ImuStream):
                     RELEASE_S, self._release_held)
         if self._held_n >= startcheck.START_PACKETS:
             self._release_held()
-        elif len(self._probe) >= startcheck.PROBE_BYTES and self._held_n < 8:
+        elif (len(self._probe) >= startcheck.PROBE_BYTES and self._held_n < 8
+              and self._config_warning is None):
             # Bytes but (almost) no packets: the usual cause is a wrong codec, termination
             # or baud rate.
             error = startcheck.diagnose_framing(self.settings, bytes(self._probe))
@@ -335,19 +344,24 @@ class SerialImuReader(ImuStream):
             # A unit being handled can read anything for a moment; a wrong setting reads
             # the same wrong value every time. Judge again on fresh packets, a few times.
             self._gravity_misses += 1
-            if self._gravity_misses < startcheck.GRAVITY_TRIES and not self._stopping:
+            if (self._gravity_misses < startcheck.GRAVITY_TRIES and not self._stopping
+                    and self.refuse_mismatch):
                 self._last_error = f"{gravity} (checking again)"
                 return  # these packets are dropped: nothing is published unconfirmed
             error = gravity
         if error is not None:
             self._set_config_error(error)
-            return
+            if self.refuse_mismatch:
+                return
         self._checking = False
         now = time.monotonic()
         for r, before in held:
             self._on_packets(r, before, now)
 
     def _set_config_error(self, message: str) -> None:
+        if not self.refuse_mismatch:  # shown, and what arrives is published all the same
+            self._config_warning = self._last_error = message
+            return
         self._config_error = message
         self._last_error = message
         self._held, self._held_n, self._checking = [], 0, False

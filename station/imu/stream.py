@@ -117,7 +117,8 @@ class ImuStats:
     stale_bytes: bytes discarded at opens as buffered before the port was opened (the
     last open's in `stale_bytes_last`; station.imu.reader). settling: the reader is still
     discarding such bytes after an open. config_error: the data contradict the IMU
-    settings (station.imu.startcheck); nothing is published then. latency_us: the last
+    settings (station.imu.startcheck); nothing is published then. config_warning: the
+    same contradiction for a reader that publishes anyway (`imu monitor`). latency_us: the last
     datagram's own latency field (STIM300), None for codecs without one.
     """
 
@@ -141,6 +142,7 @@ class ImuStats:
     stale_bytes_last: int = 0
     settling: bool = False
     config_error: str | None = None
+    config_warning: str | None = None
     latency_us: float | None = None
 
     def as_dict(self) -> dict[str, object]:
