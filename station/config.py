@@ -40,6 +40,38 @@ NOISE_LIMIT_KEYS = ("arw_max_deg_rt_h", "vrw_max_mps_rt_h", "gyro_bias_instabili
                     "accel_bias_instability_max_ug")
 
 
+#: Every key each table of a station config accepts ("" the top level; [imu] / [[slots]]
+#: and [fixture] are ImuSettings' and FixtureSettings' fields). A loader reading a key not
+#: listed here is a programming error; docs/formats.md section 8 lists each (a test).
+STATION_KEYS: dict[str, tuple[str, ...]] = {
+    "": ("station", "site", "imu", "slots", "fixture", "mes", "fleet", "web"),
+    "station": ("name", "database", "profile"),
+    "site": ("latitude_deg", "height_m", "fixture_heading_deg", "gravity_mps2"),
+    "mes": ("url",), "fleet": ("url", "token"),
+    "web": ("host", "port", "trusted_proxies", "behind_tls", "secure_cookies"),
+}
+#: The same for a product profile (section 9); G stands for a parameter group, P for a
+#: parameter name.
+PROFILE_KEYS: dict[str, tuple[str, ...]] = {
+    "": ("profile", "sequences", "motion", "windows", "stillness", "retries", "processing",
+         "limits", "verification"),
+    "profile": ("name", "version", "model"),
+    "sequences": ("order", "custom", "optimise_schedule"),
+    "sequences.custom": ("id", "inner_deg", "outer_deg", "rotations"),
+    "motion": ("rate_dps", "acc_dps2", "travel_rate_dps", "travel_acc_dps2", "settle_s"),
+    "windows": ("length_s", "averaging"),
+    "stillness": ("window_s", "max_rate_dps", "max_accel_std_mps2", "timeout_s"),
+    "retries": ("max_attempts",),
+    "processing": ("iterations", "g_sensitivity", "gyro_bias", "birge", "held_prior"),
+    "processing.held_prior": ("G",),
+    "limits": ("residual_rms_max_mps2", "inconsistent_fit", "groups", "params", "noise"),
+    "limits.noise": NOISE_LIMIT_KEYS,
+    "limits.groups.G": ("max_abs", "max_sigma"), "limits.params.P": ("max_abs", "max_sigma"),
+    "verification": ("enabled", "groups", "params"),
+    "verification.groups.G": ("max_abs",), "verification.params.P": ("max_abs",),
+}
+
+
 class ConfigError(ValueError):
     """A configuration file is missing, unreadable or holds a wrong value."""
 
@@ -47,13 +79,18 @@ class ConfigError(ValueError):
 class _Table:
     """Typed access to one TOML table that remembers which keys were read."""
 
-    def __init__(self, data: Mapping[str, Any], source: str, prefix: str = "") -> None:
+    def __init__(self, data: Mapping[str, Any], source: str, prefix: str = "",
+                 keys: Mapping[str, tuple[str, ...]] | None = None) -> None:
         if not isinstance(data, Mapping):
             raise ConfigError(f"{source}: Config '{prefix.rstrip('.')}' must be a table.")
         self.data = data
         self.source = source
         self.prefix = prefix
         self.used: set[str] = set()
+        self.keys = keys  # STATION_KEYS or PROFILE_KEYS: what each table may hold
+        accepts = None if keys is None else keys.get(prefix.rstrip("."))
+        # A table keyed by group or parameter names (G, P) is checked by its loader.
+        self.accepts = None if accepts in (None, ("G",), ("P",)) else accepts
 
     def _name(self, key: str) -> str:
         return f"{self.prefix}{key}"
@@ -63,6 +100,8 @@ class _Table:
         return ConfigError(f"{self.source}: Config '{self._name(key)}' must be {expected}{got}.")
 
     def get(self, key: str, default: Any = _MISSING) -> Any:
+        assert self.accepts is None or key in self.accepts, \
+            f"config.py reads {self._name(key)!r}: add it to its table of keys"
         self.used.add(key)
         if key in self.data:
             return self.data[key]
@@ -76,7 +115,7 @@ class _Table:
         value = self.get(key, _MISSING if required else {})
         if not isinstance(value, Mapping):
             raise self.error(key, "a table", value)
-        return _Table(value, self.source, f"{self._name(key)}.")
+        return _Table(value, self.source, f"{self._name(key)}.", self.keys)
 
     def string(self, key: str, default: Any = _MISSING) -> str:
         v = self.get(key, default)
@@ -260,7 +299,7 @@ def _group_limits(t: _Table, what: str) -> dict[str, dict[str, float]]:
 
 def profile_from_dict(data: Mapping[str, Any], source: str = "profile") -> Profile:
     """Validate a profile (the parsed TOML); raises ConfigError naming the key."""
-    root = _Table(data, source)
+    root = _Table(data, source, keys=PROFILE_KEYS)
     prof = root.table("profile", required=True)
     name = prof.string("name")
     version = prof.integer("version", min=1)
@@ -274,6 +313,7 @@ def profile_from_dict(data: Mapping[str, Any], source: str = "profile") -> Profi
         raise st.error("custom", "an array of tables [[sequences.custom]]", custom_list)
     for i, c in enumerate(custom_list):
         ct = _Table(c, source, f"sequences.custom[{i}].")
+        ct.accepts = PROFILE_KEYS["sequences.custom"]
         sid = ct.string("id")
         spec = {"id": sid, "inner_deg": ct.number("inner_deg"),
                 "outer_deg": ct.number("outer_deg"), "rotations": ct.get("rotations")}
@@ -435,7 +475,7 @@ def station_config_from_dict(data: Mapping[str, Any], source: str = "station con
                              base_dir: Path | None = None) -> StationConfig:
     """Validate a station config; relative paths are relative to `base_dir`."""
     base = base_dir or Path.cwd()
-    root = _Table(data, source)
+    root = _Table(data, source, keys=STATION_KEYS)
     stt = root.table("station", required=True)
     name = stt.string("name")
     db = Path(stt.string("database", "var/station.db"))
