@@ -74,8 +74,10 @@ def create_app(
     # The MES API is the api engineer's package; imported here so that app/api may depend
     # on app.* helpers without an import cycle at module load.
     from app.api import station_api_router
+    from app.api.problems import use_problem_schema
 
     app.include_router(station_api_router(database), prefix="/api/v1")
+    use_problem_schema(app)
     return app
 
 

@@ -36,7 +36,7 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from starlette.concurrency import run_in_threadpool
 from starlette.datastructures import UploadFile
 
-from app.api.problems import ApiProblem, ProblemRoute
+from app.api.problems import ApiProblem, ProblemRoute, use_problem_schema
 from app.api.routes import build_api_router
 from app.main import install_web
 from app.pages import units
@@ -202,6 +202,7 @@ def create_fleet_app(db: FleetDatabase, web: AppSettings | None = None) -> FastA
     app.include_router(pushes, prefix="/ingest/v1")
     app.include_router(mes, prefix="/api/v1")
     app.include_router(api, prefix="/api/v1")
+    use_problem_schema(app)
 
     @app.get("/healthz", include_in_schema=False)
     def healthz() -> dict[str, str]:

@@ -12,6 +12,7 @@ codes are checked against real runs in tests/test_formats_outputs.py.
 from __future__ import annotations
 
 import argparse
+import ast
 import dataclasses
 import re
 import tomllib
@@ -280,3 +281,56 @@ def test_options_and_defaults_of_each_command_are_documented(command: str) -> No
             text = row["option"] + " " + row["meaning"]
             assert re.search(rf"(?<![\w-]){re.escape(str(choice))}(?![\w-])", text), (
                 f"{command} {option_name(a)}: choice {choice!r} is not documented")
+
+
+# -- section 6: the problem kinds ------------------------------------------------------
+
+PACKAGES = [Path(__file__).resolve().parents[1] / name for name in ("app", "fleet")]
+KIND = re.compile(r"^[a-z]+(-[a-z]+)*$")
+#: The kind of an error whose status no problem names (PROBLEM_KINDS.get(status, "error")).
+FALLBACK_KIND = "error"
+
+
+def problem_kinds_in_code() -> dict[str, set[int]]:
+    """{kind: statuses} of every problem the servers can answer, read from their source
+    wherever it is written: a problem made as `X(status, "kind", ...)`, a class with
+    `status` and `kind` attributes (the push refusals), a {status: "kind"} table (the
+    kinds of errors outside the API's routes)."""
+    found: dict[str, set[int]] = {}
+
+    def status_kind(status: ast.expr, kind: ast.expr) -> None:
+        if (isinstance(status, ast.Constant) and isinstance(status.value, int)
+                and 400 <= status.value < 600 and isinstance(kind, ast.Constant)
+                and isinstance(kind.value, str) and KIND.match(kind.value)):
+            found.setdefault(kind.value, set()).add(status.value)
+
+    for package in PACKAGES:
+        for source in sorted(package.rglob("*.py")):
+            for node in ast.walk(ast.parse(source.read_text())):
+                if isinstance(node, ast.Call) and len(node.args) >= 2:
+                    status_kind(node.args[0], node.args[1])
+                elif isinstance(node, ast.ClassDef):
+                    attrs = {t.id: s.value for s in node.body if isinstance(s, ast.Assign)
+                             for t in s.targets if isinstance(t, ast.Name)}
+                    if "status" in attrs and "kind" in attrs:
+                        status_kind(attrs["status"], attrs["kind"])
+                elif isinstance(node, ast.Dict) and len(node.keys) > 3:
+                    for k, v in zip(node.keys, node.values, strict=True):
+                        if k is not None:
+                            status_kind(k, v)
+    return found
+
+
+def test_problem_kinds_are_the_documented_ones() -> None:
+    doc = {}
+    for _heading, row in rows_of("6", ["kind", "status", "when"]):
+        kind = row["kind"].strip("`")
+        assert kind not in doc, f"{kind} documented twice"
+        doc[kind] = row["status"]
+    code = problem_kinds_in_code()
+    assert len(code) > 15  # the scan finds them
+    assert set(doc) == set(code) | {FALLBACK_KIND}, (
+        f"documented only: {sorted(set(doc) - set(code) - {FALLBACK_KIND})}; answered but "
+        f"not documented: {sorted(set(code) - set(doc))}")
+    for kind, statuses in code.items():
+        assert {int(s) for s in doc[kind].split(", ")} == statuses, kind

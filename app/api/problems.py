@@ -12,7 +12,7 @@ from __future__ import annotations
 from collections.abc import Callable, Coroutine
 from typing import Any
 
-from fastapi import Request, Response
+from fastapi import FastAPI, Request, Response
 from fastapi.dependencies.models import Dependant
 from fastapi.exceptions import RequestValidationError
 from fastapi.routing import APIRoute
@@ -139,6 +139,26 @@ class ProblemRoute(APIRoute):
         return route_handler
 
 
+#: Where the OpenAPI document defines `Problem` (use_problem_schema puts it there).
+PROBLEM_SCHEMA_REF = "#/components/schemas/Problem"
+
+
+def use_problem_schema(app: FastAPI) -> None:
+    """Make `app`'s OpenAPI document define the `Problem` schema once, as the component
+    every error response (`problem_responses`) refers to: FastAPI adds components only for
+    the models of its routes' success responses."""
+    build = app.openapi
+
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema is None:
+            document = build()
+            schemas = document.setdefault("components", {}).setdefault("schemas", {})
+            schemas["Problem"] = Problem.model_json_schema()
+        return app.openapi_schema  # type: ignore[return-value]
+
+    app.openapi = openapi  # type: ignore[method-assign]
+
+
 def problem_responses(*statuses: int) -> dict[int | str, dict[str, Any]]:
     """OpenAPI `responses=` entries documenting problem bodies for the given statuses."""
     descriptions = {
@@ -152,7 +172,7 @@ def problem_responses(*statuses: int) -> dict[int | str, dict[str, Any]]:
         500: "Stored data of the run are damaged, or the station hit an unexpected error.",
         503: "This station cannot make the document now (e.g. PDF libraries missing).",
     }
-    schema = Problem.model_json_schema()
+    schema = {"$ref": PROBLEM_SCHEMA_REF}  # one component: typed errors in generated clients
     out: dict[int | str, dict[str, Any]] = {}
     for status in statuses:
         if status == 304:
