@@ -20,9 +20,9 @@ from typing import Any
 
 #: Where the page's relative URLs point while WeasyPrint lays it out (never fetched).
 BASE_URL = "http://station.invalid/"
-INSTALL_HINT = ("install Pango and a font (Debian: apt-get install libpango-1.0-0 "
-                "libpangoft2-1.0-0 libharfbuzz-subset0 fonts-dejavu-core, or `make setup` "
-                "as root), then restart the station")
+INSTALL_HINT = ("install Pango, fontconfig and a font (Debian: apt-get install "
+                "libpango-1.0-0 libpangoft2-1.0-0 libharfbuzz-subset0 fontconfig "
+                "fonts-dejavu-core, or `make setup` as root), then restart the station")
 
 
 class PdfUnavailable(RuntimeError):

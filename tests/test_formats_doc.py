@@ -334,3 +334,18 @@ def test_problem_kinds_are_the_documented_ones() -> None:
         f"not documented: {sorted(set(code) - set(doc))}")
     for kind, statuses in code.items():
         assert {int(s) for s in doc[kind].split(", ")} == statuses, kind
+
+
+# -- README: what the PDF certificates need --------------------------------------------
+
+
+def test_the_pdf_packages_are_the_same_everywhere() -> None:
+    """`make setup` installs them; README and the station's own hint name the same."""
+    from app.pdf import INSTALL_HINT
+
+    root = Path(__file__).resolve().parents[1]
+    makefile = (root / "Makefile").read_text()
+    packages = re.search(r"^PDF_LIBS := (.*)$", makefile, re.M).group(1).split()  # type: ignore[union-attr]
+    readme = " ".join((root / "README.md").read_text().split())
+    for name in packages:
+        assert name in readme and name in INSTALL_HINT, name

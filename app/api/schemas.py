@@ -214,7 +214,7 @@ class UnitHistory(BaseModel):
     stations: list[str] = Field(default_factory=list,
                                 description="The names of the stations that ran the unit.")
     current_coefficient_set: CoefficientSet | None = Field(
-        description="The most recently approved coefficient set, if any."
+        description="The newest solved coefficient set that passed or was approved, if any."
     )
     current_run_id: int | None = Field(
         default=None,
