@@ -57,6 +57,7 @@ def test_process_json_has_the_documented_fields(recording: tuple[Path, Path]) ->
     assert set(out["sequences"][0]["quality"]) == quality
 
 
+@pytest.mark.slow
 def test_calibrate_json_has_the_documented_fields_and_the_configs_station_name(
         tmp_path: Path) -> None:
     """`calibrate --sim --config` is the config's station (issue 19): its runs carry its
