@@ -36,7 +36,7 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from starlette.concurrency import run_in_threadpool
 from starlette.datastructures import UploadFile
 
-from app.api.problems import ApiProblem, ProblemRoute, use_problem_schema
+from app.api.problems import ApiProblem, ProblemRoute, problem_responses, use_problem_schema
 from app.api.routes import build_api_router
 from app.main import install_web
 from app.pages import units
@@ -136,7 +136,8 @@ def create_fleet_app(db: FleetDatabase, web: AppSettings | None = None) -> FastA
         with connection() as conn:
             return ingest.store_run(conn, station, pushed, key)
 
-    @pushes.post("/runs", status_code=201, summary="Push one ended run (station)")
+    @pushes.post("/runs", status_code=201, summary="Push one ended run (station)",
+                 responses=problem_responses(401, 403, 409, 415, 422, 503))
     async def push_run(
         request: Request, response: Response,
         t: FleetToken = Depends(push_token),  # noqa: B008
@@ -179,7 +180,8 @@ def create_fleet_app(db: FleetDatabase, web: AppSettings | None = None) -> FastA
     api = APIRouter(route_class=ProblemRoute, tags=["fleet"],
                     dependencies=[Depends(read_token)])
 
-    @api.get("/trends", summary="One parameter across the fleet, by station/model and time")
+    @api.get("/trends", summary="One parameter across the fleet, by station/model and time",
+             responses=problem_responses(401, 403, 422, 503))
     def get_trend(
         param: Annotated[str, Query(min_length=1, max_length=32)],
         by: Annotated[str, Query(pattern="^(station|model|fleet)$")] = "fleet",

@@ -90,3 +90,22 @@ def test_a_generated_client_gets_typed_problems(station, tmp_path: Path) -> None
         sys.path.remove(str(tmp_path))
         for name in [m for m in sys.modules if m == "srt_client" or m.startswith("srt_client.")]:
             del sys.modules[name]
+
+
+def test_the_fleet_document_refers_to_the_same_problem(fleet_url) -> None:
+    from fleet.db import FleetDatabase
+    from fleet.server import create_fleet_app
+
+    db = FleetDatabase(fleet_url)
+    try:
+        doc = create_fleet_app(db).openapi()
+    finally:
+        db.close()
+    assert "Problem" in doc["components"]["schemas"]
+    errors = [(path, status, answer) for path, ops in doc["paths"].items()
+              for op in ops.values() for status, answer in op["responses"].items()
+              if status[0] in "45"]
+    assert errors
+    for path, status, answer in errors:
+        assert answer["content"] == {"application/problem+json": {"schema": PROBLEM_REF}}, (
+            path, status)

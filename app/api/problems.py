@@ -165,12 +165,14 @@ def problem_responses(*statuses: int) -> dict[int | str, dict[str, Any]]:
         304: "Not modified (the ETag in If-None-Match is current).",
         400: "Bad request, e.g. a malformed cursor.",
         401: "Missing, wrong or revoked API token.",
+        403: "The token may not do this (the other scope, or another station's run).",
         404: "No such resource.",
         406: "The Accept header asks for a media type this resource does not have.",
         409: "The request conflicts with the stored data, e.g. a run without a solution.",
+        415: "The body is not of the media type the endpoint takes.",
         422: "A parameter is not valid.",
         500: "Stored data of the run are damaged, or the station hit an unexpected error.",
-        503: "This station cannot make the document now (e.g. PDF libraries missing).",
+        503: "The server cannot answer now (e.g. PDF libraries or the database missing).",
     }
     schema = {"$ref": PROBLEM_SCHEMA_REF}  # one component: typed errors in generated clients
     out: dict[int | str, dict[str, Any]] = {}
