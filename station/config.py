@@ -18,6 +18,7 @@ from __future__ import annotations
 import hashlib
 import ipaddress
 import json
+import re
 import tomllib
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
@@ -88,7 +89,8 @@ class _Table:
         self.prefix = prefix
         self.used: set[str] = set()
         self.keys = keys  # STATION_KEYS or PROFILE_KEYS: what each table may hold
-        accepts = None if keys is None else keys.get(prefix.rstrip("."))
+        # The table's name without array indices: sequences.custom[0]. -> sequences.custom
+        accepts = None if keys is None else keys.get(re.sub(r"\[\d+\]", "", prefix)[:-1])
         # A table keyed by group or parameter names (G, P) is checked by its loader.
         self.accepts = None if accepts in (None, ("G",), ("P",)) else accepts
 
@@ -312,8 +314,7 @@ def profile_from_dict(data: Mapping[str, Any], source: str = "profile") -> Profi
     if not isinstance(custom_list, list):
         raise st.error("custom", "an array of tables [[sequences.custom]]", custom_list)
     for i, c in enumerate(custom_list):
-        ct = _Table(c, source, f"sequences.custom[{i}].")
-        ct.accepts = PROFILE_KEYS["sequences.custom"]
+        ct = _Table(c, source, f"sequences.custom[{i}].", PROFILE_KEYS)
         sid = ct.string("id")
         spec = {"id": sid, "inner_deg": ct.number("inner_deg"),
                 "outer_deg": ct.number("outer_deg"), "rotations": ct.get("rotations")}
