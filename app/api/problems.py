@@ -13,7 +13,7 @@ from __future__ import annotations
 from collections.abc import Callable, Coroutine
 from typing import Any
 
-from fastapi import Request, Response
+from fastapi import FastAPI, Request, Response
 from fastapi.dependencies.models import Dependant
 from fastapi.exceptions import RequestValidationError
 from fastapi.routing import APIRoute
@@ -81,20 +81,42 @@ class ProblemRoute(APIRoute):
         return route_handler
 
 
+#: Where the OpenAPI document defines `Problem` (use_problem_schema puts it there).
+PROBLEM_SCHEMA_REF = "#/components/schemas/Problem"
+
+
+def use_problem_schema(app: FastAPI) -> None:
+    """Make `app`'s OpenAPI document define the `Problem` schema once, as the component
+    every error response (`problem_responses`) refers to: FastAPI adds components only for
+    the models of its routes' success responses."""
+    build = app.openapi
+
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema is None:
+            document = build()
+            schemas = document.setdefault("components", {}).setdefault("schemas", {})
+            schemas["Problem"] = Problem.model_json_schema()
+        return app.openapi_schema  # type: ignore[return-value]
+
+    app.openapi = openapi  # type: ignore[method-assign]
+
+
 def problem_responses(*statuses: int) -> dict[int | str, dict[str, Any]]:
     """OpenAPI `responses=` entries documenting problem bodies for the given statuses."""
     descriptions = {
         304: "Not modified (the ETag in If-None-Match is current).",
         400: "Bad request, e.g. a malformed cursor.",
         401: "Missing, wrong or revoked API token.",
+        403: "The token may not do this (the other scope, or another station's run).",
         404: "No such resource.",
         406: "The Accept header asks for a media type this resource does not have.",
         409: "The request conflicts with the stored data, e.g. a run without a solution.",
+        415: "The body is not of the media type the endpoint takes.",
         422: "A parameter is not valid.",
         500: "Stored data of the run are damaged, or the station hit an unexpected error.",
-        503: "This station cannot make the document now (e.g. PDF libraries missing).",
+        503: "The server cannot answer now (e.g. PDF libraries or the database missing).",
     }
-    schema = Problem.model_json_schema()
+    schema = {"$ref": PROBLEM_SCHEMA_REF}  # one component: typed errors in generated clients
     out: dict[int | str, dict[str, Any]] = {}
     for status in statuses:
         if status == 304:
