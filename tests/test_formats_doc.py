@@ -304,16 +304,46 @@ def problem_kinds_in_code() -> dict[str, set[int]]:
                 and isinstance(kind.value, str) and KIND.match(kind.value)):
             found.setdefault(kind.value, set()).add(status.value)
 
-    for package in PACKAGES:
-        for source in sorted(package.rglob("*.py")):
-            for node in ast.walk(ast.parse(source.read_text())):
-                if isinstance(node, ast.Call) and len(node.args) >= 2:
+    trees = [ast.parse(source.read_text()) for package in PACKAGES
+             for source in sorted(package.rglob("*.py"))]
+    # The error classes' own statuses, inherited down the tree (`Forbidden` is 403), so a
+    # raise that names a more precise kind (`Forbidden(msg, kind="wrong-scope")`) counts.
+    own: dict[str, tuple[str | None, ast.expr | None]] = {}
+    for tree in trees:
+        for node in ast.walk(tree):
+            if isinstance(node, ast.ClassDef):
+                attrs = {t.id: s.value for s in node.body if isinstance(s, ast.Assign)
+                         for t in s.targets if isinstance(t, ast.Name)}
+                base = node.bases[0].id if node.bases and isinstance(
+                    node.bases[0], ast.Name) else None
+                own[node.name] = (base, attrs.get("status"))
+
+    def class_status(name: str) -> ast.expr | None:
+        while name in own:
+            base, status = own[name]
+            if status is not None:
+                return status
+            name = base or ""
+        return None
+
+    for tree in trees:
+        for node in ast.walk(tree):
+            if isinstance(node, ast.Call):
+                if len(node.args) >= 2:
                     status_kind(node.args[0], node.args[1])
-                elif isinstance(node, ast.ClassDef):
-                    attrs = {t.id: s.value for s in node.body if isinstance(s, ast.Assign)
-                             for t in s.targets if isinstance(t, ast.Name)}
-                    if "status" in attrs and "kind" in attrs:
-                        status_kind(attrs["status"], attrs["kind"])
+                kinds = [k.value for k in node.keywords if k.arg == "kind"]
+                if kinds and isinstance(node.func, ast.Name):
+                    statuses = [k.value for k in node.keywords if k.arg == "status"]
+                    status = statuses[0] if statuses else class_status(node.func.id)
+                    if status is not None:
+                        status_kind(status, kinds[0])
+            elif isinstance(node, ast.ClassDef):
+                attrs = {t.id: s.value for s in node.body if isinstance(s, ast.Assign)
+                         for t in s.targets if isinstance(t, ast.Name)}
+                if "kind" in attrs:
+                    status = attrs.get("status") or class_status(node.name)
+                    if status is not None:
+                        status_kind(status, attrs["kind"])
                 elif isinstance(node, ast.Dict) and len(node.keys) > 3:
                     for k, v in zip(node.keys, node.values, strict=True):
                         if k is not None:
@@ -341,7 +371,7 @@ def test_problem_kinds_are_the_documented_ones() -> None:
 
 def test_the_pdf_packages_are_the_same_everywhere() -> None:
     """`make setup` installs them; README and the station's own hint name the same."""
-    from app.pdf import INSTALL_HINT
+    from app.presenters.pdf import INSTALL_HINT
 
     root = Path(__file__).resolve().parents[1]
     makefile = (root / "Makefile").read_text()
