@@ -12,7 +12,7 @@ from station.srt.design import TestPlan as Plan
 from station.srt.design import nominal_data
 from station.srt.drift import drift_intensity
 from station.srt.earth import Site
-from station.srt.measurements import MeasureOptions, measure
+from station.srt.measurements import MeasureOptions, NoiseInput, SoFar, measure
 from station.srt.params import DISPLAY_SCALE, PARAM_NAMES, vector_from_dict
 from station.srt.pipeline import ProcessingOptions, SequenceData, process
 from station.srt.sequences import SEQUENCES
@@ -33,7 +33,7 @@ def _gm_run(seed: int):
                          s.rate_dps) for s in rec.sequences]
     out = {}
     for mode in ("drift", "start_window"):
-        res = process(data, rec.site, ProcessingOptions(gyro_bias=mode))
+        res = process(data, rec.site, ProcessingOptions(MeasureOptions(gyro_bias=mode)))
         err = (vector_from_dict(res.errors) - vector_from_dict(truth["errors"])) / DISPLAY_SCALE
         sig = np.array([res.sigma[n] for n in PARAM_NAMES]) / DISPLAY_SCALE
         out[mode] = (res, err, sig)
@@ -65,10 +65,11 @@ def test_the_drift_covariance_is_what_a_random_walk_leaves() -> None:
     plan = Plan((seq,), window_s=4.0, settle_s=1.0, sample_rate_hz=20.0)
     site = Site(45.0)
     t, dth, dv, sw, ew = nominal_data(seq, plan, site.g)
-    opts = MeasureOptions(gyro_bias="drift", heading="solver")
+    opts = MeasureOptions(gyro_bias="drift", heading="orientation")
     known = (np.zeros(3), np.zeros(3))
     q = (0.5 * DPH) ** 2 / 10.0
-    base = measure("s", seq, t, dth, dv, sw, ew, site, opts, 0.0, known, drift_q=q)
+    base = measure("s", seq, t, dth, dv, sw, ew, site, opts, NoiseInput(0.0, known),
+                   SoFar(drift_q=q))
     rng = np.random.default_rng(7)
     dt = t[1] - t[0]
     n_s = round((sw[1] - sw[0]) / dt)
@@ -76,8 +77,8 @@ def test_the_drift_covariance_is_what_a_random_walk_leaves() -> None:
     for _ in range(300):
         b = np.cumsum(rng.normal(0.0, np.sqrt(q * dt), (t.size, 3)), axis=0)
         change = b[-n_s:].mean(axis=0) - b[:n_s].mean(axis=0)
-        m = measure("s", seq, t, dth + b * dt, dv, sw, ew, site, opts, 0.0, known,
-                    reuse=base, bias_change=change, drift_q=q)
+        m = measure("s", seq, t, dth + b * dt, dv, sw, ew, site, opts, NoiseInput(0.0, known),
+                    SoFar(reuse=base, bias_change=change, drift_q=q))
         diffs.append(m.vector[:2] - base.vector[:2])
         model = m.drift_cov[:2, :2]
     emp = np.cov(np.array(diffs).T)

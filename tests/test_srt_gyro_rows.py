@@ -12,7 +12,7 @@ from station.srt.compensation import CoefficientSet
 from station.srt.design import TestPlan as Plan
 from station.srt.design import nominal_data
 from station.srt.earth import Site
-from station.srt.measurements import MeasureOptions, measure
+from station.srt.measurements import MeasureOptions, NoiseInput, SoFar, measure
 from station.srt.params import ALL_NAMES, N_PARAMS
 from station.srt.pipeline import ProcessingOptions, SequenceData, measure_sequence
 from station.srt.sequences import SEQUENCES
@@ -65,14 +65,14 @@ def test_the_joint_noise_of_measurements_and_gyro_rows() -> None:
     site = Site(45.0)
     t, dth, dv, sw, ew = nominal_data(seq, plan, site.g)
     sg, sa = np.full(3, 3e-6), np.full(3, 3e-5)
-    opts = MeasureOptions(gyro_bias="start_window", heading="solver")
-    base = measure("s", seq, t, dth, dv, sw, ew, site, opts, 0.0, (sg, sa))
+    opts = MeasureOptions(gyro_bias="start_window", heading="orientation")
+    base = measure("s", seq, t, dth, dv, sw, ew, site, opts, NoiseInput(0.0, (sg, sa)))
     rng = np.random.default_rng(9)
     draws = []
     for _ in range(400):
         m = measure("s", seq, t, dth + rng.normal(0, 3e-6, dth.shape),
-                    dv + rng.normal(0, 3e-5, dv.shape), sw, ew, site, opts, 0.0, (sg, sa),
-                    reuse=base)
+                    dv + rng.normal(0, 3e-5, dv.shape), sw, ew, site, opts,
+                    NoiseInput(0.0, (sg, sa)), SoFar(reuse=base))
         draws.append(np.concatenate([m.vector, m.heading_z]))
     emp = np.cov(np.array(draws).T)
     nm = base.noise

@@ -1,4 +1,4 @@
-"""The measurement noise covariance (measurements.noise_covariance) against Monte Carlo.
+"""The measurement noise covariance (linearisation.noise_covariance) against Monte Carlo.
 
 A real Table 1 sequence, noise-free and without sensor or fixture errors, gets fresh white
 gyro and accelerometer noise in every trial and is measured as processing measures it
@@ -17,7 +17,13 @@ import pytest
 
 from station.recording import Recording
 from station.sim.physics.scenario import ScenarioConfig, simulate_run
-from station.srt.measurements import MeasureOptions, SequenceMeasurement, measure
+from station.srt.measurements import (
+    MeasureOptions,
+    NoiseInput,
+    SequenceMeasurement,
+    SoFar,
+    measure,
+)
 
 #: Bound in standard errors of the Monte Carlo statistics (see tests/test_srt_solver.py).
 Z = 5.0
@@ -40,7 +46,7 @@ def _measure(rec: Recording, i: int, dtheta: np.ndarray, dv: np.ndarray,
              reuse: SequenceMeasurement | None = None) -> SequenceMeasurement:
     s = rec.sequences[i]
     return measure(s.key, s.spec, s.t, dtheta, dv, s.start_window_s, s.end_window_s, rec.site,
-                   options, 0.0, known_noise=noise, reuse=reuse)
+                   options, NoiseInput(0.0, noise), SoFar(reuse=reuse))
 
 
 def _monte_carlo(rec: Recording, i: int, options: MeasureOptions, sig_gyro: float,
@@ -70,7 +76,7 @@ def _assert_scatter_is(vectors: np.ndarray, truth: np.ndarray, cov: np.ndarray) 
 
 @pytest.mark.parametrize(("bias_mode", "trials"), [("start_window", 1000), ("none", 600)])
 def test_gyro_noise_through_the_attitude(clean: Recording, bias_mode: str, trials: int) -> None:
-    options = MeasureOptions(gyro_bias=bias_mode, heading_sigma_rad=0.0)
+    options = MeasureOptions(gyro_bias=bias_mode, heading="sequence", heading_sigma_rad=0.0)
     s = clean.sequences[0]
     truth = _measure(clean, 0, s.dtheta, s.dv, options, (SIG_GYRO, 0.0)).vector
     assert np.max(np.abs(truth)) < 1e-12  # noise-free, error-free data measure zero
@@ -87,14 +93,15 @@ def test_gyro_bias_estimate_adds_its_leverage(clean: Recording) -> None:
     # the whole sequence: the predicted (and, above, the Monte Carlo) variance grows.
     s = clean.sequences[0]
     est, none = (
-        _measure(clean, 0, s.dtheta, s.dv, MeasureOptions(gyro_bias=mode, heading_sigma_rad=0.0),
+        _measure(clean, 0, s.dtheta, s.dv,
+                 MeasureOptions(gyro_bias=mode, heading="sequence", heading_sigma_rad=0.0),
                  (SIG_GYRO, 0.0)).cov
         for mode in ("start_window", "none"))
     assert np.all(np.diag(est)[:2] > 1.5 * np.diag(none)[:2])
 
 
 def test_accelerometer_noise_through_the_window_averages(clean: Recording) -> None:
-    options = MeasureOptions(heading_sigma_rad=0.0)
+    options = MeasureOptions(gyro_bias="start_window", heading="sequence", heading_sigma_rad=0.0)
     s = clean.sequences[0]
     truth = _measure(clean, 0, s.dtheta, s.dv, options, (0.0, SIG_ACCEL)).vector
     vectors, cov = _monte_carlo(clean, 0, options, 0.0, SIG_ACCEL, 600, seed=9)
@@ -104,7 +111,7 @@ def test_accelerometer_noise_through_the_window_averages(clean: Recording) -> No
 def test_gyro_and_accelerometer_noise_together(clean: Recording) -> None:
     # Sequence 6 (eight turns, 45 s between the windows): both noises, of comparable
     # effect on dA_H; the accelerometer noise alone sets the downs.
-    options = MeasureOptions(heading_sigma_rad=0.0)
+    options = MeasureOptions(gyro_bias="start_window", heading="sequence", heading_sigma_rad=0.0)
     s = clean.sequences[1]
     truth = _measure(clean, 1, s.dtheta, s.dv, options, (SIG_GYRO, SIG_ACCEL)).vector
     vectors, cov = _monte_carlo(clean, 1, options, SIG_GYRO, SIG_ACCEL, 600, seed=8)

@@ -107,11 +107,10 @@ def options_from_args(args: argparse.Namespace) -> ProcessingOptions:
                 base.measure,
                 averaging=args.averaging or base.measure.averaging,
                 down_form=args.down_form, level=not args.no_level, coning=args.coning,
+                gyro_bias=gyro_bias, heading=args.heading,
             ),
             max_iterations=args.iterations or (base.max_iterations if args.profile else 6),
             sensitivity=args.sensitivity,
-            gyro_bias=gyro_bias,
-            heading=args.heading,
             g_sensitivity=bool(args.g_sensitivity) or base.g_sensitivity,
             birge=base.birge and not args.no_birge,
         )

@@ -24,10 +24,10 @@ def processing_options(profile: Profile, *, max_iterations: int | None = None,
     (docs/formats.md); an engineer's re-processing may override iterations and tolerance."""
     pr = profile.processing
     options = ProcessingOptions(
-        measure=MeasureOptions(averaging=cast(Averaging, profile.averaging)),
+        measure=MeasureOptions(averaging=cast(Averaging, profile.averaging),
+                               gyro_bias=cast(GyroBias, pr.gyro_bias)),
         max_iterations=profile.iterations, g_sensitivity=pr.g_sensitivity,
-        gyro_bias=cast(GyroBias, pr.gyro_bias), held_prior_sigma=dict(pr.held_prior_sigma),
-        birge=pr.birge)
+        held_prior_sigma=dict(pr.held_prior_sigma), birge=pr.birge)
     if max_iterations is not None:
         options = replace(options, max_iterations=max_iterations)
     if tolerance is not None:

@@ -16,7 +16,7 @@ import numpy as np
 
 from station.srt.earth import Site
 from station.srt.gyro_bias import SequenceTiming
-from station.srt.measurements import MeasureOptions, measure
+from station.srt.measurements import MeasureOptions, NoiseInput, measure
 from station.srt.observability import Observability, held_prior_sigma, structural
 from station.srt.params import names_for
 from station.srt.rotation import axis_angle
@@ -154,8 +154,10 @@ def predicted_sigma(
     `observability.DEFAULT_HELD_PRIOR_DISPLAY`) enters the sigma of what they are
     confounded with, as in processing (eq. [21]).
     """
-    options = replace(options or MeasureOptions(), heading="solver",
-                      g_sensitivity=g_sensitivity)
+    # As the run model below: each sequence's bias from its start window, the azimuth of
+    # the earth-rate frame solved per start orientation.
+    options = replace(options or MeasureOptions(), gyro_bias="start_window",
+                      heading="orientation", g_sensitivity=g_sensitivity)
     g = site.g
     dt = 1.0 / plan.sample_rate_hz
     known = (np.full(3, noise.arw_rad_per_sqrt_s * np.sqrt(dt)),
@@ -163,7 +165,8 @@ def predicted_sigma(
     meas = []
     for seq in plan.sequences:
         t, dth, dv, sw, ew = nominal_data(seq, plan, g)
-        meas.append(measure(seq.id, seq, t, dth, dv, sw, ew, site, options, 1e-9, known))
+        meas.append(measure(seq.id, seq, t, dth, dv, sw, ew, site, options,
+                            NoiseInput(1e-9, known)))
     meas = meas * plan.repeats
     specs = list(plan.sequences) * plan.repeats
     obs = structural(specs, g, g_sensitivity, [plan_timing(s, plan) for s in specs])

@@ -24,8 +24,12 @@ from station.srt.drift import drift_intensity
 from station.srt.earth import EARTH_RATE, Site
 from station.srt.gyro_bias import SequenceTiming
 from station.srt.measurements import (
+    GyroBiasMode,
+    HeadingMode,
     MeasureOptions,
+    NoiseInput,
     SequenceMeasurement,
+    SoFar,
     earth_rate_bstrt,
     measure,
     window_indices,
@@ -81,17 +85,10 @@ class ProcessingOptions:
     tolerance : stop when the largest update is below this many ppm / urad / ug (deg/h/g).
     model_floor_mps2 : floor on every measurement's noise (what the model leaves out).
     alpha : significance level of the residual chi-square check.
-    gyro_bias : "drift" estimates each sequence's gyro bias from its start window and lets
-        it change linearly to the end window, the change solved with the parameters under
-        a random-walk prior whose intensity comes from the run's own bias changes
-        (docs/srt-math-extensions.md eqs. [18]-[20]); "start_window" keeps the start
-        window's bias for the whole sequence; "none" trusts the coefficients.
-    heading : "orientation" solves for one azimuth error of the earth-rate frame per start
-        orientation of the fixture (sequences starting at the same angles share the
-        fixture heading, mounting and axis angle errors), from all their gyro windows and
-        SRT measurements at once; "sequence" estimates it sequence by sequence.
+    gyro_bias, heading : `measure.gyro_bias` and `measure.heading` (`MeasureOptions`), read
+        here because the run's model follows them too.
     sensitivity : "data" linearises eqs. [3]-[5] about each sequence's measured motion
-        (`measurements.data_sensitivity`); "nominal" uses the seed's model on the nominal
+        (`linearisation.data_sensitivity`); "nominal" uses the seed's model on the nominal
         Table 1 geometry (`model.sequence_sensitivity`), the plain linear method.
     g_sensitivity : also estimate the 9 gyro g-sensitivities (eq. [15]).
     held_prior_sigma : prior one-sigma (SI) of parameters the sequences cannot separate,
@@ -106,8 +103,6 @@ class ProcessingOptions:
     model_floor_mps2: float = 2e-7
     alpha: float = 1e-3
     sensitivity: Literal["data", "nominal"] = "data"
-    gyro_bias: Literal["drift", "start_window", "none"] = "drift"
-    heading: Literal["orientation", "sequence"] = "orientation"
     g_sensitivity: bool = False
     held_prior_sigma: Mapping[str, float] | None = None
     birge: bool = True
@@ -116,11 +111,6 @@ class ProcessingOptions:
     def __post_init__(self) -> None:
         if self.max_iterations < 1:
             raise ValueError("max_iterations must be at least 1")
-        if self.gyro_bias == "drift" and (self.heading != "orientation"
-                                          or self.measure.heading_sigma_rad <= 0):
-            raise ValueError("gyro bias 'drift' needs the azimuth solved per orientation "
-                             "(heading 'orientation'); use gyro bias 'start_window' with "
-                             "heading 'sequence'")
         if self.g_sensitivity and self.sensitivity == "nominal":
             raise ValueError("the g-sensitivities need the data sensitivity (the nominal "
                              "model has no time line)")
@@ -129,6 +119,14 @@ class ProcessingOptions:
             if unknown:
                 raise ValueError(f"unknown parameter(s) in held_prior_sigma: "
                                  f"{', '.join(unknown)}")
+
+    @property
+    def gyro_bias(self) -> GyroBiasMode:
+        return self.measure.gyro_bias
+
+    @property
+    def heading(self) -> HeadingMode:
+        return self.measure.heading
 
 
 @dataclass(frozen=True)
@@ -240,17 +238,9 @@ def measure_sequence(
     dtheta, dv = _compensated(data, coefficients)
     return measure(
         data.key, data.spec, data.t, dtheta, dv, data.start_window_s, data.end_window_s, site,
-        _measure_options(options), options.model_floor_mps2, reuse=reuse,
-        azimuth_rad=azimuth_rad, bias_change=bias_change, drift_q=drift_q,
+        replace(options.measure, g_sensitivity=options.g_sensitivity),
+        NoiseInput(options.model_floor_mps2), SoFar(reuse, azimuth_rad, bias_change, drift_q),
     )
-
-
-def _measure_options(options: ProcessingOptions) -> MeasureOptions:
-    """The per-sequence options that follow from the run-level ones."""
-    heading = ("solver" if options.heading == "orientation"
-               and options.measure.heading_sigma_rad > 0 else "sequence")
-    return replace(options.measure, gyro_bias=options.gyro_bias, heading=heading,
-                   g_sensitivity=options.g_sensitivity)
 
 
 def _compensated(data: SequenceData, coefficients: CoefficientSet | None

@@ -115,7 +115,7 @@ def solve_measurements(
             blocks.append(RowBlock(a4, b4, m.vector, cov4))
             continue
         # The gyro rows see the g-sensitivities (G df, eq. [17]); what they see of the 24
-        # parameters (earth-rate-level effects, `measurements.gyro_row_sensitivity`) is
+        # parameters (earth-rate-level effects, `linearisation.gyro_row_sensitivity`) is
         # left out: it is 1e-4 of what the SRT rows see, and would calibrate the unit from
         # the earth rate whenever something the model lacks has weighed the SRT rows down.
         a3 = np.zeros((3, n_p))
