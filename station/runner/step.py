@@ -188,122 +188,22 @@ class SequencePass:
                       ) -> dict[UnitRun, Shared | SequenceFailed]:
         """Move, wait still, average, rotate, settle, average, check, for every unit of
         `attempts` (unit -> its attempt number); store each unit's result."""
-        p, seq = self.profile, item.sequence
-        tile = phase == Phase.CALIBRATION
-        units = list(attempts)
-        spec = {**seq.as_dict(), "rate_dps": p.rate_dps, "shared_start_window": share is not None}
-        rows: dict[UnitRun, int] = {}
-        for u in units:
-            ctx = _ctx(u)
-            rows[u] = await u.store.write(lambda conn, ctx=ctx, a=attempts[u]:
-                                          runs_store.start_sequence(
-                conn, ctx.run_id, phase=phase, seq_key=key, seq_id=seq.id,
-                position=item.position, attempt=a, spec=spec))
-        captures: dict[UnitRun, Capture] = {}
-        starts: dict[UnitRun, tuple[int, int]] = {}
-        out: dict[UnitRun, Shared | SequenceFailed] = {}
-
-        def set_tile(state: TileState, **extra: Any) -> None:
-            if tile:
-                for u in units:
-                    if u.active and u not in out:
-                        u.live.tile(key, state, **extra)
-
-        def going() -> list[UnitRun]:
-            return [u for u in units if u.active and u not in out]
-
-        def keep(results: dict[UnitRun, Any]) -> None:
-            for u in list(units):
-                if u not in results:
-                    continue
-                if isinstance(results[u], SequenceFailed):
-                    out[u] = results[u]
-
+        a = _Attempt(self, phase, key, item, attempts, share is not None)
+        await a.open()
         try:
             if share is not None:
-                for u in units:
-                    _, (w0, w1), _ = share[u]
-                    captures[u] = _rec(u).begin(phase, key, attempts[u], w0)
-                    starts[u] = (w0, w1)
-                self._progress(units, f"sequence {seq.id}: start window shared with the "
-                               "previous one")
+                a.share_start_window(share)
             else:
-                if tile:
-                    for u in units:
-                        u.live.tile(key, TileState.MOVING, attempt=attempts[u])
-                self._progress(units, f"sequence {seq.id}: moving to inner {seq.inner_deg:g}, "
-                               f"outer {seq.outer_deg:g} deg")
-                keep(await self._move_to(units, seq.inner_deg, seq.outer_deg))
-                set_tile(TileState.SETTLING)
-
-                async def start_window(u: UnitRun) -> tuple[int, int]:
-                    w0 = await self._wait_still(u, "before the start window")
-                    captures[u] = _rec(u).begin(phase, key, attempts[u], w0)
-                    if tile:
-                        u.live.tile(key, TileState.AVERAGING)
-                    await self.guard(_rec(u).wait_for_index(w0 + _ctx(u).samples(p.window_s)))
-                    return w0, w0 + _ctx(u).samples(p.window_s)
-
-                self._progress(units, f"sequence {seq.id}: averaging the start window")
-                got = await self.each(going(), start_window)
-                keep(got)
-                starts.update({u: v for u, v in got.items() if not isinstance(v, BaseException)})
-            if going():
-                set_tile(TileState.ROTATING)
-                self._progress(going(), f"sequence {seq.id}: rotating {seq.describe()}")
-                keep(await self._rotate(going(), seq))
-            if going():
-                set_tile(TileState.SETTLING)
-
-                async def end_window(u: UnitRun) -> Shared:
-                    e0 = await self._wait_still(u, "after the rotations")
-                    if tile:
-                        u.live.tile(key, TileState.AVERAGING)
-                    e1 = e0 + _ctx(u).samples(p.window_s)
-                    await self.guard(_rec(u).wait_for_index(e1))
-                    c = captures[u]
-                    _rec(u).end(c, e1)
-                    m, quality, windows = measure_capture(_ctx(u), c, seq, starts[u], (e0, e1))
-                    duration = u.duration_s
-
-                    def ok(conn: Any) -> None:
-                        runs_store.end_sequence(conn, rows[u], status=SequenceStatus.OK,
-                                                windows=windows, measurements=m,
-                                                quality=quality)
-                        runs_store.update_duration(conn, _ctx(u).run_id, duration)
-
-                    await u.store.write(ok)
-                    if tile:
-                        u.live.tile(key, TileState.DONE, attempt=attempts[u])
-                    u.live.emit("sequence", f"sequence {seq.id} ({key}) done, attempt "
-                                f"{attempts[u]}", key=key, attempt=attempts[u], phase=phase)
-                    return c, (e0, e1), (windows[2], windows[3])
-
-                self._progress(going(), f"sequence {seq.id}: averaging the end window")
-                out.update(await self.each(going(), end_window))
+                await a.move()
+                await a.start_window()
+            await a.rotate()
+            await a.end_window()
         except SequenceFailed as e:  # a fixture fault: the attempt failed for every unit
-            for u in going():
-                out[u] = e
+            a.fail_going(e)
         except BaseException as e:
-            stopped = f"stopped: {e}"
-            for u in units:
-                if u in captures:
-                    _rec(u).discard(captures[u])
-                # Queued, not awaited: the task may be cancelled (abort, station stop).
-                with contextlib.suppress(Exception):
-                    u.store.write_later(lambda conn, rid=rows[u]: runs_store.end_sequence(
-                        conn, rid, status=SequenceStatus.FAILED, failure_reason=stopped))
+            a.abandon(e)
             raise
-        for u in units:
-            r = out.get(u)
-            if (not u.active or isinstance(r, SequenceFailed)) and u in captures:
-                _rec(u).discard(captures[u])
-            if u.active and isinstance(r, SequenceFailed):
-                reason = str(r)
-                await u.store.write(lambda conn, rid=rows[u], reason=reason:
-                                    runs_store.end_sequence(
-                    conn, rid, status=SequenceStatus.FAILED, failure_reason=reason))
-        return {u: r for u, r in out.items() if u.active}
+        return await a.close()
 
     # -- motion -------------------------------------------------------------------------
 
@@ -400,6 +300,163 @@ class SequencePass:
 
 
 _DROPPED = object()
+
+
+class _Attempt:
+    """One attempt at one sequence for the units of a pass: their sequence rows, captures
+    and start windows, and each unit's result once it has one (`out`: its Shared, or the
+    SequenceFailed that ends its attempt). The phases run in order; a unit with a result
+    takes no further part ("going" are the others still active)."""
+
+    def __init__(self, steps: SequencePass, phase: Phase, key: str, item: PlannedSequence,
+                 attempts: dict[UnitRun, int], shared: bool) -> None:
+        self.steps = steps
+        self.phase = phase
+        self.key = key
+        self.seq = item.sequence
+        self.item = item
+        self.attempts = attempts
+        self.shared = shared
+        self.units = list(attempts)
+        self.tiles = phase == Phase.CALIBRATION
+        self.rows: dict[UnitRun, int] = {}
+        self.captures: dict[UnitRun, Capture] = {}
+        self.starts: dict[UnitRun, tuple[int, int]] = {}
+        self.out: dict[UnitRun, Shared | SequenceFailed] = {}
+
+    # -- the units' state -----------------------------------------------------------------
+
+    def going(self) -> list[UnitRun]:
+        return [u for u in self.units if u.active and u not in self.out]
+
+    def tile(self, u: UnitRun, state: TileState, **extra: Any) -> None:
+        if self.tiles:
+            u.live.tile(self.key, state, **extra)
+
+    def set_tile(self, state: TileState) -> None:
+        for u in self.going():
+            self.tile(u, state)
+
+    def keep_failures(self, results: dict[UnitRun, Any]) -> None:
+        for u in self.units:
+            if isinstance(results.get(u), SequenceFailed):
+                self.out[u] = results[u]
+
+    def fail_going(self, e: SequenceFailed) -> None:
+        for u in self.going():
+            self.out[u] = e
+
+    # -- the phases -----------------------------------------------------------------------
+
+    async def open(self) -> None:
+        """Each unit's sequence row, written before anything moves."""
+        p, seq = self.steps.profile, self.seq
+        spec = {**seq.as_dict(), "rate_dps": p.rate_dps, "shared_start_window": self.shared}
+        for u in self.units:
+            ctx = _ctx(u)
+            self.rows[u] = await u.store.write(lambda conn, ctx=ctx, a=self.attempts[u]:
+                                               runs_store.start_sequence(
+                conn, ctx.run_id, phase=self.phase, seq_key=self.key, seq_id=seq.id,
+                position=self.item.position, attempt=a, spec=spec))
+
+    def share_start_window(self, share: dict[UnitRun, Shared]) -> None:
+        """The previous sequence's end window is this one's start window."""
+        for u in self.units:
+            _, (w0, w1), _ = share[u]
+            self.captures[u] = _rec(u).begin(self.phase, self.key, self.attempts[u], w0)
+            self.starts[u] = (w0, w1)
+        self.steps._progress(self.units, f"sequence {self.seq.id}: start window shared with "
+                             "the previous one")
+
+    async def move(self) -> None:
+        seq = self.seq
+        for u in self.units:
+            self.tile(u, TileState.MOVING, attempt=self.attempts[u])
+        self.steps._progress(self.units, f"sequence {seq.id}: moving to inner "
+                             f"{seq.inner_deg:g}, outer {seq.outer_deg:g} deg")
+        self.keep_failures(await self.steps._move_to(self.units, seq.inner_deg, seq.outer_deg))
+
+    async def start_window(self) -> None:
+        self.set_tile(TileState.SETTLING)
+        self.steps._progress(self.units, f"sequence {self.seq.id}: averaging the start window")
+        got = await self.steps.each(self.going(), self._start_window)
+        self.keep_failures(got)
+        self.starts.update({u: v for u, v in got.items() if not isinstance(v, BaseException)})
+
+    async def _start_window(self, u: UnitRun) -> tuple[int, int]:
+        steps = self.steps
+        w0 = await steps._wait_still(u, "before the start window")
+        self.captures[u] = _rec(u).begin(self.phase, self.key, self.attempts[u], w0)
+        self.tile(u, TileState.AVERAGING)
+        await steps.guard(_rec(u).wait_for_index(w0 + _ctx(u).samples(steps.profile.window_s)))
+        return w0, w0 + _ctx(u).samples(steps.profile.window_s)
+
+    async def rotate(self) -> None:
+        if not self.going():
+            return
+        self.set_tile(TileState.ROTATING)
+        self.steps._progress(self.going(), f"sequence {self.seq.id}: rotating "
+                             f"{self.seq.describe()}")
+        self.keep_failures(await self.steps._rotate(self.going(), self.seq))
+
+    async def end_window(self) -> None:
+        if not self.going():
+            return
+        self.set_tile(TileState.SETTLING)
+        self.steps._progress(self.going(), f"sequence {self.seq.id}: averaging the end window")
+        self.out.update(await self.steps.each(self.going(), self._end_window))
+
+    async def _end_window(self, u: UnitRun) -> Shared:
+        """Wait still, average, then check and measure the unit's data and store them."""
+        steps, seq, key = self.steps, self.seq, self.key
+        e0 = await steps._wait_still(u, "after the rotations")
+        self.tile(u, TileState.AVERAGING)
+        e1 = e0 + _ctx(u).samples(steps.profile.window_s)
+        await steps.guard(_rec(u).wait_for_index(e1))
+        c = self.captures[u]
+        _rec(u).end(c, e1)
+        m, quality, windows = measure_capture(_ctx(u), c, seq, self.starts[u], (e0, e1))
+        duration = u.duration_s
+        row = self.rows[u]
+
+        def ok(conn: Any) -> None:
+            runs_store.end_sequence(conn, row, status=SequenceStatus.OK, windows=windows,
+                                    measurements=m, quality=quality)
+            runs_store.update_duration(conn, _ctx(u).run_id, duration)
+
+        await u.store.write(ok)
+        self.tile(u, TileState.DONE, attempt=self.attempts[u])
+        u.live.emit("sequence", f"sequence {seq.id} ({key}) done, attempt "
+                    f"{self.attempts[u]}", key=key, attempt=self.attempts[u], phase=self.phase)
+        return c, (e0, e1), (windows[2], windows[3])
+
+    # -- endings --------------------------------------------------------------------------
+
+    def abandon(self, e: BaseException) -> None:
+        """The attempt stops for all (abort, e-stop, station stop): captures discarded, the
+        rows ended FAILED with why."""
+        stopped = f"stopped: {e}"
+        for u in self.units:
+            if u in self.captures:
+                _rec(u).discard(self.captures[u])
+            # Queued, not awaited: the task may be cancelled (abort, station stop).
+            with contextlib.suppress(Exception):
+                u.store.write_later(lambda conn, rid=self.rows[u]: runs_store.end_sequence(
+                    conn, rid, status=SequenceStatus.FAILED, failure_reason=stopped))
+
+    async def close(self) -> dict[UnitRun, Shared | SequenceFailed]:
+        """Discard the captures of failed (and dropped) units, end their rows FAILED with
+        the reason; each active unit's result."""
+        for u in self.units:
+            r = self.out.get(u)
+            if (not u.active or isinstance(r, SequenceFailed)) and u in self.captures:
+                _rec(u).discard(self.captures[u])
+            if u.active and isinstance(r, SequenceFailed):
+                reason = str(r)
+                await u.store.write(lambda conn, rid=self.rows[u], reason=reason:
+                                    runs_store.end_sequence(
+                    conn, rid, status=SequenceStatus.FAILED, failure_reason=reason))
+        return {u: r for u, r in self.out.items() if u.active}
 
 
 def _ctx(u: UnitRun) -> RunContext:
