@@ -31,7 +31,7 @@ from typing import TYPE_CHECKING, Any
 from station.cli import CommandError
 
 if TYPE_CHECKING:
-    from station.runner.run import RunOutcome
+    from station.runner.run import CalibrationRun, RunOutcome
     from station.runner.service import StationService
     from station.verdict import VerdictTable
 
@@ -227,7 +227,8 @@ async def _watch(service: StationService, run_id: int, quiet: bool) -> RunOutcom
     from station.progress import Progress
 
     run = service.current
-    assert run is not None
+    assert run is not None and run.lead is not None
+    lead = run.lead.live  # the step and outcome shown are the lowest slot's
     units = max(1, len(run.units))
     total = max(1, len(run.profile.sequences)) * units
 
@@ -236,9 +237,9 @@ async def _watch(service: StationService, run_id: int, quiet: bool) -> RunOutcom
             while not run.done.is_set():
                 done = sum(1 for u in run.units for t in u.live.tiles.values()
                            if t["state"] == "done")
-                bar.update(done, run.step)
+                bar.update(done, lead.step)
                 await asyncio.sleep(0.2)
-            bar.update(total, run.outcome or "")
+            bar.update(total, lead.outcome or "")
 
     task = asyncio.create_task(draw())
     try:
@@ -258,6 +259,12 @@ def _unit_result(o: RunOutcome, verdicts: VerdictTable | None) -> dict[str, Any]
     }
 
 
+def _schedule(run: CalibrationRun) -> dict[str, Any] | None:
+    """The fixture run's schedule (its units share it; the lowest slot's is shown)."""
+    lead = run.lead
+    return None if lead is None or lead.live.schedule is None else lead.live.schedule.summary()
+
+
 def _report_units(args: argparse.Namespace, outcomes: list[RunOutcome],
                   service: StationService, db_path: Path,
                   verdicts: list[VerdictTable | None]) -> int:
@@ -275,10 +282,8 @@ def _report_units(args: argparse.Namespace, outcomes: list[RunOutcome],
         results.append(res)
     out: dict[str, Any] = {"fixture_run_id": run.fixture_run_id, "slots": service.slots,
                            "results": results, "db": str(db_path)}
-    if run.schedule is not None:
-        out["schedule"] = {"duration_s": run.schedule.duration_s,
-                           "naive_duration_s": run.schedule.naive_duration_s,
-                           "shared_windows": run.schedule.shared_windows}
+    if (schedule := _schedule(run)) is not None:
+        out["schedule"] = schedule
     if args.json:
         print(json.dumps(out, allow_nan=False))
     else:
@@ -297,11 +302,8 @@ def _report(args: argparse.Namespace, o: RunOutcome, service: StationService,
             db_path: Path, verdicts: VerdictTable | None) -> int:
     out: dict[str, Any] = _unit_result(o, verdicts)
     out["db"] = str(db_path)
-    last = service.current
-    if last is not None and last.schedule is not None:
-        out["schedule"] = {"duration_s": last.schedule.duration_s,
-                           "naive_duration_s": last.schedule.naive_duration_s,
-                           "shared_windows": last.schedule.shared_windows}
+    if service.current is not None and (schedule := _schedule(service.current)) is not None:
+        out["schedule"] = schedule
     if o.resumed:
         out["resumed"] = True
         out["sequences_reused"] = o.sequences_reused

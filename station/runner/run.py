@@ -52,10 +52,11 @@ from station.runner.finish import RunOutcome
 from station.runner.step import SequencePass
 from station.runner.unit import RAW_BUFFER_S, UnitRun
 from station.srt.earth import Site
-from station.states import Outcome, Phase, RunState, TileState
+from station.srt.pipeline import ProcessResult
+from station.states import Phase, RunState, TileState
 from station.store import runs as runs_store
 from station.store.db import Database
-from station.verdict import judge
+from station.verdict import VerdictTable, judge
 
 log = logging.getLogger(__name__)
 
@@ -124,18 +125,13 @@ class CalibrationRun:
 
     @property
     def run_id(self) -> int | None:
+        """The lead unit's run id (the one `prepare` returns), or the run to resume."""
         lead = self.lead
         return lead.run_id if lead is not None else self.resume_run_id
 
     @property
-    def serial(self) -> str:
-        lead = self.lead
-        if lead is not None:
-            return lead.serial
-        return next((s for s in self.request.serials if s), "") if self.request else ""
-
-    @property
     def profile(self) -> Profile:
+        """The profile of the fixture run's motion program (its units share it)."""
         lead = self.lead
         if lead is None or lead.ctx is None:
             raise RuntimeError("the run is not prepared yet: call prepare()")
@@ -144,35 +140,6 @@ class CalibrationRun:
     @property
     def finals(self) -> list[RunOutcome]:
         return [u.final for u in self.units if u.final is not None]
-
-    @property
-    def state(self) -> RunState:
-        return self._lead_live("state", RunState.STARTING)
-
-    @property
-    def step(self) -> str:
-        return self._lead_live("step", "starting")
-
-    @property
-    def tiles(self) -> dict[str, dict[str, Any]]:
-        return self._lead_live("tiles", {})
-
-    @property
-    def outcome(self) -> Outcome | None:
-        return self._lead_live("outcome", None)
-
-    @property
-    def schedule(self) -> Any:
-        return self._lead_live("schedule", None)
-
-    @property
-    def duration_s(self) -> float:
-        lead = self.lead
-        return lead.duration_s if lead is not None else 0.0
-
-    def _lead_live(self, name: str, default: Any) -> Any:
-        lead = self.lead
-        return getattr(lead.live, name) if lead is not None else default
 
     def request_abort(self, by: str, reason: str) -> None:
         """Ask the run to stop; it stops the fixture and ends ABORTED with this reason."""
@@ -183,7 +150,8 @@ class CalibrationRun:
         """The lead unit's view (the one-slot panel) and `units`, one entry per slot."""
         lead = self.lead
         if lead is None:
-            return {"run_id": self.run_id, "serial": self.serial, "state": RunState.STARTING,
+            serial = next((s for s in self.request.serials if s), "") if self.request else ""
+            return {"run_id": self.run_id, "serial": serial, "state": RunState.STARTING,
                     "step": "starting", "tiles": [], "time_left_s": 0.0,
                     "fixture": {"inner": None, "outer": None}, "imu": {}, "outcome": None,
                     "reasons": [], "needs_approval": [], "instructions": [], "warnings": [],
@@ -208,10 +176,7 @@ class CalibrationRun:
             "instructions": list(live.instructions),
             "warnings": list(warnings.values()),
             "duration_s": lead.duration_s,
-            "schedule": None if live.schedule is None else {
-                "duration_s": live.schedule.duration_s,
-                "naive_duration_s": live.schedule.naive_duration_s,
-                "shared_windows": live.schedule.shared_windows},
+            "schedule": None if live.schedule is None else live.schedule.summary(),
             "fixture_run_id": self.fixture_run_id,
             "units": [u.snapshot() for u in self.units],
         }
@@ -348,13 +313,32 @@ class CalibrationRun:
             u.live.set_state(state, step)
 
     async def _run(self) -> None:
+        steps = SequencePass(self.profile, self.fixture, self._guard, self._drop,
+                             fixture_timeout_s=self.fixture_timeout_s)
+        await self._first_data(steps)
+        await self._home()
+        await steps.run(Phase.CALIBRATION, self._active(), self._sequences_to_run())
+        solved = await self._solve()
+        verify = [u for u, (_, table) in solved.items()
+                  if self.profile.verification and (table.passed or table.awaiting_approval)]
+        if verify:
+            for u in verify:
+                u.live.set_state(RunState.VERIFICATION,
+                                 "verification pass with the new coefficients")
+            await self._guard(self.fixture.home(timeout_s=self.fixture_timeout_s))
+            keys = set(self.profile.sequence_keys())
+            await steps.run(Phase.VERIFICATION, verify, {u: set(keys) for u in verify})
+        for u, (result, table) in solved.items():
+            if u.active:
+                await self._finish(u, result, table, verified=u in verify)
+
+    async def _first_data(self, steps: SequencePass) -> None:
+        """Each unit mounted and its IMU data arriving."""
         units = self._active()
         for u in units:
             u.live.instruct(f"Mount unit {u.serial} in slot {u.slot} of the fixture and close "
                             "the door.")
         self._set_state(RunState.STARTING, "waiting for IMU data")
-        steps = SequencePass(self.profile, self.fixture, self._guard, self._drop,
-                             fixture_timeout_s=self.fixture_timeout_s)
 
         async def first_data(u: UnitRun) -> None:
             assert u.recorder is not None
@@ -363,6 +347,9 @@ class CalibrationRun:
             u.live.instructions = []
 
         await steps.each(units, first_data)
+
+    async def _home(self) -> None:
+        """Fault reset, enable and home the fixture; record which fixture it is."""
         self._set_state(RunState.HOMING, "enabling and homing the fixture")
         await self._guard(self.fixture.fault_reset())
         await self._guard(self.fixture.enable())
@@ -374,6 +361,10 @@ class CalibrationRun:
                           f"{st.firmware_version}, register map v{st.map_version})",
                           device_id=st.device_id, firmware_version=st.firmware_version,
                           map_version=st.map_version)
+
+    def _sequences_to_run(self) -> dict[UnitRun, set[str]]:
+        """Per unit, the calibration sequences it lacks (a resumed run keeps its ok
+        attempts); its tiles show which."""
         p = self.profile
         keys = p.sequence_keys()
         todo: dict[UnitRun, set[str]] = {}
@@ -386,7 +377,11 @@ class CalibrationRun:
                                    "attempt": done[k]["attempt"] if k in done else 0,
                                    "reused": k in done}
             todo[u] = {k for k in keys if k not in done}
-        await steps.run(Phase.CALIBRATION, self._active(), todo)
+        return todo
+
+    async def _solve(self) -> dict[UnitRun, tuple[ProcessResult, VerdictTable]]:
+        """Each unit's calibration solved from its stored raw data and judged; a unit whose
+        data cannot be solved FAILs."""
         self._set_state(RunState.PROCESSING, "solving for the calibration coefficients")
         solved = {}
         for u in self._active():
@@ -397,36 +392,29 @@ class CalibrationRun:
                 await u.fail(str(e))
                 continue
             u.finisher.keep(result)
-            solved[u] = (result, judge(p, result))
+            solved[u] = (result, judge(self.profile, result))
             if not result.consistent:
                 u.live.emit("fault", "the residual chi-square test flags an inconsistent fit "
                             f"(chi2 {result.chi2:.1f} on {result.dof} dof)", level="warning")
-        verify = [u for u, (_, table) in solved.items()
-                  if p.verification and (table.passed or table.awaiting_approval)]
-        if verify:
-            for u in verify:
-                u.live.set_state(RunState.VERIFICATION,
-                                 "verification pass with the new coefficients")
-            await self._guard(self.fixture.home(timeout_s=self.fixture_timeout_s))
-            await steps.run(Phase.VERIFICATION, verify, {u: set(keys) for u in verify})
-        for u, (result, table) in solved.items():
-            if not u.active:
-                continue
-            assert u.finisher is not None
-            if u in verify:
-                try:
-                    ver = await u.finisher.solve(Phase.VERIFICATION, result.coefficients)
-                except RunFailed as e:
-                    await u.fail(str(e))
-                    continue
-                left = {n: float(ver.errors[n]) - float(result.errors[n])
-                        for n in result.errors}
-                table = judge(p, result, verification_left=left)
-                await u.finisher.store_verification(ver, left, table)
-            outcome = await u.finisher.store_result(result, table)
-            u.live.approval = [c.reason for c in table.needs_approval] \
-                if table.awaiting_approval else []
-            u.end(outcome, table.reasons, table)
+        return solved
+
+    async def _finish(self, u: UnitRun, result: ProcessResult, table: VerdictTable, *,
+                      verified: bool) -> None:
+        """Store a unit's result (with its verification pass, judged again) and end it."""
+        assert u.finisher is not None
+        if verified:
+            try:
+                ver = await u.finisher.solve(Phase.VERIFICATION, result.coefficients)
+            except RunFailed as e:
+                await u.fail(str(e))
+                return
+            left = {n: float(ver.errors[n]) - float(result.errors[n]) for n in result.errors}
+            table = judge(self.profile, result, verification_left=left)
+            await u.finisher.store_verification(ver, left, table)
+        outcome = await u.finisher.store_result(result, table)
+        u.live.approval = [c.reason for c in table.needs_approval] \
+            if table.awaiting_approval else []
+        u.end(outcome, table.reasons, table)
 
     # -- endings ----------------------------------------------------------------------
 

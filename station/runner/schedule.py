@@ -93,6 +93,11 @@ class Schedule:
         """Fraction of the naive duration saved (0.25 = 25 % shorter)."""
         return 1.0 - self.duration_s / self.naive_duration_s
 
+    def summary(self) -> dict[str, float | int]:
+        """What the panel and `calibrate --json` show of it."""
+        return {"duration_s": self.duration_s, "naive_duration_s": self.naive_duration_s,
+                "shared_windows": self.shared_windows}
+
     def describe(self) -> str:
         return (f"{len(self.items)} sequences, {self.shared_windows} shared windows: "
                 f"{self.duration_s:.0f} s against {self.naive_duration_s:.0f} s naive "
