@@ -1,10 +1,11 @@
 """Errors of /api/v1 as RFC 9457 problem details (`application/problem+json`).
 
-The API's routes use `ProblemRoute`, which turns `ApiProblem`, request validation errors
+The API's routes use `ProblemRoute`, which turns the app's errors (`AppError`,
+app/middleware/errors.py, the one vocabulary of pages and API), request validation errors
 and unexpected errors into problem responses inside the route itself, so the router gives
 machine clients problem+json in any app it is mounted in. In the web station the app's own
-handlers (app/errors.py) answer with problems too for what never reaches a route under
-/api/: unknown paths and methods, refused bodies.
+handlers (app/middleware/errors.py) answer with problems too for what never reaches a route
+under /api/: unknown paths and methods, refused bodies.
 """
 
 from __future__ import annotations
@@ -12,64 +13,19 @@ from __future__ import annotations
 from collections.abc import Callable, Coroutine
 from typing import Any
 
-from fastapi import Request, Response
+from fastapi import FastAPI, Request, Response
 from fastapi.dependencies.models import Dependant
 from fastapi.exceptions import RequestValidationError
 from fastapi.routing import APIRoute
-from pydantic import BaseModel, Field
-from starlette.responses import JSONResponse
 
-from app.incident import log_incident
-
-PROBLEM_MEDIA_TYPE = "application/problem+json"
-PROBLEM_BASE = "https://srt-station.invalid/problems/"
-
-
-class Problem(BaseModel):
-    """An error: `type` names the kind, `detail` says what is wrong and what to do."""
-
-    type: str = Field(description="URI naming the kind of problem.")
-    title: str = Field(description="Short summary of the kind of problem.")
-    status: int = Field(description="HTTP status code.")
-    detail: str = Field(description="What is wrong in this request, and what to do about it.")
-
-
-class ApiProblem(Exception):
-    """Raised by API code to answer with a problem response."""
-
-    def __init__(
-        self,
-        status: int,
-        kind: str,
-        title: str,
-        detail: str,
-        headers: dict[str, str] | None = None,
-    ) -> None:
-        super().__init__(detail)
-        self.status = status
-        self.kind = kind
-        self.title = title
-        self.detail = detail
-        self.headers = headers or {}
-
-
-def problem_response(problem: ApiProblem) -> JSONResponse:
-    body = Problem(
-        type=PROBLEM_BASE + problem.kind,
-        title=problem.title,
-        status=problem.status,
-        detail=problem.detail,
-    )
-    return JSONResponse(
-        body.model_dump(),
-        status_code=problem.status,
-        media_type=PROBLEM_MEDIA_TYPE,
-        headers=problem.headers,
-    )
-
-
-def not_found(what: str) -> ApiProblem:
-    return ApiProblem(404, "not-found", "Not found", what)
+from app.middleware.errors import (
+    PROBLEM_MEDIA_TYPE,
+    AppError,
+    Problem,
+    Unprocessable,
+    problem_response,
+)
+from app.middleware.incident import log_incident
 
 
 def _validation_detail(exc: RequestValidationError) -> str:
@@ -101,42 +57,48 @@ class ProblemRoute(APIRoute):
             if unknown:
                 names = ", ".join(repr(u) for u in unknown)
                 allowed = ", ".join(sorted(known)) or "none"
-                return problem_response(
-                    ApiProblem(
-                        422, "invalid-request", "Invalid request",
-                        f"unknown query parameter(s) {names}; this endpoint takes: {allowed}",
-                    )
-                )
+                return problem_response(Unprocessable(
+                    f"unknown query parameter(s) {names}; this endpoint takes: {allowed}"))
             repeated = sorted(k for k in known if len(request.query_params.getlist(k)) > 1)
             if repeated:
-                return problem_response(
-                    ApiProblem(
-                        422, "invalid-request", "Invalid request",
-                        f"query parameter(s) {', '.join(repeated)} given more than once; "
-                        "give each at most once",
-                    )
-                )
+                return problem_response(Unprocessable(
+                    f"query parameter(s) {', '.join(repeated)} given more than once; "
+                    "give each at most once"))
             try:
                 return await handler(request)
-            except ApiProblem as e:
+            except AppError as e:
                 return problem_response(e)
             except RequestValidationError as e:
-                return problem_response(
-                    ApiProblem(422, "invalid-request", "Invalid request", _validation_detail(e))
-                )
+                return problem_response(Unprocessable(_validation_detail(e)))
             except Exception as e:
                 # Machine clients get a problem body for this too, with a reference; the
                 # traceback goes to the log under it, where the station's engineer finds it.
                 reference = log_incident(request.method, request.url.path, e)
-                return problem_response(
-                    ApiProblem(
-                        500, "internal-error", "Internal error",
-                        f"the station hit an unexpected error (reference {reference}); retry "
-                        "later, and give the reference to the station's engineer if it persists",
-                    )
-                )
+                return problem_response(AppError(
+                    f"the station hit an unexpected error (reference {reference}); retry "
+                    "later, and give the reference to the station's engineer if it persists"))
 
         return route_handler
+
+
+#: Where the OpenAPI document defines `Problem` (use_problem_schema puts it there).
+PROBLEM_SCHEMA_REF = "#/components/schemas/Problem"
+
+
+def use_problem_schema(app: FastAPI) -> None:
+    """Make `app`'s OpenAPI document define the `Problem` schema once, as the component
+    every error response (`problem_responses`) refers to: FastAPI adds components only for
+    the models of its routes' success responses."""
+    build = app.openapi
+
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema is None:
+            document = build()
+            schemas = document.setdefault("components", {}).setdefault("schemas", {})
+            schemas["Problem"] = Problem.model_json_schema()
+        return app.openapi_schema  # type: ignore[return-value]
+
+    app.openapi = openapi  # type: ignore[method-assign]
 
 
 def problem_responses(*statuses: int) -> dict[int | str, dict[str, Any]]:
@@ -145,14 +107,16 @@ def problem_responses(*statuses: int) -> dict[int | str, dict[str, Any]]:
         304: "Not modified (the ETag in If-None-Match is current).",
         400: "Bad request, e.g. a malformed cursor.",
         401: "Missing, wrong or revoked API token.",
+        403: "The token may not do this (the other scope, or another station's run).",
         404: "No such resource.",
         406: "The Accept header asks for a media type this resource does not have.",
         409: "The request conflicts with the stored data, e.g. a run without a solution.",
+        415: "The body is not of the media type the endpoint takes.",
         422: "A parameter is not valid.",
         500: "Stored data of the run are damaged, or the station hit an unexpected error.",
-        503: "This station cannot make the document now (e.g. PDF libraries missing).",
+        503: "The server cannot answer now (e.g. PDF libraries or the database missing).",
     }
-    schema = Problem.model_json_schema()
+    schema = {"$ref": PROBLEM_SCHEMA_REF}  # one component: typed errors in generated clients
     out: dict[int | str, dict[str, Any]] = {}
     for status in statuses:
         if status == 304:

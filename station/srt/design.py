@@ -9,14 +9,13 @@ engineer can shorten a test and see what it costs before running it.
 from __future__ import annotations
 
 from collections.abc import Mapping
-from collections.abc import Sequence as SeqType
 from dataclasses import dataclass, replace
 
 import numpy as np
 
 from station.srt.earth import Site
 from station.srt.gyro_bias import SequenceTiming
-from station.srt.measurements import MeasureOptions, measure
+from station.srt.measurements import MeasureOptions, NoiseInput, measure
 from station.srt.observability import Observability, held_prior_sigma, structural
 from station.srt.params import names_for
 from station.srt.rotation import axis_angle
@@ -154,8 +153,10 @@ def predicted_sigma(
     `observability.DEFAULT_HELD_PRIOR_DISPLAY`) enters the sigma of what they are
     confounded with, as in processing (eq. [21]).
     """
-    options = replace(options or MeasureOptions(), heading="solver",
-                      g_sensitivity=g_sensitivity)
+    # As the run model below: each sequence's bias from its start window, the azimuth of
+    # the earth-rate frame solved per start orientation.
+    options = replace(options or MeasureOptions(), gyro_bias="start_window",
+                      heading="orientation", g_sensitivity=g_sensitivity)
     g = site.g
     dt = 1.0 / plan.sample_rate_hz
     known = (np.full(3, noise.arw_rad_per_sqrt_s * np.sqrt(dt)),
@@ -163,7 +164,8 @@ def predicted_sigma(
     meas = []
     for seq in plan.sequences:
         t, dth, dv, sw, ew = nominal_data(seq, plan, g)
-        meas.append(measure(seq.id, seq, t, dth, dv, sw, ew, site, options, 1e-9, known))
+        meas.append(measure(seq.id, seq, t, dth, dv, sw, ew, site, options,
+                            NoiseInput(1e-9, known)))
     meas = meas * plan.repeats
     specs = list(plan.sequences) * plan.repeats
     obs = structural(specs, g, g_sensitivity, [plan_timing(s, plan) for s in specs])
@@ -179,7 +181,3 @@ def predicted_sigma(
              for n, s in zip(names, sol.sigma, strict=True)}
     duration = plan.repeats * sum(sequence_duration(s, plan) + plan.move_s for s in plan.sequences)
     return DesignResult(sigma, duration, len(plan.sequences) * plan.repeats, sol.fixed, obs)
-
-
-def compare_plans(plans: SeqType[TestPlan], noise: NoiseSpec, site: Site) -> list[DesignResult]:
-    return [predicted_sigma(p, noise, site) for p in plans]

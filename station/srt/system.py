@@ -25,11 +25,6 @@ from station.srt.params import N_PARAMS, PARAM_NAMES
 from station.srt.sequences import Sequence
 from station.srt.solver import RowBlock, Solution, free_parameters, solve_blocks
 
-#: Random-walk intensity of the gyro bias the first pass allows, rad^2/s^3: a Gauss-Markov
-#: drift of 1 deg/h over 100 s, 2 sigma^2 / tau (tactical grade; later passes use the
-#: run's own figure, eq. [20]).
-FIRST_PASS_DRIFT_Q = 2.0 * (np.pi / 180.0 / 3600.0) ** 2 / 100.0
-
 #: Floor on the prior sigma of a sequence's gyro-bias change, rad/s (keeps its prior
 #: covariance positive definite when the run shows no drift at all).
 DRIFT_FLOOR_RADPS = 2e-10
@@ -115,7 +110,7 @@ def solve_measurements(
             blocks.append(RowBlock(a4, b4, m.vector, cov4))
             continue
         # The gyro rows see the g-sensitivities (G df, eq. [17]); what they see of the 24
-        # parameters (earth-rate-level effects, `measurements.gyro_row_sensitivity`) is
+        # parameters (earth-rate-level effects, `linearisation.gyro_row_sensitivity`) is
         # left out: it is 1e-4 of what the SRT rows see, and would calibrate the unit from
         # the earth rate whenever something the model lacks has weighed the SRT rows down.
         a3 = np.zeros((3, n_p))
