@@ -104,7 +104,7 @@ def _repack(db: Database, *, quiet: bool):  # -> repack.Report
         return repack.Report()
     with Progress(f"storing the raw data of {len(runs)} runs once", samples,
                   enabled=not quiet) as bar:
-        return repack.repack(db, on_samples=bar.advance)
+        return repack.repack(db, on_samples=lambda n: bar.update(bar.done + n))
 
 
 def _status(args: argparse.Namespace) -> int:
