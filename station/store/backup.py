@@ -11,8 +11,9 @@ backup without it starts again after every write by another connection), and the
 the database as it was at the snapshot. Before it says done the copy is checked:
 `PRAGMA integrity_check`, the number of runs equal to the snapshot's, and the SHA-256 of
 the newest ended run's recording (the bytes of the download) equal to the snapshot's.
-It is written to `FILE.partial` and renamed only then; the file is private (0600: it
-holds password hashes and sessions like the database).
+It is written to `FILE.partial` and renamed only then, as one self-contained file
+(rollback-journal mode, no -wal beside it); the file is private (0600: it holds password
+hashes and sessions like the database).
 
 Restore: refused while any process has the database open (`holders`: an open SQLite
 connection in WAL mode holds a shared lock on the dead-man-switch byte of the -shm file,
@@ -99,6 +100,9 @@ def backup(db_path: str | Path, out: str | Path, *,
             src.backup(dst, pages=STEP_PAGES, sleep=STEP_SLEEP_S,
                        progress=None if on_progress is None else
                        (lambda _status, remaining, total: on_progress(total - remaining, total)))
+            # One self-contained file (no -wal beside it); the station sets WAL again when
+            # it opens a restored copy.
+            dst.execute("PRAGMA journal_mode = DELETE")
         finally:
             dst.close()
         src.execute("COMMIT")
@@ -154,7 +158,10 @@ def check_file(path: Path, expected: Check | None) -> Check:
     """Check the database file at `path`; with `expected`, also that it holds the same runs
     and the same recording digest. Raises BackupError naming what differs."""
     try:
-        conn = sqlite3.connect(readonly_uri(str(path)), uri=True, isolation_level=None)
+        # immutable: a file nobody writes (a backup, or a database no process has open) is
+        # read without locks or a -shm file left behind.
+        conn = sqlite3.connect(readonly_uri(str(path)) + "&immutable=1", uri=True,
+                               isolation_level=None)
     except sqlite3.Error as e:
         raise BackupError(f"{path} cannot be opened as a database: {e}") from e
     conn.row_factory = sqlite3.Row
