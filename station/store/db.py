@@ -58,7 +58,7 @@ def utcnow() -> str:
     return datetime.now(UTC).isoformat(timespec="milliseconds").replace("+00:00", "Z")
 
 
-def _readonly_uri(path: str) -> str:
+def readonly_uri(path: str) -> str:
     """A `file:` URI of `path` for a read-only connection; `as_uri` percent-escapes the
     characters a URI gives meaning to (`#`, `?`, `%`), which SQLite would otherwise take
     as the end of the file name (and then open or create another file)."""
@@ -94,7 +94,7 @@ def _restrict(path: str) -> None:
 def _connect(path: str, *, readonly: bool) -> sqlite3.Connection:
     if readonly:
         conn = sqlite3.connect(
-            _readonly_uri(path), uri=True, isolation_level=None, check_same_thread=False
+            readonly_uri(path), uri=True, isolation_level=None, check_same_thread=False
         )
     else:
         _create_private(path)
@@ -252,6 +252,15 @@ class Database:
         """`PRAGMA integrity_check`: "ok" or the first problem found."""
         with self._lock:
             return str(self._writer.execute("PRAGMA integrity_check").fetchone()[0])
+
+    def vacuum(self) -> None:
+        """Give free pages back to the file system: VACUUM (a copy of the database is
+        written, so it needs as much free space again) with auto_vacuum set to
+        incremental, then the WAL truncated. Holds the write lock while it runs."""
+        with self._lock:
+            self._writer.execute("PRAGMA auto_vacuum = INCREMENTAL")
+            self._writer.execute("VACUUM")
+            self._writer.execute("PRAGMA wal_checkpoint(TRUNCATE)")
 
     def close(self) -> None:
         """Finish the writes already queued for the writer thread, then close."""
