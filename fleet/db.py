@@ -17,12 +17,13 @@ from __future__ import annotations
 import re
 from collections.abc import Iterator
 from contextlib import contextmanager
-from datetime import UTC, datetime
+from datetime import datetime
 
 import psycopg
 from psycopg_pool import ConnectionPool, PoolTimeout
 
 from fleet import migrate
+from station.timestamps import parse_utc, utc_text
 
 __all__ = ["FleetDatabase", "FleetDbError", "iso", "open_fleet", "parse_iso", "redact"]
 
@@ -49,13 +50,13 @@ def iso(t: datetime | None) -> str | None:
     """A timestamp in the station's text form: ISO-8601 UTC, milliseconds, `Z`."""
     if t is None:
         return None
-    return t.astimezone(UTC).isoformat(timespec="milliseconds").replace("+00:00", "Z")
+    return utc_text(t)
 
 
 def parse_iso(text: str, what: str) -> datetime:
     """The station's timestamp text as an aware datetime; ValueError naming `what`."""
     try:
-        t = datetime.fromisoformat(text.replace("Z", "+00:00"))
+        t = parse_utc(text)
     except (TypeError, ValueError, AttributeError):
         raise ValueError(f"{what} must be an ISO-8601 time, got {text!r}") from None
     if t.tzinfo is None:

@@ -12,10 +12,10 @@ import base64
 import binascii
 import json
 from dataclasses import dataclass
-from datetime import datetime
 from typing import Literal
 
 from app.middleware.ids import INT64_MAX
+from station.timestamps import parse_utc
 
 Direction = Literal["desc", "asc"]
 
@@ -58,7 +58,7 @@ class Cursor:
 def _is_time(text: str) -> bool:
     """Whether `text` is an ISO-8601 time with a zone, as the stored start times are."""
     try:
-        t = datetime.fromisoformat(text.replace("Z", "+00:00"))
+        t = parse_utc(text)
     except ValueError:
         return False
     return t.tzinfo is not None

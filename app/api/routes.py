@@ -53,6 +53,7 @@ from station.repeatability import repeatability
 from station.store import Database
 from station.store.runs import RunNotOfUnit, RunSelectionError, unit_solved_tables
 from station.store.tokens import authenticate
+from station.timestamps import utc_text
 
 MAX_LIMIT = 500
 DEFAULT_LIMIT = 50
@@ -80,7 +81,7 @@ def _utc_text(value: datetime, name: str) -> str:
         utc = value.astimezone(UTC)
     except (OverflowError, ValueError) as e:
         raise Unprocessable(f"{name} is out of range: {e}") from e
-    return utc.isoformat(timespec="milliseconds").replace("+00:00", "Z")
+    return utc_text(utc)
 
 
 def station_api_router(db: Database) -> APIRouter:

@@ -16,12 +16,12 @@ change shows as a step. A limit far beyond every value (the values use less than
 from __future__ import annotations
 
 from dataclasses import dataclass
-from datetime import datetime
 from typing import Any
 
 import numpy as np
 
 from station.store.trends import TrendPoint
+from station.timestamps import parse_utc
 
 #: Up to this many points a chart shows each with its error bar; more make a histogram.
 MAX_POINTS = 30
@@ -43,7 +43,7 @@ class Spread:
 
 def epoch_s(ts: str) -> float:
     """`2026-12-13T19:03:15.123Z` as seconds since 1970 (UTC)."""
-    return datetime.fromisoformat(ts.replace("Z", "+00:00")).timestamp()
+    return parse_utc(ts).timestamp()
 
 
 def _scaled(x: float | None, scale: float) -> float | None:

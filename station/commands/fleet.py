@@ -316,12 +316,14 @@ def _token_revoke(args: argparse.Namespace) -> int:
 
 
 def _since(text: str | None) -> Any:
-    from datetime import UTC, datetime
+    from datetime import UTC
+
+    from station.timestamps import parse_utc
 
     if text is None:
         return None
     try:
-        t = datetime.fromisoformat(text.replace("Z", "+00:00"))
+        t = parse_utc(text)
     except ValueError:
         raise CommandError(f"--since must be a date (YYYY-MM-DD) or an ISO-8601 time, got "
                            f"{text!r}") from None

@@ -34,6 +34,7 @@ import httpx
 
 from station.store import Database
 from station.store import outbox as store
+from station.timestamps import parse_utc, utc_text
 
 log = logging.getLogger(__name__)
 
@@ -81,13 +82,11 @@ def backoff_delay(attempts: int, base_s: float, cap_s: float, rng: random.Random
 
 
 def _stamp(delay_s: float) -> str:
-    t = datetime.now(UTC) + timedelta(seconds=delay_s)
-    return t.isoformat(timespec="milliseconds").replace("+00:00", "Z")
+    return utc_text(datetime.now(UTC) + timedelta(seconds=delay_s))
 
 
 def _seconds_until(stamp: str) -> float:
-    t = datetime.fromisoformat(stamp.replace("Z", "+00:00"))
-    return (t - datetime.now(UTC)).total_seconds()
+    return (parse_utc(stamp) - datetime.now(UTC)).total_seconds()
 
 
 def _retry_after(resp: httpx.Response) -> float | None:

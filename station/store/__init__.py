@@ -6,6 +6,7 @@ and times on the IMU sample clock are floats in seconds (`duration_s`, `start_t0
 JSON columns hold UTF-8 JSON text and are checked with `json_valid`.
 """
 
-from station.store.db import Database, SchemaError, open_database, utcnow
+from station.store.db import Database, SchemaError, open_database
+from station.timestamps import utcnow
 
 __all__ = ["Database", "SchemaError", "open_database", "utcnow"]

@@ -17,7 +17,8 @@ plus `busy_timeout` serialise them against other processes (a second station pro
 `srt-station db upgrade`, a test). Reads are short and never blocked by a writer (WAL);
 long reads (exports, history pages) belong in `await asyncio.to_thread(...)`.
 
-Timestamps are ISO-8601 UTC text, millisecond precision, `Z` suffix (see `utcnow`).
+Timestamps are ISO-8601 UTC text, millisecond precision, `Z` suffix (`utcnow`, the one form
+of station.timestamps).
 """
 
 from __future__ import annotations
@@ -31,7 +32,6 @@ import stat
 import threading
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -47,15 +47,6 @@ BUSY_TIMEOUT_MS = 10_000
 
 class SchemaError(Exception):
     """The database cannot be used by this software (too new, edited migration, bad file)."""
-
-
-def utcnow() -> str:
-    """Now as ISO-8601 UTC text with milliseconds, e.g. `2026-12-13T19:03:15.123Z`.
-
-    The same form as SQLite's `strftime('%Y-%m-%dT%H:%M:%fZ', 'now')`, which the schema
-    uses for column defaults, so values written by Python and by SQL sort together.
-    """
-    return datetime.now(UTC).isoformat(timespec="milliseconds").replace("+00:00", "Z")
 
 
 def readonly_uri(path: str) -> str:

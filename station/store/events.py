@@ -6,7 +6,8 @@ import json
 import sqlite3
 from typing import Any
 
-from station.store.db import Database, utcnow
+from station.store.db import Database
+from station.timestamps import utcnow
 
 LEVELS = ("debug", "info", "warning", "error")
 

@@ -18,8 +18,9 @@ import os
 import re
 import sqlite3
 from dataclasses import dataclass
-from datetime import UTC, datetime
 from pathlib import Path
+
+from station.timestamps import utcnow
 
 _FILE_RE = re.compile(r"^(\d{4})_([A-Za-z0-9_]+)\.sql$")
 
@@ -184,8 +185,7 @@ def apply(conn: sqlite3.Connection, directory: Path | None = None) -> list[int]:
             conn.execute(
                 "INSERT INTO schema_migrations (version, name, sha256, applied_at) "
                 "VALUES (?, ?, ?, ?)",
-                (m.version, m.name, m.sha256,
-                 datetime.now(UTC).isoformat(timespec="milliseconds").replace("+00:00", "Z")),
+                (m.version, m.name, m.sha256, utcnow()),
             )
             conn.execute(f"PRAGMA user_version = {max(st.current, m.version)}")
             conn.execute("COMMIT")

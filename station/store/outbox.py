@@ -18,7 +18,8 @@ import uuid
 from dataclasses import dataclass
 from typing import Any
 
-from station.store.db import Database, utcnow
+from station.store.db import Database
+from station.timestamps import utcnow
 
 STATUSES = ("pending", "delivered", "failed")
 DESTINATIONS = ("mes", "fleet")

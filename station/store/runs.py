@@ -14,7 +14,8 @@ from typing import Any
 
 from station.srt.earth import Site
 from station.states import Outcome, RunStatus, SequenceStatus
-from station.store.db import Database, utcnow
+from station.store.db import Database
+from station.timestamps import utcnow
 from station.verdict import VerdictTable, not_judged
 
 

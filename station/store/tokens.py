@@ -14,7 +14,8 @@ import secrets
 import sqlite3
 from dataclasses import dataclass
 
-from station.store.db import Database, utcnow
+from station.store.db import Database
+from station.timestamps import utcnow
 
 TOKEN_PREFIX = "srt_"
 #: The only scope there is: read access to /api/v1.

@@ -19,7 +19,7 @@ from typing import Any
 from argon2 import PasswordHasher
 from argon2.exceptions import InvalidHashError, VerificationError
 
-from station.store.db import utcnow
+from station.timestamps import utc_text, utcnow
 
 #: Roles in increasing power; a role may do everything the roles before it may.
 ROLES: tuple[str, ...] = ("operator", "engineer", "admin")
@@ -187,15 +187,11 @@ def _token_hash(token: str) -> str:
     return hashlib.sha256(token.encode()).hexdigest()
 
 
-def _iso(t: datetime) -> str:
-    return t.isoformat(timespec="milliseconds").replace("+00:00", "Z")
-
-
 def create_session(conn: sqlite3.Connection, user_id: int, ttl_s: float) -> tuple[str, Session]:
     """A new session for `user_id`; returns the cookie token (shown once) and the session."""
     token = secrets.token_urlsafe(32)
     csrf = secrets.token_urlsafe(32)
-    expires = _iso(datetime.now(UTC) + timedelta(seconds=ttl_s))
+    expires = utc_text(datetime.now(UTC) + timedelta(seconds=ttl_s))
     conn.execute(
         "INSERT INTO sessions (token_hash, user_id, csrf_token, expires_at) VALUES (?, ?, ?, ?)",
         (_token_hash(token), user_id, csrf, expires),
