@@ -26,7 +26,7 @@ import contextlib
 import json
 import os
 from collections.abc import Callable, Iterator
-from datetime import UTC, datetime
+from datetime import datetime
 from typing import Annotated, Any
 
 import psycopg
@@ -49,7 +49,7 @@ from app.middleware.errors import (
 from app.pages import units
 from app.settings import AppSettings
 from fleet import ingest, pages, storage
-from fleet.db import FleetDatabase, FleetDbError
+from fleet.db import FleetDatabase, FleetDbError, iso
 from fleet.history import FleetHistory
 from fleet.tokens import FleetToken, authenticate
 from fleet.users import FleetAccounts
@@ -199,7 +199,7 @@ def create_fleet_app(db: FleetDatabase, web: AppSettings | None = None) -> FastA
                                model=model, station=station)
         return {"param": tr.param, "by": tr.by, "bucket": tr.bucket, "n_runs": tr.n_runs,
                 "series": [{"group": s.group, "points": [
-                    {"start": p.start.astimezone(UTC).isoformat().replace("+00:00", "Z"),
+                    {"start": iso(p.start),
                      "n": p.n, "mean": p.mean, "std": p.std, "min": p.min, "max": p.max,
                      "mean_sigma": p.mean_sigma} for p in s.points]} for s in tr.series]}
 
