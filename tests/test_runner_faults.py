@@ -17,6 +17,7 @@ import pytest
 from station.config import load_profile, profile_with
 from station.runner.service import StationService
 from station.runner.sim import build_sim_station
+from station.store import queries
 from station.store import raw as raw_store
 from station.store import runs as runs_store
 from station.store.db import Database, open_database
@@ -64,8 +65,9 @@ async def run_with_fault(tmp_path: Path, inject, when: str, *, speed: float = 50
 
 
 def attempts(db: Database, run_id: int) -> list[tuple[str, int, str]]:
-    return [(r["seq_key"], r["attempt"], r["status"])
-            for r in runs_store.sequence_results(db, run_id)]
+    with db.read() as conn:
+        rows = queries.sequence_results(conn, run_id)
+    return [(r["seq_key"], r["attempt"], r["status"]) for r in rows]
 
 
 def assert_aborted(db: Database, outcome, moving, by: str, words: str) -> None:
@@ -92,7 +94,8 @@ async def test_imu_corruption_in_a_window_repeats_the_sequence(tmp_path: Path) -
 
     _, db, outcome, _ = await run_with_fault(tmp_path, inject, "rotating")
     assert outcome.outcome != "ABORTED"
-    rows = runs_store.sequence_results(db, outcome.run_id)
+    with db.read() as conn:
+        rows = queries.sequence_results(conn, outcome.run_id)
     failed = [r for r in rows if r["status"] == "failed"]
     assert len(failed) == 1, [(r["seq_key"], r["failure_reason"]) for r in rows]
     bad = failed[0]
@@ -116,7 +119,8 @@ async def test_fixture_fault_is_reset_and_the_sequence_repeated(tmp_path: Path) 
 
     _, db, outcome, _ = await run_with_fault(tmp_path, inject, "rotating")
     assert outcome.outcome != "ABORTED"
-    rows = runs_store.sequence_results(db, outcome.run_id)
+    with db.read() as conn:
+        rows = queries.sequence_results(conn, outcome.run_id)
     assert rows[0]["status"] == "failed" and "overcurrent" in rows[0]["failure_reason"]
     assert ("s0", 2, "ok") in attempts(db, outcome.run_id)
 

@@ -17,6 +17,7 @@ import pytest
 from station.config import ConfigError, load_profile, profile_with, station_config_from_dict
 from station.runner.service import StationService
 from station.runner.sim import build_sim_station
+from station.store import queries
 from station.store import raw as raw_store
 from station.store import runs as runs_store
 from station.store.db import Database, open_database
@@ -66,8 +67,9 @@ async def fixture_run(tmp_path: Path, slots: int, serials: list[str | None], *,
 
 
 def attempts(db: Database, run_id: int) -> list[tuple[str, int, str]]:
-    return [(r["seq_key"], r["attempt"], r["status"])
-            for r in runs_store.sequence_results(db, run_id)]
+    with db.read() as conn:
+        rows = queries.sequence_results(conn, run_id)
+    return [(r["seq_key"], r["attempt"], r["status"]) for r in rows]
 
 
 async def test_four_slots_one_motion_program_four_runs(tmp_path: Path) -> None:

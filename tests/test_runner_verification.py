@@ -8,7 +8,7 @@ import pytest
 
 from station.config import load_profile, profile_with
 from station.runner.sim import build_sim_station
-from station.store import runs as runs_store
+from station.store import queries
 from station.store.db import open_database
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(240)]
@@ -31,8 +31,9 @@ async def test_verification_pass_leaves_errors_near_zero(tmp_path: Path) -> None
     assert ver["reasons"] == []
     # After compensation the scale factors left are within a few ppm of zero.
     assert max(abs(ver["errors_left"][n]) for n in ("kxx", "kyy", "kzz")) < 30e-6
-    kinds = {c["kind"]: c for c in runs_store.coefficient_sets(db, run_id=rid)}
+    with db.read() as conn:
+        kinds = {c["kind"]: c for c in queries.coefficient_sets(conn, rid)}
+        phases = {(r["phase"], r["status"]) for r in queries.sequence_results(conn, rid)}
     assert set(kinds) == {"solved", "verification"} and kinds["verification"]["passed"] == 1
-    phases = {(r["phase"], r["status"]) for r in runs_store.sequence_results(db, rid)}
     assert phases == {("calibration", "ok"), ("verification", "ok")}
     db.close()

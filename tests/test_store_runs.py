@@ -16,6 +16,7 @@ from station.sim.physics import ScenarioConfig, simulate_run
 from station.srt.earth import Site
 from station.srt.pipeline import SequenceData, process
 from station.store import events as ev_store
+from station.store import queries
 from station.store import raw as raw_store
 from station.store import runs as runs_store
 from station.store.db import Database
@@ -85,8 +86,9 @@ def test_sequences_attempts_and_coefficients(db: Database) -> None:
     assert list(done) == ["s0"] and done["s0"]["attempt"] == 2
     assert done["s0"]["measurements"] == {"dA_H_mps2": [0, 0, 0]}
     assert runs_store.attempts_so_far(db, rid, "calibration", "s0") == 2
-    assert runs_store.sequence_results(db, rid)[-1]["failure_reason"] == "interrupted"
-    unit = runs_store.unit_by_serial(db, "SN-1")
+    with db.read() as conn:
+        assert queries.sequence_results(conn, rid)[-1]["failure_reason"] == "interrupted"
+        unit = queries.unit_by_serial(conn, "SN-1")
     assert runs_store.current_coefficients(db, "SN-1") is None
     with db.write() as conn:
         cs = runs_store.add_coefficient_set(conn, unit_id=unit["id"], run_id=rid, kind="solved",

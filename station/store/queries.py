@@ -1,5 +1,9 @@
 """Read queries behind the engineer's pages: units, runs, sequences, events, coefficients.
 
+The one reader of a unit by serial, of a run's sequence attempts and of its coefficient
+sets: station.store.runs (a resume's completed sequences, a run's solved verdicts) reads
+them here too.
+
 Each takes a read connection and returns plain dicts ready for a template. Queries are
 written to use the indexes of migrations/0001 (serial prefix as a range on the unique
 index, runs by unit and start time), so pages stay fast with many thousands of runs.
@@ -133,13 +137,17 @@ def run(conn: sqlite3.Connection, run_id: int) -> dict | None:
     return d
 
 
-def sequence_results(conn: sqlite3.Connection, run_id: int) -> list[dict]:
+def sequence_results(conn: sqlite3.Connection, run_id: int,
+                     phase: str | None = None) -> list[dict]:
+    """A run's sequence attempts (of one `phase` if given) in phase, position, attempt
+    order; `spec`, `measurements` and `quality` decoded, {} where there are none."""
     out = []
     for r in conn.execute(
-        "SELECT id, phase, seq_key, seq_id, position, attempt, status, spec, start_t0,"
+        "SELECT id, run_id, phase, seq_key, seq_id, position, attempt, status, spec, start_t0,"
         " start_t1, end_t0, end_t1, measurements, quality, failure_reason, started_at,"
-        " ended_at FROM sequence_results WHERE run_id = ? ORDER BY phase, position, attempt",
-        (run_id,),
+        " ended_at FROM sequence_results WHERE run_id = ? AND (? IS NULL OR phase = ?)"
+        " ORDER BY phase, position, attempt",
+        (run_id, phase, phase),
     ):
         d = dict(r)
         for key in ("spec", "measurements", "quality"):
@@ -155,6 +163,7 @@ def events(conn: sqlite3.Connection, run_id: int, limit: int = 2000) -> list[dic
 
 
 def coefficient_sets(conn: sqlite3.Connection, run_id: int) -> list[dict]:
+    """A run's coefficient sets, oldest first, JSON columns decoded."""
     out = []
     for r in conn.execute(
         'SELECT id, unit_id, run_id, kind, "values", errors, sigma, verdicts, passed,'

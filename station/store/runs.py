@@ -14,6 +14,7 @@ from typing import Any
 
 from station.srt.earth import Site
 from station.states import Outcome, RunStatus, SequenceStatus
+from station.store import queries
 from station.store.db import Database
 from station.timestamps import utcnow
 from station.verdict import VerdictTable, not_judged
@@ -73,10 +74,6 @@ def ensure_limits_version(
         "VALUES (?, ?, ?, ?, ?)",
         (profile_name, version, _j(body), sha256, created_by),
     ).lastrowid)
-
-
-def unit_by_serial(db: Database, serial: str) -> sqlite3.Row | None:
-    return db.query_one("SELECT * FROM units WHERE serial = ?", (serial,))
 
 
 def unit_id(conn: sqlite3.Connection, serial: str) -> int:
@@ -275,27 +272,12 @@ def end_sequence(
     )
 
 
-def _seq_dict(row: sqlite3.Row) -> dict[str, Any]:
-    d = dict(row)
-    for k in ("spec", "measurements", "quality"):
-        d[k] = _load(d[k])
-    return d
-
-
-def sequence_results(db: Database, run_id: int, phase: str | None = None) -> list[dict]:
-    sql = "SELECT * FROM sequence_results WHERE run_id = ?"
-    params: list[Any] = [run_id]
-    if phase is not None:
-        sql += " AND phase = ?"
-        params.append(phase)
-    sql += " ORDER BY phase, position, attempt"
-    return [_seq_dict(r) for r in db.query(sql, tuple(params))]
-
-
 def completed_sequences(db: Database, run_id: int, phase: str = "calibration") -> dict[str, dict]:
     """{seq_key: the ok attempt} of a run: what a resume reuses."""
+    with db.read() as conn:
+        attempts = queries.sequence_results(conn, run_id, phase)
     out: dict[str, dict] = {}
-    for r in sequence_results(db, run_id, phase):
+    for r in attempts:
         if r["status"] == SequenceStatus.OK:
             out[r["seq_key"]] = r
     return out
@@ -403,26 +385,12 @@ def _coef_dict(row: sqlite3.Row) -> dict[str, Any]:
     return d
 
 
-def coefficient_sets(db: Database, *, unit_id: int | None = None,
-                     run_id: int | None = None) -> list[dict[str, Any]]:
-    where, params = [], []
-    if unit_id is not None:
-        where.append("unit_id = ?")
-        params.append(unit_id)
-    if run_id is not None:
-        where.append("run_id = ?")
-        params.append(run_id)
-    sql = "SELECT * FROM coefficient_sets"
-    if where:
-        sql += " WHERE " + " AND ".join(where)
-    sql += " ORDER BY created_at DESC, id DESC"
-    return [_coef_dict(r) for r in db.query(sql, tuple(params))]
-
-
 def solved_verdicts(db: Database, run_id: int) -> VerdictTable | None:
     """The stored verdict table of the run's latest solved set; None: nothing solved."""
-    solved = [c for c in coefficient_sets(db, run_id=run_id) if c["kind"] == "solved"]
-    return verdict_table(solved[0]) if solved else None
+    with db.read() as conn:
+        sets = queries.coefficient_sets(conn, run_id)
+    solved = [c for c in sets if c["kind"] == "solved"]
+    return verdict_table(solved[-1]) if solved else None
 
 
 def current_coefficients(db: Database, serial: str) -> dict[str, Any] | None:
