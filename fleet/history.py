@@ -34,13 +34,9 @@ class FleetHistory:
 
     def list_runs(self, flt: RunFilter, *, direction: Direction,
                   after: tuple[str, int] | None, limit: int) -> list[dict[str, Any]]:
-        fleet_filter = storage.RunFilter(
-            since=None if flt.since is None else parse_iso(flt.since, "since"),
-            until=None if flt.until is None else parse_iso(flt.until, "until"),
-            outcome=flt.outcome, serial=flt.serial, station=flt.station)
         key = None if after is None else (parse_iso(after[0], "the cursor's time"), after[1])
         with self.connection() as conn:
-            runs = storage.list_runs(conn, fleet_filter, direction=direction, after=key,
+            runs = storage.list_runs(conn, flt, direction=direction, after=key,
                                      limit=limit)
         return [r.as_dict() for r in runs]
 

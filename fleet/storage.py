@@ -26,21 +26,12 @@ import zstandard
 from psycopg import sql
 
 from fleet.db import iso
+from station.store.listing import Direction, RunFilter
 
-Direction = Literal["desc", "asc"]
 GroupBy = Literal["station", "model", "fleet"]
 Bucket = Literal["day", "week", "month"]
 BUCKETS: tuple[Bucket, ...] = ("day", "week", "month")
 GROUPS: tuple[GroupBy, ...] = ("station", "model", "fleet")
-
-
-@dataclass(frozen=True)
-class RunFilter:
-    since: datetime | None = None  # started_at >= since
-    until: datetime | None = None  # started_at < until
-    outcome: str | None = None
-    serial: str | None = None
-    station: str | None = None
 
 
 @dataclass(frozen=True)

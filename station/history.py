@@ -21,20 +21,17 @@ Failures are `HistoryError`s the API turns into problems: `Missing` (404), `Unre
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Literal, Protocol
+from typing import Any, Protocol
 
 from station.mes import records
-from station.mes.records import RunFilter
 from station.store import Database, queries
+from station.store.listing import Direction, RunFilter
 from station.store.recordings import recording_file
 from station.store.runs import run_exists
 from station.store.stored_run import StoredRunDataError, StoredRunError
 
-__all__ = ["HistoryError", "Missing", "Recording", "RunFilter", "RunHistory",
+__all__ = ["Direction", "HistoryError", "Missing", "Recording", "RunFilter", "RunHistory",
            "StationHistory", "Unavailable", "UnitRuns", "Unreadable"]
-
-Direction = Literal["desc", "asc"]
-
 
 class HistoryError(Exception):
     """A read that cannot be answered; the message says why and what to do."""

@@ -12,12 +12,10 @@ import base64
 import binascii
 import json
 from dataclasses import dataclass
-from typing import Literal
 
 from app.middleware.ids import INT64_MAX
+from station.store.listing import Direction
 from station.timestamps import parse_utc
-
-Direction = Literal["desc", "asc"]
 
 
 class CursorError(ValueError):

@@ -53,7 +53,6 @@ from station.repeatability import repeatability
 from station.store import Database
 from station.store.runs import RunNotOfUnit, RunSelectionError, unit_solved_tables
 from station.store.tokens import authenticate
-from station.timestamps import utc_text
 
 MAX_LIMIT = 500
 DEFAULT_LIMIT = 50
@@ -74,14 +73,16 @@ def unauthorized(detail: str, error: str | None = None, realm: str = "srt-statio
     return NotAuthenticated(detail, title="Unauthorized", headers={"WWW-Authenticate": challenge})
 
 
-def _utc_text(value: datetime, name: str) -> str:
+def _utc(value: datetime, name: str) -> datetime:
+    """`value` in UTC to the millisecond, the precision of stored times; 422 when it has
+    no time zone or is out of range."""
     if value.tzinfo is None or value.utcoffset() is None:
         raise Unprocessable(f"{name} must carry a time zone, e.g. 2026-12-13T19:00:00Z")
     try:
         utc = value.astimezone(UTC)
     except (OverflowError, ValueError) as e:
         raise Unprocessable(f"{name} is out of range: {e}") from e
-    return utc_text(utc)
+    return utc.replace(microsecond=utc.microsecond // 1000 * 1000)
 
 
 def station_api_router(db: Database) -> APIRouter:
@@ -206,8 +207,8 @@ def build_api_router(history: RunHistory, check_token: Callable[[str], object | 
                 )
             after = (c.started_at, c.run_id)
         flt = RunFilter(
-            since=None if since is None else _utc_text(since, "since"),
-            until=None if until is None else _utc_text(until, "until"),
+            since=None if since is None else _utc(since, "since"),
+            until=None if until is None else _utc(until, "until"),
             outcome=outcome,
             serial=serial,
             station=station,

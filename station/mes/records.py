@@ -19,15 +19,15 @@ import hashlib
 import json
 import sqlite3
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any
 
 from station.config import ConfigError, profile_from_dict
+from station.store.listing import Direction, RunFilter
 from station.store.runs import verdict_table
+from station.timestamps import utc_text
 from station.verdict import CheckVerdict, ParameterVerdict, VerdictTable
 
 RECORD_VERSION = 2
-
-Direction = Literal["desc", "asc"]
 
 _SUMMARY_COLUMNS = """
     r.id, r.status, r.outcome, r.started_at, r.ended_at, r.operator, r.profile_name,
@@ -36,17 +36,6 @@ _SUMMARY_COLUMNS = """
 _FROM = """
     FROM runs r JOIN units u ON u.id = r.unit_id LEFT JOIN stations s ON s.id = r.station_id
 """
-
-
-@dataclass(frozen=True)
-class RunFilter:
-    """Filters of a run listing; timestamps in the store's ISO-8601 UTC text form."""
-
-    since: str | None = None  # started_at >= since
-    until: str | None = None  # started_at < until
-    outcome: str | None = None
-    serial: str | None = None
-    station: str | None = None  # the station's name (a fleet holds several)
 
 
 def _json(text: str | None) -> Any:
@@ -86,10 +75,10 @@ def list_runs(
     params: list[Any] = []
     if flt.since is not None:
         where.append("r.started_at >= ?")
-        params.append(flt.since)
+        params.append(utc_text(flt.since))
     if flt.until is not None:
         where.append("r.started_at < ?")
-        params.append(flt.until)
+        params.append(utc_text(flt.until))
     if flt.outcome is not None:
         where.append("r.outcome = ?")
         params.append(flt.outcome)

@@ -19,6 +19,7 @@ from app.api.cursor import Cursor
 from station.mes.records import RunFilter, list_runs
 from station.store import open_database
 from station.store.tokens import create_token
+from station.timestamps import parse_utc
 from tests.test_api_support import api_server
 
 N_RUNS = 100_000
@@ -84,7 +85,9 @@ def main() -> None:
                     r.raise_for_status()
                     body = r.json()
                     # The same page as a bare SQL query (keyset from the previous page).
-                    flt = RunFilter(since=params.get("since"), outcome=params.get("outcome"),
+                    since = params.get("since")
+                    flt = RunFilter(since=None if since is None else parse_utc(since),
+                                    outcome=params.get("outcome"),
                                     serial=params.get("serial"))
                     direction = "asc" if "since" in params else "desc"
                     after = None
