@@ -26,7 +26,7 @@ import zstandard
 from psycopg import sql
 
 from fleet.db import iso
-from station.store.listing import Direction, RunFilter
+from station.store.listing import Direction, RunFilter, page_sql
 
 GroupBy = Literal["station", "model", "fleet"]
 Bucket = Literal["day", "week", "month"]
@@ -78,35 +78,10 @@ def _summary(row: tuple) -> RunSummary:
 def list_runs(conn: psycopg.Connection, flt: RunFilter, *, direction: Direction,
               after: tuple[datetime, int] | None, limit: int) -> list[RunSummary]:
     """Up to `limit` runs in keyset order strictly after `after` = (started_at, id):
-    `desc` newest first, `asc` oldest first."""
-    where: list[sql.Composable] = []
-    params: list[Any] = []
-    if flt.serial is not None:
-        # A unit's runs through runs_unit: the serial's id first, not a join filter.
-        where.append(sql.SQL("r.unit_id = (SELECT id FROM units WHERE serial = %s)"))
-        params.append(flt.serial)
-    if flt.station is not None:
-        where.append(sql.SQL("r.station_id = (SELECT id FROM stations WHERE name = %s)"))
-        params.append(flt.station)
-    if flt.since is not None:
-        where.append(sql.SQL("r.started_at >= %s"))
-        params.append(flt.since)
-    if flt.until is not None:
-        where.append(sql.SQL("r.started_at < %s"))
-        params.append(flt.until)
-    if flt.outcome is not None:
-        where.append(sql.SQL("r.outcome = %s"))
-        params.append(flt.outcome)
-    if after is not None:
-        where.append(sql.SQL("(r.started_at, r.id) {} (%s, %s)").format(
-            sql.SQL("<" if direction == "desc" else ">")))
-        params.extend(after)
-    order = sql.SQL("DESC" if direction == "desc" else "ASC")
-    query = sql.SQL("SELECT {} {} {} ORDER BY r.started_at {}, r.id {} LIMIT %s").format(
-        _SUMMARY, _FROM,
-        sql.SQL("WHERE ") + sql.SQL(" AND ").join(where) if where else sql.SQL(""),
-        order, order)
-    params.append(limit)
+    `desc` newest first, `asc` oldest first (station.store.listing)."""
+    page, params = page_sql(flt, direction=direction, after=after, limit=limit,
+                            placeholder="%s", time=lambda t: t)
+    query = sql.SQL("SELECT {} {} {}").format(_SUMMARY, _FROM, sql.SQL(page))  # type: ignore[arg-type]
     return [_summary(r) for r in conn.execute(query, params).fetchall()]
 
 

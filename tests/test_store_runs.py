@@ -20,6 +20,7 @@ from station.store import queries
 from station.store import raw as raw_store
 from station.store import runs as runs_store
 from station.store.db import Database
+from station.store.listing import RunFilter
 from station.store.stored_run import stored_run
 
 
@@ -53,8 +54,8 @@ def test_run_life_cycle_and_listing(db: Database) -> None:
     assert [r["id"] for r in first] == [b]
     nxt = runs_store.list_runs(db, limit=5, before=(first[0]["started_at"], first[0]["id"]))
     assert [r["id"] for r in nxt] == [a]
-    assert [r["id"] for r in runs_store.list_runs(db, serial="SN-A")] == [a]
-    assert [r["id"] for r in runs_store.list_runs(db, outcome="PASS")] == [a]
+    assert [r["id"] for r in runs_store.list_runs(db, RunFilter(serial="SN-A"))] == [a]
+    assert [r["id"] for r in runs_store.list_runs(db, RunFilter(outcome="PASS"))] == [a]
     # A finished run must have an outcome: the schema refuses the contrary.
     with pytest.raises(Exception, match="CHECK"), db.write() as conn:
         conn.execute("UPDATE runs SET status = 'finished', outcome = NULL WHERE id = ?", (b,))

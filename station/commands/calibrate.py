@@ -80,6 +80,7 @@ async def _main(args: argparse.Namespace) -> int:
     from station.states import RunStatus
     from station.store import open_database
     from station.store import runs as runs_store
+    from station.store.listing import RunFilter
 
     cfg = None
     if args.config:
@@ -95,7 +96,7 @@ async def _main(args: argparse.Namespace) -> int:
     grade, seed = args.grade, args.seed
     if args.resume:
         interrupted = (runs_store.interrupted_runs(db)
-                       + runs_store.list_runs(db, status=RunStatus.RUNNING))
+                       + runs_store.list_runs(db, RunFilter(status=RunStatus.RUNNING)))
         if not interrupted:
             raise CommandError(f"no interrupted run in {db_path} to resume")
         resume_id = int(interrupted[0]["id"])

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from station.config import ConfigError, profile_from_dict
-from station.store.listing import Direction, RunFilter
+from station.store.listing import Direction, RunFilter, page_sql
 from station.store.runs import verdict_table
 from station.timestamps import utc_text
 from station.verdict import CheckVerdict, ParameterVerdict, VerdictTable
@@ -66,40 +66,11 @@ def list_runs(
     after: tuple[str, int] | None,
     limit: int,
 ) -> list[sqlite3.Row]:
-    """Up to `limit` runs in keyset order strictly after `after` = (started_at, id).
-
-    `desc`: newest first; `asc`: oldest first. Uses the (started_at, id) indexes, so a
-    page costs the same wherever it is in a long history.
-    """
-    where: list[str] = []
-    params: list[Any] = []
-    if flt.since is not None:
-        where.append("r.started_at >= ?")
-        params.append(utc_text(flt.since))
-    if flt.until is not None:
-        where.append("r.started_at < ?")
-        params.append(utc_text(flt.until))
-    if flt.outcome is not None:
-        where.append("r.outcome = ?")
-        params.append(flt.outcome)
-    if flt.serial is not None:
-        where.append("u.serial = ?")
-        params.append(flt.serial)
-    if flt.station is not None:
-        where.append("s.name = ?")
-        params.append(flt.station)
-    if after is not None:
-        op = "<" if direction == "desc" else ">"
-        where.append(f"(r.started_at, r.id) {op} (?, ?)")
-        params.extend(after)
-    order = "DESC" if direction == "desc" else "ASC"
-    sql = (
-        f"SELECT {_SUMMARY_COLUMNS} {_FROM}"
-        + (f" WHERE {' AND '.join(where)}" if where else "")
-        + f" ORDER BY r.started_at {order}, r.id {order} LIMIT ?"
-    )
-    params.append(limit)
-    return conn.execute(sql, params).fetchall()
+    """Up to `limit` runs in keyset order strictly after `after` = (started_at text, id):
+    `desc` newest first, `asc` oldest first (station.store.listing)."""
+    page, params = page_sql(flt, direction=direction, after=after, limit=limit,
+                            placeholder="?", time=utc_text)
+    return conn.execute(f"SELECT {_SUMMARY_COLUMNS} {_FROM} {page}", params).fetchall()
 
 
 @dataclass(frozen=True)

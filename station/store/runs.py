@@ -16,7 +16,8 @@ from station.srt.earth import Site
 from station.states import Outcome, RunStatus, SequenceStatus
 from station.store import queries
 from station.store.db import Database
-from station.timestamps import utcnow
+from station.store.listing import RunFilter, page_sql
+from station.timestamps import utc_text, utcnow
 from station.verdict import VerdictTable, not_judged
 
 
@@ -120,8 +121,8 @@ def fixture_run_siblings(db: Database, run_id: int) -> list[dict[str, Any]]:
     """The runs of the fixture run that `run_id` belongs to, by slot (itself included);
     [] for a run without a fixture run."""
     return [_run_dict(r) for r in db.query(
-        _RUN_SELECT + "WHERE runs.fixture_run_id = (SELECT fixture_run_id FROM runs "
-        "WHERE id = ?) ORDER BY runs.slot, runs.id", (run_id,))]
+        _RUN_SELECT + "WHERE r.fixture_run_id = (SELECT fixture_run_id FROM runs "
+        "WHERE id = ?) ORDER BY r.slot, r.id", (run_id,))]
 
 
 def create_run(conn: sqlite3.Connection, r: NewRun) -> int:
@@ -193,9 +194,9 @@ def _run_dict(row: sqlite3.Row) -> dict[str, Any]:
 
 
 _RUN_SELECT = (
-    "SELECT runs.*, units.serial AS serial, units.model AS model, stations.name AS station "
-    "FROM runs JOIN units ON units.id = runs.unit_id "
-    "LEFT JOIN stations ON stations.id = runs.station_id "
+    "SELECT r.*, u.serial AS serial, u.model AS model, s.name AS station "
+    "FROM runs r JOIN units u ON u.id = r.unit_id "
+    "LEFT JOIN stations s ON s.id = r.station_id "
 )
 
 
@@ -204,40 +205,23 @@ def run_exists(conn: sqlite3.Connection, run_id: int) -> bool:
 
 
 def get_run(db: Database, run_id: int) -> dict[str, Any] | None:
-    row = db.query_one(_RUN_SELECT + "WHERE runs.id = ?", (run_id,))
+    row = db.query_one(_RUN_SELECT + "WHERE r.id = ?", (run_id,))
     return None if row is None else _run_dict(row)
 
 
 def list_runs(
-    db: Database, *, limit: int = 50, before: tuple[str, int] | None = None,
-    serial: str | None = None, outcome: str | None = None, status: str | None = None,
-    since: str | None = None,
+    db: Database, flt: RunFilter | None = None, *, limit: int = 50,
+    before: tuple[str, int] | None = None,
 ) -> list[dict[str, Any]]:
-    """Runs newest first; `before=(started_at, id)` continues after that run (keyset)."""
-    where, params = [], []
-    if before is not None:
-        where.append("(runs.started_at, runs.id) < (?, ?)")
-        params += [before[0], before[1]]
-    if serial is not None:
-        where.append("units.serial = ?")
-        params.append(serial)
-    if outcome is not None:
-        where.append("runs.outcome = ?")
-        params.append(outcome)
-    if status is not None:
-        where.append("runs.status = ?")
-        params.append(status)
-    if since is not None:
-        where.append("runs.started_at >= ?")
-        params.append(since)
-    sql = _RUN_SELECT + (f"WHERE {' AND '.join(where)} " if where else "")
-    sql += "ORDER BY runs.started_at DESC, runs.id DESC LIMIT ?"
-    params.append(limit)
-    return [_run_dict(r) for r in db.query(sql, tuple(params))]
+    """Runs newest first; `before=(started_at, id)` continues after that run (keyset,
+    station.store.listing)."""
+    page, params = page_sql(flt or RunFilter(), direction="desc", after=before, limit=limit,
+                            placeholder="?", time=utc_text)
+    return [_run_dict(r) for r in db.query(_RUN_SELECT + page, tuple(params))]
 
 
 def interrupted_runs(db: Database) -> list[dict[str, Any]]:
-    return list_runs(db, status=RunStatus.INTERRUPTED, limit=1000)
+    return list_runs(db, RunFilter(status=RunStatus.INTERRUPTED), limit=1000)
 
 
 # -- sequence results -----------------------------------------------------------------
