@@ -137,3 +137,37 @@ def test_a_set_stored_before_verdicts_is_shown_not_judged(users_db, tmp_path: Pa
     params = record["coefficient_set"]["parameters"]
     assert {p["verdict"] for p in params} == {"not_judged"}
     assert params[0]["value"] == 0.5 and record["coefficient_set"]["checks"] == []
+
+
+def test_the_mes_record_gives_the_limits_of_its_verdict_table(tmp_path: Path):
+    """The record's `limits` are those its run was judged against: the stored verdict
+    table's rows; the stored profile gives only what no row holds (a parameter not
+    estimated, a run not judged)."""
+    from station.mes.records import run_record
+    from station.store.runs import add_coefficient_set, unit_id
+    from station.verdict import VerdictTable
+    from tests.stored_runs import store_light_run
+
+    db = open_database(tmp_path / "station.db")
+    judged = store_light_run(db, "SN-1")
+    aborted = store_light_run(db, "SN-2", "ABORTED")
+    with db.read() as conn:
+        profile_kxx = run_record(conn, aborted)["limits"]["kxx"]
+        stored = json.loads(conn.execute(
+            "SELECT verdicts FROM coefficient_sets WHERE run_id = ?", (judged,)).fetchone()[0])
+    # A table whose kxx row differs from the profile: the record follows the table.
+    rows = [{**p, "max_abs": 1.25e-3} if p["name"] == "kxx" else p
+            for p in stored["parameters"]]
+    table = VerdictTable.from_dict({**stored, "parameters": rows})
+    with db.write() as conn:
+        add_coefficient_set(conn, unit_id=unit_id(conn, "SN-1"), run_id=judged, kind="solved",
+                            values={}, errors=None, sigma=None, verdicts=table)
+    with db.read() as conn:
+        record = run_record(conn, judged)
+        not_judged = run_record(conn, aborted)
+    assert profile_kxx["max_abs"] != 1.25e-3
+    assert record["limits"]["kxx"] == {"max_abs": 1.25e-3,
+                                       "max_sigma": profile_kxx["max_sigma"]}
+    assert record["limits"]["gxx"] == {"max_abs": None, "max_sigma": None}  # not estimated
+    assert list(record["limits"]) == list(not_judged["limits"])  # every parameter, in order
+    db.close()

@@ -18,14 +18,14 @@ from __future__ import annotations
 import hashlib
 import json
 import sqlite3
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 from station.config import ConfigError, profile_from_dict
 from station.store.listing import Direction, RunFilter, page_sql
 from station.store.runs import verdict_table
 from station.timestamps import utc_text
-from station.verdict import CheckVerdict, ParameterVerdict, VerdictTable
+from station.verdict import CheckVerdict, ParameterVerdict, Verdict, VerdictTable
 
 RECORD_VERSION = 2
 
@@ -152,9 +152,19 @@ def run_coefficient_set(conn: sqlite3.Connection, run_id: int) -> dict | None:
     return coefficient_set_from_row(row) if row else None
 
 
-def _run_limits(run_row: sqlite3.Row) -> RunLimits:
-    """Limits as the run used them: those of the profile stored with the run."""
-    return limits_of_profile(_json(run_row["profile"]))
+def _run_limits(run_row: sqlite3.Row, coefficient_set: dict[str, Any] | None) -> RunLimits:
+    """Limits as the run was judged against them: those of its stored verdict table
+    (`coefficient_set["parameters"]`) for every parameter the table judged. The stored
+    profile names the parameters and gives the limits the table does not hold: for a run
+    not judged (running, aborted, a set stored before verdicts were) and for parameters
+    the run did not estimate (the g-sensitivity when it was off)."""
+    limits = limits_of_profile(_json(run_row["profile"]))
+    judged = {p["name"]: (p["limit"], p["sigma_limit"])
+              for p in (coefficient_set or {}).get("parameters", ())
+              if p["verdict"] != str(Verdict.NOT_JUDGED)}
+    if not judged:
+        return limits
+    return replace(limits, by_name={n: judged.get(n, lim) for n, lim in limits.by_name.items()})
 
 
 def run_record(conn: sqlite3.Connection, run_id: int) -> dict[str, Any] | None:
@@ -179,7 +189,8 @@ def _run_record(conn: sqlite3.Connection, run_id: int) -> dict[str, Any] | None:
     ).fetchone()
     if row is None:
         return None
-    limits = _run_limits(row)
+    coefficient_set = run_coefficient_set(conn, run_id)
+    limits = _run_limits(row, coefficient_set)
     lv = None
     if row["limits_version_id"] is not None:
         lvr = conn.execute(
@@ -224,7 +235,7 @@ def _run_record(conn: sqlite3.Connection, run_id: int) -> dict[str, Any] | None:
             "resumed_count": int(row["resumed_count"]),
             "sequences_reused": int(row["sequences_reused"]),
             "coefficients_in": _json(row["coefficients_in"]),
-            "coefficient_set": run_coefficient_set(conn, run_id),
+            "coefficient_set": coefficient_set,
             "result": result,
             "fit": fit_consistency(result),
             "sequences": [_sequence(s) for s in seqs],
