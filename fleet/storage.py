@@ -19,7 +19,7 @@ import json
 import math
 from dataclasses import dataclass
 from datetime import UTC, datetime
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 import psycopg
 import zstandard
@@ -30,8 +30,8 @@ from station.store.listing import Direction, RunFilter, page_sql
 
 GroupBy = Literal["station", "model", "fleet"]
 Bucket = Literal["day", "week", "month"]
-BUCKETS: tuple[Bucket, ...] = ("day", "week", "month")
-GROUPS: tuple[GroupBy, ...] = ("station", "model", "fleet")
+BUCKETS: tuple[Bucket, ...] = get_args(Bucket)
+GROUPS: tuple[GroupBy, ...] = get_args(GroupBy)
 
 
 @dataclass(frozen=True)

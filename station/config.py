@@ -23,22 +23,28 @@ import tomllib
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, get_args
 
 from station.srt.earth import Site
+from station.srt.measurements import Averaging, GyroBiasMode
 from station.srt.params import ALL_GROUPS, ALL_NAMES, GROUP_OF
 from station.srt.sequences import SEQUENCES, Sequence, SequenceError
+from station.verdict import NOISE_LIMITS, OnFail
 
 _MISSING = object()
 REPO_ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_PROFILE = REPO_ROOT / "profiles" / "default.toml"
 IPNetwork = ipaddress.IPv4Network | ipaddress.IPv6Network
-AVERAGING_METHODS = ("mean", "average_of_averages")  # station.srt.measurements
-#: [limits] inconsistent_fit: an inconsistent fit fails the run, or asks for an approval.
-INCONSISTENT_FIT = ("fail", "approval")
+#: [windows] averaging: the averaging methods of station.srt.measurements.
+AVERAGING_METHODS: tuple[str, ...] = get_args(Averaging)
+#: [processing] gyro_bias: the gyro-bias modes of station.srt.measurements but `none`
+#: (trusting the coefficients is for offline processing, not for a station's run).
+PROFILE_GYRO_BIAS: tuple[str, ...] = tuple(m for m in get_args(GyroBiasMode) if m != "none")
+#: [limits] inconsistent_fit: an inconsistent fit fails the run, or asks for an approval
+#: (station.verdict.OnFail).
+INCONSISTENT_FIT: tuple[str, ...] = tuple(str(o) for o in OnFail)
 #: [limits.noise] keys (station.verdict.NOISE_LIMITS says what each limits).
-NOISE_LIMIT_KEYS = ("arw_max_deg_rt_h", "vrw_max_mps_rt_h", "gyro_bias_instability_max_deg_h",
-                    "accel_bias_instability_max_ug")
+NOISE_LIMIT_KEYS: tuple[str, ...] = tuple(NOISE_LIMITS)
 
 
 #: Every key each table of a station config accepts ("" the top level; [imu] / [[slots]]
@@ -367,7 +373,7 @@ def profile_from_dict(data: Mapping[str, Any], source: str = "profile") -> Profi
     pr = root.table("processing")
     iterations = pr.integer("iterations", 3, min=1)
     g_sensitivity = pr.boolean("g_sensitivity", False)
-    gyro_bias = pr.choice("gyro_bias", ("drift", "start_window"), "drift")
+    gyro_bias = pr.choice("gyro_bias", PROFILE_GYRO_BIAS, "drift")
     birge = pr.boolean("birge", True)
     hp = pr.table("held_prior")
     held_display: dict[str, float] = {}

@@ -135,8 +135,8 @@ def sequence_plot(
     request: Request, user: Engineer, run_id: PathId, seq_key: str, attempt: PathId,
     phase: str = "calibration",
 ) -> Response:
-    if phase not in ("calibration", "verification"):
-        raise BadRequest("phase must be calibration or verification")
+    if phase not in tuple(Phase):
+        raise BadRequest(f"phase must be {' or '.join(Phase)}")
     data = store_raw.read_sequence(database(request), run_id, phase, seq_key, attempt)
     if data.n == 0:
         raise NotFound(f"Run {run_id} has no raw data for {seq_key} attempt {attempt}.")

@@ -29,13 +29,14 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from station.cli import CommandError
+from station.states import Outcome
 
 if TYPE_CHECKING:
     from station.runner.run import CalibrationRun, RunOutcome
     from station.runner.service import StationService
     from station.verdict import VerdictTable
 
-EXIT = {"PASS": 0, "FAIL": 1, "ABORTED": 3}  # by Outcome (a StrEnum: its values)
+EXIT = {Outcome.PASS: 0, Outcome.FAIL: 1, Outcome.ABORTED: 3}
 
 
 def register(p: argparse.ArgumentParser) -> None:

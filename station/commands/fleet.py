@@ -20,6 +20,7 @@ import sys
 from typing import Any
 
 from station.cli import CommandError
+from station.store.users import ROLES
 
 DATABASE_ENV = "SRT_FLEET_DATABASE"
 
@@ -76,7 +77,7 @@ def register(p: argparse.ArgumentParser) -> None:
     ucmds = u.add_subparsers(dest="user_command", metavar="ACTION", required=True)
     uc = ucmds.add_parser("create", help="create a user; the password is read from stdin")
     uc.add_argument("name")
-    uc.add_argument("--role", required=True, choices=("operator", "engineer", "admin"),
+    uc.add_argument("--role", required=True, choices=ROLES,
                     help="engineer: the fleet's pages; (operator: no page of the fleet)")
     database(uc)
     uc.set_defaults(func=_user_create)
