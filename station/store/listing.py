@@ -42,27 +42,17 @@ def page_sql(flt: RunFilter, *, direction: Direction, after: tuple[Any, int] | N
     oldest first. `placeholder` is the driver's (`?` or `%s`); `time` turns the filter's
     times into the database's form of started_at."""
     p = placeholder
-    where: list[str] = []
-    params: list[Any] = []
-    if flt.serial is not None:
+    conditions: tuple[tuple[Any, str], ...] = (
         # A unit's runs through its index: the serial's id first, not a join filter.
-        where.append(f"r.unit_id = (SELECT id FROM units WHERE serial = {p})")
-        params.append(flt.serial)
-    if flt.station is not None:
-        where.append(f"r.station_id = (SELECT id FROM stations WHERE name = {p})")
-        params.append(flt.station)
-    if flt.since is not None:
-        where.append(f"r.started_at >= {p}")
-        params.append(time(flt.since))
-    if flt.until is not None:
-        where.append(f"r.started_at < {p}")
-        params.append(time(flt.until))
-    if flt.outcome is not None:
-        where.append(f"r.outcome = {p}")
-        params.append(flt.outcome)
-    if flt.status is not None:
-        where.append(f"r.status = {p}")
-        params.append(flt.status)
+        (flt.serial, f"r.unit_id = (SELECT id FROM units WHERE serial = {p})"),
+        (flt.station, f"r.station_id = (SELECT id FROM stations WHERE name = {p})"),
+        (None if flt.since is None else time(flt.since), f"r.started_at >= {p}"),
+        (None if flt.until is None else time(flt.until), f"r.started_at < {p}"),
+        (flt.outcome, f"r.outcome = {p}"),
+        (flt.status, f"r.status = {p}"),
+    )
+    where = [cond for value, cond in conditions if value is not None]
+    params = [value for value, _ in conditions if value is not None]
     if after is not None:
         op = "<" if direction == "desc" else ">"
         where.append(f"(r.started_at, r.id) {op} ({p}, {p})")
