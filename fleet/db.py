@@ -23,7 +23,7 @@ import psycopg
 from psycopg_pool import ConnectionPool, PoolTimeout
 
 from fleet import migrate
-from station.timestamps import parse_utc, utc_text
+from station.store.timestamps import parse_utc, utc_text
 
 __all__ = ["FleetDatabase", "FleetDbError", "iso", "open_fleet", "parse_iso", "redact"]
 

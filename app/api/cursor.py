@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 from app.middleware.ids import INT64_MAX
 from station.store.listing import Direction
-from station.timestamps import parse_utc
+from station.store.timestamps import parse_utc
 
 
 class CursorError(ValueError):

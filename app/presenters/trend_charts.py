@@ -20,8 +20,8 @@ from typing import Any
 
 import numpy as np
 
+from station.store.timestamps import parse_utc
 from station.store.trends import TrendPoint
-from station.timestamps import parse_utc
 
 #: Up to this many points a chart shows each with its error bar; more make a histogram.
 MAX_POINTS = 30

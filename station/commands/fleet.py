@@ -319,7 +319,7 @@ def _token_revoke(args: argparse.Namespace) -> int:
 def _since(text: str | None) -> Any:
     from datetime import UTC
 
-    from station.timestamps import parse_utc
+    from station.store.timestamps import parse_utc
 
     if text is None:
         return None

@@ -34,7 +34,7 @@ import httpx
 
 from station.store import Database
 from station.store import outbox as store
-from station.timestamps import parse_utc, utc_text
+from station.store.timestamps import parse_utc, utc_text
 
 log = logging.getLogger(__name__)
 

@@ -24,7 +24,7 @@ from typing import Any
 from station.config import ConfigError, profile_from_dict
 from station.store.listing import Direction, RunFilter, page_sql
 from station.store.runs import verdict_table
-from station.timestamps import utc_text
+from station.store.timestamps import utc_text
 from station.verdict import CheckVerdict, ParameterVerdict, Verdict, VerdictTable
 
 RECORD_VERSION = 2

@@ -17,7 +17,7 @@ from collections.abc import AsyncIterator
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
-from station.timestamps import utcnow
+from station.store.timestamps import utcnow
 
 #: Kinds: "state" (run state changes), "sequence" (tile state), "progress" (step text,
 #: time left), "fixture", "imu", "fault", "outcome", "instruction" (operator must act).

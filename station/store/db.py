@@ -18,7 +18,7 @@ plus `busy_timeout` serialise them against other processes (a second station pro
 long reads (exports, history pages) belong in `await asyncio.to_thread(...)`.
 
 Timestamps are ISO-8601 UTC text, millisecond precision, `Z` suffix (`utcnow`, the one form
-of station.timestamps).
+of station.store.timestamps).
 """
 
 from __future__ import annotations

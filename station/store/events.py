@@ -7,7 +7,7 @@ import sqlite3
 from typing import Any
 
 from station.store.db import Database
-from station.timestamps import utcnow
+from station.store.timestamps import utcnow
 
 LEVELS = ("debug", "info", "warning", "error")
 

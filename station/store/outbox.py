@@ -19,7 +19,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from station.store.db import Database
-from station.timestamps import utcnow
+from station.store.timestamps import utcnow
 
 STATUSES = ("pending", "delivered", "failed")
 DESTINATIONS = ("mes", "fleet")

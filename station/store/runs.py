@@ -17,7 +17,7 @@ from station.states import Outcome, RunStatus, SequenceStatus
 from station.store import queries
 from station.store.db import Database
 from station.store.listing import RunFilter, page_sql
-from station.timestamps import utc_text, utcnow
+from station.store.timestamps import utc_text, utcnow
 from station.verdict import VerdictTable, not_judged
 
 

@@ -15,7 +15,7 @@ import sqlite3
 from dataclasses import dataclass
 
 from station.store.db import Database
-from station.timestamps import utcnow
+from station.store.timestamps import utcnow
 
 TOKEN_PREFIX = "srt_"
 #: The only scope there is: read access to /api/v1.

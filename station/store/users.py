@@ -19,7 +19,7 @@ from typing import Any
 from argon2 import PasswordHasher
 from argon2.exceptions import InvalidHashError, VerificationError
 
-from station.timestamps import utc_text, utcnow
+from station.store.timestamps import utc_text, utcnow
 
 #: Roles in increasing power; a role may do everything the roles before it may.
 ROLES: tuple[str, ...] = ("operator", "engineer", "admin")

@@ -18,8 +18,8 @@ import httpx
 from app.api.cursor import Cursor
 from station.mes.records import RunFilter, list_runs
 from station.store import open_database
+from station.store.timestamps import parse_utc
 from station.store.tokens import create_token
-from station.timestamps import parse_utc
 from tests.test_api_support import api_server
 
 N_RUNS = 100_000
