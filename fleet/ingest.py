@@ -32,12 +32,11 @@ from fleet import storage
 from fleet.db import parse_iso
 from fleet.parameters import Parameter, parameter_args, parameter_ctes
 from station.recording import RecordingError, recording_from_bytes
-from station.states import Outcome, RunStatus
 
 #: Largest recording the fleet takes (PostgreSQL's bytea holds up to 1 GiB).
 MAX_RECORDING_BYTES = 512 * 1024 * 1024
-_ENDED = (RunStatus.FINISHED, RunStatus.ABORTED)
-_OUTCOMES = tuple(Outcome)
+_ENDED = ("finished", "aborted")
+_OUTCOMES = ("PASS", "FAIL", "ABORTED")
 
 
 class IngestError(Unprocessable):

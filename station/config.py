@@ -22,6 +22,7 @@ import re
 import tomllib
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
+from enum import StrEnum
 from pathlib import Path
 from typing import Any, get_args
 
@@ -29,7 +30,6 @@ from station.srt.earth import Site
 from station.srt.measurements import Averaging, GyroBiasMode
 from station.srt.params import ALL_GROUPS, ALL_NAMES, GROUP_OF
 from station.srt.sequences import SEQUENCES, Sequence, SequenceError
-from station.verdict import NOISE_LIMITS, OnFail
 
 _MISSING = object()
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -40,10 +40,33 @@ AVERAGING_METHODS: tuple[str, ...] = get_args(Averaging)
 #: [processing] gyro_bias: the gyro-bias modes of station.srt.measurements but `none`
 #: (trusting the coefficients is for offline processing, not for a station's run).
 PROFILE_GYRO_BIAS: tuple[str, ...] = tuple(m for m in get_args(GyroBiasMode) if m != "none")
-#: [limits] inconsistent_fit: an inconsistent fit fails the run, or asks for an approval
-#: (station.verdict.OnFail).
+
+
+class OnFail(StrEnum):
+    """What a failed row of a verdict table does to the run (station.verdict); the
+    profile's `[limits] inconsistent_fit` chooses it for an inconsistent fit."""
+
+    FAIL = "fail"
+    APPROVAL = "approval"  # the run may pass once an engineer approves
+
+
+#: [limits] inconsistent_fit: an inconsistent fit fails the run, or asks for an approval.
 INCONSISTENT_FIT: tuple[str, ...] = tuple(str(o) for o in OnFail)
-#: [limits.noise] keys (station.verdict.NOISE_LIMITS says what each limits).
+
+#: The profile's noise limits ([limits.noise]): key -> (figure in the result's `noise`
+#: object, title, unit, its is-an-upper-bound flag or "").
+NOISE_LIMITS: dict[str, tuple[str, str, str, str]] = {
+    "arw_max_deg_rt_h": ("arw_deg_rt_h", "gyro angle random walk", "deg/rt(h)", ""),
+    "vrw_max_mps_rt_h": ("vrw_mps_rt_h", "accelerometer velocity random walk", "m/s/rt(h)",
+                         ""),
+    "gyro_bias_instability_max_deg_h": ("gyro_bias_instability_deg_h",
+                                        "gyro bias instability", "deg/h",
+                                        "gyro_bias_instability_is_bound"),
+    "accel_bias_instability_max_ug": ("accel_bias_instability_ug",
+                                      "accelerometer bias instability", "ug",
+                                      "accel_bias_instability_is_bound"),
+}
+#: [limits.noise] keys.
 NOISE_LIMIT_KEYS: tuple[str, ...] = tuple(NOISE_LIMITS)
 
 
@@ -238,7 +261,7 @@ class Profile:
     processing: ProcessingSettings = field(default_factory=lambda: ProcessingSettings())
     #: What an inconsistent fit (chi-square test) does: "fail" or "approval".
     inconsistent_fit: str = "fail"
-    #: [limits.noise]: station.verdict.NOISE_LIMITS key -> limit in that key's unit.
+    #: [limits.noise]: NOISE_LIMITS key -> limit in that key's unit.
     noise_limits: dict[str, float] = field(default_factory=dict)
 
     def as_dict(self) -> dict[str, Any]:

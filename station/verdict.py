@@ -31,6 +31,7 @@ from dataclasses import dataclass, field, replace
 from enum import StrEnum
 from typing import TYPE_CHECKING, Any, Protocol
 
+from station.config import NOISE_LIMITS, OnFail
 from station.srt.params import GROUP_OF
 
 if TYPE_CHECKING:
@@ -49,13 +50,6 @@ class Verdict(StrEnum):
     NOT_OBSERVABLE = "not_observable"  # the sequences cannot separate it: no sigma
     NO_LIMIT = "no_limit"  # measured, but the profile sets no limit
     NOT_JUDGED = "not_judged"  # stored before verdicts were: see NOT_JUDGED_REASON
-
-
-class OnFail(StrEnum):
-    """What a failed row does to the run."""
-
-    FAIL = "fail"
-    APPROVAL = "approval"  # the run may pass once an engineer approves
 
 
 class Solution(Protocol):
@@ -362,21 +356,6 @@ def consistency_check(result: Any, on_fail: OnFail) -> CheckVerdict | None:
         f"the fit is inconsistent with the noise model: {size}{scaled}: the data hold an "
         "error the model lacks (fixture heading or site wrong, loose mounting?)" + then,
         on_fail)
-
-
-#: The profile's noise limits ([limits.noise]): key -> (figure in the result's `noise`
-#: object, title, unit, its is-an-upper-bound flag or "").
-NOISE_LIMITS: dict[str, tuple[str, str, str, str]] = {
-    "arw_max_deg_rt_h": ("arw_deg_rt_h", "gyro angle random walk", "deg/rt(h)", ""),
-    "vrw_max_mps_rt_h": ("vrw_mps_rt_h", "accelerometer velocity random walk", "m/s/rt(h)",
-                         ""),
-    "gyro_bias_instability_max_deg_h": ("gyro_bias_instability_deg_h",
-                                        "gyro bias instability", "deg/h",
-                                        "gyro_bias_instability_is_bound"),
-    "accel_bias_instability_max_ug": ("accel_bias_instability_ug",
-                                      "accelerometer bias instability", "ug",
-                                      "accel_bias_instability_is_bound"),
-}
 
 
 def _noise_dict(result: Any) -> Mapping[str, Any] | None:

@@ -16,8 +16,7 @@ import json
 import sqlite3
 from dataclasses import dataclass
 
-from station.config import ConfigError, profile_from_dict
-from station.verdict import NOISE_LIMITS
+from station.config import NOISE_LIMITS, ConfigError, profile_from_dict
 
 
 @dataclass(frozen=True)
