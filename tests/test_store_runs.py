@@ -16,9 +16,11 @@ from station.sim.physics import ScenarioConfig, simulate_run
 from station.srt.earth import Site
 from station.srt.pipeline import SequenceData, process
 from station.store import events as ev_store
+from station.store import queries
 from station.store import raw as raw_store
 from station.store import runs as runs_store
 from station.store.db import Database
+from station.store.listing import RunFilter
 from station.store.stored_run import stored_run
 
 
@@ -52,8 +54,8 @@ def test_run_life_cycle_and_listing(db: Database) -> None:
     assert [r["id"] for r in first] == [b]
     nxt = runs_store.list_runs(db, limit=5, before=(first[0]["started_at"], first[0]["id"]))
     assert [r["id"] for r in nxt] == [a]
-    assert [r["id"] for r in runs_store.list_runs(db, serial="SN-A")] == [a]
-    assert [r["id"] for r in runs_store.list_runs(db, outcome="PASS")] == [a]
+    assert [r["id"] for r in runs_store.list_runs(db, RunFilter(serial="SN-A"))] == [a]
+    assert [r["id"] for r in runs_store.list_runs(db, RunFilter(outcome="PASS"))] == [a]
     # A finished run must have an outcome: the schema refuses the contrary.
     with pytest.raises(Exception, match="CHECK"), db.write() as conn:
         conn.execute("UPDATE runs SET status = 'finished', outcome = NULL WHERE id = ?", (b,))
@@ -85,8 +87,9 @@ def test_sequences_attempts_and_coefficients(db: Database) -> None:
     assert list(done) == ["s0"] and done["s0"]["attempt"] == 2
     assert done["s0"]["measurements"] == {"dA_H_mps2": [0, 0, 0]}
     assert runs_store.attempts_so_far(db, rid, "calibration", "s0") == 2
-    assert runs_store.sequence_results(db, rid)[-1]["failure_reason"] == "interrupted"
-    unit = runs_store.unit_by_serial(db, "SN-1")
+    with db.read() as conn:
+        assert queries.sequence_results(conn, rid)[-1]["failure_reason"] == "interrupted"
+        unit = queries.unit_by_serial(conn, "SN-1")
     assert runs_store.current_coefficients(db, "SN-1") is None
     with db.write() as conn:
         cs = runs_store.add_coefficient_set(conn, unit_id=unit["id"], run_id=rid, kind="solved",

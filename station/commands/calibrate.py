@@ -29,13 +29,14 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from station.cli import CommandError
+from station.states import Outcome
 
 if TYPE_CHECKING:
     from station.runner.run import CalibrationRun, RunOutcome
     from station.runner.service import StationService
     from station.verdict import VerdictTable
 
-EXIT = {"PASS": 0, "FAIL": 1, "ABORTED": 3}  # by Outcome (a StrEnum: its values)
+EXIT = {Outcome.PASS: 0, Outcome.FAIL: 1, Outcome.ABORTED: 3}
 
 
 def register(p: argparse.ArgumentParser) -> None:
@@ -80,6 +81,7 @@ async def _main(args: argparse.Namespace) -> int:
     from station.states import RunStatus
     from station.store import open_database
     from station.store import runs as runs_store
+    from station.store.listing import RunFilter
 
     cfg = None
     if args.config:
@@ -95,7 +97,7 @@ async def _main(args: argparse.Namespace) -> int:
     grade, seed = args.grade, args.seed
     if args.resume:
         interrupted = (runs_store.interrupted_runs(db)
-                       + runs_store.list_runs(db, status=RunStatus.RUNNING))
+                       + runs_store.list_runs(db, RunFilter(status=RunStatus.RUNNING)))
         if not interrupted:
             raise CommandError(f"no interrupted run in {db_path} to resume")
         resume_id = int(interrupted[0]["id"])

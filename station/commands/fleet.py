@@ -20,6 +20,7 @@ import sys
 from typing import Any
 
 from station.cli import CommandError
+from station.store.users import ROLES
 
 DATABASE_ENV = "SRT_FLEET_DATABASE"
 
@@ -76,7 +77,7 @@ def register(p: argparse.ArgumentParser) -> None:
     ucmds = u.add_subparsers(dest="user_command", metavar="ACTION", required=True)
     uc = ucmds.add_parser("create", help="create a user; the password is read from stdin")
     uc.add_argument("name")
-    uc.add_argument("--role", required=True, choices=("operator", "engineer", "admin"),
+    uc.add_argument("--role", required=True, choices=ROLES,
                     help="engineer: the fleet's pages; (operator: no page of the fleet)")
     database(uc)
     uc.set_defaults(func=_user_create)
@@ -316,12 +317,14 @@ def _token_revoke(args: argparse.Namespace) -> int:
 
 
 def _since(text: str | None) -> Any:
-    from datetime import UTC, datetime
+    from datetime import UTC
+
+    from station.store.timestamps import parse_utc
 
     if text is None:
         return None
     try:
-        t = datetime.fromisoformat(text.replace("Z", "+00:00"))
+        t = parse_utc(text)
     except ValueError:
         raise CommandError(f"--since must be a date (YYYY-MM-DD) or an ISO-8601 time, got "
                            f"{text!r}") from None

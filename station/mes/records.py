@@ -18,16 +18,16 @@ from __future__ import annotations
 import hashlib
 import json
 import sqlite3
-from dataclasses import dataclass
-from typing import Any, Literal
+from dataclasses import dataclass, replace
+from typing import Any
 
 from station.config import ConfigError, profile_from_dict
+from station.store.listing import Direction, RunFilter, page_sql
 from station.store.runs import verdict_table
-from station.verdict import CheckVerdict, ParameterVerdict, VerdictTable
+from station.store.timestamps import utc_text
+from station.verdict import CheckVerdict, ParameterVerdict, Verdict, VerdictTable
 
 RECORD_VERSION = 2
-
-Direction = Literal["desc", "asc"]
 
 _SUMMARY_COLUMNS = """
     r.id, r.status, r.outcome, r.started_at, r.ended_at, r.operator, r.profile_name,
@@ -36,17 +36,6 @@ _SUMMARY_COLUMNS = """
 _FROM = """
     FROM runs r JOIN units u ON u.id = r.unit_id LEFT JOIN stations s ON s.id = r.station_id
 """
-
-
-@dataclass(frozen=True)
-class RunFilter:
-    """Filters of a run listing; timestamps in the store's ISO-8601 UTC text form."""
-
-    since: str | None = None  # started_at >= since
-    until: str | None = None  # started_at < until
-    outcome: str | None = None
-    serial: str | None = None
-    station: str | None = None  # the station's name (a fleet holds several)
 
 
 def _json(text: str | None) -> Any:
@@ -77,40 +66,11 @@ def list_runs(
     after: tuple[str, int] | None,
     limit: int,
 ) -> list[sqlite3.Row]:
-    """Up to `limit` runs in keyset order strictly after `after` = (started_at, id).
-
-    `desc`: newest first; `asc`: oldest first. Uses the (started_at, id) indexes, so a
-    page costs the same wherever it is in a long history.
-    """
-    where: list[str] = []
-    params: list[Any] = []
-    if flt.since is not None:
-        where.append("r.started_at >= ?")
-        params.append(flt.since)
-    if flt.until is not None:
-        where.append("r.started_at < ?")
-        params.append(flt.until)
-    if flt.outcome is not None:
-        where.append("r.outcome = ?")
-        params.append(flt.outcome)
-    if flt.serial is not None:
-        where.append("u.serial = ?")
-        params.append(flt.serial)
-    if flt.station is not None:
-        where.append("s.name = ?")
-        params.append(flt.station)
-    if after is not None:
-        op = "<" if direction == "desc" else ">"
-        where.append(f"(r.started_at, r.id) {op} (?, ?)")
-        params.extend(after)
-    order = "DESC" if direction == "desc" else "ASC"
-    sql = (
-        f"SELECT {_SUMMARY_COLUMNS} {_FROM}"
-        + (f" WHERE {' AND '.join(where)}" if where else "")
-        + f" ORDER BY r.started_at {order}, r.id {order} LIMIT ?"
-    )
-    params.append(limit)
-    return conn.execute(sql, params).fetchall()
+    """Up to `limit` runs in keyset order strictly after `after` = (started_at text, id):
+    `desc` newest first, `asc` oldest first (station.store.listing)."""
+    page, params = page_sql(flt, direction=direction, after=after, limit=limit,
+                            placeholder="?", time=utc_text)
+    return conn.execute(f"SELECT {_SUMMARY_COLUMNS} {_FROM} {page}", params).fetchall()
 
 
 @dataclass(frozen=True)
@@ -192,9 +152,19 @@ def run_coefficient_set(conn: sqlite3.Connection, run_id: int) -> dict | None:
     return coefficient_set_from_row(row) if row else None
 
 
-def _run_limits(run_row: sqlite3.Row) -> RunLimits:
-    """Limits as the run used them: those of the profile stored with the run."""
-    return limits_of_profile(_json(run_row["profile"]))
+def _run_limits(run_row: sqlite3.Row, coefficient_set: dict[str, Any] | None) -> RunLimits:
+    """Limits as the run was judged against them: those of its stored verdict table
+    (`coefficient_set["parameters"]`) for every parameter the table judged. The stored
+    profile names the parameters and gives the limits the table does not hold: for a run
+    not judged (running, aborted, a set stored before verdicts were) and for parameters
+    the run did not estimate (the g-sensitivity when it was off)."""
+    limits = limits_of_profile(_json(run_row["profile"]))
+    judged = {p["name"]: (p["limit"], p["sigma_limit"])
+              for p in (coefficient_set or {}).get("parameters", ())
+              if p["verdict"] != str(Verdict.NOT_JUDGED)}
+    if not judged:
+        return limits
+    return replace(limits, by_name={n: judged.get(n, lim) for n, lim in limits.by_name.items()})
 
 
 def run_record(conn: sqlite3.Connection, run_id: int) -> dict[str, Any] | None:
@@ -219,7 +189,8 @@ def _run_record(conn: sqlite3.Connection, run_id: int) -> dict[str, Any] | None:
     ).fetchone()
     if row is None:
         return None
-    limits = _run_limits(row)
+    coefficient_set = run_coefficient_set(conn, run_id)
+    limits = _run_limits(row, coefficient_set)
     lv = None
     if row["limits_version_id"] is not None:
         lvr = conn.execute(
@@ -264,7 +235,7 @@ def _run_record(conn: sqlite3.Connection, run_id: int) -> dict[str, Any] | None:
             "resumed_count": int(row["resumed_count"]),
             "sequences_reused": int(row["sequences_reused"]),
             "coefficients_in": _json(row["coefficients_in"]),
-            "coefficient_set": run_coefficient_set(conn, run_id),
+            "coefficient_set": coefficient_set,
             "result": result,
             "fit": fit_consistency(result),
             "sequences": [_sequence(s) for s in seqs],
