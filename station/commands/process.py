@@ -130,6 +130,7 @@ def run(args: argparse.Namespace) -> int:
     # Imported here, not at the top: `srt-station --help` and the other commands do not
     # pay for numpy and the SRT pipeline.
 
+    from station.malloc import keep_freed_memory
     from station.progress import Progress
     from station.recording import RecordingError, load_recording
     from station.srt.compensation import CoefficientSet
@@ -137,6 +138,7 @@ def run(args: argparse.Namespace) -> int:
     from station.srt.pipeline import process
     from station.srt.solver import SolveError
 
+    keep_freed_memory()  # the arrays' temporaries reuse memory instead of faulting it in
     try:
         rec = load_recording(args.recording)
     except RecordingError as e:
