@@ -20,15 +20,31 @@ IDENTITY = np.array([1.0, 0.0, 0.0, 0.0])
 
 
 def quat_multiply(p: np.ndarray, q: np.ndarray) -> np.ndarray:
-    """Hamilton product p * q of quaternion arrays (4, n) (either may be (4,) or (4, 1))."""
+    """Hamilton product p * q of quaternion arrays (4, ...), broadcast (either may be (4,)).
+
+    Each component is accumulated in place in its row of the result, term by term in the
+    order of the formula (the same arithmetic as the plain expression, without its
+    temporaries).
+    """
     pw, px, py, pz = p
     qw, qx, qy, qz = q
-    return np.array([
-        pw * qw - px * qx - py * qy - pz * qz,
-        pw * qx + px * qw + py * qz - pz * qy,
-        pw * qy - px * qz + py * qw + pz * qx,
-        pw * qz + px * qy - py * qx + pz * qw,
-    ])
+    out = np.empty((4, *np.broadcast_shapes(np.shape(pw), np.shape(qw))))
+    rows = out.reshape(4, -1) if out.ndim == 1 else out  # rows that can be written into
+    tmp = np.empty(rows.shape[1:])
+    for r, first, terms in (
+        (rows[0], (pw, qw), ((-1, px, qx), (-1, py, qy), (-1, pz, qz))),
+        (rows[1], (pw, qx), ((1, px, qw), (1, py, qz), (-1, pz, qy))),
+        (rows[2], (pw, qy), ((-1, px, qz), (1, py, qw), (1, pz, qx))),
+        (rows[3], (pw, qz), ((1, px, qy), (-1, py, qx), (1, pz, qw))),
+    ):
+        np.multiply(*first, out=r)
+        for sign, a, b in terms:
+            np.multiply(a, b, out=tmp)
+            if sign > 0:
+                r += tmp
+            else:
+                r -= tmp
+    return out
 
 
 def quat_from_rotvec(phi: np.ndarray) -> np.ndarray:
@@ -72,7 +88,8 @@ def prefix_product(q: np.ndarray, block: int = 16) -> np.ndarray:
 
     Blocked scan: the products inside `block`-long blocks run in lock step over all blocks
     (one vectorised product per position), then each block is premultiplied by the product
-    of all blocks before it (itself a prefix product, recursively).
+    of all blocks before it (itself a prefix product, recursively), all blocks and
+    positions in one vectorised product.
     """
     n = q.shape[1]
     if n <= block:
@@ -81,16 +98,19 @@ def prefix_product(q: np.ndarray, block: int = 16) -> np.ndarray:
             out[:, j] = quat_multiply(out[:, j - 1], q[:, j])
         return out
     nb = -(-n // block)
-    padded = np.zeros((4, nb * block))
-    padded[0] = 1.0
-    padded[:, :n] = q
-    # acc[:, j, b] is element j of block b: position-major so each step is contiguous.
-    acc = np.ascontiguousarray(padded.reshape(4, nb, block).transpose(0, 2, 1))
+    full = n // block
+    # acc[:, j, b] is element j of block b: position-major so each step is contiguous; the
+    # last block is padded with identities.
+    acc = np.empty((4, block, nb))
+    acc[:, :, :full] = q[:, : full * block].reshape(4, full, block).transpose(0, 2, 1)
+    if full < nb:
+        rest = n - full * block
+        acc[:, :rest, full] = q[:, full * block :]
+        acc[:, rest:, full] = IDENTITY[:, None]
     for j in range(1, block):
         acc[:, j] = quat_multiply(acc[:, j - 1], acc[:, j])
     totals = prefix_product(np.ascontiguousarray(acc[:, -1]), block)  # blocks 0..b
-    for j in range(block):
-        acc[:, j, 1:] = quat_multiply(totals[:, :-1], acc[:, j, 1:])
+    acc[:, :, 1:] = quat_multiply(totals[:, None, :-1], acc[:, :, 1:])
     return acc.transpose(0, 2, 1).reshape(4, nb * block)[:, :n]
 
 
