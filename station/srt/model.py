@@ -59,20 +59,39 @@ def horizontal_axes(u_down: np.ndarray) -> np.ndarray:
 
 def attitude_error(seq: Sequence, em: ErrorMatrices) -> np.ndarray:
     """phi_End^BStrt of eq. [3], shape (3,), rad: the attitude error the gyro errors leave."""
+    return _attitude_error(_turns(seq), em)
+
+
+def _turns(seq: Sequence) -> tuple[tuple[np.ndarray, np.ndarray, float, np.ndarray], ...]:
+    """Per rotation of eq. [3]: C_Bi,Strt^BStrt, its axis u, angle theta and the matrix
+    I sin(theta) + (1 - cos(theta)) (u x) that carries the misalignment."""
     frames = seq.rotation_frames()
+    return tuple(
+        (c_i, r.u, r.theta, np.eye(3) * np.sin(r.theta) + (1.0 - np.cos(r.theta)) * skew(r.u))
+        for c_i, r in zip(frames[:-1], seq.rotations, strict=True)
+    )
+
+
+def _attitude_error(turns: tuple[tuple[np.ndarray, np.ndarray, float, np.ndarray], ...],
+                    em: ErrorMatrices) -> np.ndarray:
     phi = np.zeros(3)
-    for c_i, r in zip(frames[:-1], seq.rotations, strict=True):
-        u, th = r.u, r.theta
+    for c_i, u, th, turn in turns:
         scale = (em.k_lin + em.k_asym * np.sign(th)) @ u * th
-        mis = (np.eye(3) * np.sin(th) + (1.0 - np.cos(th)) * skew(u)) @ em.k_mis @ u
+        mis = turn @ em.k_mis @ u
         phi += c_i @ (scale + mis)
     return phi
 
 
-def _accel_error(em: ErrorMatrices, u_down: np.ndarray, g: float) -> np.ndarray:
-    """dA_SF of eq. [4] for one stationary orientation, shape (3,), m/s^2."""
-    lam = np.diag(-np.sign(np.round(u_down, 12)))  # signs of the true specific force
+def _accel_error(em: ErrorMatrices, u_down: np.ndarray, g: float, lam: np.ndarray
+                 ) -> np.ndarray:
+    """dA_SF of eq. [4] for one stationary orientation, shape (3,), m/s^2; lam: the signs
+    of the true specific force there (`_force_signs`)."""
     return -g * (em.l_lin + em.l_mis + em.l_asym @ lam) @ u_down + em.l_bias
+
+
+def _force_signs(u_down: np.ndarray) -> np.ndarray:
+    """diag(Sign(f)) of the true specific force f = -g u_down (eq. [4])."""
+    return np.diag(-np.sign(np.round(u_down, 12)))
 
 
 def predict_matrices(
@@ -80,15 +99,43 @@ def predict_matrices(
 ) -> Measurement:
     """`predict` for prebuilt error matrices (see `predict`)."""
     u_s = seq.u_down_start() if u_down is None else np.asarray(u_down, dtype=float)
-    c_end = seq.c_end_start()
-    u_e = c_end.T @ u_s
-    phi = attitude_error(seq, em)  # eq. [3]
-    da_s = _accel_error(em, u_s, g)  # eq. [4]
-    da_e = _accel_error(em, u_e, g)
-    diff = c_end @ da_e - da_s
+    return _predict(_Geometry.of(seq, u_s), em, g)
+
+
+@dataclass(frozen=True)
+class _Geometry:
+    """What eqs. [3]-[5] need of a sequence besides the errors: the start and end down
+    directions, C_BEnd^BStrt and the turns (worked out once for all 24 columns)."""
+
+    u_s: np.ndarray
+    u_e: np.ndarray
+    c_end: np.ndarray
+    turns: tuple[tuple[np.ndarray, np.ndarray, float, np.ndarray], ...]
+    lam_s: np.ndarray
+    lam_e: np.ndarray
+
+    @classmethod
+    def of(cls, seq: Sequence, u_s: np.ndarray) -> _Geometry:
+        c_end = seq.c_end_start()
+        u_e = c_end.T @ u_s
+        return cls(u_s, u_e, c_end, _turns(seq), _force_signs(u_s), _force_signs(u_e))
+
+
+def _predict(geo: _Geometry, em: ErrorMatrices, g: float) -> Measurement:
+    u_s, u_e = geo.u_s, geo.u_e
+    phi = _attitude_error(geo.turns, em)  # eq. [3]
+    da_s = _accel_error(em, u_s, g, geo.lam_s)  # eq. [4]
+    da_e = _accel_error(em, u_e, g, geo.lam_e)
+    diff = geo.c_end @ da_e - da_s
     horiz = diff - (u_s @ diff) * u_s
-    dA_H = g * np.cross(u_s, phi) + horiz  # eq. [5]
+    dA_H = g * _cross(u_s, phi) + horiz  # eq. [5]
     return Measurement(dA_H=dA_H, down_start=float(u_s @ da_s), down_end=float(u_e @ da_e))
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a x b of two 3-vectors, the products and differences numpy.cross forms."""
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2],
+                     a[0] * b[1] - a[1] * b[0]])
 
 
 def predict(
@@ -110,7 +157,10 @@ def predict(
 def measurement_vector(m: Measurement, u_down: np.ndarray) -> np.ndarray:
     """The four numbers of a sequence, shape (4,): dA_H along the two horizontal axes
     (`horizontal_axes`), then down_start and down_end."""
-    h = horizontal_axes(u_down)
+    return _vector(m, horizontal_axes(u_down))
+
+
+def _vector(m: Measurement, h: np.ndarray) -> np.ndarray:
     return np.array([h[0] @ m.dA_H, h[1] @ m.dA_H, m.down_start, m.down_end])
 
 
@@ -119,12 +169,12 @@ def sequence_sensitivity(
 ) -> np.ndarray:
     """d(measurement_vector)/d(parameters), shape (4, 24), column j for parameter j."""
     u = seq.u_down_start() if u_down is None else np.asarray(u_down, dtype=float)
+    geo, h = _Geometry.of(seq, u), horizontal_axes(u)
     cols = []
     for j in range(N_PARAMS):
         x = np.zeros(N_PARAMS)
         x[j] = 1.0
-        m = predict_matrices(seq, ErrorMatrices.from_vector(x), g, u)
-        cols.append(measurement_vector(m, u))
+        cols.append(_vector(_predict(geo, ErrorMatrices.from_vector(x), g), h))
     return np.array(cols).T
 
 
