@@ -56,8 +56,13 @@ class TriadCoefficients:
             raise ValueError(f"scale-factor asymmetry {np.max(np.abs(self.asym)):.3g} is too "
                              "large to compensate")
         passes = int(np.ceil(np.log(1e-17) / np.log(rho))) if rho > 0 else 0
+        # x = (y - asym |x|) M^-T, pass after pass in two buffers (no temporaries).
+        buf = np.empty_like(x)
         for _ in range(passes):
-            x = (y - self.asym * np.abs(x)) @ minv_t
+            np.abs(x, out=buf)
+            np.multiply(self.asym, buf, out=buf)
+            np.subtract(y, buf, out=buf)
+            np.matmul(buf, minv_t, out=x)
         return x
 
     @property
