@@ -70,16 +70,19 @@ def quat_from_rotvec(phi: np.ndarray) -> np.ndarray:
 def quat_to_matrix(q: np.ndarray) -> np.ndarray:
     """Rotation matrices (N, 3, 3) of unit quaternions (4, N) (or (3, 3) of a (4,))."""
     w, x, y, z = q
+    xx, yy, zz = x * x, y * y, z * z
+    xy, xz, yz = x * y, x * z, y * z
+    wx, wy, wz = w * x, w * y, w * z
     out = np.empty((*np.shape(w), 3, 3))
-    out[..., 0, 0] = 1 - 2 * (y * y + z * z)
-    out[..., 0, 1] = 2 * (x * y - w * z)
-    out[..., 0, 2] = 2 * (x * z + w * y)
-    out[..., 1, 0] = 2 * (x * y + w * z)
-    out[..., 1, 1] = 1 - 2 * (x * x + z * z)
-    out[..., 1, 2] = 2 * (y * z - w * x)
-    out[..., 2, 0] = 2 * (x * z - w * y)
-    out[..., 2, 1] = 2 * (y * z + w * x)
-    out[..., 2, 2] = 1 - 2 * (x * x + y * y)
+    out[..., 0, 0] = 1 - 2 * (yy + zz)
+    out[..., 0, 1] = 2 * (xy - wz)
+    out[..., 0, 2] = 2 * (xz + wy)
+    out[..., 1, 0] = 2 * (xy + wz)
+    out[..., 1, 1] = 1 - 2 * (xx + zz)
+    out[..., 1, 2] = 2 * (yz - wx)
+    out[..., 2, 0] = 2 * (xz - wy)
+    out[..., 2, 1] = 2 * (yz + wx)
+    out[..., 2, 2] = 1 - 2 * (xx + yy)
     return out
 
 
@@ -147,9 +150,10 @@ class Attitude:
         out[1:] = (self._w / rate if rate > 0 else np.zeros(3))[:, None] * np.sin(half)
         return out
 
-    def at_ends(self, idx: np.ndarray) -> np.ndarray:
-        """q_B^BStrt (4, len(idx)) at the end of increments idx."""
-        idx = np.asarray(idx)
+    def at_ends(self, idx: np.ndarray | slice) -> np.ndarray:
+        """q_B^BStrt (4, len(idx)) at the end of increments idx (indices or a slice)."""
+        if not isinstance(idx, slice):
+            idx = np.asarray(idx)
         return quat_multiply(self._earth(self._t[idx] - self._t0), self._q_bi[:, idx])
 
     def at_middles(self, idx: np.ndarray) -> np.ndarray:
@@ -159,7 +163,7 @@ class Attitude:
         idx = np.asarray(idx)
         if idx.size and idx[-1] - idx[0] + 1 == idx.size:  # a contiguous window
             lo = int(idx[0])
-            ends = self.at_ends(np.arange(max(lo - 1, 0), int(idx[-1]) + 1))
+            ends = self.at_ends(slice(max(lo - 1, 0), int(idx[-1]) + 1))
             if lo == 0:
                 ends = np.hstack([IDENTITY[:, None], ends])
             start, end = ends[:, :-1], ends[:, 1:]
