@@ -17,7 +17,7 @@ from collections.abc import Mapping
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 import numpy as np
 
@@ -161,22 +161,24 @@ def load_recording(path: str | Path) -> Recording:
     """Read and validate a recording file; raises RecordingError (one line) if malformed."""
     p = Path(path)
     try:
-        data = p.read_bytes()
+        f = p.open("rb")
     except OSError as e:
         raise RecordingError(f"{p}: cannot read: {e.strerror or e}") from None
-    return _parse(data, str(p))
+    with f:  # the arrays are inflated from the file itself, not from a copy of it in memory
+        return _parse(f, str(p))
 
 
 def recording_from_bytes(b: bytes, name: str = "recording") -> Recording:
     """Parse and validate `.npz` content; `name` is used in error messages."""
-    return _parse(b, name)
+    return _parse(io.BytesIO(b), name)
 
 
-def _parse(data: bytes, name: str) -> Recording:
-    if not zipfile.is_zipfile(io.BytesIO(data)):
+def _parse(fp: BinaryIO, name: str) -> Recording:
+    if not zipfile.is_zipfile(fp):
         raise RecordingError(f"{name}: not a recording (.npz zip archive expected)")
+    fp.seek(0)
     try:
-        npz = np.load(io.BytesIO(data), allow_pickle=False)
+        npz = np.load(fp, allow_pickle=False)
     except Exception as e:  # a damaged archive shows up as many different exceptions
         raise RecordingError(f"{name}: damaged .npz archive: {_one_line(e)}") from None
     with npz:
