@@ -85,14 +85,17 @@ def options_from_args(args: argparse.Namespace) -> ProcessingOptions:
     the options given on the command line."""
     from dataclasses import replace
 
-    from station.config import ConfigError, load_profile
-    from station.runner.context import processing_options
     from station.srt.pipeline import ProcessingOptions
 
     if args.iterations is not None and args.iterations < 1:
         raise CommandError("--iterations must be at least 1")
     base = ProcessingOptions()
     if getattr(args, "profile", None):
+        # Only with a profile: the configuration module and its TOML parser cost a fresh
+        # process's start-up time.
+        from station.config import ConfigError, load_profile
+        from station.runner.context import processing_options
+
         try:
             base = processing_options(load_profile(args.profile))
         except ConfigError as e:
