@@ -11,7 +11,7 @@ from __future__ import annotations
 import os
 from collections.abc import Callable, Mapping
 from collections.abc import Sequence as SeqType
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from typing import Any, Literal
 
@@ -279,102 +279,128 @@ def process(
         None); the returned errors are always those of the raw data.
     progress : called as progress(fraction done, note) between sequences.
     """
-    # The per-sample products are (N, 3) x (3, 3): BLAS threads only slow them down.
-    workers = max(1, min(len(sequences), os.cpu_count() or 1))
-    with threadpool_limits(limits=1, user_api="blas"), ThreadPoolExecutor(workers) as pool:
-        return _process(sequences, site, options, coefficients, progress, pool)
-
-
-def _process(
-    sequences: SeqType[SequenceData],
-    site: Site,
-    options: ProcessingOptions | None,
-    coefficients: CoefficientSet | None,
-    progress: ProgressFn | None,
-    pool: ThreadPoolExecutor,
-) -> ProcessResult:
     options = options or ProcessingOptions()
     if not sequences:
         raise ValueError("no sequences to process")
     keys = [s.key for s in sequences]
     if len(set(keys)) != len(keys):
         raise ValueError("sequence keys must be unique")
-    coef = coefficients or CoefficientSet.nominal()
-    g = site.g
-    specs = [s.spec for s in sequences]
+    # The per-sample products are (N, 3) x (3, 3): BLAS threads only slow them down.
+    workers = max(1, min(len(sequences), os.cpu_count() or 1))
+    with threadpool_limits(limits=1, user_api="blas"), ThreadPoolExecutor(workers) as pool:
+        run = _Run.of(sequences, site, options, pool, progress)
+        start = _start(run, coefficients or CoefficientSet.nominal())
+        passes = _iterate(run, start)
+        return _result(run, start, passes)
+
+
+@dataclass(frozen=True)
+class _Run:
+    """What every pass over one run's sequences works with, fixed before the first."""
+
+    sequences: SeqType[SequenceData]
+    site: Site
+    options: ProcessingOptions
+    specs: list[Sequence]
+    names: tuple[str, ...]
+    scale: np.ndarray  # display scale of each parameter: updates in ppm, urad, ug
+    heading: HeadingModel | None
+    pool: ThreadPoolExecutor
+    progress: ProgressFn | None
+
+    @classmethod
+    def of(cls, sequences: SeqType[SequenceData], site: Site, options: ProcessingOptions,
+           pool: ThreadPoolExecutor, progress: ProgressFn | None) -> _Run:
+        names = names_for(options.g_sensitivity)
+        heading = None
+        if options.heading == "orientation" and options.measure.heading_sigma_rad > 0:
+            heading = HeadingModel(tuple(orientation_key(s.spec) for s in sequences),
+                                   options.measure.heading_sigma_rad,
+                                   gyro=options.gyro_bias != "none")
+        return cls(sequences, site, options, [s.spec for s in sequences], names,
+                   np.array([GROUP_OF[n].display_scale for n in names]), heading, pool,
+                   progress)
+
+    def solve(self, meas: SeqType[SequenceMeasurement], model: RunModel) -> Solution:
+        """The linear solution of one pass's measurements under `model` (eqs. [3]-[5])."""
+        return solve_measurements(meas, self.specs, self.site.g, self.options.alpha,
+                                  self.options.sensitivity, self.heading, model)
+
+
+@dataclass(frozen=True)
+class _Start:
+    """Where the passes start: the coefficients (with the run's mean gyro bias), the run
+    model of the first pass, the structural observability and the noise figures (these
+    two worked out on the pool while the windows are first looked at)."""
+
+    coef: CoefficientSet
+    model: RunModel
+    obs: Observability
+    prior_sigma: np.ndarray
+    noise: Future[NoiseFigures | None]
+
+
+def _start(run: _Run, coef: CoefficientSet) -> _Start:
+    options, sequences, pool = run.options, run.sequences, run.pool
     # What the sequences can determine, decided once on the nominal design [21], and the
     # noise figures of the raw stationary windows: neither depends on the passes, so both
     # are worked out on the pool while the windows are first looked at.
-    obs_job = pool.submit(structural, specs, g, options.g_sensitivity,
+    obs_job = pool.submit(structural, run.specs, run.site.g, options.g_sensitivity,
                           [sequence_timing(s) for s in sequences], options.observability_tol)
     windows = list(pool.map(_window_indices, sequences))
     noise_job = pool.submit(_noise_figures, sequences, windows)
+    drift = options.gyro_bias == "drift"
+    q0 = 0.0
     if options.gyro_bias != "none":
         # Start from the run's mean gyro bias, so that the first pass already sees the
         # signs of the rates the later passes see (the asymmetry acts on them).
-        first = _first_look(sequences, windows, site, options, coef, pool)
-        coef = coef.updated(np.zeros(len(names_for(options.g_sensitivity))),
-                            first.start_bias.mean(axis=0))
-    names = names_for(options.g_sensitivity)
-    scale = np.array([GROUP_OF[n].display_scale for n in names])
+        first = _first_look(sequences, windows, run.site, options, coef, pool)
+        coef = coef.updated(np.zeros(len(run.names)), first.start_bias.mean(axis=0))
+        # The first pass takes the drift the windows show on the nominal geometry, so that
+        # a drift the data have is not forced into the azimuths; later passes the run's
+        # own intensity after the fit [20].
+        if drift:
+            q0 = first.first_drift(options.measure.heading_sigma_rad, EARTH_RATE)
     obs = obs_job.result()
-    prior_sigma = held_prior_sigma(options.held_prior_sigma, names)
+    prior_sigma = held_prior_sigma(options.held_prior_sigma, run.names)
+    model = RunModel(run.names, tuple(obs.free_index), prior_sigma**2, options.birge, drift,
+                     q0, {}, tuple(np.zeros(3) for _ in sequences))
+    return _Start(coef, model, obs, prior_sigma, noise_job)
+
+
+@dataclass(frozen=True)
+class _Passes:
+    """How the passes ended: the coefficients after the last applied update, the last
+    pass's measurements, solution and run model, the drift intensity that pass used, the
+    updates applied (ppm, urad, ug) and why the iteration stopped."""
+
+    coef: CoefficientSet
+    meas: list[SequenceMeasurement]
+    sol: Solution
+    model: RunModel
+    q_used: float
+    history: tuple[float, ...]
+    converged: bool
+    stop_reason: str
+
+
+def _iterate(run: _Run, start: _Start) -> _Passes:
+    """Measure, solve and update until the update is negligible (section 8), the pass
+    limit is reached, or an update would diverge (then it is not applied)."""
+    options = run.options
+    coef, model, q_used = start.coef, start.model, start.model.drift_q
     history: list[float] = []
-    unsettled = False
-    total = options.max_iterations * len(sequences)
-    done = 0
-    converged = False
-    stop_reason = ""
-    sol: Solution | None = None
     meas: list[SequenceMeasurement] = []
-    heading = None
-    if options.heading == "orientation" and options.measure.heading_sigma_rad > 0:
-        heading = HeadingModel(tuple(orientation_key(s.spec) for s in sequences),
-                               options.measure.heading_sigma_rad,
-                               gyro=options.gyro_bias != "none")
-    drift = options.gyro_bias == "drift"
-    # The first pass takes the drift the windows show on the nominal geometry, so that a
-    # drift the data have is not forced into the azimuths; later passes the run's own
-    # intensity after the fit [20].
-    q_used = (first.first_drift(options.measure.heading_sigma_rad, EARTH_RATE)
-              if drift else 0.0)
-    run = RunModel(names, tuple(obs.free_index), prior_sigma**2, options.birge, drift, q_used,
-                   {}, tuple(np.zeros(3) for _ in sequences))
+    sol: Solution | None = None
+    unsettled = converged = False
+    stop_reason = ""
     for it in range(1, options.max_iterations + 1):
-        previous = meas
-        # Sequences are independent and numpy releases the GIL in its array loops, so
-        # they are measured on all cores; results keep the order of `sequences`.
-        futures = [
-            pool.submit(measure_sequence, s, site, options, coef,
-                        previous[i] if previous and history[-1] < RELINEARISE_ABOVE else None,
-                        run.azimuth.get(heading.groups[i], 0.0) if heading else 0.0,
-                        run.bias_change[i], run.drift_q)
-            for i, s in enumerate(sequences)
-        ]
-        meas = []
-        for s, fut in zip(sequences, futures, strict=True):
-            meas.append(fut.result())
-            done += 1
-            if progress:
-                progress(done / total, f"iteration {it}: sequence {s.spec.id}")
-        sol = solve_measurements(meas, specs, g, options.alpha, options.sensitivity, heading,
-                                 run)
-        if options.birge:  # scatter beyond the noise model: extra variance [22]
-            for _ in range(2):
-                comp = variance_components(sol, run, heading, meas, options.alpha)
-                if comp == run:
-                    break
-                run = comp
-                sol = solve_measurements(meas, specs, g, options.alpha, options.sensitivity,
-                                         heading, run)
-        step = float(np.max(np.abs(sol.x / scale)))
-        if not np.isfinite(step):
-            stop_reason = f"pass {it} gave a non-finite update: stopped before applying it"
-            break
-        if len(history) >= 2 and step > 1.5 * history[-1] and step > 10 * options.tolerance:
-            stop_reason = (f"diverging: the update grew from {history[-1]:.3g} to "
-                           f"{step:.3g} (ppm, urad, ug) at pass {it}; stopped before "
-                           "applying it")
+        reuse = meas if meas and history[-1] < RELINEARISE_ABOVE else None
+        meas = _measure_pass(run, coef, model, reuse, it)
+        sol, model = _fit(run, meas, model)
+        step = float(np.max(np.abs(sol.x / run.scale)))
+        stop_reason = _diverging(step, history, it, options.tolerance)
+        if stop_reason:
             break
         new_coef = coef.updated(sol.x, np.mean([m.gyro_bias for m in meas], axis=0))
         problem = _implausible(new_coef)
@@ -383,59 +409,126 @@ def _process(
             break
         coef = new_coef
         history.append(step)
-        q_used = run.drift_q
+        q_used = model.drift_q
         settled = True
-        if drift:  # the drift intensity of the next pass: what a drift-free fit leaves [20]
+        if model.drift:  # the drift intensity of the next pass: what a drift-free fit leaves
             q_next = drift_from_gyro_rows(
-                solve_measurements(meas, specs, g, options.alpha, options.sensitivity,
-                                   heading, replace(run, drift_q=0.0, srt_extra_var=0.0,
-                                                    z_extra_var=0.0)), run, heading, meas)
+                run.solve(meas, replace(model, drift_q=0.0, srt_extra_var=0.0,
+                                        z_extra_var=0.0)), model, run.heading, meas)
             settled = _same_intensity(q_used, q_next, max(m.noise.span_s for m in meas))  # type: ignore[union-attr]
-            run = replace(run, drift_q=q_next)
-        run = next_linearisation(run, sol, heading)
-        if not settled:  # the weights change: another pass, whatever the update
-            stop_reason = ""
-            unsettled = True
+            model = replace(model, drift_q=q_next)
+        model = next_linearisation(model, sol, run.heading)
+        unsettled = not settled
+        if unsettled:  # the weights change: another pass, whatever the update
             continue
-        unsettled = False
-        # The passes converge geometrically; from the last two steps, what further passes
-        # would still change all together is step * r / (1 - r), r = step / previous.
-        if step < options.tolerance:
+        stop_reason = _converged(history, options.tolerance)
+        if stop_reason:
             converged = True
-            stop_reason = (f"converged: the last update, {step:.3g}, is below the tolerance "
-                           f"{options.tolerance:g} (ppm, urad, ug)")
             break
-        if len(history) >= 2 and history[-2] > 0:
-            r = step / history[-2]
-            if r < 0.5 and step * r / (1.0 - r) < options.tolerance:
-                converged = True
-                stop_reason = (f"converged: the updates shrink by {r:.2g} per pass, so "
-                               f"further passes would change less than {options.tolerance:g}")
-                break
     assert sol is not None
-    if not stop_reason and unsettled and history[-1] < options.tolerance:
-        stop_reason = (f"not converged: after {options.max_iterations} pass(es) the gyro drift "
-                       f"intensity still changes (last update {history[-1]:.3g} ppm, urad, "
-                       "ug): allow more iterations")
-    elif not stop_reason:
-        stop_reason = (f"not converged: {options.max_iterations} pass(es), the last update "
-                       f"{history[-1]:.3g} is above the tolerance {options.tolerance:g} "
-                       "(ppm, urad, ug): allow more iterations")
-    if progress:
-        progress(1.0, "done")
+    if not stop_reason:
+        stop_reason = _not_converged(history, unsettled, options)
+    return _Passes(coef, meas, sol, model, q_used, tuple(history), converged, stop_reason)
+
+
+def _measure_pass(run: _Run, coef: CoefficientSet, model: RunModel,
+                  reuse: SeqType[SequenceMeasurement] | None, it: int
+                  ) -> list[SequenceMeasurement]:
+    """Every sequence measured after `coef` (eq. [1]), keeping the noise model and
+    sensitivity of `reuse` when given. Sequences are independent and numpy releases the
+    GIL in its array loops, so they are measured on all cores; results keep the order of
+    `sequences`."""
+    heading = run.heading
+    futures = [
+        run.pool.submit(measure_sequence, s, run.site, run.options, coef,
+                        reuse[i] if reuse else None,
+                        model.azimuth.get(heading.groups[i], 0.0) if heading else 0.0,
+                        model.bias_change[i], model.drift_q)
+        for i, s in enumerate(run.sequences)
+    ]
+    meas = []
+    n, total = len(run.sequences), run.options.max_iterations * len(run.sequences)
+    for k, (s, fut) in enumerate(zip(run.sequences, futures, strict=True)):
+        meas.append(fut.result())
+        if run.progress:
+            run.progress(((it - 1) * n + k + 1) / total, f"iteration {it}: sequence {s.spec.id}")
+    return meas
+
+
+def _fit(run: _Run, meas: SeqType[SequenceMeasurement], model: RunModel
+         ) -> tuple[Solution, RunModel]:
+    """The pass's solution; with Birge scaling, re-solved with the extra variance the
+    scatter beyond the noise model shows [22] (at most twice)."""
+    sol = run.solve(meas, model)
+    if run.options.birge:
+        for _ in range(2):
+            comp = variance_components(sol, model, run.heading, meas, run.options.alpha)
+            if comp == model:
+                break
+            model = comp
+            sol = run.solve(meas, model)
+    return sol, model
+
+
+def _diverging(step: float, history: SeqType[float], it: int, tolerance: float) -> str:
+    """Why the update of pass `it` (largest component `step`, ppm, urad, ug) must not be
+    applied, in words; empty when it may be."""
+    if not np.isfinite(step):
+        return f"pass {it} gave a non-finite update: stopped before applying it"
+    if len(history) >= 2 and step > 1.5 * history[-1] and step > 10 * tolerance:
+        return (f"diverging: the update grew from {history[-1]:.3g} to {step:.3g} (ppm, "
+                f"urad, ug) at pass {it}; stopped before applying it")
+    return ""
+
+
+def _converged(history: SeqType[float], tolerance: float) -> str:
+    """Why the passes have converged after the updates `history`, in words; empty when
+    they have not. The passes converge geometrically; from the last two steps, what
+    further passes would still change all together is step * r / (1 - r),
+    r = step / previous."""
+    step = history[-1]
+    if step < tolerance:
+        return (f"converged: the last update, {step:.3g}, is below the tolerance "
+                f"{tolerance:g} (ppm, urad, ug)")
+    if len(history) >= 2 and history[-2] > 0:
+        r = step / history[-2]
+        if r < 0.5 and step * r / (1.0 - r) < tolerance:
+            return (f"converged: the updates shrink by {r:.2g} per pass, so further passes "
+                    f"would change less than {tolerance:g}")
+    return ""
+
+
+def _not_converged(history: SeqType[float], unsettled: bool,
+                   options: ProcessingOptions) -> str:
+    """Why the pass limit ended the iteration, in words."""
+    if unsettled and history[-1] < options.tolerance:
+        return (f"not converged: after {options.max_iterations} pass(es) the gyro drift "
+                f"intensity still changes (last update {history[-1]:.3g} ppm, urad, ug): "
+                "allow more iterations")
+    return (f"not converged: {options.max_iterations} pass(es), the last update "
+            f"{history[-1]:.3g} is above the tolerance {options.tolerance:g} "
+            "(ppm, urad, ug): allow more iterations")
+
+
+def _result(run: _Run, start: _Start, passes: _Passes) -> ProcessResult:
+    """The result of the last pass: sigmas with and without the widening beyond the noise
+    model, the chi-square test, residuals, noise figures and warnings."""
+    options, names, heading = run.options, run.names, run.heading
+    sol, model, meas, coef = passes.sol, passes.model, passes.meas, passes.coef
+    if run.progress:
+        run.progress(1.0, "done")
     sigma = {
         n: (None if n in sol.fixed else float(s))
         for n, s in zip(names, sol.sigma, strict=True)
     }
     # The test of the data against the stated noise model, and by how much the sigmas grew
     # beyond what that model alone gives (extra variance and Birge scaling, eq. [22]).
-    chi2 = model_chi2(sol, run, heading, meas)
+    chi2 = model_chi2(sol, model, heading, meas)
     p_value = chi2_sf(chi2, sol.dof) if sol.dof > 0 else 1.0
     plain = sol
-    if run.srt_extra_var or run.z_extra_var or sol.sigma_scale != 1.0:
-        plain = solve_measurements(meas, specs, g, options.alpha, options.sensitivity, heading,
-                                   replace(run, srt_extra_var=0.0, z_extra_var=0.0,
-                                           birge=False))
+    if model.srt_extra_var or model.z_extra_var or sol.sigma_scale != 1.0:
+        plain = run.solve(meas, replace(model, srt_extra_var=0.0, z_extra_var=0.0,
+                                        birge=False))
     sigma_model = {n: (None if n in plain.fixed else float(v))
                    for n, v in zip(names, plain.sigma, strict=True)}
     ratios = [sigma[n] / sigma_model[n] for n in names
@@ -447,18 +540,17 @@ def _process(
         residuals[m.key] = [float(v) for v in sol.residuals[r0 : r0 + 4]]
         srt_rows.extend(residuals[m.key])
         r0 += 4 + (3 if heading is not None and heading.gyro and m.heading_z is not None else 0)
-    noise = noise_job.result()
     warnings = []
     if not options.g_sensitivity and heading is not None and heading.gyro:
-        hint = _g_sensitivity_evidence(meas, run.drift_q, options.alpha)
+        hint = _g_sensitivity_evidence(meas, model.drift_q, options.alpha)
         if hint:
             warnings.append(hint)
     return ProcessResult(
         errors=coef.errors(options.g_sensitivity),
         sigma=sigma,
         gyro_bias_radps={"bx": float(bias[0]), "by": float(bias[1]), "bz": float(bias[2])},
-        iterations=len(history),
-        converged=converged,
+        iterations=len(passes.history),
+        converged=passes.converged,
         residual_rms_mps2=float(np.sqrt(np.mean(np.square(srt_rows)))),
         chi2=chi2,
         dof=sol.dof,
@@ -468,18 +560,18 @@ def _process(
         measurements=tuple(meas),
         residuals=residuals,
         coefficients=coef,
-        update_history=tuple(history),
+        update_history=passes.history,
         gyro_bias_mode=options.gyro_bias,
-        stop_reason=stop_reason,
+        stop_reason=passes.stop_reason,
         sigma_scale=sigma_scale,
         birge_ratio=float(np.sqrt(chi2 / sol.dof)) if sol.dof > 0 else 1.0,
         sigma_noise_model=sigma_model,
         warnings=tuple(warnings),
-        observability=obs,
-        noise=noise,
-        gyro_drift_q=q_used,
+        observability=start.obs,
+        noise=start.noise.result(),
+        gyro_drift_q=passes.q_used,
         g_sensitivity=options.g_sensitivity,
-        held_prior_sigma={n: float(prior_sigma[names.index(n)]) for n in sol.fixed},
+        held_prior_sigma={n: float(start.prior_sigma[names.index(n)]) for n in sol.fixed},
     )
 
 
@@ -625,10 +717,6 @@ def _noise_figures(sequences: SeqType[SequenceData],
             accel.append(s.dv[idx])
             dts.append(float(np.median(np.diff(s.t[idx]))))
     if not gyro:
-        return None
-    try:
-        return noise_figures(gyro, accel, float(np.median(dts)))
-    except ValueError:
         return None
     try:
         return noise_figures(gyro, accel, float(np.median(dts)))
