@@ -655,6 +655,12 @@ class _Windows:
         return drift_intensity(list(self.change), list(self.var + explain), list(self.span_s))
 
 
+def _span(idx: np.ndarray) -> slice:
+    """The slice of a window's increment indices (consecutive: the sample times increase),
+    so that its data are read as views, not gathered into copies."""
+    return slice(int(idx[0]), int(idx[-1]) + 1)
+
+
 def _window_indices(s: SequenceData) -> tuple[np.ndarray, np.ndarray]:
     """The increments of the start and end windows of a sequence (eq. [1])."""
     return (window_indices(s.t, s.start_window_s, f"sequence {s.key}: start"),
@@ -683,11 +689,11 @@ def _look(s: SequenceData, windows: tuple[np.ndarray, np.ndarray], site: Site,
         sl = slice(k0, int(idx[-1]) + 1)
         dt = np.diff(s.t[sl], prepend=s.t[sl][0] - (s.t[1] - s.t[0]))
         dth, dv = coef.apply(s.dtheta[sl], s.dv[sl], dt)
-        w = idx - k0
+        w = _span(idx - k0)
         t_w = float(np.sum(dt[w]))
         means.append((dth[w].sum(axis=0) / t_w, dv[w].sum(axis=0) / t_w))
-        noise.append(np.var(np.diff(dth[w], axis=0), axis=0) / 2.0 / t_w**2 * w.size)
-        centre.append(float(np.mean(s.t[idx])))
+        noise.append(np.var(np.diff(dth[w], axis=0), axis=0) / 2.0 / t_w**2 * idx.size)
+        centre.append(float(np.mean(s.t[_span(idx)])))
     w_ie = earth_rate_bstrt(s.spec, site, means[0][1], options.measure)
     return (means[0][0] - w_ie,
             means[1][0] - means[0][0] - (s.spec.c_end_start().T - np.eye(3)) @ w_ie,
@@ -712,7 +718,7 @@ def _noise_figures(sequences: SeqType[SequenceData],
     gyro, accel = [], []
     dts = []
     for s, idxs in zip(sequences, windows, strict=True):
-        for idx in idxs:
+        for idx in map(_span, idxs):
             gyro.append(s.dtheta[idx])
             accel.append(s.dv[idx])
             dts.append(float(np.median(np.diff(s.t[idx]))))
