@@ -5,13 +5,17 @@ Target: processing (load, validate, measure, solve, iterate) takes at most 4x a 
 recording's decompressed size. Both are measured in this run, best of a few repetitions.
 Processing measures the sequences on all cores; its CPU time is printed too.
 
-As a user runs it (issue 9 part 5): `srt-station process REC.npz --json` in a fresh
-process, start-up included, at most 3x a fresh `python` doing the same `numpy.load` + sum;
-median of 5 runs, in turn with the baseline.
+As a user runs it (issue 9 part 5, issue 19): `srt-station process REC.npz --json` in a
+fresh process, start-up included, at most 3x a fresh `python` doing the same `numpy.load` +
+sum; median of 5 runs, in turn with the baseline. The station's modules are byte-compiled
+first, as an installed package's are (pip compiles them at install, Python at the first
+run); with PYTHONDONTWRITEBYTECODE set, as in some shells, every fresh process would
+otherwise compile them again (about 0.1 s).
 """
 
 from __future__ import annotations
 
+import compileall
 import sys
 import tempfile
 import time
@@ -20,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+import station
 from station.commands.process import sequence_data
 from station.recording import load_recording, save_recording
 from station.sim.physics.scenario import ScenarioConfig, simulate_run
@@ -71,6 +76,7 @@ def main() -> None:
         _processing(path)
         _, peak = tracemalloc.get_traced_memory()
         tracemalloc.stop()
+        compileall.compile_dir(Path(station.__file__).parent, quiet=1)
         fresh = time_commands({
             "baseline": [sys.executable, "-c", _FRESH_BASELINE, str(path)],
             "process": [*station_command(), "process", str(path), "--json"],
