@@ -110,19 +110,31 @@ def allan_deviation(segments: SeqType[np.ndarray], dt: float,
     sums = np.zeros((ms.size, 3))
     counts = np.zeros(ms.size)
     pairs = np.zeros(ms.size)
+    # Windows of one length are read together, one vectorised pass per cluster size and
+    # length; their sums are still added window by window, in their order.
+    by_length: dict[int, list[int]] = {}
+    for k, th in enumerate(thetas):
+        by_length.setdefault(th.shape[0] - 1, []).append(k)
+    stacks = [(n, ks, np.stack([thetas[k] for k in ks])) for n, ks in by_length.items()]
     for i, m in enumerate(ms):
         # Cluster pairs start every `step` samples: fully overlapping for short clusters,
         # a third of a cluster apart for long ones (the same estimate for a fraction of the
         # work: neighbouring pairs that overlap by more are nearly the same pair).
         step = max(1, m // 3)
-        for th in thetas:
-            n = th.shape[0] - 1
+        per_window: list[tuple[np.ndarray, int, float] | None] = [None] * len(thetas)
+        for n, ks, th in stacks:
             if n < 2 * m:
                 continue
-            d = th[2 * m :: step] - 2.0 * th[m : n + 1 - m : step] + th[: n + 1 - 2 * m : step]
-            sums[i] += np.sum(d * d, axis=0)
-            counts[i] += d.shape[0]
-            pairs[i] += n / m - 1.0
+            d = (th[:, 2 * m :: step] - 2.0 * th[:, m : n + 1 - m : step]
+                 + th[:, : n + 1 - 2 * m : step])
+            ss = np.sum(d * d, axis=1)
+            for j, k in enumerate(ks):
+                per_window[k] = (ss[j], d.shape[1], n / m - 1.0)
+        for item in per_window:
+            if item is not None:
+                sums[i] += item[0]
+                counts[i] += item[1]
+                pairs[i] += item[2]
     ok = pairs >= MIN_PAIRS  # a point from fewer cluster pairs is too noisy to read
     if not np.any(ok):
         ok = counts > 0
