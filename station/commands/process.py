@@ -85,14 +85,17 @@ def options_from_args(args: argparse.Namespace) -> ProcessingOptions:
     the options given on the command line."""
     from dataclasses import replace
 
-    from station.config import ConfigError, load_profile
-    from station.runner.context import processing_options
     from station.srt.pipeline import ProcessingOptions
 
     if args.iterations is not None and args.iterations < 1:
         raise CommandError("--iterations must be at least 1")
     base = ProcessingOptions()
     if getattr(args, "profile", None):
+        # Only with a profile: the configuration module and its TOML parser cost a fresh
+        # process's start-up time.
+        from station.config import ConfigError, load_profile
+        from station.runner.context import processing_options
+
         try:
             base = processing_options(load_profile(args.profile))
         except ConfigError as e:
@@ -129,6 +132,7 @@ def run(args: argparse.Namespace) -> int:
     # Imported here, not at the top: `srt-station --help` and the other commands do not
     # pay for numpy and the SRT pipeline.
 
+    from station.malloc import keep_freed_memory
     from station.progress import Progress
     from station.recording import RecordingError, load_recording
     from station.srt.compensation import CoefficientSet
@@ -136,6 +140,7 @@ def run(args: argparse.Namespace) -> int:
     from station.srt.pipeline import process
     from station.srt.solver import SolveError
 
+    keep_freed_memory()  # the arrays' temporaries reuse memory instead of faulting it in
     try:
         rec = load_recording(args.recording)
     except RecordingError as e:

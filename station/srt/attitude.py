@@ -20,15 +20,31 @@ IDENTITY = np.array([1.0, 0.0, 0.0, 0.0])
 
 
 def quat_multiply(p: np.ndarray, q: np.ndarray) -> np.ndarray:
-    """Hamilton product p * q of quaternion arrays (4, n) (either may be (4,) or (4, 1))."""
+    """Hamilton product p * q of quaternion arrays (4, ...), broadcast (either may be (4,)).
+
+    Each component is accumulated in place in its row of the result, term by term in the
+    order of the formula (the same arithmetic as the plain expression, without its
+    temporaries).
+    """
     pw, px, py, pz = p
     qw, qx, qy, qz = q
-    return np.array([
-        pw * qw - px * qx - py * qy - pz * qz,
-        pw * qx + px * qw + py * qz - pz * qy,
-        pw * qy - px * qz + py * qw + pz * qx,
-        pw * qz + px * qy - py * qx + pz * qw,
-    ])
+    out = np.empty((4, *np.broadcast_shapes(np.shape(pw), np.shape(qw))))
+    rows = out.reshape(4, -1) if out.ndim == 1 else out  # rows that can be written into
+    tmp = np.empty(rows.shape[1:])
+    for r, first, terms in (
+        (rows[0], (pw, qw), ((-1, px, qx), (-1, py, qy), (-1, pz, qz))),
+        (rows[1], (pw, qx), ((1, px, qw), (1, py, qz), (-1, pz, qy))),
+        (rows[2], (pw, qy), ((-1, px, qz), (1, py, qw), (1, pz, qx))),
+        (rows[3], (pw, qz), ((1, px, qy), (-1, py, qx), (1, pz, qw))),
+    ):
+        np.multiply(*first, out=r)
+        for sign, a, b in terms:
+            np.multiply(a, b, out=tmp)
+            if sign > 0:
+                r += tmp
+            else:
+                r -= tmp
+    return out
 
 
 def quat_from_rotvec(phi: np.ndarray) -> np.ndarray:
@@ -54,16 +70,19 @@ def quat_from_rotvec(phi: np.ndarray) -> np.ndarray:
 def quat_to_matrix(q: np.ndarray) -> np.ndarray:
     """Rotation matrices (N, 3, 3) of unit quaternions (4, N) (or (3, 3) of a (4,))."""
     w, x, y, z = q
+    xx, yy, zz = x * x, y * y, z * z
+    xy, xz, yz = x * y, x * z, y * z
+    wx, wy, wz = w * x, w * y, w * z
     out = np.empty((*np.shape(w), 3, 3))
-    out[..., 0, 0] = 1 - 2 * (y * y + z * z)
-    out[..., 0, 1] = 2 * (x * y - w * z)
-    out[..., 0, 2] = 2 * (x * z + w * y)
-    out[..., 1, 0] = 2 * (x * y + w * z)
-    out[..., 1, 1] = 1 - 2 * (x * x + z * z)
-    out[..., 1, 2] = 2 * (y * z - w * x)
-    out[..., 2, 0] = 2 * (x * z - w * y)
-    out[..., 2, 1] = 2 * (y * z + w * x)
-    out[..., 2, 2] = 1 - 2 * (x * x + y * y)
+    out[..., 0, 0] = 1 - 2 * (yy + zz)
+    out[..., 0, 1] = 2 * (xy - wz)
+    out[..., 0, 2] = 2 * (xz + wy)
+    out[..., 1, 0] = 2 * (xy + wz)
+    out[..., 1, 1] = 1 - 2 * (xx + zz)
+    out[..., 1, 2] = 2 * (yz - wx)
+    out[..., 2, 0] = 2 * (xz - wy)
+    out[..., 2, 1] = 2 * (yz + wx)
+    out[..., 2, 2] = 1 - 2 * (xx + yy)
     return out
 
 
@@ -72,7 +91,8 @@ def prefix_product(q: np.ndarray, block: int = 16) -> np.ndarray:
 
     Blocked scan: the products inside `block`-long blocks run in lock step over all blocks
     (one vectorised product per position), then each block is premultiplied by the product
-    of all blocks before it (itself a prefix product, recursively).
+    of all blocks before it (itself a prefix product, recursively), all blocks and
+    positions in one vectorised product.
     """
     n = q.shape[1]
     if n <= block:
@@ -81,16 +101,19 @@ def prefix_product(q: np.ndarray, block: int = 16) -> np.ndarray:
             out[:, j] = quat_multiply(out[:, j - 1], q[:, j])
         return out
     nb = -(-n // block)
-    padded = np.zeros((4, nb * block))
-    padded[0] = 1.0
-    padded[:, :n] = q
-    # acc[:, j, b] is element j of block b: position-major so each step is contiguous.
-    acc = np.ascontiguousarray(padded.reshape(4, nb, block).transpose(0, 2, 1))
+    full = n // block
+    # acc[:, j, b] is element j of block b: position-major so each step is contiguous; the
+    # last block is padded with identities.
+    acc = np.empty((4, block, nb))
+    acc[:, :, :full] = q[:, : full * block].reshape(4, full, block).transpose(0, 2, 1)
+    if full < nb:
+        rest = n - full * block
+        acc[:, :rest, full] = q[:, full * block :]
+        acc[:, rest:, full] = IDENTITY[:, None]
     for j in range(1, block):
         acc[:, j] = quat_multiply(acc[:, j - 1], acc[:, j])
     totals = prefix_product(np.ascontiguousarray(acc[:, -1]), block)  # blocks 0..b
-    for j in range(block):
-        acc[:, j, 1:] = quat_multiply(totals[:, :-1], acc[:, j, 1:])
+    acc[:, :, 1:] = quat_multiply(totals[:, None, :-1], acc[:, :, 1:])
     return acc.transpose(0, 2, 1).reshape(4, nb * block)[:, :n]
 
 
@@ -127,9 +150,10 @@ class Attitude:
         out[1:] = (self._w / rate if rate > 0 else np.zeros(3))[:, None] * np.sin(half)
         return out
 
-    def at_ends(self, idx: np.ndarray) -> np.ndarray:
-        """q_B^BStrt (4, len(idx)) at the end of increments idx."""
-        idx = np.asarray(idx)
+    def at_ends(self, idx: np.ndarray | slice) -> np.ndarray:
+        """q_B^BStrt (4, len(idx)) at the end of increments idx (indices or a slice)."""
+        if not isinstance(idx, slice):
+            idx = np.asarray(idx)
         return quat_multiply(self._earth(self._t[idx] - self._t0), self._q_bi[:, idx])
 
     def at_middles(self, idx: np.ndarray) -> np.ndarray:
@@ -139,7 +163,7 @@ class Attitude:
         idx = np.asarray(idx)
         if idx.size and idx[-1] - idx[0] + 1 == idx.size:  # a contiguous window
             lo = int(idx[0])
-            ends = self.at_ends(np.arange(max(lo - 1, 0), int(idx[-1]) + 1))
+            ends = self.at_ends(slice(max(lo - 1, 0), int(idx[-1]) + 1))
             if lo == 0:
                 ends = np.hstack([IDENTITY[:, None], ends])
             start, end = ends[:, :-1], ends[:, 1:]
