@@ -429,6 +429,9 @@ class StationConfig:
     body: dict[str, Any] = field(default_factory=dict, compare=False)
     #: The fixture's slots, one ImuSettings each (slot 1 first); `[imu]` alone is one slot.
     slots: tuple[Any, ...] = ()
+    #: `[storage] raw_buffer_s`: IMU data (s) a run keeps in memory while its database
+    #: cannot be written (locked by another program, its disk full) before it stops.
+    raw_buffer_s: float = 600.0
 
 
 def station_config_from_dict(data: Mapping[str, Any], source: str = "station config",
@@ -487,6 +490,9 @@ def station_config_from_dict(data: Mapping[str, Any], source: str = "station con
             "the TLS reverse proxy (e.g. [\"127.0.0.1\"]), or every client would appear as "
             "the proxy and one client's failed logins would lock out all.")
     web.finish()
+    storage = root.table("storage")
+    raw_buffer_s = storage.number("raw_buffer_s", 600.0, positive=True)
+    storage.finish()
     root.finish()
     return StationConfig(
         station_name=name, site=site,
@@ -495,7 +501,8 @@ def station_config_from_dict(data: Mapping[str, Any], source: str = "station con
         profile=profile if profile.is_absolute() else base / profile,
         mes_url=mes_url, web_host=host, web_port=port, web_trusted_proxies=tuple(proxies),
         web_behind_tls=behind_tls, web_secure_cookies=secure_cookies, fleet_url=fleet_url,
-        fleet_token=fleet_token, source=source, body=_without_secrets(data),
+        fleet_token=fleet_token, raw_buffer_s=raw_buffer_s, source=source,
+        body=_without_secrets(data),
     )
 
 

@@ -59,7 +59,7 @@ def test_a_lock_held_elsewhere_is_waited_out_and_reported(db: Database, tmp_path
     hold_lock(tmp_path / "station.db", 2.5)
     waits: list[float] = []
     t0 = time.monotonic()
-    first = db.submit(insert("SN-1"), on_wait=waits.append)
+    first = db.submit(insert("SN-1"), on_wait=lambda s, _e: waits.append(s))
     second = db.submit(insert("SN-2"))  # queued behind, keeps its place
     assert first.result(30) < second.result(30)
     assert time.monotonic() - t0 >= 2.0

@@ -210,9 +210,12 @@ async def _build(args: argparse.Namespace, cfg: Any, db: Any, profile: Any, grad
     if args.sim:
         from station.runner.sim import build_sim_station
 
-        return await build_sim_station(db, profile, grade, seed, args.speed,
-                                       sample_rate_hz=args.rate,
-                                       site=cfg.site if cfg else None, slots=slots)
+        service = await build_sim_station(db, profile, grade, seed, args.speed,
+                                          sample_rate_hz=args.rate,
+                                          site=cfg.site if cfg else None, slots=slots)
+        if cfg is not None:
+            service.raw_buffer_s = cfg.raw_buffer_s
+        return service
     from station.fixture.client import ModbusFixture
     from station.imu.reader import SerialImuReader
     from station.runner.service import StationService
@@ -220,7 +223,7 @@ async def _build(args: argparse.Namespace, cfg: Any, db: Any, profile: Any, grad
     return StationService(db, ModbusFixture(cfg.fixture),
                           [SerialImuReader(s) for s in cfg.slots],
                           station_name=cfg.station_name, site=cfg.site, profile=profile,
-                          station_config=cfg.body)
+                          station_config=cfg.body, raw_buffer_s=cfg.raw_buffer_s)
 
 
 async def _watch(service: StationService, run_id: int, quiet: bool) -> RunOutcome:

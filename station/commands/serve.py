@@ -111,10 +111,13 @@ def _serve(args: argparse.Namespace) -> int:
         if args.sim:
             from station.runner.sim import build_sim_station
 
-            return await build_sim_station(
+            service = await build_sim_station(
                 db, profile, grade=args.grade, seed=args.seed, speed=args.speed,
                 site=config.site if config else None, station_name=station_name,
                 slots=args.slots)
+            if config is not None:
+                service.raw_buffer_s = config.raw_buffer_s
+            return service
         from station.fixture.client import ModbusFixture
         from station.imu.reader import SerialImuReader
         from station.runner.service import StationService
@@ -123,7 +126,7 @@ def _serve(args: argparse.Namespace) -> int:
         return StationService(db, ModbusFixture(config.fixture),
                               [SerialImuReader(s) for s in config.slots],
                               station_name=station_name, site=config.site, profile=profile,
-                              station_config=config.body)
+                              station_config=config.body, raw_buffer_s=config.raw_buffer_s)
 
     def ready(server: Any, station: Any) -> None:
         url = f"http://{host}:{bound_port(server)}/"

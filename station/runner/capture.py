@@ -6,9 +6,10 @@ past, e.g. a shared window) and feeds the active `Capture`s, one per sequence at
 being recorded. A capture writes its samples to raw_chunks as they arrive, about one
 second (`chunk_samples`) per row and transaction, and splits chunks at gaps so that each
 chunk is contiguous on the sample clock. The chunks go to the database's writer thread
-(station.runner.storage): while another process locks the database they wait in memory,
-up to `buffer_samples`; beyond that the run must stop (`StorageOverflow`, naming the
-database) rather than lose data. Waits are counted in samples (`wait_for_index`); only
+(station.runner.storage): while another process locks the database or its disk is full
+they wait in memory, up to `buffer_samples`; beyond that the run must stop
+(`StorageOverflow`, naming the database, or the disk and its free space) rather than lose
+data. Waits are counted in samples (`wait_for_index`); only
 silence of the IMU is judged on the wall clock.
 """
 
@@ -26,16 +27,18 @@ import numpy as np
 
 from station.imu.settings import ImuSettings
 from station.imu.stream import ImuBlock, ImuStream
-from station.runner.storage import RunStore
+from station.runner.storage import RunStore, StorageFailed
+from station.store import disk
 from station.store import raw as raw_store
+from station.store.writer import is_disk_full
 
 
 class ImuLost(Exception):
     """The IMU stopped sending (or the stream ended)."""
 
 
-class StorageOverflow(Exception):
-    """Raw data waiting for a locked database would no longer fit in memory."""
+class StorageOverflow(StorageFailed):
+    """Raw data waiting for a locked database or a full disk would no longer fit in memory."""
 
 
 @dataclass(frozen=True)
@@ -205,6 +208,7 @@ class Recorder:
         self._error: BaseException | None = None
         self._last_block_wall = time.monotonic()
         self._ended = False
+        self._samples_while_waiting = 0
 
     async def start(self) -> None:
         sub = self.stream.blocks()
@@ -226,15 +230,37 @@ class Recorder:
         the chunks waiting for a locked database would overflow the buffer."""
         self.store.write_later(chunk.write, samples=chunk.n)
         self.samples_stored += chunk.n
-        waiting = self.store.buffered_samples
-        if waiting > self.buffer_samples and self._error is None:
-            rate = self.sample_rate_hz or 1.0
-            self._error = StorageOverflow(
-                f"the database {self.store.path} has not accepted raw data for too long: "
-                f"{waiting} IMU samples ({waiting / rate:.0f} s) are waiting in memory, "
-                f"more than the {self.buffer_samples} it holds; another program keeps the "
-                "database locked (close it), then start the run again")
+        self._check_buffer()
+
+    @property
+    def samples_waiting(self) -> int:
+        """IMU samples held in memory for the database: queued raw chunks, or the samples
+        that arrived while a write has been waiting, whichever is more."""
+        return max(self.store.buffered_samples, self._samples_while_waiting)
+
+    def _check_buffer(self) -> None:
+        """Stop the run (the store abandons its writes) once the raw data waiting for the
+        database, or the IMU data that arrived while a write has been waiting (the runner
+        may be held by it, with no capture going), exceed the buffer."""
+        waiting = self.samples_waiting
+        if waiting > self.buffer_samples and self.store.error is None:
+            self.store.abandon(StorageOverflow(self._overflow(waiting)))
             self._new.set()
+
+    def _overflow(self, waiting: int) -> str:
+        rate = self.sample_rate_hz or 1.0
+        path = self.store.path
+        held = (f"{waiting} IMU samples ({waiting / rate:.0f} s) are waiting in memory, more "
+                f"than the {self.buffer_samples} it holds")
+        cause = self.store.stall_error
+        if cause is not None and is_disk_full(cause):
+            return (f"the database {path} cannot store raw data: {disk.describe(path)}, and "
+                    f"the disk is full ({cause}); {held}. Free space on that disk, then "
+                    "resume the run (`srt-station calibrate --resume`): the sequences "
+                    "stored complete are kept")
+        return (f"the database {path} has not accepted raw data for too long: {held}; "
+                "another program keeps the database locked (close it), then start the run "
+                "again")
 
     async def _consume(self, sub: object) -> None:
         try:
@@ -260,6 +286,11 @@ class Recorder:
         self.end_index = block.end_index
         for c in self.captures:
             c.add(block, self._store_chunk)
+        if self.store.stall_error is not None:
+            self._samples_while_waiting += block.n
+            self._check_buffer()
+        else:
+            self._samples_while_waiting = 0
         if self.on_block is not None:
             self.on_block(block)
         self._new.set()
@@ -269,8 +300,8 @@ class Recorder:
     async def wait_for_index(self, k: int) -> None:
         """Until sample k - 1 has arrived (end_index >= k). Raises ImuLost on silence."""
         while self.end_index < k:
-            if isinstance(self._error, StorageOverflow):
-                raise self._error
+            if self.store.error is not None:
+                raise self.store.error
             if self._error is not None:
                 raise ImuLost(f"IMU stream failed: {self._error}")
             if self._ended:

@@ -1,11 +1,12 @@
 """What hardware trouble does to a run: abort it, repeat the sequence, or fail the run.
 
 `guard(step)` runs one fixture or IMU step and translates the drivers' typed errors
-(station.fixture.errors, the recorder's ImuLost and StorageOverflow) into the runner's
+(station.fixture.errors, the recorder's ImuLost, the store's StorageFailed) into the runner's
 three ways out, so no other module of the runner looks at a driver error:
 
 - `RunAborted(by, reason)`: e-stop, heartbeat lost, the fixture link lost, the IMU lost,
-  the raw-data buffer full, the operator's abort. The fixture is stopped; ABORTED.
+  a write that failed or the raw-data buffer full (the run stays resumable), the
+  operator's abort. The fixture is stopped; ABORTED.
 - `SequenceFailed`: this attempt's data or motion failed a check (a fixture fault that a
   reset clears, motion in a window, broken IMU data): repeat the sequence.
 - `RunFailed`: the run cannot produce a result (a sequence failed too often): FAIL.
@@ -24,7 +25,8 @@ from station.fixture.errors import (
     FixtureFault,
     FixtureHeartbeatLost,
 )
-from station.runner.capture import ImuLost, StorageOverflow
+from station.runner.capture import ImuLost
+from station.runner.storage import StorageFailed
 
 T = TypeVar("T")
 
@@ -58,7 +60,7 @@ async def guard(step: Awaitable[T]) -> T:
         raise RunAborted("fixture", f"lost the fixture connection: {e}") from e
     except FixtureError as e:
         raise RunAborted("fixture", str(e)) from e
-    except StorageOverflow as e:
+    except StorageFailed as e:
         raise RunAborted("database", str(e)) from e
     except ImuLost as e:
         raise RunAborted("imu", f"lost the IMU: {e}") from e

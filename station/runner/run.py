@@ -50,6 +50,7 @@ from station.runner.events import EventBus
 from station.runner.faults import RunAborted, RunFailed, SequenceFailed, guard
 from station.runner.finish import RunOutcome
 from station.runner.step import SequencePass
+from station.runner.storage import StorageFailed
 from station.runner.unit import RAW_BUFFER_S, UnitRun
 from station.srt.earth import Site
 from station.states import Outcome, Phase, RunState, TileState
@@ -86,7 +87,8 @@ class CalibrationRun:
 
     def __init__(self, db: Database, fixture: Fixture, imus: list[ImuStream], bus: EventBus, *,
                  request: RunRequest | None = None, resume_run_id: int | None = None,
-                 resumed_by: str | None = None, fixture_timeout_s: float = 120.0) -> None:
+                 resumed_by: str | None = None, fixture_timeout_s: float = 120.0,
+                 raw_buffer_s: float = RAW_BUFFER_S) -> None:
         if (request is None) == (resume_run_id is None):
             raise ValueError("give either a new run request or a run id to resume")
         if request is not None:
@@ -104,6 +106,8 @@ class CalibrationRun:
         self.resume_run_id = resume_run_id
         self.resumed_by = resumed_by
         self.fixture_timeout_s = fixture_timeout_s
+        #: IMU data (s) that may wait in memory for the database ([storage] raw_buffer_s).
+        self.raw_buffer_s = raw_buffer_s
         self.units: list[UnitRun] = []
         self.fixture_run_id: int | None = None
         self.done = asyncio.Event()
@@ -234,7 +238,8 @@ class CalibrationRun:
     async def _create(self, r: RunRequest) -> None:
         p = r.profile
         slots = [(i, s.strip()) for i, s in enumerate(r.serials, start=1) if s and s.strip()]
-        units = [UnitRun(i, self.db, self.imus[i - 1], self.bus) for i, _ in slots]
+        units = [UnitRun(i, self.db, self.imus[i - 1], self.bus,
+                         raw_buffer_s=self.raw_buffer_s) for i, _ in slots]
         truths = r.sim_truths or (None,) * len(r.serials)
         rows = [u.new_run(serial, r.operator, r.station_name, r.site, p, model=r.model,
                           sim_truth=truths[i - 1], station_config=r.station_config)
@@ -267,7 +272,8 @@ class CalibrationRun:
             if slot > len(self.imus):
                 raise ValueError(f"run {s['id']} was in slot {slot}, but this station has "
                                  f"{len(self.imus)} slots: resume it on its own station")
-            u = UnitRun(slot, self.db, self.imus[slot - 1], self.bus)
+            u = UnitRun(slot, self.db, self.imus[slot - 1], self.bus,
+                        raw_buffer_s=self.raw_buffer_s)
             await u.prepare_resume(s, self.resumed_by or "")
             units.append(u)
         self.fixture_run_id = run.get("fixture_run_id")
@@ -292,6 +298,8 @@ class CalibrationRun:
                 await u.fail(str(e))
         except SequenceFailed as e:  # a fixture fault outside a sequence (homing, ...)
             await self._abort_all("fixture", str(e))
+        except StorageFailed as e:  # a write that failed, a full disk: resumable
+            await self._abort_all("database", str(e))
         except AllUnitsEnded:
             await self._safe_stop()
         except asyncio.CancelledError:

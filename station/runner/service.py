@@ -57,9 +57,11 @@ from station.config import Profile
 from station.fixture.interface import Fixture
 from station.imu.stream import ImuStream
 from station.runner.events import Event, EventBus
-from station.runner.run import CalibrationRun, RunOutcome, RunRequest
+from station.runner.run import RAW_BUFFER_S, CalibrationRun, RunOutcome, RunRequest
+from station.runner.schedule import Timing, plan
 from station.srt.earth import Site
 from station.states import RunState
+from station.store import disk
 from station.store import runs as runs_store
 from station.store.db import Database
 
@@ -78,6 +80,7 @@ class StationService:
         sim_truth: dict[str, Any] | Sequence[dict[str, Any]] | None = None,
         model: str | None = None,
         fixture_timeout_s: float = 120.0,
+        raw_buffer_s: float = RAW_BUFFER_S,
         on_stop: Callable[[], Awaitable[None]] | None = None,
     ) -> None:
         self.db = db
@@ -97,6 +100,8 @@ class StationService:
             else tuple(sim_truth))
         self.model = model
         self.fixture_timeout_s = fixture_timeout_s
+        #: IMU data (s) that may wait in memory for the database ([storage] raw_buffer_s).
+        self.raw_buffer_s = raw_buffer_s
         self.bus = EventBus()
         self.current: CalibrationRun | None = None
         self._task: asyncio.Task | None = None
@@ -208,17 +213,30 @@ class StationService:
         if dup:
             raise ValueError(f"serial number {sorted(dup)[0]} is scanned for two slots: each "
                              "unit sits in one slot")
+        self._check_room(profile or self.profile, sum(1 for s in cleaned if s))
         req = RunRequest(serials=cleaned, operator=operator, station_name=self.station_name,
                          site=self.site, profile=profile or self.profile, model=self.model,
                          sim_truths=self.sim_truths, station_config=self.station_config)
         run = CalibrationRun(self.db, self.fixture, self.imus, self.bus, request=req,
-                             fixture_timeout_s=self.fixture_timeout_s)
+                             fixture_timeout_s=self.fixture_timeout_s,
+                             raw_buffer_s=self.raw_buffer_s)
         return await self._launch(run)
+
+    def _check_room(self, profile: Profile, units: int) -> None:
+        """Refuse a run whose raw data would not fit on the database's disk (DiskTooSmall,
+        naming the folder and the figures): its IMU time from the schedule (twice with the
+        verification pass) at the fastest slot's rate."""
+        sched = plan(list(profile.sequences), Timing.from_profile(profile),
+                     optimise=profile.optimise_schedule)
+        imu_s = sched.duration_s * (2 if profile.verification else 1)
+        rate = max(float(imu.sample_rate_hz) for imu in self.imus)
+        disk.check_room(self.db.path, disk.expected_run_bytes(imu_s, rate, units))
 
     async def resume(self, run_id: int, by: str) -> int:
         """Resume an interrupted run: re-home, then the sequences not yet complete."""
         run = CalibrationRun(self.db, self.fixture, self.imus, self.bus, resume_run_id=run_id,
-                             resumed_by=by, fixture_timeout_s=self.fixture_timeout_s)
+                             resumed_by=by, fixture_timeout_s=self.fixture_timeout_s,
+                             raw_buffer_s=self.raw_buffer_s)
         return await self._launch(run)
 
     async def abort(self, run_id: int, by: str, reason: str) -> None:

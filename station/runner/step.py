@@ -33,6 +33,7 @@ from station.runner.schedule import PlannedSequence, Timing, move_time, plan
 from station.srt.pipeline import SequenceData, measure_sequence
 from station.srt.sequences import Sequence, fixture_moves
 from station.states import Phase, RunState, SequenceStatus, TileState
+from station.store import raw as raw_store
 from station.store import runs as runs_store
 
 if TYPE_CHECKING:
@@ -266,13 +267,17 @@ class SequencePass:
                     m, quality, windows = measure_capture(_ctx(u), c, seq, starts[u], (e0, e1))
                     duration = u.duration_s
 
+                    stored = sum(b.n for b in c.blocks)
+
                     def ok(conn: Any) -> None:
+                        raw_store.require_stored(conn, _ctx(u).run_id, phase, key,
+                                                 attempts[u], e1, stored)
                         runs_store.end_sequence(conn, rows[u], status=SequenceStatus.OK,
                                                 windows=windows, measurements=m,
                                                 quality=quality)
                         runs_store.update_duration(conn, _ctx(u).run_id, duration)
 
-                    await u.store.write(ok)
+                    await self.guard(u.store.write(ok))
                     if tile:
                         u.live.tile(key, TileState.DONE, attempt=attempts[u])
                     u.live.emit("sequence", f"sequence {seq.id} ({key}) done, attempt "

@@ -6,11 +6,18 @@
     store.write_later(chunk_writer, samples=n)                            # raw data buffered
     await store.drain()                                                   # all committed
 
-While another process holds the database's write lock the writes wait in the writer
-thread's queue, in order, and the raw-data samples they carry stay in memory
-(`buffered_samples`); the fixture heartbeat and the IMU reader go on. `on_stall(waited_s,
-over)` is called on the event loop when a write has waited `WARN_AFTER_S`, every
-`WARN_EVERY_S` after that, and once with `over=True` when the database is writable again.
+While another process holds the database's write lock, or its disk is full, the writes
+wait in the writer thread's queue, in order, and the raw-data samples they carry stay in
+memory (`buffered_samples`); the fixture heartbeat and the IMU reader go on. `on_stall(
+waited_s, over)` is called on the event loop when a write has waited `WARN_AFTER_S`, every
+`WARN_EVERY_S` after that, and once with `over=True` when the database is writable again;
+`stall_error` is what the last try met (a lock or a full disk: `is_disk_full`).
+
+A queued write that fails is never dropped while the run goes on: the store gives up on
+every write queued after it (`abandon`) and keeps the failure in `error`, which the
+recorder raises to the runner. `abandon(error)` is also how the recorder stops waiting
+when the buffer would overflow; writes submitted afterwards (the run's ending) get one
+try each.
 """
 
 from __future__ import annotations
@@ -23,6 +30,7 @@ from collections.abc import Callable
 from typing import Any, TypeVar
 
 from station.store.db import Database
+from station.store.writer import Abandon
 
 log = logging.getLogger(__name__)
 
@@ -35,6 +43,11 @@ WARN_EVERY_S = 10.0
 StallFn = Callable[[float, bool], None]
 
 
+class StorageFailed(Exception):
+    """The run's writes cannot be stored (a failed write, or raw data that no longer fit
+    in memory while the database waits): the run must stop rather than lose data."""
+
+
 class RunStore:
     def __init__(self, db: Database, on_stall: StallFn | None = None) -> None:
         self.db = db
@@ -43,6 +56,12 @@ class RunStore:
         self._pending: set[concurrent.futures.Future] = set()
         self._loop: asyncio.AbstractEventLoop | None = None
         self._warned_at: float | None = None  # the wait last reported, s
+        #: What the last waiting try met (another process's lock, a full disk); None
+        #: again once a write of this store has committed.
+        self.stall_error: BaseException | None = None
+        #: Why the store gave up on its queued writes (StorageFailed), None while it has not.
+        self.error: StorageFailed | None = None
+        self._abandon = Abandon()
 
     @property
     def path(self) -> str:
@@ -50,28 +69,41 @@ class RunStore:
 
     async def write(self, fn: Callable[[sqlite3.Connection], T]) -> T:
         """Run `fn(conn)` in a write transaction on the writer thread and wait for it."""
-        return await asyncio.wrap_future(self._submit(fn, 0))
+        return await asyncio.wrap_future(self._submit(fn, 0, later=False))
 
     def write_later(self, fn: Callable[[sqlite3.Connection], Any], *,
                     samples: int = 0) -> concurrent.futures.Future:
         """Queue `fn(conn)` without waiting; `samples` raw-data samples ride on it (held in
         memory until it commits). A failure is logged, and raised by `drain()`."""
-        return self._submit(fn, samples)
+        return self._submit(fn, samples, later=True)
+
+    def abandon(self, error: StorageFailed) -> None:
+        """Fail every write queued so far with `error`; later writes get one try each."""
+        if self.error is None:
+            self.error = error
+        self._abandon.give_up(error)
+        self._abandon = Abandon()
 
     async def drain(self) -> None:
-        """Wait until every write queued so far has committed (or failed: raised here)."""
+        """Wait until every write queued so far has committed (or failed: raised here,
+        unless the store has given up for `error`, which the run reports)."""
         pending = list(self._pending)
         if pending:
-            await asyncio.gather(*(asyncio.wrap_future(f) for f in pending))
+            done = await asyncio.gather(*(asyncio.wrap_future(f) for f in pending),
+                                        return_exceptions=True)
+            failed = [r for r in done if isinstance(r, BaseException)]
+            if failed and self.error is None:  # else the run already stops for `error`
+                raise failed[0]
 
-    def _submit(self, fn: Callable[[sqlite3.Connection], Any],
-                samples: int) -> concurrent.futures.Future:
+    def _submit(self, fn: Callable[[sqlite3.Connection], Any], samples: int, *,
+                later: bool) -> concurrent.futures.Future:
         if self._loop is None:
             self._loop = asyncio.get_running_loop()
-        fut = self.db.submit(fn, on_wait=self._waited_threadsafe)
+        kw = {} if self.error is None else {"patience_s": 0.0}
+        fut = self.db.submit(fn, on_wait=self._waited_threadsafe, abandon=self._abandon, **kw)
         self.buffered_samples += samples
         self._pending.add(fut)
-        fut.add_done_callback(lambda f: self._loop_call(self._done, f, samples))
+        fut.add_done_callback(lambda f: self._loop_call(self._done, f, samples, later))
         return fut
 
     def _loop_call(self, fn: Callable[..., None], *args: Any) -> None:
@@ -84,11 +116,18 @@ class RunStore:
                 pass
         fn(*args)
 
-    def _done(self, fut: concurrent.futures.Future, samples: int) -> None:
+    def _done(self, fut: concurrent.futures.Future, samples: int, later: bool) -> None:
         self._pending.discard(fut)
         self.buffered_samples -= samples
-        if not fut.cancelled() and fut.exception() is not None:
-            log.error("a database write failed: %s", fut.exception())
+        e = None if fut.cancelled() else fut.exception()
+        if e is None:  # the writer got through: nothing of this store waits any more
+            self.stall_error = None
+        if e is not None and not isinstance(e, StorageFailed):
+            log.error("a database write failed: %s", e)
+            if later and self.error is None:
+                self.abandon(StorageFailed(
+                    f"a write to the database {self.db.path} failed: {e}; the writes queued "
+                    "after it are not stored (the run stops so that no data are lost)"))
         if self._warned_at is not None and not self._pending_waiting():
             waited, self._warned_at = self._warned_at, None
             self._notify(waited, True)
@@ -96,7 +135,8 @@ class RunStore:
     def _pending_waiting(self) -> bool:
         return any(f.running() for f in self._pending)
 
-    def _waited_threadsafe(self, waited_s: float) -> None:
+    def _waited_threadsafe(self, waited_s: float, error: BaseException) -> None:
+        self.stall_error = error
         self._loop_call(self._waited, waited_s)
 
     def _waited(self, waited_s: float) -> None:

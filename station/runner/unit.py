@@ -26,8 +26,10 @@ from station.runner.storage import RunStore
 from station.srt.compensation import CoefficientSet
 from station.srt.earth import Site
 from station.states import Outcome, RunState, RunStatus
+from station.store import disk
 from station.store import runs as runs_store
 from station.store.db import Database
+from station.store.writer import is_disk_full
 
 log = logging.getLogger(__name__)
 
@@ -39,8 +41,10 @@ RAW_BUFFER_S = 600.0
 class UnitRun:
     """The unit in `slot` (from 1) read from `imu`; `prepare_new` or `prepare_resume`."""
 
-    def __init__(self, slot: int, db: Database, imu: ImuStream, bus: EventBus) -> None:
+    def __init__(self, slot: int, db: Database, imu: ImuStream, bus: EventBus, *,
+                 raw_buffer_s: float = RAW_BUFFER_S) -> None:
         self.slot = slot
+        self.raw_buffer_s = raw_buffer_s
         self.db = db
         self.imu = imu
         self.store = RunStore(db, on_stall=self._database_stalled)
@@ -159,7 +163,7 @@ class UnitRun:
         keep = ctx.samples(2 * p.window_s + p.still_timeout_s + 240.0)
         self.recorder = Recorder(self.store, ctx.run_id, self.imu,
                                  chunk_samples=ctx.samples(1.0), keep_samples=keep,
-                                 buffer_samples=ctx.samples(RAW_BUFFER_S),
+                                 buffer_samples=ctx.samples(self.raw_buffer_s),
                                  sample_rate_hz=ctx.sample_rate_hz,
                                  on_block=self._imu_health)
         await self.recorder.start()
@@ -193,7 +197,9 @@ class UnitRun:
     async def abort(self, by: str, reason: str) -> RunOutcome:
         """Store and show the unit's run as ABORTED by `by` (the fixture is the caller's)."""
         self.live.step = f"aborting: {reason}"
-        if self.finisher is not None:
+        if by == "database":  # not the unit's fault: left to `calibrate --resume`
+            self._leave_resumable(reason)
+        elif self.finisher is not None:
             try:
                 await self.finisher.store_abort(by, reason)
             except Exception:  # the database itself is the trouble: the run stays resumable
@@ -205,6 +211,23 @@ class UnitRun:
         assert self.finisher is not None
         await self.finisher.store_failure(reason)
         return self.end(Outcome.FAIL, [reason])
+
+    def _leave_resumable(self, reason: str) -> None:
+        """The run stops for its storage (a failed write, a full disk): marked interrupted,
+        one try, so that `calibrate --resume` completes it once the database is writable;
+        if even that cannot be stored the run stays 'running', which resume takes too."""
+        assert self.ctx is not None
+        run_id, duration = self.ctx.run_id, self.duration_s
+
+        def write(conn: Any) -> None:
+            runs_store.abandon_running_sequences(conn, run_id, f"stopped: {reason}")
+            runs_store.update_duration(conn, run_id, duration)
+            runs_store.set_run_status(conn, run_id, RunStatus.INTERRUPTED)
+
+        try:
+            self.store.write_later(write)
+        except Exception:
+            log.exception("could not mark run %s interrupted", run_id)
 
     def interrupt(self) -> None:
         """The station stops with the run going on: leave it resumable."""
@@ -248,7 +271,7 @@ class UnitRun:
     def _database_stalled(self, waited_s: float, over: bool) -> None:
         """A warning event while another process keeps the database locked."""
         rec = self.recorder
-        buffered = self.store.buffered_samples
+        buffered = rec.samples_waiting if rec is not None else self.store.buffered_samples
         if over:
             self.live.warn("storage", None)
             self.live.emit("storage", f"database {self.db.path} accepts writes again (they "
@@ -256,9 +279,22 @@ class UnitRun:
                            waited_s=waited_s)
             return
         room = f" of {rec.buffer_samples}" if rec is not None else ""
-        message = (f"database {self.db.path} is locked by another program: writes have waited "
-                   f"{waited_s:.0f} s; {buffered}{room} IMU samples are kept in memory "
-                   "meanwhile (the run goes on)")
+        cause = self.store.stall_error
+        if cause is not None and is_disk_full(cause):
+            what = (f"database {self.db.path} cannot be written: {disk.describe(self.db.path)}"
+                    f" and the disk is full ({cause})")
+        else:
+            what = f"database {self.db.path} is locked by another program"
+        message = (f"{what}: writes have waited {waited_s:.0f} s; {buffered}{room} IMU samples "
+                   "are kept in memory meanwhile (the run goes on)")
         self.live.warn("storage", message)
         self.live.emit("storage", message, level="warning", waited_s=waited_s,
-                       buffered_samples=buffered)
+                       buffered_samples=buffered, disk_full=cause is not None
+                       and is_disk_full(cause), free_bytes=_free(self.db.path))
+
+
+def _free(path: str) -> int | None:
+    try:
+        return disk.free_bytes(path)
+    except OSError:
+        return None

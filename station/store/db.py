@@ -36,7 +36,7 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 from station.store import migrate
-from station.store.writer import PATIENCE_S, WaitFn, WriterThread
+from station.store.writer import PATIENCE_S, Abandon, WaitFn, WriterThread
 
 T = TypeVar("T")
 
@@ -158,9 +158,11 @@ class Database:
 
     def submit(self, fn: Callable[[sqlite3.Connection], Any], *,
                patience_s: float = PATIENCE_S,
-               on_wait: WaitFn | None = None) -> concurrent.futures.Future:
+               on_wait: WaitFn | None = None,
+               abandon: Abandon | None = None) -> concurrent.futures.Future:
         """Queue `fn(conn)` for the writer thread; never blocks (station.store.writer)."""
-        return self._thread.submit(fn, patience_s=patience_s, on_wait=on_wait)
+        return self._thread.submit(fn, patience_s=patience_s, on_wait=on_wait,
+                                   abandon=abandon)
 
     async def run_write(self, fn: Callable[[sqlite3.Connection], T], *,
                         patience_s: float = PATIENCE_S, on_wait: WaitFn | None = None) -> T:

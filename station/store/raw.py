@@ -234,3 +234,23 @@ def read_chunks(conn: sqlite3.Connection, run_id: int, phase: str, seq_key: str,
 def chunk_count(db: Database, run_id: int) -> int:
     row = db.query_one("SELECT count(*) FROM raw_chunks WHERE run_id = ?", (run_id,))
     return int(row[0]) if row else 0
+
+
+class RawDataMissing(Exception):
+    """A sequence attempt would be stored complete without all its raw data."""
+
+
+def require_stored(conn: sqlite3.Connection, run_id: int, phase: str, seq_key: str,
+                   attempt: int, end_index: int, expected: int) -> None:
+    """Raise unless the attempt's chunks hold `expected` samples before `end_index`: run
+    in the transaction that stores the attempt as complete, so none is stored complete
+    while some of its raw data are not durable (a write that failed, a full disk)."""
+    have = conn.execute(
+        "SELECT COALESCE(SUM(MIN(n, ? - first_sample_index)), 0) FROM raw_chunks "
+        "WHERE run_id = ? AND phase = ? AND seq_key = ? AND attempt = ? "
+        "AND first_sample_index < ?",
+        (end_index, run_id, phase, seq_key, attempt, end_index)).fetchone()[0]
+    if have != expected:
+        raise RawDataMissing(
+            f"run {run_id} sequence {seq_key} attempt {attempt}: {have} of its {expected} "
+            "raw samples are stored; the attempt is not stored complete")
