@@ -5,6 +5,10 @@
                                     optional) and `recording_sha256`; 201 stored, 200 already
                                     stored (same content), 409 conflicting content, 403 a
                                     run of another station
+    GET  /ingest/v1/runs/{id}/recording   the SHA-256 and size of the recording the fleet
+                                    holds of the token's station's run `id`, made from the
+                                    stored bytes (push token; what `db prune` asks); 404
+                                    none held
     /api/v1/...                     the station's MES API (app/api/routes.py over
                                     fleet.history): runs with a `station` filter, records
                                     (ETag), coefficients, recordings (the very bytes the
@@ -23,6 +27,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import hashlib
 import json
 import os
 from collections.abc import Callable, Iterator
@@ -42,6 +47,7 @@ from app.main import install_web
 from app.middleware.errors import (
     Forbidden,
     NotAuthenticated,
+    NotFound,
     ServiceUnavailable,
     Unprocessable,
     UnsupportedMediaType,
@@ -163,6 +169,20 @@ def create_fleet_app(db: FleetDatabase, web: AppSettings | None = None) -> FastA
                                          sha if isinstance(sha, str) else None, idempotency_key)
         response.status_code = 201 if result.created else 200
         return result.as_dict()
+
+    @pushes.get("/runs/{station_run_id}/recording",
+                summary="The digest of a run's recording the fleet holds (station)")
+    def held_recording(station_run_id: int,
+                       t: FleetToken = Depends(push_token),  # noqa: B008
+                       ) -> dict[str, Any]:
+        with connection() as conn:
+            held = storage.station_recording(conn, t.name, station_run_id)
+        if held is None:
+            raise NotFound(f"the fleet holds no recording of run {station_run_id} of station "
+                           f"{t.name!r}: push it first (`srt-station push`)")
+        # Made from the bytes stored, not the digest stored at the push: the copy is there.
+        return {"station": t.name, "station_run_id": station_run_id,
+                "sha256": hashlib.sha256(held.data).hexdigest(), "size": len(held.data)}
 
     # -- reads --------------------------------------------------------------------------
 

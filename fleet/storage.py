@@ -186,6 +186,19 @@ def recording(conn: psycopg.Connection, run_id: int) -> StoredRecording | None:
     return StoredRecording(run_id, row[0], unpack_recording(row[1], row[2], row[3]))
 
 
+def station_recording(conn: psycopg.Connection, station: str,
+                      station_run_id: int) -> StoredRecording | None:
+    """The recording of run `station_run_id` of `station` (the station's own run id)."""
+    row = conn.execute(
+        "SELECT rec.run_id, rec.sha256, rec.codec, rec.data, rec.size FROM recordings rec "
+        "JOIN runs r ON r.id = rec.run_id JOIN stations s ON s.id = r.station_id "
+        "WHERE s.name = %s AND r.station_run_id = %s", (station, station_run_id),
+        binary=True).fetchone()
+    if row is None:
+        return None
+    return StoredRecording(int(row[0]), row[1], unpack_recording(row[2], row[3], row[4]))
+
+
 def run_exists(conn: psycopg.Connection, run_id: int) -> bool:
     return conn.execute("SELECT 1 FROM runs WHERE id = %s", (run_id,)).fetchone() is not None
 

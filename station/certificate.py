@@ -98,6 +98,8 @@ class Certificate:
     reasons: tuple[str, ...]
     judged: bool  # False: a set stored before verdicts were
     approval: Approval
+    #: Where the raw data are once `db prune` removed them from the station ("" before).
+    raw_data: str = ""
 
     @property
     def passed(self) -> bool:
@@ -217,4 +219,5 @@ def certificate(record: Mapping[str, Any], verdicts: VerdictTable | None, *,
         judged=verdicts.judged,
         approval=Approval(cset.get("approved_by"), cset.get("approved_at"),
                           tuple(verdicts.needs_approval)),
+        raw_data=str((record.get("raw_data_pruned") or {}).get("description", "")),
     )

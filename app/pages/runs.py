@@ -28,6 +28,7 @@ from station.store import raw as store_raw
 from station.store import runs as store_runs
 from station.store import users as store_users
 from station.store.data_quality import run_data_quality
+from station.store.prune import pruned_in
 from station.store.recordings import recording_file
 from station.store.stored_run import StoredRunDataError, StoredRunError
 from station.verdict import VerdictTable
@@ -46,6 +47,7 @@ def _load_run(request: Request, run_id: int) -> dict[str, Any]:
         run["events"] = queries.events(conn, run_id)
         run["coefficient_sets"] = queries.coefficient_sets(conn, run_id)
         run["raw_chunks"] = queries.raw_chunk_count(conn, run_id)
+        run["raw_data_pruned"] = pruned_in(conn, run_id)
         run["data_quality"] = run_data_quality(conn, run_id)
     return run
 

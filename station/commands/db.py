@@ -1,9 +1,10 @@
-"""`srt-station db upgrade|status|export|reprocess|backup|restore`: the station database.
+"""`srt-station db upgrade|status|export|reprocess|backup|restore|prune`: the station database.
 
 `upgrade` applies the schema migrations and then converts raw data still in the first
 format (station.store.repack), run by run: interrupted, it goes on where it stopped when
 run again. `backup` copies the database while the station runs; `restore` puts a backup
-in place on a stopped station (station.store.backup); both check the copy first."""
+in place on a stopped station (station.store.backup); both check the copy first. `prune`
+removes the raw data of old ended runs that the fleet holds (station.store.prune)."""
 
 from __future__ import annotations
 
@@ -52,6 +53,23 @@ def register(p: argparse.ArgumentParser) -> None:
     rs.add_argument("--db", default=DEFAULT_DB, help=f"database file (default {DEFAULT_DB})")
     rs.add_argument("--json", action="store_true", help="print the result as JSON")
     rs.set_defaults(func=_restore)
+
+    pr = cmds.add_parser("prune", help="remove the raw data of old ended runs the fleet holds")
+    pr.add_argument("--raw-before", required=True, metavar="DATE",
+                    help="runs that ended before DATE (YYYY-MM-DD, UTC)")
+    pr.add_argument("--config", default=None,
+                    help="station config (TOML): its database and [fleet] url, token")
+    pr.add_argument("--db", default=None, help=f"database file (default: the config's, or "
+                    f"{DEFAULT_DB})")
+    pr.add_argument("--fleet-url", default=None, help="the fleet server (default: the "
+                    "config's [fleet] url)")
+    pr.add_argument("--fleet-token", default=None, help="this station's push token "
+                    "(default: the config's [fleet] token, or $SRT_FLEET_TOKEN)")
+    pr.add_argument("--force", action="store_true",
+                    help="also remove raw data the fleet does not hold (asks first)")
+    pr.add_argument("--yes", action="store_true", help="with --force: do not ask")
+    pr.add_argument("--json", action="store_true", help="print the result as JSON")
+    pr.set_defaults(func=_prune)
 
 
 def _upgrade(args: argparse.Namespace) -> int:
@@ -243,4 +261,86 @@ def _reprocess(args: argparse.Namespace) -> int:
               f"{p.verdict}{before}")
     for reason in new.verdicts.reasons:
         print(f"  - {reason}")
+    return 0
+
+
+def _prune(args: argparse.Namespace) -> int:
+    import datetime as dt
+    import os
+
+    from station.config import ConfigError, load_station_config
+    from station.mes.fleet import FleetUnavailable, held_digest
+    from station.store import disk
+    from station.store import prune as prune_store
+
+    config = None
+    if args.config:
+        try:
+            config = load_station_config(args.config)
+        except (ConfigError, OSError) as e:
+            raise CommandError(str(e)) from e
+    try:
+        before = dt.date.fromisoformat(args.raw_before).isoformat()
+    except ValueError:
+        raise CommandError(f"--raw-before {args.raw_before!r} is not a date: give YYYY-MM-DD "
+                           "(UTC); runs that ended before it are pruned") from None
+    path = args.db or (str(config.database) if config else DEFAULT_DB)
+    url = args.fleet_url or (config.fleet_url if config else None)
+    token = args.fleet_token or (config.fleet_token if config else None) or \
+        os.environ.get("SRT_FLEET_TOKEN")
+    if url and not token:
+        raise CommandError("a fleet url but no push token: give --fleet-token or set [fleet] "
+                           "token")
+    db = _open_existing(path)
+    try:
+        runs = prune_store.candidates(db, before)
+        held: dict[int, str] = {}
+        for c in runs:
+            if url and token and c.sha256 is not None:
+                try:
+                    sha = held_digest(url, token, c.run_id)
+                except FleetUnavailable as e:
+                    raise CommandError(f"{e}: nothing pruned; try again when the fleet "
+                                       "answers") from e
+                if sha is not None and sha == c.sha256:
+                    held[c.run_id] = sha
+        unconfirmed = [c for c in runs if c.run_id not in held]
+        chosen = [c for c in runs if c.run_id in held]
+        if args.force and unconfirmed:
+            why = "no fleet configured" if not url else "the fleet holds no copy of that digest"
+            print(f"--force removes the raw data of {len(unconfirmed)} runs that no fleet "
+                  f"holds ({why}): " + ", ".join(f"run {c.run_id} ({c.serial})"
+                                                 for c in unconfirmed), file=sys.stderr)
+            print("Their records, coefficient sets, verdicts, events and certificates stay, "
+                  "but their recordings cannot be downloaded, exported or re-processed "
+                  "again, here or anywhere.", file=sys.stderr)
+            if not args.yes:
+                if not sys.stdin.isatty():
+                    raise CommandError("--force without --yes needs an answer: run it in a "
+                                       "terminal, or add --yes")
+                answer = input("Remove them? Type yes: ").strip().lower()
+                if answer != "yes":
+                    raise CommandError("nothing pruned")
+            chosen = runs
+        size_before = Path(path).stat().st_size
+        for c in chosen:
+            prune_store.prune_run(db, c, fleet_url=url if c.run_id in held else None,
+                                  fleet_sha256=held.get(c.run_id))
+        if chosen:
+            db.vacuum()
+        size_after = Path(path).stat().st_size
+        kept = [c.run_id for c in runs if c not in chosen]
+    finally:
+        db.close()
+    result = {"db": path, "raw_before": before, "pruned": [c.run_id for c in chosen],
+              "held_by_fleet": sorted(held), "forced": [c.run_id for c in chosen
+                                                        if c.run_id not in held],
+              "kept": kept, "bytes_before": size_before, "bytes_after": size_after}
+    if args.json:
+        print(json.dumps(result))
+    else:
+        print(f"{path}: raw data of {len(chosen)} runs ended before {before} pruned "
+              f"({len(held)} held by the fleet); {len(kept)} kept without a copy the fleet "
+              f"holds (--force to remove them); {disk.human(size_before)} -> "
+              f"{disk.human(size_after)}")
     return 0

@@ -195,3 +195,28 @@ def describe_payload(row: store.OutboxRow) -> str:
         return f"run {row.run_id} ({rec.get('serial')}, {rec.get('outcome')})"
     except ValueError:
         return f"run {row.run_id}"
+
+
+class FleetUnavailable(Exception):
+    """The fleet could not say whether it holds a run's recording."""
+
+
+def held_digest(fleet_url: str, token: str, run_id: int, *, timeout_s: float = 60.0
+                ) -> str | None:
+    """The SHA-256 of the recording of this station's run `run_id` that the fleet holds,
+    made by the fleet from its stored bytes (GET /ingest/v1/runs/{id}/recording with the
+    push token); None when it holds none. Raises FleetUnavailable otherwise."""
+    import httpx
+
+    url = f"{ingest_url(fleet_url)}/{run_id}/recording"
+    try:
+        resp = httpx.get(url, headers={"Authorization": f"Bearer {token}"},
+                         timeout=timeout_s)
+    except httpx.HTTPError as e:
+        raise FleetUnavailable(f"the fleet {fleet_url} did not answer: {e}") from e
+    if resp.status_code == 404:
+        return None
+    if resp.status_code != 200:
+        raise FleetUnavailable(f"the fleet {fleet_url} answered {resp.status_code} for run "
+                               f"{run_id}: {resp.text[:300]}")
+    return str(resp.json()["sha256"])

@@ -22,6 +22,7 @@ from dataclasses import dataclass
 from typing import Any, Literal
 
 from station.config import ConfigError, profile_from_dict
+from station.store.prune import pruned_in
 from station.store.runs import verdict_table
 from station.verdict import CheckVerdict, ParameterVerdict, VerdictTable
 
@@ -270,6 +271,9 @@ def _run_record(conn: sqlite3.Connection, run_id: int) -> dict[str, Any] | None:
             "sequences": [_sequence(s) for s in seqs],
         }
     )
+    gone = pruned_in(conn, run_id)
+    if gone is not None:  # only once `db prune` removed its raw data: where they are
+        record["raw_data_pruned"] = gone.as_dict()
     return record
 
 
