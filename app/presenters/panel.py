@@ -60,6 +60,8 @@ class PanelView:
     #: shows a row of tiles and a result per unit (`units`).
     slots: int = 1
     units: list[UnitPanel] = field(default_factory=list)
+    #: The database's disk: free space and days left at the current rate.
+    disk: str = ""
 
 
 def imu_health(imu: dict[str, Any]) -> tuple[bool, str]:
@@ -119,6 +121,7 @@ def panel_view(station: StationService | None, *, fresh: bool = False) -> PanelV
         interrupted=interrupted,
         slots=slots,
         units=units,
+        disk=str((snap.get("disk") or {}).get("description") or ""),
     )
 
 

@@ -136,19 +136,30 @@ def _status(args: argparse.Namespace) -> int:
     except (SchemaError, migrate.MigrationError) as e:
         raise CommandError(str(e)) from e
     repack_runs = _first_format_runs(args.db) if not st.pending else []
+    space = _usage(args.db) if not st.pending else None
     if args.json:
         print(json.dumps({
             "db": args.db, "schema_version": st.current, "latest": st.latest,
             "applied": st.applied, "pending": st.pending,
             "newer_than_code": st.newer_than_code, "edited": st.edited,
             "first_format_runs": repack_runs,
+            "disk": space.as_dict() if space is not None else None,
         }))
     else:
         print(f"{args.db}: {st.describe()}")
+        if space is not None:
+            print(f"{args.db}: disk {space.describe()}")
         if repack_runs:
             print(f"{args.db}: {len(repack_runs)} runs hold raw data in the first format "
                   "(twice the space): run `srt-station db upgrade` to store them once")
     return 1 if (st.pending or st.newer_than_code or st.edited or repack_runs) else 0
+
+
+def _usage(path: str):  # -> disk.Usage
+    from station.store import Database, disk
+
+    with Database(path) as db:
+        return disk.usage(db)
 
 
 def _first_format_runs(path: str) -> list[int]:

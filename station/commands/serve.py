@@ -103,6 +103,13 @@ def _serve(args: argparse.Namespace) -> int:
     except (SchemaError, OSError) as e:
         raise CommandError(str(e)) from e
 
+    # What the station starts with, in the log (journald under systemd).
+    from station import __version__
+    from station.store import disk
+
+    print(f"srt-station {__version__} starting: config {args.config or 'none (simulator)'}, "
+          f"database {db_path.resolve()} (schema version {db.schema_version()}); "
+          f"{disk.usage(db).describe()}", flush=True)
     created = ensure_admin(db)
     station_name = config.station_name if config else "sim-station"
     settings = station_settings(db_path, station_name, config)

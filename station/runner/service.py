@@ -50,6 +50,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import time
 from collections.abc import AsyncIterator, Awaitable, Callable, Sequence
 from typing import Any
 
@@ -58,7 +59,7 @@ from station.fixture.interface import Fixture
 from station.imu.stream import ImuStream
 from station.runner.events import Event, EventBus
 from station.runner.run import RAW_BUFFER_S, CalibrationRun, RunOutcome, RunRequest
-from station.runner.schedule import Timing, plan
+from station.runner.schedule import Timing, naive_duration
 from station.srt.earth import Site
 from station.states import RunState
 from station.store import disk
@@ -66,6 +67,9 @@ from station.store import runs as runs_store
 from station.store.db import Database
 
 log = logging.getLogger(__name__)
+
+#: How often the panel's free space and days left are measured again, s.
+USAGE_EVERY_S = 30.0
 
 
 class StationBusy(Exception):
@@ -108,6 +112,7 @@ class StationService:
         self._on_stop = on_stop
         self._started = False
         self._launching = False
+        self._usage: tuple[float, disk.Usage] | None = None
         #: Set by the simulator factory: the simulated devices, for demos and tests.
         self.sim: Any = None
 
@@ -224,11 +229,12 @@ class StationService:
 
     def _check_room(self, profile: Profile, units: int) -> None:
         """Refuse a run whose raw data would not fit on the database's disk (DiskTooSmall,
-        naming the folder and the figures): its IMU time from the schedule (twice with the
-        verification pass) at the fastest slot's rate."""
-        sched = plan(list(profile.sequences), Timing.from_profile(profile),
-                     optimise=profile.optimise_schedule)
-        imu_s = sched.duration_s * (2 if profile.verification else 1)
+        naming the folder and the figures): its IMU time in the profile's order (twice with
+        the verification pass) at the fastest slot's rate."""
+        # The naive order's time: an upper bound of the schedule's, without its search.
+        one_pass = naive_duration(list(profile.sequences), Timing.from_profile(profile),
+                                  (0.0, 0.0))
+        imu_s = one_pass * (2 if profile.verification else 1)
         rate = max(float(imu.sample_rate_hz) for imu in self.imus)
         disk.check_room(self.db.path, disk.expected_run_bytes(imu_s, rate, units))
 
@@ -274,9 +280,11 @@ class StationService:
     # -- observation --------------------------------------------------------------------
 
     def snapshot(self) -> dict[str, Any]:
+        usage = self.disk_usage()
         base: dict[str, Any] = {"station": self.station_name, "busy": self.busy,
                                 "interrupted_runs": [r["id"] for r in self.interrupted_runs()],
-                                "slots": self.slots}
+                                "slots": self.slots,
+                                "disk": usage.as_dict() if usage is not None else None}
         run = self.current
         if run is None:
             stats = self.imu.stats.as_dict()
@@ -293,6 +301,18 @@ class StationService:
             return base
         base.update(run.snapshot())
         return base
+
+    def disk_usage(self) -> disk.Usage | None:
+        """The database's disk: free space and days left at the current rate (measured at
+        most every `USAGE_EVERY_S`); None when it cannot be measured (logged)."""
+        now = time.monotonic()
+        if self._usage is None or now - self._usage[0] >= USAGE_EVERY_S:
+            try:
+                self._usage = (now, disk.usage(self.db))
+            except Exception:
+                log.exception("could not measure the free space of %s", self.db.path)
+                return None
+        return self._usage[1]
 
     async def subscribe(self) -> AsyncIterator[Event]:
         """Live events from now on (state, sequence, progress, fixture, imu, fault,

@@ -4,6 +4,7 @@ before a run that the run's raw data will fit.
     describe(path)                     # "the disk at /var/lib/srt (mounted at /): 3.1 GB free"
     free_bytes(path)                   # bytes a non-root writer may still use
     check_room(path, need_bytes)       # raises DiskTooSmall naming the folder and the figures
+    usage(db)                          # free space and the days left at the current rate
 
 A run's expected size is `expected_run_bytes(duration_s, rate_hz, slots)`: its samples
 times `BYTES_PER_SAMPLE`, the stored size of a raw sample in the format of
@@ -17,7 +18,13 @@ from __future__ import annotations
 
 import os
 import shutil
+from dataclasses import dataclass
+from datetime import UTC, datetime, timedelta
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:  # db.py's writer names the disk in its messages: no import at run time
+    from station.store.db import Database
 
 #: Stored bytes per raw IMU sample (zstd-packets chunks, docs/formats.md section 12).
 BYTES_PER_SAMPLE = 32
@@ -82,3 +89,45 @@ def check_room(path: str | Path, need_bytes: int) -> None:
             f"the run needs about {human(need_bytes)} of raw data and the station asks for "
             f"{human(want)} (x{MARGIN:g}, at least {human(MIN_FREE_BYTES)}); free space "
             "on that disk (`srt-station db prune`, older backups) or move the database")
+
+
+#: The days over which `usage` measures the current rate of raw data.
+RATE_DAYS = 7
+
+
+@dataclass(frozen=True)
+class Usage:
+    """The database's disk: free and total bytes, the raw data stored per day over the
+    last `RATE_DAYS` days, and the days the free space lasts at that rate (None: no raw
+    data stored in those days)."""
+
+    folder: str
+    free_bytes: int
+    total_bytes: int
+    bytes_per_day: float
+    days_left: float | None
+
+    def describe(self) -> str:
+        rate = (f"{human(self.bytes_per_day)} of raw data a day over the last {RATE_DAYS} "
+                f"days: {self.days_left:.0f} days left" if self.days_left is not None
+                else f"no raw data stored in the last {RATE_DAYS} days")
+        return (f"{self.folder}: {human(self.free_bytes)} free of {human(self.total_bytes)}; "
+                f"{rate}")
+
+    def as_dict(self) -> dict:
+        return {"folder": self.folder, "free_bytes": self.free_bytes,
+                "total_bytes": self.total_bytes, "bytes_per_day": self.bytes_per_day,
+                "days_left": self.days_left, "description": self.describe()}
+
+
+def usage(db: Database) -> Usage:
+    """The free space of the database's disk and how long it lasts at the current rate."""
+    since = (datetime.now(UTC) - timedelta(days=RATE_DAYS)).isoformat().replace("+00:00", "Z")
+    row = db.query_one(
+        "SELECT COALESCE(SUM(COALESCE(length(packets), 0) + COALESCE(length(arrays), 0)), 0) "
+        "FROM raw_chunks WHERE run_id IN (SELECT id FROM runs WHERE started_at >= ?)",
+        (since,))
+    per_day = float(row[0] if row else 0) / RATE_DAYS
+    du = shutil.disk_usage(folder(db.path))
+    return Usage(str(folder(db.path)), du.free, du.total, per_day,
+                 du.free / per_day if per_day > 0 else None)
