@@ -35,6 +35,9 @@ class Progress:
             self.stream.write("\n")
             self.stream.flush()
 
+    def advance(self, amount: float = 1.0, note: str = "") -> None:
+        self.update(self.done + amount, note)
+
     def update(self, done: float, note: str = "") -> None:
         self.done = min(float(done), self.total)
         if note:

@@ -48,6 +48,7 @@ def _first_format_database(tmp_path: Path) -> tuple[Path, dict[int, str]]:
         digests = {rid: _digest(db, rid) for rid in (1, 2)}
         with db.write() as conn:
             conn.execute("ALTER TABLE raw_chunks DROP COLUMN decoding")
+            conn.execute("DROP TABLE raw_pruned")  # 0010, taken away with 0009
             conn.execute("DELETE FROM schema_migrations WHERE version > 8")
             conn.execute("PRAGMA user_version = 8")
     finally:
@@ -72,7 +73,7 @@ def test_upgrade_converts_run_by_run_resumes_after_an_interruption_and_gives_spa
     path, before = _first_format_database(tmp_path)
     size_before = repack_store.file_bytes(str(path))
     with Database(path) as db:
-        assert db.migrate() == [9]
+        assert db.migrate() == [9, 10]
         with db.read() as conn:
             runs, samples = repack_store.pending(conn)
         assert runs == [1, 2]
