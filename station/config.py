@@ -432,6 +432,9 @@ class StationConfig:
     #: `[storage] raw_buffer_s`: IMU data (s) a run keeps in memory while its database
     #: cannot be written (locked by another program, its disk full) before it stops.
     raw_buffer_s: float = 600.0
+    #: `[storage] keep_raw_days`: `serve` prunes the raw data of runs ended longer ago
+    #: that the fleet holds (station.mes.retention); None: only `db prune` does.
+    keep_raw_days: float | None = None
 
 
 def station_config_from_dict(data: Mapping[str, Any], source: str = "station config",
@@ -492,6 +495,12 @@ def station_config_from_dict(data: Mapping[str, Any], source: str = "station con
     web.finish()
     storage = root.table("storage")
     raw_buffer_s = storage.number("raw_buffer_s", 600.0, positive=True)
+    keep_raw_days = (storage.number("keep_raw_days", positive=True)
+                     if "keep_raw_days" in storage.data else None)
+    if keep_raw_days is not None and fleet_url is None:
+        raise ConfigError(
+            f"{source}: Config 'storage.keep_raw_days' needs [fleet] url and token: raw data "
+            "are pruned only once the fleet holds them")
     storage.finish()
     root.finish()
     return StationConfig(
@@ -501,7 +510,8 @@ def station_config_from_dict(data: Mapping[str, Any], source: str = "station con
         profile=profile if profile.is_absolute() else base / profile,
         mes_url=mes_url, web_host=host, web_port=port, web_trusted_proxies=tuple(proxies),
         web_behind_tls=behind_tls, web_secure_cookies=secure_cookies, fleet_url=fleet_url,
-        fleet_token=fleet_token, raw_buffer_s=raw_buffer_s, source=source,
+        fleet_token=fleet_token, raw_buffer_s=raw_buffer_s, keep_raw_days=keep_raw_days,
+        source=source,
         body=_without_secrets(data),
     )
 

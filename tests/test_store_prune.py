@@ -22,8 +22,10 @@ import psycopg
 import pytest
 
 from station.certificate import certificate
+from station.mes import retention
 from station.mes.records import run_record
 from station.store import open_database
+from station.store import prune as prune_store
 from station.store.runs import solved_verdicts
 from tests.fleet_support import CLI, FleetProcess, clone_run, copy_db, create_token
 from tests.pgcluster import free_port
@@ -70,8 +72,15 @@ def test_prune_removes_only_what_the_fleet_holds_and_gives_the_space_back(
         before = {r: counts(db, r) for r in [*pushed, later]}
         size_before = db.stat().st_size
 
-        result = prune(db, fleet.url, token)
         held = [pushed[0], *pushed[2:]]
+        # What `[storage] keep_raw_days` asks too (station.mes.retention).
+        store = open_database(db, upgrade=False)
+        try:
+            runs = prune_store.candidates(store, "9999-01-01")
+            assert sorted(retention.confirmed(runs, fleet.url, token)) == held
+        finally:
+            store.close()
+        result = prune(db, fleet.url, token)
         assert result["pruned"] == held and result["held_by_fleet"] == held
         assert sorted(result["kept"]) == [pushed[1], later] and result["forced"] == []
         for r in held:
@@ -128,3 +137,16 @@ def test_force_without_yes_asks_and_without_a_terminal_removes_nothing(twin_stat
     assert "--force removes the raw data of 1 runs" in p.stderr
     assert "--yes" in p.stderr
     assert counts(db, 1)["raw_chunks"] > 0
+
+
+def test_keep_raw_days_needs_a_fleet_and_raw_buffer_s_is_read(tmp_path):
+    from station.config import ConfigError, load_station_config
+
+    text = (Path(__file__).resolve().parent.parent / "station.example.toml").read_text()
+    cfg = tmp_path / "station.toml"
+    cfg.write_text(text.replace("[storage]\n", "[storage]\nraw_buffer_s = 30\n", 1))
+    assert load_station_config(cfg).raw_buffer_s == 30.0
+    assert load_station_config(cfg).keep_raw_days is None
+    cfg.write_text(text.replace("[storage]\n", "[storage]\nkeep_raw_days = 90\n", 1))
+    with pytest.raises(ConfigError, match="keep_raw_days' needs \\[fleet\\] url"):
+        load_station_config(cfg)

@@ -280,7 +280,8 @@ def _prune(args: argparse.Namespace) -> int:
     import os
 
     from station.config import ConfigError, load_station_config
-    from station.mes.fleet import FleetUnavailable, held_digest
+    from station.mes.fleet import FleetUnavailable
+    from station.mes.retention import confirmed
     from station.store import disk
     from station.store import prune as prune_store
 
@@ -306,15 +307,12 @@ def _prune(args: argparse.Namespace) -> int:
     try:
         runs = prune_store.candidates(db, before)
         held: dict[int, str] = {}
-        for c in runs:
-            if url and token and c.sha256 is not None:
-                try:
-                    sha = held_digest(url, token, c.run_id)
-                except FleetUnavailable as e:
-                    raise CommandError(f"{e}: nothing pruned; try again when the fleet "
-                                       "answers") from e
-                if sha is not None and sha == c.sha256:
-                    held[c.run_id] = sha
+        if url and token:
+            try:
+                held = confirmed(runs, url, token)
+            except FleetUnavailable as e:
+                raise CommandError(f"{e}: nothing pruned; try again when the fleet "
+                                   "answers") from e
         unconfirmed = [c for c in runs if c.run_id not in held]
         chosen = [c for c in runs if c.run_id in held]
         if args.force and unconfirmed:

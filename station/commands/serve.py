@@ -157,6 +157,14 @@ def _serve(args: argparse.Namespace) -> int:
         from station.mes.fleet import fleet_push
         from station.mes.push import outbox_push
 
+        retention = None
+        if config is not None and config.keep_raw_days and config.fleet_url \
+                and config.fleet_token:
+            from station.mes.retention import keep_raw_days
+
+            # Raw data older than [storage] keep_raw_days, once the fleet holds them.
+            retention = asyncio.create_task(keep_raw_days(
+                db, config.keep_raw_days, config.fleet_url, config.fleet_token))
         try:
             async with (outbox_push(db, config.mes_url if config else None),
                         fleet_push(db, config.fleet_url if config else None,
@@ -164,6 +172,8 @@ def _serve(args: argparse.Namespace) -> int:
                 await serve_station(settings, db, make_station, host=host, port=port,
                                     on_ready=ready)
         finally:
+            if retention is not None:
+                retention.cancel()
             _exit_watchdog(SHUTDOWN_LIMIT_S)
 
     try:
