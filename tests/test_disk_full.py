@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import asyncio
 import hashlib
+import json
 import os
 import subprocess
 from collections.abc import Iterator
@@ -29,6 +30,7 @@ from station.store import raw as raw_store
 from station.store import runs as runs_store
 from station.store.db import open_database
 from station.store.recordings import recording_file
+from tests.fleet_support import CLI
 
 pytestmark = [
     pytest.mark.slow, pytest.mark.timeout(300),
@@ -176,6 +178,14 @@ async def test_a_run_is_refused_at_start_when_the_disk_has_not_the_room(small_di
         message = str(e.value)
         assert str(where) in message and "MB free" in message and "needs about" in message
         assert runs_store.list_runs(db) == []
+        # The panel's figures, and `db status`'s.
+        shown = svc.snapshot()["disk"]
+        assert shown["folder"] == str(where) and shown["free_bytes"] < disk.MIN_FREE_BYTES
+        assert "MB free" in shown["description"] and shown["days_left"] is None
     finally:
         await svc.stop()
         db.close()
+    p = subprocess.run([*CLI, "db", "status", "--db", str(where / "station.db"), "--json"],
+                       capture_output=True, text=True, timeout=60)
+    status = json.loads(p.stdout)["disk"]
+    assert status["folder"] == str(where) and status["total_bytes"] == 8 * 1024 * 1024
