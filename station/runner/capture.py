@@ -259,8 +259,8 @@ class Recorder:
                     "resume the run (`srt-station calibrate --resume`): the sequences "
                     "stored complete are kept")
         return (f"the database {path} has not accepted raw data for too long: {held}; "
-                "another program keeps the database locked (close it), then start the run "
-                "again")
+                "another program keeps the database locked: close it, then resume the run "
+                "(`srt-station calibrate --resume`): the sequences stored complete are kept")
 
     async def _consume(self, sub: object) -> None:
         try:

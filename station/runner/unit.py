@@ -205,7 +205,14 @@ class UnitRun:
             except Exception:  # the database itself is the trouble: the run stays resumable
                 log.exception("could not store the abort of run %s", self.run_id)
         self.live.emit("fault", f"run aborted by {by}: {reason}", level="error", by=by)
-        return self.end(Outcome.ABORTED, [reason])
+        final = self.end(Outcome.ABORTED, [reason])
+        if by == "database":
+            self.live.instructions = [
+                f"The run stopped because its data could not be stored: {reason}",
+                "Free space on the database's disk (or close the program that locks it), "
+                "then resume the run: `srt-station calibrate --resume`, or Resume on this "
+                "panel once the station has restarted."]
+        return final
 
     async def fail(self, reason: str) -> RunOutcome:
         assert self.finisher is not None
