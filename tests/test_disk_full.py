@@ -124,7 +124,8 @@ async def test_a_disk_filled_during_a_run_aborts_it_resumably_and_loses_nothing(
     filler: list[Path] = []
     try:
         first = await svc.start_run("SN-EARLIER", "tester")
-        assert (await asyncio.wait_for(svc.wait(first), 120)).outcome == "PASS"
+        earlier = await asyncio.wait_for(svc.wait(first), 120)
+        assert earlier.outcome == "PASS", earlier.reasons
         first_digest = digest(db, first)
 
         async def watch() -> None:
