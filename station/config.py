@@ -74,11 +74,12 @@ NOISE_LIMIT_KEYS: tuple[str, ...] = tuple(NOISE_LIMITS)
 #: and [fixture] are ImuSettings' and FixtureSettings' fields). A loader reading a key not
 #: listed here is a programming error; docs/formats.md section 8 lists each (a test).
 STATION_KEYS: dict[str, tuple[str, ...]] = {
-    "": ("station", "site", "imu", "slots", "fixture", "mes", "fleet", "web"),
+    "": ("station", "site", "imu", "slots", "fixture", "mes", "fleet", "web", "storage"),
     "station": ("name", "database", "profile"),
     "site": ("latitude_deg", "height_m", "fixture_heading_deg", "gravity_mps2"),
     "mes": ("url",), "fleet": ("url", "token"),
     "web": ("host", "port", "trusted_proxies", "behind_tls", "secure_cookies"),
+    "storage": ("keep_raw_days", "raw_buffer_s"),
 }
 #: The same for a product profile (section 9); G stands for a parameter group, P for a
 #: parameter name.
@@ -499,6 +500,12 @@ class StationConfig:
     body: dict[str, Any] = field(default_factory=dict, compare=False)
     #: The fixture's slots, one ImuSettings each (slot 1 first); `[imu]` alone is one slot.
     slots: tuple[Any, ...] = ()
+    #: `[storage] raw_buffer_s`: IMU data (s) a run keeps in memory while its database
+    #: cannot be written (locked by another program, its disk full) before it stops.
+    raw_buffer_s: float = 600.0
+    #: `[storage] keep_raw_days`: `serve` prunes the raw data of runs ended longer ago
+    #: that the fleet holds (station.mes.retention); None: only `db prune` does.
+    keep_raw_days: float | None = None
 
 
 def station_config_from_dict(data: Mapping[str, Any], source: str = "station config",
@@ -557,6 +564,15 @@ def station_config_from_dict(data: Mapping[str, Any], source: str = "station con
             "the TLS reverse proxy (e.g. [\"127.0.0.1\"]), or every client would appear as "
             "the proxy and one client's failed logins would lock out all.")
     web.finish()
+    storage = root.table("storage")
+    raw_buffer_s = storage.number("raw_buffer_s", 600.0, positive=True)
+    keep_raw_days = (storage.number("keep_raw_days", positive=True)
+                     if "keep_raw_days" in storage.data else None)
+    if keep_raw_days is not None and fleet_url is None:
+        raise ConfigError(
+            f"{source}: Config 'storage.keep_raw_days' needs [fleet] url and token: raw data "
+            "are pruned only once the fleet holds them")
+    storage.finish()
     root.finish()
     return StationConfig(
         station_name=name, site=site,
@@ -565,7 +581,9 @@ def station_config_from_dict(data: Mapping[str, Any], source: str = "station con
         profile=profile if profile.is_absolute() else base / profile,
         mes_url=mes_url, web_host=host, web_port=port, web_trusted_proxies=tuple(proxies),
         web_behind_tls=behind_tls, web_secure_cookies=secure_cookies, fleet_url=fleet_url,
-        fleet_token=fleet_token, source=source, body=_without_secrets(data),
+        fleet_token=fleet_token, raw_buffer_s=raw_buffer_s, keep_raw_days=keep_raw_days,
+        source=source,
+        body=_without_secrets(data),
     )
 
 

@@ -214,10 +214,13 @@ async def _build(args: argparse.Namespace, cfg: Any, db: Any, profile: Any, grad
 
         # With --config the simulated station is that station: its site and its name
         # (the name runs are stored under, and the fleet checks against the push token).
-        return await build_sim_station(db, profile, grade, seed, args.speed,
-                                       sample_rate_hz=args.rate,
-                                       site=cfg.site if cfg else None, slots=slots,
-                                       **({"station_name": cfg.station_name} if cfg else {}))
+        service = await build_sim_station(db, profile, grade, seed, args.speed,
+                                          sample_rate_hz=args.rate,
+                                          site=cfg.site if cfg else None, slots=slots,
+                                          **({"station_name": cfg.station_name} if cfg else {}))
+        if cfg is not None:
+            service.raw_buffer_s = cfg.raw_buffer_s
+        return service
     from station.fixture.client import ModbusFixture
     from station.imu.reader import SerialImuReader
     from station.runner.service import StationService
@@ -225,7 +228,7 @@ async def _build(args: argparse.Namespace, cfg: Any, db: Any, profile: Any, grad
     return StationService(db, ModbusFixture(cfg.fixture),
                           [SerialImuReader(s) for s in cfg.slots],
                           station_name=cfg.station_name, site=cfg.site, profile=profile,
-                          station_config=cfg.body)
+                          station_config=cfg.body, raw_buffer_s=cfg.raw_buffer_s)
 
 
 async def _watch(service: StationService, run_id: int, quiet: bool) -> RunOutcome:

@@ -107,6 +107,13 @@ def _serve(args: argparse.Namespace) -> int:
         sock.close()
         raise CommandError(str(e)) from e
 
+    # What the station starts with, in the log (journald under systemd).
+    from station import __version__
+    from station.store import disk
+
+    print(f"srt-station {__version__} starting: config {args.config or 'none (simulator)'}, "
+          f"database {db_path.resolve()} (schema version {db.schema_version()}); "
+          f"{disk.usage(db).describe()}", flush=True)
     created = ensure_admin(db)
     station_name = config.station_name if config else "sim-station"
     settings = station_settings(db_path, station_name, config)
@@ -115,10 +122,13 @@ def _serve(args: argparse.Namespace) -> int:
         if args.sim:
             from station.runner.sim import build_sim_station
 
-            return await build_sim_station(
+            service = await build_sim_station(
                 db, profile, grade=args.grade, seed=args.seed, speed=args.speed,
                 site=config.site if config else None, station_name=station_name,
                 slots=args.slots)
+            if config is not None:
+                service.raw_buffer_s = config.raw_buffer_s
+            return service
         from station.fixture.client import ModbusFixture
         from station.imu.reader import SerialImuReader
         from station.runner.service import StationService
@@ -127,7 +137,7 @@ def _serve(args: argparse.Namespace) -> int:
         return StationService(db, ModbusFixture(config.fixture),
                               [SerialImuReader(s) for s in config.slots],
                               station_name=station_name, site=config.site, profile=profile,
-                              station_config=config.body)
+                              station_config=config.body, raw_buffer_s=config.raw_buffer_s)
 
     def ready(server: Any, station: Any) -> None:
         url = f"http://{host}:{bound_port(server)}/"
@@ -151,6 +161,14 @@ def _serve(args: argparse.Namespace) -> int:
         from station.mes.fleet import fleet_push
         from station.mes.push import outbox_push
 
+        retention = None
+        if config is not None and config.keep_raw_days and config.fleet_url \
+                and config.fleet_token:
+            from station.mes.retention import keep_raw_days
+
+            # Raw data older than [storage] keep_raw_days, once the fleet holds them.
+            retention = asyncio.create_task(keep_raw_days(
+                db, config.keep_raw_days, config.fleet_url, config.fleet_token))
         try:
             async with (outbox_push(db, config.mes_url if config else None),
                         fleet_push(db, config.fleet_url if config else None,
@@ -158,6 +176,8 @@ def _serve(args: argparse.Namespace) -> int:
                 await serve_station(settings, db, make_station, host=host, port=port,
                                     on_ready=ready, sock=sock)
         finally:
+            if retention is not None:
+                retention.cancel()
             _exit_watchdog(SHUTDOWN_LIMIT_S)
 
     try:

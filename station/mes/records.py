@@ -23,6 +23,7 @@ from typing import Any
 
 from station.config import ConfigError, profile_from_dict
 from station.store.listing import Direction, RunFilter, page_sql
+from station.store.prune import pruned_in
 from station.store.runs import verdict_table
 from station.store.timestamps import utc_text
 from station.verdict import CheckVerdict, ParameterVerdict, Verdict, VerdictTable
@@ -241,6 +242,9 @@ def _run_record(conn: sqlite3.Connection, run_id: int) -> dict[str, Any] | None:
             "sequences": [_sequence(s) for s in seqs],
         }
     )
+    gone = pruned_in(conn, run_id)
+    if gone is not None:  # only once `db prune` removed its raw data: where they are
+        record["raw_data_pruned"] = gone.as_dict()
     return record
 
 

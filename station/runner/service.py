@@ -50,6 +50,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import time
 from collections.abc import AsyncIterator, Awaitable, Callable, Sequence
 from typing import Any
 
@@ -57,13 +58,18 @@ from station.config import Profile
 from station.fixture.interface import Fixture
 from station.imu.stream import ImuStream
 from station.runner.events import Event, EventBus
-from station.runner.run import CalibrationRun, RunOutcome, RunRequest
+from station.runner.run import RAW_BUFFER_S, CalibrationRun, RunOutcome, RunRequest
+from station.runner.schedule import Timing, naive_duration
 from station.srt.earth import Site
 from station.states import RunState
+from station.store import disk
 from station.store import runs as runs_store
 from station.store.db import Database
 
 log = logging.getLogger(__name__)
+
+#: How often the panel's free space and days left are measured again, s.
+USAGE_EVERY_S = 30.0
 
 
 class StationBusy(Exception):
@@ -78,6 +84,7 @@ class StationService:
         sim_truth: dict[str, Any] | Sequence[dict[str, Any]] | None = None,
         model: str | None = None,
         fixture_timeout_s: float = 120.0,
+        raw_buffer_s: float = RAW_BUFFER_S,
         on_stop: Callable[[], Awaitable[None]] | None = None,
     ) -> None:
         self.db = db
@@ -97,12 +104,15 @@ class StationService:
             else tuple(sim_truth))
         self.model = model
         self.fixture_timeout_s = fixture_timeout_s
+        #: IMU data (s) that may wait in memory for the database ([storage] raw_buffer_s).
+        self.raw_buffer_s = raw_buffer_s
         self.bus = EventBus()
         self.current: CalibrationRun | None = None
         self._task: asyncio.Task | None = None
         self._on_stop = on_stop
         self._started = False
         self._launching = False
+        self._usage: tuple[float, disk.Usage] | None = None
         #: Set by the simulator factory: the simulated devices, for demos and tests.
         self.sim: Any = None
 
@@ -208,17 +218,31 @@ class StationService:
         if dup:
             raise ValueError(f"serial number {sorted(dup)[0]} is scanned for two slots: each "
                              "unit sits in one slot")
+        self._check_room(profile or self.profile, sum(1 for s in cleaned if s))
         req = RunRequest(serials=cleaned, operator=operator, station_name=self.station_name,
                          site=self.site, profile=profile or self.profile, model=self.model,
                          sim_truths=self.sim_truths, station_config=self.station_config)
         run = CalibrationRun(self.db, self.fixture, self.imus, self.bus, request=req,
-                             fixture_timeout_s=self.fixture_timeout_s)
+                             fixture_timeout_s=self.fixture_timeout_s,
+                             raw_buffer_s=self.raw_buffer_s)
         return await self._launch(run)
+
+    def _check_room(self, profile: Profile, units: int) -> None:
+        """Refuse a run whose raw data would not fit on the database's disk (DiskTooSmall,
+        naming the folder and the figures): its IMU time in the profile's order (twice with
+        the verification pass) at the fastest slot's rate."""
+        # The naive order's time: an upper bound of the schedule's, without its search.
+        one_pass = naive_duration(list(profile.sequences), Timing.from_profile(profile),
+                                  (0.0, 0.0))
+        imu_s = one_pass * (2 if profile.verification else 1)
+        rate = max(float(imu.sample_rate_hz) for imu in self.imus)
+        disk.check_room(self.db.path, disk.expected_run_bytes(imu_s, rate, units))
 
     async def resume(self, run_id: int, by: str) -> int:
         """Resume an interrupted run: re-home, then the sequences not yet complete."""
         run = CalibrationRun(self.db, self.fixture, self.imus, self.bus, resume_run_id=run_id,
-                             resumed_by=by, fixture_timeout_s=self.fixture_timeout_s)
+                             resumed_by=by, fixture_timeout_s=self.fixture_timeout_s,
+                             raw_buffer_s=self.raw_buffer_s)
         return await self._launch(run)
 
     async def abort(self, run_id: int, by: str, reason: str) -> None:
@@ -256,9 +280,11 @@ class StationService:
     # -- observation --------------------------------------------------------------------
 
     def snapshot(self) -> dict[str, Any]:
+        usage = self.disk_usage()
         base: dict[str, Any] = {"station": self.station_name, "busy": self.busy,
                                 "interrupted_runs": [r["id"] for r in self.interrupted_runs()],
-                                "slots": self.slots}
+                                "slots": self.slots,
+                                "disk": usage.as_dict() if usage is not None else None}
         run = self.current
         if run is None:
             stats = self.imu.stats.as_dict()
@@ -275,6 +301,18 @@ class StationService:
             return base
         base.update(run.snapshot())
         return base
+
+    def disk_usage(self) -> disk.Usage | None:
+        """The database's disk: free space and days left at the current rate (measured at
+        most every `USAGE_EVERY_S`); None when it cannot be measured (logged)."""
+        now = time.monotonic()
+        if self._usage is None or now - self._usage[0] >= USAGE_EVERY_S:
+            try:
+                self._usage = (now, disk.usage(self.db))
+            except Exception:
+                log.exception("could not measure the free space of %s", self.db.path)
+                return None
+        return self._usage[1]
 
     async def subscribe(self) -> AsyncIterator[Event]:
         """Live events from now on (state, sequence, progress, fixture, imu, fault,

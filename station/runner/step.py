@@ -33,6 +33,7 @@ from station.runner.schedule import PlannedSequence, Timing, move_time, plan
 from station.srt.pipeline import SequenceData, measure_sequence
 from station.srt.sequences import Sequence, fixture_moves
 from station.states import Phase, RunState, SequenceStatus, TileState
+from station.store import raw as raw_store
 from station.store import runs as runs_store
 
 if TYPE_CHECKING:
@@ -418,13 +419,17 @@ class _Attempt:
         m, quality, windows = measure_capture(_ctx(u), c, seq, self.starts[u], (e0, e1))
         duration = u.duration_s
         row = self.rows[u]
+        stored = sum(b.n for b in c.blocks)
+        run_id, phase, attempt = _ctx(u).run_id, self.phase, self.attempts[u]
 
         def ok(conn: Any) -> None:
+            # Complete only in the transaction that finds all its raw data stored.
+            raw_store.require_stored(conn, run_id, phase, key, attempt, e1, stored)
             runs_store.end_sequence(conn, row, status=SequenceStatus.OK, windows=windows,
                                     measurements=m, quality=quality)
-            runs_store.update_duration(conn, _ctx(u).run_id, duration)
+            runs_store.update_duration(conn, run_id, duration)
 
-        await u.store.write(ok)
+        await steps.guard(u.store.write(ok))
         self.tile(u, TileState.DONE, attempt=self.attempts[u])
         u.live.emit("sequence", f"sequence {seq.id} ({key}) done, attempt "
                     f"{self.attempts[u]}", key=key, attempt=self.attempts[u], phase=self.phase)
