@@ -15,7 +15,9 @@ import asyncio
 import hashlib
 import json
 import os
+import sqlite3
 import subprocess
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -25,7 +27,7 @@ import pytest
 
 from station.config import load_profile, profile_with
 from station.runner.sim import build_sim_station
-from station.store import disk
+from station.store import disk, queries
 from station.store import raw as raw_store
 from station.store import runs as runs_store
 from station.store.db import open_database
@@ -94,13 +96,34 @@ def fill(where: Path) -> Path:
     return path
 
 
+def empty_wal_then_fill(db_path: Path, where: Path) -> Path:
+    """Checkpoint the station's WAL into the database and truncate it, then fill the disk:
+    the WAL left by the earlier run would otherwise be rewritten in place after the next
+    checkpoint, so the run's next writes might need no new byte of the disk for a while
+    (the test then depended on how large that WAL happened to be)."""
+    conn = sqlite3.connect(db_path)
+    try:
+        for _ in range(200):
+            busy, _, _ = conn.execute("PRAGMA wal_checkpoint(TRUNCATE)").fetchone()
+            if busy == 0:
+                break
+            time.sleep(0.01)
+        else:
+            raise AssertionError("the WAL could not be checkpointed: a reader held it")
+    finally:
+        conn.close()
+    return fill(where)
+
+
 def digest(db: Any, run_id: int) -> str:
     return hashlib.sha256(recording_file(db, run_id).body).hexdigest()
 
 
 def assert_ok_sequences_hold_their_raw_data(db: Any, run_id: int) -> int:
     """Every sequence stored ok has contiguous raw data over both its windows."""
-    ok = [r for r in runs_store.sequence_results(db, run_id) if r["status"] == "ok"]
+    with db.read() as conn:
+        rows = queries.sequence_results(conn, run_id)
+    ok = [r for r in rows if r["status"] == "ok"]
     for r in ok:
         data = raw_store.read_sequence(db, run_id, r["phase"], r["seq_key"], r["attempt"])
         assert data.n > 0, r["seq_key"]
@@ -132,7 +155,7 @@ async def test_a_disk_filled_during_a_run_aborts_it_resumably_and_loses_nothing(
             async for e in svc.subscribe():
                 if not filler and e.kind == "sequence" and e.data.get("key") == "s3" \
                         and e.data.get("state") == "rotating":
-                    filler.append(await asyncio.to_thread(fill, where))
+                    filler.append(await asyncio.to_thread(empty_wal_then_fill, path, where))
                 if e.kind == "storage" and e.level == "warning":
                     warnings.append(e.message)
 
