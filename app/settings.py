@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import re
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -19,10 +18,6 @@ ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_BODY_LIMIT = 64 * 1024
 #: Larger limits where a form needs them: a product profile pasted as JSON text.
 BODY_LIMITS = {"/admin/profiles": 256 * 1024}
-
-#: A serial number as barcode labels carry it: capitals, digits and dashes, 3 to 32 long.
-DEFAULT_SERIAL_PATTERN = r"[A-Z0-9][A-Z0-9-]{2,31}"
-
 
 @dataclass(frozen=True)
 class AppSettings:
@@ -49,15 +44,10 @@ class AppSettings:
     login_max_failures: int = 5
     login_max_failures_per_address: int = 20
     login_window_s: float = 300.0
-    serial_pattern: str = DEFAULT_SERIAL_PATTERN
     templates_dir: Path = field(default=ROOT / "templates")
     static_dir: Path = field(default=ROOT / "static")
 
     def __post_init__(self) -> None:
-        try:
-            re.compile(self.serial_pattern)
-        except re.error as e:
-            raise ValueError(f"serial_pattern {self.serial_pattern!r} is not a regex: {e}") from e
         object.__setattr__(self, "trusted_proxies", tuple(self.trusted_proxies))
         parse_networks(self.trusted_proxies)  # a bad entry fails here, named
         if self.session_ttl_s <= 0:

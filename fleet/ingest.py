@@ -31,6 +31,7 @@ from app.middleware.errors import Unprocessable
 from fleet.db import parse_iso
 from fleet.parameters import Parameter, parameter_args, parameter_ctes
 from station.recording import RecordingError, recording_from_bytes
+from station.serials import serial_problem
 
 #: Largest recording the fleet takes (PostgreSQL's bytea holds up to 1 GiB).
 MAX_RECORDING_BYTES = 512 * 1024 * 1024
@@ -154,8 +155,8 @@ def parse_push(record_bytes: bytes, profile_bytes: bytes | None = None,
     if run_id < 1:
         raise IngestError(f"record field 'id' must be a positive run id, got {run_id}")
     serial = _field(record, "serial", str).strip()
-    if not serial:
-        raise IngestError("record field 'serial' is empty")
+    if problem := serial_problem(serial):
+        raise IngestError(f"record field 'serial': {problem}")
     status = _field(record, "status", str)
     if status not in _ENDED:
         raise IngestError(f"run {run_id} has status {status!r}: only ended runs "

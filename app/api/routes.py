@@ -21,6 +21,7 @@ from app.api.schemas import (
     RunRecord,
     UnitHistory,
 )
+from app.middleware.downloads import attachment
 from app.middleware.errors import (
     AppError,
     BadRequest,
@@ -50,6 +51,7 @@ from station.mes.coefficient_table import (
 )
 from station.mes.records import record_etag
 from station.repeatability import repeatability
+from station.serials import serial_problem
 from station.store import Database
 from station.store.runs import RunNotOfUnit, RunSelectionError, unit_solved_tables
 from station.store.tokens import authenticate
@@ -71,6 +73,14 @@ def unauthorized(detail: str, error: str | None = None, realm: str = "srt-statio
     if error:
         challenge += f', error="{error}"'
     return NotAuthenticated(detail, title="Unauthorized", headers={"WWW-Authenticate": challenge})
+
+
+def _checked_serial(serial: str) -> str:
+    """`serial` when it keeps the serial rule (station/serials.py), else a 422 problem."""
+    problem = serial_problem(serial)
+    if problem:
+        raise Unprocessable(f"serial: {problem}")
+    return serial
 
 
 def _utc_text(value: datetime, name: str) -> str:
@@ -208,7 +218,7 @@ def build_api_router(history: RunHistory, check_token: Callable[[str], object | 
             since=None if since is None else _utc_text(since, "since"),
             until=None if until is None else _utc_text(until, "until"),
             outcome=outcome,
-            serial=serial,
+            serial=None if serial is None else _checked_serial(serial),
             station=station,
         )
         rows = read(history.list_runs, flt, direction=direction, after=after, limit=limit + 1)
@@ -267,7 +277,7 @@ def build_api_router(history: RunHistory, check_token: Callable[[str], object | 
     def get_unit(
         serial: Annotated[str, Path(min_length=1, max_length=64, description="Serial number.")],
     ) -> dict[str, Any]:
-        unit = read(history.unit_history, serial)
+        unit = read(history.unit_history, _checked_serial(serial))
         if unit is None:
             raise NotFound(f"there is no unit with serial {serial!r}")
         return unit
@@ -306,11 +316,7 @@ def build_api_router(history: RunHistory, check_token: Callable[[str], object | 
             return Response(
                 table_to_csv(table),
                 media_type="text/csv; charset=utf-8",
-                headers={
-                    "Content-Disposition": (
-                        f'attachment; filename="run-{run_id}-coefficients.csv"'
-                    )
-                },
+                headers=attachment(f"run-{run_id}-coefficients.csv"),
             )
         return {"run_id": run_id, "serial": record["serial"], "coefficient_set": cset,
                 "table": table}
@@ -341,7 +347,7 @@ def build_api_router(history: RunHistory, check_token: Callable[[str], object | 
         return Response(
             rec.body,
             media_type="application/octet-stream",
-            headers={"Content-Disposition": f'attachment; filename="{rec.filename}"',
+            headers={**attachment(rec.filename),
                      "ETag": f'"{hashlib.sha256(rec.body).hexdigest()}"',
                      **digest_header(rec.body)},
         )
@@ -382,8 +388,8 @@ def _add_certificate(router: APIRouter, db: Database) -> None:
         except PdfUnavailable as e:
             raise ServiceUnavailable(f"this station cannot make PDF files: {e}",
                                      title="PDF not available") from e
-        return Response(body, media_type="application/pdf", headers={
-            "Content-Disposition": f'attachment; filename="{pdf_filename(cert)}"'})
+        return Response(body, media_type="application/pdf",
+                        headers=attachment(pdf_filename(cert)))
 
 
 def _add_repeatability(router: APIRouter, db: Database) -> None:
@@ -411,7 +417,7 @@ def _add_repeatability(router: APIRouter, db: Database) -> None:
         ids = [int(r) for r in runs.split(",")]  # the pattern keeps them below 2**63
         with db.read() as conn:
             try:
-                tables = unit_solved_tables(conn, serial, ids)
+                tables = unit_solved_tables(conn, _checked_serial(serial), ids)
             except RunNotOfUnit as e:
                 raise NotFound(f"runs: {e}") from e
             except RunSelectionError as e:

@@ -6,6 +6,7 @@ from fastapi import APIRouter, Request
 from fastapi.responses import HTMLResponse, Response
 
 from app.middleware.auth import Engineer, database
+from app.middleware.downloads import attachment
 from app.middleware.errors import NotFound, ServiceUnavailable
 from app.middleware.ids import PathId
 from app.presenters.certificate import (
@@ -47,5 +48,4 @@ def certificate_pdf_download(request: Request, user: Engineer, run_id: PathId) -
             f"This station cannot make PDF files: {e}. Meanwhile open "
             f"/runs/{run_id}/certificate and print it from the browser (it has a print "
             "style sheet for A4).", title="PDF not available") from e
-    return Response(body, media_type="application/pdf", headers={
-        "Content-Disposition": f'attachment; filename="{pdf_filename(cert)}"'})
+    return Response(body, media_type="application/pdf", headers=attachment(pdf_filename(cert)))

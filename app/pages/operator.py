@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import re
 from typing import Annotated
 
 from fastapi import APIRouter, Form, Request
@@ -15,6 +14,7 @@ from app.middleware.ids import FormId
 from app.presenters.panel import panel_view
 from station.config import ConfigError, Profile, profile_from_dict
 from station.runner.service import StationBusy, StationService
+from station.serials import serial_problem
 from station.store import users as store_users
 from station.store.users import User
 
@@ -48,16 +48,13 @@ def current_profile(request: Request, station: StationService) -> Profile | None
                        "An admin must save a corrected version.") from e
 
 
-def serial_problem(serial: str, pattern: str) -> str | None:
-    """None when `serial` is a well-formed serial number, else what is wrong with it."""
+def panel_serial_problem(serial: str) -> str | None:
+    """None when `serial` is a well-formed serial number (station/serials.py), else what
+    the operator is told."""
     if not serial:
         return "Scan or type a serial number."
-    if re.fullmatch(pattern, serial) is None:
-        return (
-            f"“{serial}” is not a valid serial number: use 3 to 32 capital letters, "
-            "digits and dashes, e.g. SN-0001."
-        )
-    return None
+    problem = serial_problem(serial)
+    return None if problem is None else problem[0].upper() + problem[1:]
 
 
 def render_panel(
@@ -84,14 +81,14 @@ async def panel(request: Request, user: Operator, new: bool = False) -> Response
     return render_panel(request, fresh=new)
 
 
-def slot_serials_problem(serials: list[str], slots: int, pattern: str) -> str | None:
+def slot_serials_problem(serials: list[str], slots: int) -> str | None:
     """None when `serials` (one per slot, "" for an empty slot) can start a fixture run."""
     if len(serials) != slots:
         return f"Give one serial number per slot ({slots} slots, {len(serials)} given)."
     if not any(serials):
         return "Scan or type the serial number of the unit in each occupied slot."
     for i, s in enumerate(serials, start=1):
-        problem = serial_problem(s, pattern) if s else None
+        problem = panel_serial_problem(s) if s else None
         if problem:
             return f"Slot {i}: {problem}"
     seen = [s for s in serials if s]
@@ -111,14 +108,13 @@ async def confirm(
     request: Request, user: Operator, serial: Annotated[list[str] | None, Form()] = None
 ) -> Response:
     serials = [s.strip() for s in serial or [""]]
-    pattern = request.app.state.settings.serial_pattern
     if _slots(request) > 1:
-        problem = slot_serials_problem(serials, _slots(request), pattern)
+        problem = slot_serials_problem(serials, _slots(request))
         if problem:
             return render_panel(request, 422, fresh=True, serial_values=serials,
                                 serial_error=problem)
         return render_panel(request, fresh=True, confirm_serials=serials)
-    problem = serial_problem(serials[0], pattern)
+    problem = panel_serial_problem(serials[0])
     if problem:
         return render_panel(request, 422, fresh=True, serial_value=serials[0],
                             serial_error=problem)
@@ -130,10 +126,9 @@ async def start(
     request: Request, user: Operator, serial: Annotated[list[str] | None, Form()] = None
 ) -> Response:
     serials = [s.strip() for s in serial or [""]]
-    pattern = request.app.state.settings.serial_pattern
     slots = _slots(request)
-    problem = (slot_serials_problem(serials, slots, pattern) if slots > 1
-               else serial_problem(serials[0], pattern))
+    problem = (slot_serials_problem(serials, slots) if slots > 1
+               else panel_serial_problem(serials[0]))
     if problem:
         return render_panel(request, 422, fresh=True, serial_value=serials[0],
                             serial_values=serials, serial_error=problem)

@@ -10,6 +10,7 @@ from fastapi import APIRouter, Form, Request
 from fastapi.responses import Response
 
 from app.middleware.auth import Engineer, client_address, database
+from app.middleware.downloads import attachment
 from app.middleware.errors import BadRequest, Conflict, NotFound
 from app.middleware.ids import PathId, QueryIds
 from app.presenters.coefficients import check_rows, coefficient_rows
@@ -172,8 +173,7 @@ def download_recording(request: Request, user: Engineer, run_id: PathId) -> Resp
         raise Conflict(f"Run {run_id}'s data do not form a valid recording: {e}") from e
     name = f"{rec.serial}-run{run_id}.npz"
     return Response(rec.body, media_type="application/octet-stream",
-                    headers={"Content-Disposition": f'attachment; filename="{name}"',
-                             **digest_header(rec.body)})
+                    headers={**attachment(name), **digest_header(rec.body)})
 
 
 @router.get("/runs/{run_id}/coefficients.json")
@@ -192,7 +192,7 @@ def download_coefficients(request: Request, user: Engineer, run_id: PathId) -> R
     }
     name = f"{run['serial']}-run{run_id}-coefficients.json"
     return Response(json.dumps(body, indent=2), media_type="application/json",
-                    headers={"Content-Disposition": f'attachment; filename="{name}"'})
+                    headers=attachment(name))
 
 
 @router.post("/runs/{run_id}/coefficients/{set_id}/approve")

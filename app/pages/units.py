@@ -2,7 +2,9 @@
 
 A unit is addressed by its serial number, as people type, scan and paste it; the numeric
 form of older links (/units/{id}) redirects to the serial when no unit has that number
-as its serial.
+as its serial. Any stored serial has its page, one written before the serial rule
+(station/serials.py) too: `{serial:anytext}` takes every character, a line break included,
+where Starlette's `path` (`.*`) stops at one and the page was unreachable.
 """
 
 from __future__ import annotations
@@ -11,6 +13,7 @@ import re
 
 from fastapi import APIRouter, Request
 from fastapi.responses import RedirectResponse, Response
+from starlette.convertors import Convertor, register_url_convertor
 
 from app.middleware.auth import Engineer, database
 from app.middleware.errors import BadRequest, NotFound
@@ -26,6 +29,21 @@ router = APIRouter(include_in_schema=False)
 history_router = APIRouter(include_in_schema=False)
 
 _DATE = re.compile(r"\d{4}-\d{2}-\d{2}")
+
+
+class _AnyText(Convertor[str]):
+    """The rest of a path, whatever characters it holds (slashes, CR, LF)."""
+
+    regex = r"[\s\S]*"
+
+    def convert(self, value: str) -> str:
+        return value
+
+    def to_string(self, value: str) -> str:
+        return value
+
+
+register_url_convertor("anytext", _AnyText())
 
 
 def _date(value: str, name: str) -> str:
@@ -65,7 +83,7 @@ def units(
     })
 
 
-@router.get("/units/{serial:path}/repeatability")
+@router.get("/units/{serial:anytext}/repeatability")
 def repeatability_page(request: Request, user: Engineer, serial: str,
                        run: QueryIds = []) -> Response:  # noqa: B006
     """Each parameter's spread across the ticked runs against their mean reported sigma
@@ -85,7 +103,7 @@ def repeatability_page(request: Request, user: Engineer, serial: str,
         "serial": serial, "rep": rep})
 
 
-@history_router.get("/units/{serial:path}")
+@history_router.get("/units/{serial:anytext}")
 def unit(request: Request, user: Engineer, serial: str) -> Response:
     history: RunHistory = request.app.state.history
     found = history.unit_runs(serial)

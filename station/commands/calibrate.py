@@ -29,6 +29,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from station.cli import CommandError
+from station.serials import serial_problem
 
 if TYPE_CHECKING:
     from station.runner.run import CalibrationRun, RunOutcome
@@ -202,6 +203,10 @@ def _serials(text: str, slots: int) -> list[str | None]:
             "commas (leave an entry empty for an empty slot, e.g. A,,C,D)")
     if not any(serials):
         raise CommandError("--serial names no unit: give the serial number of at least one")
+    for i, serial in enumerate(serials, start=1):
+        problem = serial_problem(serial) if serial is not None else None
+        if problem:
+            raise CommandError(f"--serial{f' (slot {i})' if slots > 1 else ''}: {problem}")
     return serials
 
 

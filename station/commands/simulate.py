@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 
 from station.cli import CommandError
+from station.serials import serial_problem
 
 
 def register(p: argparse.ArgumentParser) -> None:
@@ -106,6 +107,9 @@ def run(args: argparse.Namespace) -> int:
     if args.noise == "drift":
         g = GRADES[args.grade]
         noise = NoiseModel(0.0, 0.0, g.noise.gyro_bias_instability_radps, g.noise.bias_corr_time_s)
+    problem = serial_problem(args.serial)
+    if problem:
+        raise CommandError(f"--serial: {problem}")
     try:
         config = ScenarioConfig(
             grade=args.grade,
