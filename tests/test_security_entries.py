@@ -1,5 +1,5 @@
 """Issue 22, the station's half: one serial rule at every entry, downloads named safely
-for any stored value.
+for any stored value, live streams that end with their session.
 
 Against real servers on loopback (tests/test_security.py's `live_station`, the simulated
 station of tests/web_live.py, `srt-station fleet serve` on the suite's PostgreSQL) with
@@ -8,10 +8,13 @@ real HTTP, raw sockets where the client must misbehave, and real SQLite files.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import re
 import shutil
-from collections.abc import Iterator
+import threading
+import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from urllib.parse import quote, unquote
 
@@ -28,6 +31,7 @@ from station.store.tokens import create_token
 from tests.stored_runs import store_simulated_run
 from tests.test_security import Live, csrf_of, live_station, logged_in
 from tests.test_verdict_views import profile_123
+from tests.users import PASSWORDS
 from tests.web_live import LiveStation, start_live_station
 
 #: What `calibrate --serial` used to accept: non-ASCII, a header parameter, a header line.
@@ -212,3 +216,94 @@ def test_downloads_of_stored_odd_serials_are_well_formed(odd_station):
     assert r.status_code == 200, (r.status_code, r.text[:300])
     _, star = _filename(r.headers["content-disposition"])
     assert star == f"{ODD[0]}-run{run_id}-certificate.pdf"
+
+
+# -- live streams end with their session ---------------------------------------------
+
+
+@contextlib.contextmanager
+def _open_stream(url: str, cookies: httpx.Cookies) -> Iterator[tuple[threading.Event, list]]:
+    """/run/events read in a thread: (set when the stream has ended, its lines)."""
+    opened, ended, lines = threading.Event(), threading.Event(), []
+
+    def read() -> None:
+        with httpx.Client(base_url=url, cookies=cookies, timeout=30) as s, \
+                s.stream("GET", "/run/events") as r:
+            assert r.status_code == 200
+            opened.set()
+            for line in r.iter_lines():
+                lines.append(line)
+        ended.set()
+
+    thread = threading.Thread(target=read, daemon=True)
+    thread.start()
+    assert opened.wait(10), "the stream did not open"
+    yield ended, lines
+    thread.join(10)
+
+
+def _user_id(db: Database, name: str) -> int:
+    with db.read() as conn:
+        user = store_users.get_user_by_name(conn, name)
+    assert user is not None
+    return user.id
+
+
+def _stream_end_after(live: LiveStation, name: str,
+                      end: Callable[[httpx.Client], None], *, hold: float = 0.0) -> float:
+    """Seconds from `end(client of name's session)` returning to the stream's end."""
+    with httpx.Client(base_url=live.url, timeout=30) as c:
+        c.get("/login")
+        r = c.post("/login", data={"username": name, "password": PASSWORDS.get(
+            name, "stream-pw-1"), "csrf_token": c.cookies.get("srt_login_csrf")})
+        assert r.status_code == 303, r.text
+        with _open_stream(live.url, c.cookies) as (ended, lines):
+            if hold:
+                assert not ended.wait(hold), "the stream ended while its session holds"
+            end(c)
+            t0 = time.monotonic()
+            assert ended.wait(10), "the stream did not end"
+            elapsed = time.monotonic() - t0
+        assert "event: end" in lines, lines
+    return elapsed
+
+
+def _admin(live: LiveStation, path: str, data: dict[str, str]) -> None:
+    with httpx.Client(base_url=live.url, timeout=30) as a:
+        a.get("/login")
+        a.post("/login", data={"username": "ada", "password": PASSWORDS["ada"],
+                               "csrf_token": a.cookies.get("srt_login_csrf")})
+        r = a.post(path, data={**data, "csrf_token": csrf_of(a, "/admin/users")})
+        assert r.status_code in (200, 303), r.text
+
+
+def test_stream_ends_within_a_second_of_logout(sim_station):
+    def logout(c: httpx.Client) -> None:
+        r = c.post("/logout", data={"csrf_token": csrf_of(c, "/")})
+        assert r.status_code == 303
+
+    # Open for longer than two session checks while the session holds, then ended.
+    assert _stream_end_after(sim_station, "sse-logout", logout, hold=1.2) < 1.0
+
+
+def test_stream_ends_within_a_second_of_the_user_being_disabled(sim_station):
+    uid = _user_id(sim_station.db, "sse-disabled")
+    elapsed = _stream_end_after(sim_station, "sse-disabled", lambda c: _admin(
+        sim_station, f"/admin/users/{uid}/disabled", {"disabled": "true"}))
+    assert elapsed < 1.0
+
+
+def test_stream_ends_within_a_second_of_a_password_change(sim_station):
+    uid = _user_id(sim_station.db, "sse-password")
+    elapsed = _stream_end_after(sim_station, "sse-password", lambda c: _admin(
+        sim_station, f"/admin/users/{uid}/password", {"password": "another-pw-22"}))
+    assert elapsed < 1.0
+
+
+def test_stream_ends_within_a_second_of_the_session_expiring(sim_station):
+    def expire(c: httpx.Client) -> None:
+        with sim_station.db.write() as conn:
+            conn.execute("UPDATE sessions SET expires_at = '2000-01-01T00:00:00Z' "
+                         "WHERE user_id = ?", (_user_id(sim_station.db, "sse-expired"),))
+
+    assert _stream_end_after(sim_station, "sse-expired", expire) < 1.0

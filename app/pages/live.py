@@ -12,6 +12,10 @@ sent (the operator may be typing a serial into the idle panel): the first frame 
 when a run starts, and the last one shows the run's end. `live=1` says the page shows a
 run in progress; then, and whenever the station is busy, the stream starts with a frame,
 so a change between the page's rendering and the stream's start is not missed.
+
+A stream lives no longer than its session: it ends (an `end` event, which makes the
+browser close it) within `SESSION_CHECK_S` of a logout, of an admin disabling the user or
+changing their password, and of the session's expiry.
 """
 
 from __future__ import annotations
@@ -34,6 +38,9 @@ router = APIRouter(include_in_schema=False)
 MIN_FRAME_INTERVAL_S = 0.1
 # A comment line this often keeps proxies and the browser from timing the stream out.
 HEARTBEAT_S = 15.0
+# How often an open stream checks that its session still holds: a logout, a disabled user,
+# a changed password and an expired session end the stream within this time.
+SESSION_CHECK_S = 0.5
 
 
 def sse_frame(event: str, data: str, event_id: str = "") -> str:
@@ -49,6 +56,7 @@ def sse_frame(event: str, data: str, event_id: str = "") -> str:
 async def run_events(request: Request, user: Operator, live: bool = False) -> StreamingResponse:
     station = _station(request)
     templates = request.app.state.templates
+    accounts, token = request.app.state.accounts, request.state.session_token
 
     def frame(event_id: str = "") -> tuple[str, bool]:
         panel = panel_view(station)
@@ -70,14 +78,24 @@ async def run_events(request: Request, user: Operator, live: bool = False) -> St
             if live or station.busy:
                 text, active = frame()
                 yield text
-            last = time.monotonic()
+            last = sent = checked = time.monotonic()
             while True:
                 try:
-                    first = await asyncio.wait_for(queue.get(), HEARTBEAT_S)
+                    first = await asyncio.wait_for(
+                        queue.get(), max(0.0, checked + SESSION_CHECK_S - time.monotonic()))
                 except TimeoutError:
+                    first = None
+                now = time.monotonic()
+                if now - checked >= SESSION_CHECK_S:
+                    if accounts.session_for(token) is None:
+                        break  # logged out, disabled, password changed or expired
+                    checked = now
+                if first is None:
                     if pump_task.done():
                         break  # the station stopped
-                    yield ": heartbeat\n\n"
+                    if now - sent >= HEARTBEAT_S:
+                        sent = now
+                        yield ": heartbeat\n\n"
                     continue
                 if not (active or station.busy):
                     continue  # idle before and after: the panel has nothing new to show
@@ -87,7 +105,7 @@ async def run_events(request: Request, user: Operator, live: bool = False) -> St
                 while not queue.empty():
                     queue.get_nowait()
                 text, active = frame(first.ts)
-                last = time.monotonic()
+                last = sent = time.monotonic()
                 yield text
             yield sse_frame("end", "")
         finally:
