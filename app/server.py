@@ -17,6 +17,7 @@ from collections.abc import Awaitable, Callable, Generator
 import uvicorn
 
 from app.main import create_app
+from app.middleware.read_timeout import timed_http
 from app.settings import AppSettings
 from station.runner.service import StationService
 from station.store import Database
@@ -56,7 +57,8 @@ async def serve_station(
         # trusted_proxies, app/middleware/peer.py).
         config = uvicorn.Config(app, host=host, port=port, log_level=log_level,
                                 lifespan="on", access_log=False, timeout_graceful_shutdown=3,
-                                proxy_headers=False, server_header=False)
+                                proxy_headers=False, server_header=False,
+                                http=timed_http(settings.request_timeout_s))
         server = _Server(config)
 
         async def watch() -> None:

@@ -8,6 +8,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from app.middleware.peer import parse_networks
+from station.config import DEFAULT_REQUEST_TIMEOUT_S
 
 if TYPE_CHECKING:
     from station.config import StationConfig
@@ -44,6 +45,7 @@ class AppSettings:
     login_max_failures: int = 5
     login_max_failures_per_address: int = 20
     login_window_s: float = 300.0
+    request_timeout_s: float = DEFAULT_REQUEST_TIMEOUT_S
     templates_dir: Path = field(default=ROOT / "templates")
     static_dir: Path = field(default=ROOT / "static")
 
@@ -52,6 +54,8 @@ class AppSettings:
         parse_networks(self.trusted_proxies)  # a bad entry fails here, named
         if self.session_ttl_s <= 0:
             raise ValueError(f"session_ttl_s must be positive, got {self.session_ttl_s}")
+        if not self.request_timeout_s > 0:
+            raise ValueError(f"request_timeout_s must be positive, got {self.request_timeout_s}")
 
 
 def station_settings(db_path: Path, station_name: str, config: StationConfig | None) -> AppSettings:
@@ -61,4 +65,5 @@ def station_settings(db_path: Path, station_name: str, config: StationConfig | N
     return AppSettings(
         db_path=db_path, station_name=station_name, cookie_secure=config.web_secure_cookies,
         behind_tls=config.web_behind_tls, trusted_proxies=config.web_trusted_proxies,
+        request_timeout_s=config.web_request_timeout_s,
     )

@@ -46,6 +46,7 @@ from app.middleware.errors import (
     Unprocessable,
     UnsupportedMediaType,
 )
+from app.middleware.read_timeout import timed_http
 from app.pages import units
 from app.settings import AppSettings
 from fleet import ingest, pages, storage
@@ -54,6 +55,7 @@ from fleet.history import FleetHistory
 from fleet.tokens import FleetToken, authenticate
 from fleet.users import FleetAccounts
 from station import __version__
+from station.config import DEFAULT_REQUEST_TIMEOUT_S
 
 _bearer = HTTPBearer(auto_error=False, scheme_name="FleetToken",
                      description="`Authorization: Bearer <token>` from "
@@ -219,14 +221,18 @@ def create_fleet_app(db: FleetDatabase, web: AppSettings | None = None) -> FastA
 
 def serve_fleet(db: FleetDatabase, host: str, port: int,
                 on_ready: Callable[[int], None] | None = None, *,
-                behind_tls: bool = False, trusted_proxies: tuple[str, ...] = ()) -> None:
+                behind_tls: bool = False, trusted_proxies: tuple[str, ...] = (),
+                request_timeout_s: float = DEFAULT_REQUEST_TIMEOUT_S) -> None:
     """Serve until SIGINT/SIGTERM; `on_ready(port)` once listening (`port=0` picks one).
     `behind_tls`: Secure session cookies and HSTS, for a server behind a TLS proxy, whose
-    address goes in `trusted_proxies` (app/middleware/peer.py)."""
+    address goes in `trusted_proxies` (app/middleware/peer.py). A request whose headers and
+    body take longer than `request_timeout_s` to arrive is dropped
+    (app/middleware/read_timeout.py)."""
     web = fleet_web_settings(cookie_secure=behind_tls, behind_tls=behind_tls,
-                             trusted_proxies=trusted_proxies)
+                             trusted_proxies=trusted_proxies, request_timeout_s=request_timeout_s)
     config = uvicorn.Config(create_fleet_app(db, web), host=host, port=port,
-                            log_level="warning", access_log=False, lifespan="off")
+                            log_level="warning", access_log=False, lifespan="off",
+                            http=timed_http(web.request_timeout_s))
     server = uvicorn.Server(config)
 
     async def main() -> None:
@@ -260,7 +266,8 @@ def app_from_environment() -> FastAPI:
 
 def serve_fleet_processes(url: str, host: str, port: int, processes: int,
                           pool_size: int, *, behind_tls: bool = False,
-                          trusted_proxies: tuple[str, ...] = ()) -> None:
+                          trusted_proxies: tuple[str, ...] = (),
+                          request_timeout_s: float = DEFAULT_REQUEST_TIMEOUT_S) -> None:
     """Serve from `processes` worker processes on one port (uvicorn's supervisor), for a
     host with cores to spare: a request is Python work, one process uses one core."""
     os.environ[_WEB_ENV] = json.dumps({"behind_tls": behind_tls,
@@ -268,4 +275,5 @@ def serve_fleet_processes(url: str, host: str, port: int, processes: int,
     os.environ[_URL_ENV] = url
     os.environ[_POOL_ENV] = str(pool_size)
     uvicorn.run("fleet.server:app_from_environment", factory=True, host=host, port=port,
-                workers=processes, log_level="warning", access_log=False, lifespan="off")
+                workers=processes, log_level="warning", access_log=False, lifespan="off",
+                http=timed_http(request_timeout_s))

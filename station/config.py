@@ -41,6 +41,11 @@ NOISE_LIMIT_KEYS = ("arw_max_deg_rt_h", "vrw_max_mps_rt_h", "gyro_bias_instabili
                     "accel_bias_instability_max_ug")
 
 
+#: `[web] request_timeout_s`: seconds a client may take to send a request's headers and
+#: body (app/middleware/read_timeout.py; a full run's push of tens of MB to the fleet takes a
+#: few seconds on the line network).
+DEFAULT_REQUEST_TIMEOUT_S = 30.0
+
 #: Every key each table of a station config accepts ("" the top level; [imu] / [[slots]]
 #: and [fixture] are ImuSettings' and FixtureSettings' fields). A loader reading a key not
 #: listed here is a programming error; docs/formats.md section 8 lists each (a test).
@@ -49,7 +54,8 @@ STATION_KEYS: dict[str, tuple[str, ...]] = {
     "station": ("name", "database", "profile"),
     "site": ("latitude_deg", "height_m", "fixture_heading_deg", "gravity_mps2"),
     "mes": ("url",), "fleet": ("url", "token"),
-    "web": ("host", "port", "trusted_proxies", "behind_tls", "secure_cookies"),
+    "web": ("host", "port", "trusted_proxies", "behind_tls", "secure_cookies",
+            "request_timeout_s"),
 }
 #: The same for a product profile (section 9); G stands for a parameter group, P for a
 #: parameter name.
@@ -464,6 +470,8 @@ class StationConfig:
     web_behind_tls: bool = False
     #: Cookies marked Secure (default: as `web_behind_tls`).
     web_secure_cookies: bool = False
+    #: Seconds a client may take to send a request's headers and body (slow clients).
+    web_request_timeout_s: float = DEFAULT_REQUEST_TIMEOUT_S
     fleet_url: str | None = None  # the fleet server this station pushes its runs to
     fleet_token: str | None = None  # its push token (`srt-station fleet token create`)
     source: str = ""
@@ -522,6 +530,7 @@ def station_config_from_dict(data: Mapping[str, Any], source: str = "station con
         raise ConfigError(f"{source}: Config 'web.trusted_proxies': {e}.") from None
     behind_tls = web.boolean("behind_tls", False)
     secure_cookies = web.boolean("secure_cookies", behind_tls)
+    request_timeout_s = web.number("request_timeout_s", DEFAULT_REQUEST_TIMEOUT_S, positive=True)
     if behind_tls and not proxies:
         raise ConfigError(
             f"{source}: Config 'web.behind_tls' needs 'web.trusted_proxies': the address of "
@@ -535,7 +544,8 @@ def station_config_from_dict(data: Mapping[str, Any], source: str = "station con
         imu=slots[0], slots=slots, fixture=fixture,
         profile=profile if profile.is_absolute() else base / profile,
         mes_url=mes_url, web_host=host, web_port=port, web_trusted_proxies=tuple(proxies),
-        web_behind_tls=behind_tls, web_secure_cookies=secure_cookies, fleet_url=fleet_url,
+        web_behind_tls=behind_tls, web_secure_cookies=secure_cookies,
+        web_request_timeout_s=request_timeout_s, fleet_url=fleet_url,
         fleet_token=fleet_token, source=source, body=_without_secrets(data),
     )
 

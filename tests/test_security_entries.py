@@ -1,5 +1,5 @@
 """Issue 22, the station's half: one serial rule at every entry, downloads named safely
-for any stored value, live streams that end with their session.
+for any stored value, live streams that end with their session, slow clients dropped.
 
 Against real servers on loopback (tests/test_security.py's `live_station`, the simulated
 station of tests/web_live.py, `srt-station fleet serve` on the suite's PostgreSQL) with
@@ -12,6 +12,7 @@ import contextlib
 import json
 import re
 import shutil
+import socket
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -28,6 +29,8 @@ from station.sim.physics.scenario import ScenarioConfig
 from station.store import Database, open_database
 from station.store import users as store_users
 from station.store.tokens import create_token
+from tests.fleet_support import FleetProcess
+from tests.pgcluster import free_port
 from tests.stored_runs import store_simulated_run
 from tests.test_security import Live, csrf_of, live_station, logged_in
 from tests.test_verdict_views import profile_123
@@ -307,3 +310,84 @@ def test_stream_ends_within_a_second_of_the_session_expiring(sim_station):
                          "WHERE user_id = ?", (_user_id(sim_station.db, "sse-expired"),))
 
     assert _stream_end_after(sim_station, "sse-expired", expire) < 1.0
+
+
+# -- slow clients time out -----------------------------------------------------------
+
+TIMEOUT_S = 1.0
+
+
+def _dropped_after(address: tuple[str, int], first: bytes, drip: bytes) -> tuple[float, bytes]:
+    """Send `first`, then `drip` every 0.2 s; (seconds until the server closed, what it
+    answered)."""
+    with socket.create_connection(address, timeout=10) as s:
+        t0 = time.monotonic()
+        if first:
+            s.sendall(first)
+        s.settimeout(0.2)
+        answer = b""
+        while time.monotonic() - t0 < 10:
+            try:
+                data = s.recv(65536)
+            except TimeoutError:
+                with contextlib.suppress(OSError):
+                    s.sendall(drip)
+                continue
+            except ConnectionResetError:
+                break
+            if not data:
+                break
+            answer += data
+        return time.monotonic() - t0, answer
+
+
+def _address(url: str) -> tuple[str, int]:
+    host, port = url.removeprefix("http://").split(":")
+    return host, int(port)
+
+
+def _check_slow_clients(url: str) -> None:
+    address = _address(url)
+    # Headers one line at a time, never ending: 408, then closed.
+    elapsed, answer = _dropped_after(address, b"GET /login HTTP/1.1\r\nHost: x\r\n",
+                                     b"X-Slow: 1\r\n")
+    assert TIMEOUT_S * 0.9 <= elapsed < TIMEOUT_S + 1.5, elapsed
+    assert answer.startswith(b"HTTP/1.1 408 "), answer
+    # A connection that never sends a byte.
+    elapsed, answer = _dropped_after(address, b"", b"")
+    assert TIMEOUT_S * 0.9 <= elapsed < TIMEOUT_S + 1.5 and answer.startswith(b"HTTP/1.1 408")
+    # A body that never ends: closed.
+    elapsed, _ = _dropped_after(address, b"POST /login HTTP/1.1\r\nHost: x\r\n"
+                                b"Content-Type: application/x-www-form-urlencoded\r\n"
+                                b"Content-Length: 1000\r\n\r\nusername=", b"a")
+    assert TIMEOUT_S * 0.9 <= elapsed < TIMEOUT_S + 1.5, elapsed
+    # A kept-alive connection's next request gets the same bound; the first one is served.
+    elapsed, answer = _dropped_after(address, b"GET /login HTTP/1.1\r\nHost: x\r\n\r\n"
+                                     b"GET /login HTTP/1.1\r\n", b"X-Slow: 1\r\n")
+    assert answer.startswith(b"HTTP/1.1 200 ") and b"HTTP/1.1 408 " in answer, answer[:200]
+    assert elapsed < 2 * TIMEOUT_S + 1.5, elapsed
+
+
+def test_slow_clients_are_dropped_by_the_station(users_db):
+    with live_station(users_db, Path(users_db.path), request_timeout_s=TIMEOUT_S) as live:
+        _check_slow_clients(live.url)
+        # A request that takes its time below the bound is served.
+        with logged_in(live, "olga") as c:
+            assert c.get("/").status_code == 200
+
+
+def test_slow_clients_are_dropped_by_the_fleet(fleet_url):
+    with FleetProcess(fleet_url, free_port(), "--request-timeout", str(TIMEOUT_S)) as fleet:
+        _check_slow_clients(fleet.url)
+        assert httpx.get(fleet.url + "/healthz", timeout=10).status_code == 200
+
+
+def test_request_timeout_is_a_web_key(tmp_path):
+    from station.config import ConfigError, station_config_from_dict
+    from tests.test_security import _config
+
+    cfg = station_config_from_dict(_config({"request_timeout_s": 5}), tmp_path / "s.toml")
+    assert cfg.web_request_timeout_s == 5.0
+    with pytest.raises(ConfigError, match="request_timeout_s"):
+        station_config_from_dict(_config({"request_timeout_s": 0}), tmp_path / "s.toml")
+    assert station_config_from_dict(_config({}), tmp_path / "s.toml").web_request_timeout_s == 30

@@ -44,6 +44,9 @@ def register(p: argparse.ArgumentParser) -> None:
     s.add_argument("--trusted-proxy", action="append", default=[], metavar="ADDR",
                    help="a proxy whose X-Forwarded-For is believed (the login limits "
                         "count per client address); repeatable")
+    s.add_argument("--request-timeout", type=float, default=None, metavar="S",
+                   help="seconds a client may take to send a request's headers and body; a "
+                        "slower one is dropped (default 30)")
     s.set_defaults(func=_serve)
 
     d = cmds.add_parser("db", help="the fleet database schema: status or upgrade")
@@ -139,6 +142,10 @@ def _serve(args: argparse.Namespace) -> int:
         raise CommandError(f"--pool-size must be at least 1, got {args.pool_size}")
     if args.processes < 1:
         raise CommandError(f"--processes must be at least 1, got {args.processes}")
+    timeout = {} if args.request_timeout is None else {"request_timeout_s": args.request_timeout}
+    if timeout and not args.request_timeout > 0:
+        raise CommandError(f"--request-timeout must be a number of seconds > 0, got "
+                           f"{args.request_timeout:g}")
     from app.middleware.peer import parse_networks
 
     try:
@@ -156,7 +163,8 @@ def _serve(args: argparse.Namespace) -> int:
               f"processes; database {redact(database_url(args))})", flush=True)
         serve_fleet_processes(database_url(args), args.host, args.port, args.processes,
                               args.pool_size, behind_tls=args.behind_tls,
-                              trusted_proxies=tuple(args.trusted_proxy))
+                              trusted_proxies=tuple(args.trusted_proxy),
+                              **timeout)
         return 0
     db = open_db(args, max_size=args.pool_size)
 
@@ -171,7 +179,8 @@ def _serve(args: argparse.Namespace) -> int:
 
     try:
         serve_fleet(db, args.host, args.port, on_ready=ready, behind_tls=args.behind_tls,
-                    trusted_proxies=tuple(args.trusted_proxy))
+                    trusted_proxies=tuple(args.trusted_proxy),
+                    **timeout)
     except OSError as e:
         raise CommandError(f"cannot serve on {args.host}:{args.port}: {e}") from e
     finally:
