@@ -44,7 +44,7 @@ def test_unreachable_fixture_is_one_line(tmp_path: Path,
                    .replace('database = "var/station.db"', 'database = "s.db"')
                    .replace('profile = "profiles/default.toml"',
                             f'profile = "{REPO_ROOT / "profiles" / "default.toml"}"'))
-    assert main(["calibrate", "--config", str(cfg), "--serial", "X"]) == 2
+    assert main(["calibrate", "--config", str(cfg), "--serial", "SN-0001"]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("srt-station calibrate: cannot start the station:")
     assert "\n" not in err

@@ -51,7 +51,7 @@ from station.mes.coefficient_table import (
 )
 from station.mes.records import record_etag
 from station.repeatability import repeatability
-from station.serials import serial_problem
+from station.serials import SERIAL_PATTERN, serial_problem
 from station.store import Database
 from station.store.runs import RunNotOfUnit, RunSelectionError, unit_solved_tables
 from station.store.tokens import authenticate
@@ -59,6 +59,11 @@ from station.store.tokens import authenticate
 MAX_LIMIT = 500
 DEFAULT_LIMIT = 50
 _RUN_ID = Path(ge=1, le=2**63 - 1, description="Run id.")
+#: The serial rule in the OpenAPI document; the route checks it (_checked_serial), so that a
+#: client is told the rule in words rather than the regex.
+_SERIAL_SCHEMA = {"pattern": f"^{SERIAL_PATTERN}$"}
+_SERIAL = Path(min_length=1, max_length=64, description="Serial number.",
+               json_schema_extra=_SERIAL_SCHEMA)
 _bearer = HTTPBearer(
     auto_error=False,
     scheme_name="ApiToken",
@@ -181,7 +186,8 @@ def build_api_router(history: RunHistory, check_token: Callable[[str], object | 
             Outcome | None, Query(description="Only runs with this outcome.")
         ] = None,
         serial: Annotated[
-            str | None, Query(min_length=1, max_length=64, description="Only this unit's runs.")
+            str | None, Query(min_length=1, max_length=64, description="Only this unit's runs.",
+                              json_schema_extra=_SERIAL_SCHEMA)
         ] = None,
         station: Annotated[
             str | None,
@@ -275,7 +281,7 @@ def build_api_router(history: RunHistory, check_token: Callable[[str], object | 
         responses=problem_responses(401, 404, 422),
     )
     def get_unit(
-        serial: Annotated[str, Path(min_length=1, max_length=64, description="Serial number.")],
+        serial: Annotated[str, _SERIAL],
     ) -> dict[str, Any]:
         unit = read(history.unit_history, _checked_serial(serial))
         if unit is None:
@@ -408,7 +414,7 @@ def _add_repeatability(router: APIRouter, db: Database) -> None:
         responses=problem_responses(401, 404, 409, 422),
     )
     def get_repeatability(
-        serial: Annotated[str, Path(min_length=1, max_length=64, description="Serial number.")],
+        serial: Annotated[str, _SERIAL],
         runs: Annotated[str, Query(
             min_length=3, max_length=4000, pattern=r"^[1-9]\d{0,17}(,[1-9]\d{0,17})+$",
             description="Comma-separated ids of two or more of the unit's runs, e.g. 1,2,3 "
