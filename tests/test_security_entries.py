@@ -135,6 +135,18 @@ def test_odd_serials_are_refused_by_the_cli(tmp_path, capsys):
         db.close()
 
 
+def test_odd_serials_are_refused_by_the_fleet_ingest():
+    from fleet.ingest import IngestError, parse_push
+
+    for serial in ODD + ALSO_ODD:
+        with pytest.raises(IngestError, match="record field 'serial'") as e:
+            parse_push(json.dumps({"id": 7, "serial": serial}).encode())
+        assert SERIAL_RULE in str(e.value)
+    with pytest.raises(IngestError) as e:  # well-formed: the next field is the problem
+        parse_push(json.dumps({"id": 7, "serial": "SN-0001"}).encode())
+    assert "serial" not in str(e.value)
+
+
 # -- downloads of values stored before the rule --------------------------------------
 
 
