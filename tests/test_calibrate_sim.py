@@ -144,13 +144,13 @@ def test_four_slots_each_unit_passes_against_its_own_truth(tmp_path: Path) -> No
     # instead of 2-3); at 10 they take the single-slot time and are as accurate.
     db = tmp_path / "station.db"
     p = subprocess.run([sys.executable, "-m", "station.cli", "calibrate", "--sim", "--slots",
-                        "4", "--serial", "A,B,C,D", "--grade", "navigation", "--speed", "10",
-                        "--seed", "1", *LOW_RATE, "--db", str(db), "--json"],
+                        "4", "--serial", "SN-A,SN-B,SN-C,SN-D", "--grade", "navigation",
+                        "--speed", "10", "--seed", "1", *LOW_RATE, "--db", str(db), "--json"],
                        capture_output=True, text=True, timeout=280)
     assert p.stdout.strip(), p.stderr
     out = json.loads(p.stdout)
     results = out["results"]
-    assert [r["serial"] for r in results] == ["A", "B", "C", "D"]
+    assert [r["serial"] for r in results] == ["SN-A", "SN-B", "SN-C", "SN-D"]
     assert [r["slot"] for r in results] == [1, 2, 3, 4]
     assert p.returncode == 0, [r["reasons"] for r in results]
     assert len({r["truth"]["errors"]["kxx"] for r in results}) == 4

@@ -2,7 +2,7 @@
 
     srt-station calibrate --sim --serial SN [--grade G] [--seed N] [--speed X] [--db PATH]
                           [--profile FILE] [--json] [--resume] [--repeat K]
-    srt-station calibrate --sim --slots 4 --serial A,B,C,D ...   # four units, one run
+    srt-station calibrate --sim --slots 4 --serial SN-A,SN-B,SN-C,SN-D ...   # four units, one run
     srt-station calibrate --config station.toml --serial SN [--operator NAME] ...
 
 --serial takes one serial number per slot of the fixture, separated by commas (an empty
@@ -194,13 +194,13 @@ def _slots(args: argparse.Namespace, cfg: Any) -> int:
 
 
 def _serials(text: str, slots: int) -> list[str | None]:
-    """`A,B,,D` -> one serial per slot (None for an empty one), checked against `slots`."""
+    """`SN-A,SN-B,,SN-D` -> one serial per slot (None for an empty one), checked against `slots`."""
     serials = [s.strip() or None for s in text.split(",")]
     if len(serials) != slots:
         raise CommandError(
             f"--serial gives {len(serials)} serial number{'s' if len(serials) != 1 else ''} "
             f"for {slots} slot{'s' if slots != 1 else ''}: give one per slot, separated by "
-            "commas (leave an entry empty for an empty slot, e.g. A,,C,D)")
+            "commas (leave an entry empty for an empty slot, e.g. SN-A,,SN-C,SN-D)")
     if not any(serials):
         raise CommandError("--serial names no unit: give the serial number of at least one")
     for i, serial in enumerate(serials, start=1):
