@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-import re
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 from app.middleware.peer import parse_networks
+from station.config import DEFAULT_REQUEST_TIMEOUT_S
 
 if TYPE_CHECKING:
     from station.config import StationConfig
@@ -19,10 +19,6 @@ ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_BODY_LIMIT = 64 * 1024
 #: Larger limits where a form needs them: a product profile pasted as JSON text.
 BODY_LIMITS = {"/admin/profiles": 256 * 1024}
-
-#: A serial number as barcode labels carry it: capitals, digits and dashes, 3 to 32 long.
-DEFAULT_SERIAL_PATTERN = r"[A-Z0-9][A-Z0-9-]{2,31}"
-
 
 @dataclass(frozen=True)
 class AppSettings:
@@ -49,19 +45,17 @@ class AppSettings:
     login_max_failures: int = 5
     login_max_failures_per_address: int = 20
     login_window_s: float = 300.0
-    serial_pattern: str = DEFAULT_SERIAL_PATTERN
+    request_timeout_s: float = DEFAULT_REQUEST_TIMEOUT_S
     templates_dir: Path = field(default=ROOT / "templates")
     static_dir: Path = field(default=ROOT / "static")
 
     def __post_init__(self) -> None:
-        try:
-            re.compile(self.serial_pattern)
-        except re.error as e:
-            raise ValueError(f"serial_pattern {self.serial_pattern!r} is not a regex: {e}") from e
         object.__setattr__(self, "trusted_proxies", tuple(self.trusted_proxies))
         parse_networks(self.trusted_proxies)  # a bad entry fails here, named
         if self.session_ttl_s <= 0:
             raise ValueError(f"session_ttl_s must be positive, got {self.session_ttl_s}")
+        if not self.request_timeout_s > 0:
+            raise ValueError(f"request_timeout_s must be positive, got {self.request_timeout_s}")
 
 
 def station_settings(db_path: Path, station_name: str, config: StationConfig | None) -> AppSettings:
@@ -71,4 +65,5 @@ def station_settings(db_path: Path, station_name: str, config: StationConfig | N
     return AppSettings(
         db_path=db_path, station_name=station_name, cookie_secure=config.web_secure_cookies,
         behind_tls=config.web_behind_tls, trusted_proxies=config.web_trusted_proxies,
+        request_timeout_s=config.web_request_timeout_s,
     )

@@ -21,6 +21,7 @@ from app.api.schemas import (
     RunRecord,
     UnitHistory,
 )
+from app.middleware.downloads import attachment
 from app.middleware.errors import (
     AppError,
     BadRequest,
@@ -50,6 +51,7 @@ from station.mes.coefficient_table import (
 )
 from station.mes.records import record_etag
 from station.repeatability import repeatability
+from station.serials import SERIAL_PATTERN, serial_problem
 from station.store import Database
 from station.store.runs import RunNotOfUnit, RunSelectionError, unit_solved_tables
 from station.store.tokens import authenticate
@@ -57,6 +59,11 @@ from station.store.tokens import authenticate
 MAX_LIMIT = 500
 DEFAULT_LIMIT = 50
 _RUN_ID = Path(ge=1, le=2**63 - 1, description="Run id.")
+#: The serial rule in the OpenAPI document; the route checks it (_checked_serial), so that a
+#: client is told the rule in words rather than the regex.
+_SERIAL_SCHEMA = {"pattern": f"^{SERIAL_PATTERN}$"}
+_SERIAL = Path(min_length=1, max_length=64, description="Serial number.",
+               json_schema_extra=_SERIAL_SCHEMA)
 _bearer = HTTPBearer(
     auto_error=False,
     scheme_name="ApiToken",
@@ -71,6 +78,14 @@ def unauthorized(detail: str, error: str | None = None, realm: str = "srt-statio
     if error:
         challenge += f', error="{error}"'
     return NotAuthenticated(detail, title="Unauthorized", headers={"WWW-Authenticate": challenge})
+
+
+def _checked_serial(serial: str) -> str:
+    """`serial` when it keeps the serial rule (station/serials.py), else a 422 problem."""
+    problem = serial_problem(serial)
+    if problem:
+        raise Unprocessable(f"serial: {problem}")
+    return serial
 
 
 def _utc(value: datetime, name: str) -> datetime:
@@ -173,7 +188,8 @@ def build_api_router(history: RunHistory, check_token: Callable[[str], object | 
             Outcome | None, Query(description="Only runs with this outcome.")
         ] = None,
         serial: Annotated[
-            str | None, Query(min_length=1, max_length=64, description="Only this unit's runs.")
+            str | None, Query(min_length=1, max_length=64, description="Only this unit's runs.",
+                              json_schema_extra=_SERIAL_SCHEMA)
         ] = None,
         station: Annotated[
             str | None,
@@ -210,7 +226,7 @@ def build_api_router(history: RunHistory, check_token: Callable[[str], object | 
             since=None if since is None else _utc(since, "since"),
             until=None if until is None else _utc(until, "until"),
             outcome=outcome,
-            serial=serial,
+            serial=None if serial is None else _checked_serial(serial),
             station=station,
         )
         rows = read(history.list_runs, flt, direction=direction, after=after, limit=limit + 1)
@@ -267,9 +283,9 @@ def build_api_router(history: RunHistory, check_token: Callable[[str], object | 
         responses=problem_responses(401, 404, 422),
     )
     def get_unit(
-        serial: Annotated[str, Path(min_length=1, max_length=64, description="Serial number.")],
+        serial: Annotated[str, _SERIAL],
     ) -> dict[str, Any]:
-        unit = read(history.unit_history, serial)
+        unit = read(history.unit_history, _checked_serial(serial))
         if unit is None:
             raise NotFound(f"there is no unit with serial {serial!r}")
         return unit
@@ -308,11 +324,7 @@ def build_api_router(history: RunHistory, check_token: Callable[[str], object | 
             return Response(
                 table_to_csv(table),
                 media_type="text/csv; charset=utf-8",
-                headers={
-                    "Content-Disposition": (
-                        f'attachment; filename="run-{run_id}-coefficients.csv"'
-                    )
-                },
+                headers=attachment(f"run-{run_id}-coefficients.csv"),
             )
         return {"run_id": run_id, "serial": record["serial"], "coefficient_set": cset,
                 "table": table}
@@ -343,7 +355,7 @@ def build_api_router(history: RunHistory, check_token: Callable[[str], object | 
         return Response(
             rec.body,
             media_type="application/octet-stream",
-            headers={"Content-Disposition": f'attachment; filename="{rec.filename}"',
+            headers={**attachment(rec.filename),
                      "ETag": f'"{hashlib.sha256(rec.body).hexdigest()}"',
                      **digest_header(rec.body)},
         )
@@ -384,8 +396,8 @@ def _add_certificate(router: APIRouter, db: Database) -> None:
         except PdfUnavailable as e:
             raise ServiceUnavailable(f"this station cannot make PDF files: {e}",
                                      title="PDF not available") from e
-        return Response(body, media_type="application/pdf", headers={
-            "Content-Disposition": f'attachment; filename="{pdf_filename(cert)}"'})
+        return Response(body, media_type="application/pdf",
+                        headers=attachment(pdf_filename(cert)))
 
 
 def _add_repeatability(router: APIRouter, db: Database) -> None:
@@ -404,7 +416,7 @@ def _add_repeatability(router: APIRouter, db: Database) -> None:
         responses=problem_responses(401, 404, 409, 422),
     )
     def get_repeatability(
-        serial: Annotated[str, Path(min_length=1, max_length=64, description="Serial number.")],
+        serial: Annotated[str, _SERIAL],
         runs: Annotated[str, Query(
             min_length=3, max_length=4000, pattern=r"^[1-9]\d{0,17}(,[1-9]\d{0,17})+$",
             description="Comma-separated ids of two or more of the unit's runs, e.g. 1,2,3 "
@@ -413,7 +425,7 @@ def _add_repeatability(router: APIRouter, db: Database) -> None:
         ids = [int(r) for r in runs.split(",")]  # the pattern keeps them below 2**63
         with db.read() as conn:
             try:
-                tables = unit_solved_tables(conn, serial, ids)
+                tables = unit_solved_tables(conn, _checked_serial(serial), ids)
             except RunNotOfUnit as e:
                 raise NotFound(f"runs: {e}") from e
             except RunSelectionError as e:
