@@ -14,17 +14,23 @@ connection, so one transaction can span several of them.
 
 from __future__ import annotations
 
+import logging
 import re
 from collections.abc import Iterator
 from contextlib import contextmanager
-from datetime import UTC, datetime
+from datetime import UTC, datetime, timedelta
+from typing import Any
 
 import psycopg
+from psycopg.types.datetime import DateLoader, TimestamptzLoader
 from psycopg_pool import ConnectionPool, PoolTimeout
 
 from fleet import migrate
 
-__all__ = ["FleetDatabase", "FleetDbError", "iso", "open_fleet", "parse_iso", "redact"]
+__all__ = ["FleetDatabase", "FleetDbError", "iso", "open_fleet", "parse_iso", "parse_run_time",
+           "redact"]
+
+log = logging.getLogger(__name__)
 
 
 class FleetDbError(Exception):
@@ -63,9 +69,60 @@ def parse_iso(text: str, what: str) -> datetime:
     return t
 
 
+#: The years a run's time may fall in, and the offsets a real time zone has (UTC-12:00 to
+#: UTC+14:00): a record's times outside them are refused on ingest (formats.md section 11).
+RUN_YEARS = (2000, 2099)
+RUN_OFFSETS = (timedelta(hours=-12), timedelta(hours=14))
+
+
+def parse_run_time(text: str, what: str) -> datetime:
+    """A run's time as a record states it (`parse_iso`), in the years `RUN_YEARS` with an
+    offset of `RUN_OFFSETS`; ValueError naming `what` and the rule otherwise."""
+    t = parse_iso(text, what)
+    offset = t.utcoffset()
+    assert offset is not None  # parse_iso refuses naive times
+    lo, hi = RUN_OFFSETS
+    if not lo <= offset <= hi:
+        raise ValueError(f"{what} has the UTC offset {str(t)[-6:]}, which no time zone has "
+                         f"(real offsets are -12:00 to +14:00), got {text!r}")
+    # The local year first: converting a time near year 1 or 9999 to UTC can overflow.
+    if not RUN_YEARS[0] <= t.year <= RUN_YEARS[1] or not (
+            RUN_YEARS[0] <= t.astimezone(UTC).year <= RUN_YEARS[1]):
+        raise ValueError(f"{what} must be a time in the years {RUN_YEARS[0]} to "
+                         f"{RUN_YEARS[1]}, got {text!r}")
+    return t
+
+
+class _ReadableTimestamptz(TimestamptzLoader):
+    """timestamptz as Python reads it, or None (with a log line) for a stored value that no
+    datetime can hold (after year 9999, 'infinity'): one damaged row never fails a read."""
+
+    def load(self, data: Any) -> datetime | None:  # type: ignore[override]
+        try:
+            return super().load(data)
+        except psycopg.DataError as e:
+            log.warning("fleet database: a stored time %r cannot be read (%s); shown as "
+                        "missing", bytes(data).decode(errors="replace"), e)
+            return None
+
+
+class _ReadableDate(DateLoader):
+    """date as Python reads it, or None with a log line (as `_ReadableTimestamptz`)."""
+
+    def load(self, data: Any) -> Any:
+        try:
+            return super().load(data)
+        except psycopg.DataError as e:
+            log.warning("fleet database: a stored date %r cannot be read (%s); skipped",
+                        bytes(data).decode(errors="replace"), e)
+            return None
+
+
 def _configure(conn: psycopg.Connection) -> None:
     conn.execute("SET TIME ZONE 'UTC'")
     conn.execute("SET application_name = 'srt-fleet'")
+    conn.adapters.register_loader("timestamptz", _ReadableTimestamptz)
+    conn.adapters.register_loader("date", _ReadableDate)
 
 
 class FleetDatabase:

@@ -10,6 +10,18 @@ the NAME of the push token, never what the record claims:
   station, a second `push`): nothing is stored, and the answer is success;
 - the same key with other content: refused (`IngestConflict`), nothing changes.
 
+Every check comes before any write, in one transaction: a push that is refused (403, 409,
+422) writes nothing at all, not even its station's time of last push. What a push may do
+to a unit: add a run to it, and give it its model when no push has named one; a push
+naming another model than the unit's is refused (`ModelConflict`), from whichever station
+(the first push that named a model owns the label). An Idempotency-Key is one result's:
+the same key on another run of the station is refused (409) as another body is.
+
+A push is checked all through before it is stored (`parse_push`): sizes against the
+largest real record, JSON depth, numbers PostgreSQL and the trend sums can hold, text
+PostgreSQL can store, run times in a plausible range (fleet.db.parse_run_time), parameter
+names of the model (station.srt.params): a malformed push is a 4xx problem, never a 500.
+
 Content is the record and the recording: the same bytes (sha256, the fast path of every
 re-delivery, whose payload the station's outbox keeps as it was queued), or a record that
 differs only in its JSON formatting (compared in canonical form).
@@ -28,12 +40,24 @@ import psycopg
 from psycopg.types.json import Jsonb
 
 from app.middleware.errors import Unprocessable
-from fleet.db import parse_iso
+from fleet.db import parse_run_time
 from fleet.parameters import Parameter, parameter_args, parameter_ctes
 from station.recording import RecordingError, recording_from_bytes
+from station.srt.params import PARAM_NAMES
 
 #: Largest recording the fleet takes (PostgreSQL's bytea holds up to 1 GiB).
 MAX_RECORDING_BYTES = 512 * 1024 * 1024
+#: Largest record and profile: a full Table 1 run's record is about 83 kB (17 sequences,
+#: 24 parameters), its profile a few kB; 12 times that is room for growth, not abuse.
+MAX_RECORD_BYTES = 1024 * 1024
+MAX_PROFILE_BYTES = 1024 * 1024
+#: Deepest nesting of a record or profile (a real record nests 6 levels).
+MAX_DEPTH = 32
+#: Largest magnitude of a number: squares and sums of squares (trends) stay finite.
+MAX_MAGNITUDE = 1e100
+_INT8 = (-(2**63), 2**63 - 1)
+_INT4 = (-(2**31), 2**31 - 1)
+_PARAM_NAMES = frozenset(PARAM_NAMES)
 _ENDED = ("finished", "aborted")
 _OUTCOMES = ("PASS", "FAIL", "ABORTED")
 
@@ -53,6 +77,11 @@ class IngestForbidden(IngestError):
 class IngestConflict(IngestError):
     status = 409
     kind = "conflicting-push"
+
+
+class ModelConflict(IngestError):
+    status = 409
+    kind = "model-conflict"
 
 
 def canonical_sha256(doc: Any) -> str:
@@ -129,6 +158,9 @@ def _parameters(record: dict[str, Any]) -> tuple[bool | None, tuple[Parameter, .
     for p in cset["parameters"]:
         if not isinstance(p, dict) or not isinstance(p.get("name"), str):
             raise IngestError("each coefficient_set parameter needs a 'name'")
+        if p["name"] not in _PARAM_NAMES:
+            raise IngestError(f"coefficient_set parameter {p['name']!r} is not one of the "
+                              f"model's parameters ({', '.join(PARAM_NAMES)})")
         if p["name"] in seen:
             raise IngestError(f"coefficient_set parameter {p['name']!r} is given twice")
         seen.add(p["name"])
@@ -139,18 +171,79 @@ def _parameters(record: dict[str, Any]) -> tuple[bool | None, tuple[Parameter, .
     return (passed if isinstance(passed, bool) else None), tuple(out)
 
 
+def _no_constant(name: str) -> Any:
+    raise ValueError(f"{name} is not a JSON number")
+
+
+def _json_part(data: bytes, what: str, limit: int) -> tuple[str, Any]:
+    """A part's text and its parsed JSON, checked by `_check_values`; IngestError else."""
+    if len(data) > limit:
+        raise IngestError(f"the {what} is {len(data)} bytes, more than the fleet's limit of "
+                          f"{limit} (a full run's record is about 83 kB)")
+    try:
+        text = data.decode("utf-8")
+        doc = json.loads(text, parse_constant=_no_constant)
+    except (UnicodeDecodeError, ValueError, RecursionError) as e:
+        reason = "nested too deep" if isinstance(e, RecursionError) else str(e)
+        raise IngestError(f"the {what} is not JSON: {reason}") from None
+    _check_values(doc, what)
+    return text, doc
+
+
+def _check_values(doc: Any, what: str) -> None:
+    """Every value of `doc` one the fleet can store and compute with: nesting at most
+    MAX_DEPTH, integers of 64 bits, finite numbers of magnitude <= MAX_MAGNITUDE, text
+    without NUL or lone surrogates (PostgreSQL's text holds neither)."""
+    stack: list[tuple[Any, int]] = [(doc, 1)]
+    while stack:
+        value, depth = stack.pop()
+        if isinstance(value, dict | list):
+            if depth > MAX_DEPTH:
+                raise IngestError(f"the {what} nests deeper than {MAX_DEPTH} levels")
+            items = value.items() if isinstance(value, dict) else enumerate(value)
+            for k, v in items:
+                if isinstance(k, str):
+                    _check_text(k, what)
+                stack.append((v, depth + 1))
+        elif isinstance(value, str):
+            _check_text(value, what)
+        elif isinstance(value, bool) or value is None:
+            continue
+        elif isinstance(value, int):
+            if not _INT8[0] <= value <= _INT8[1]:
+                raise IngestError(f"the {what} holds the integer {value}, beyond 64 bits")
+        elif not math.isfinite(value) or abs(value) > MAX_MAGNITUDE:
+            raise IngestError(f"the {what} holds the number {value!r}: numbers must be "
+                              f"finite and at most {MAX_MAGNITUDE:g} in magnitude")
+
+
+def _check_text(text: str, what: str) -> None:
+    if "\x00" in text:
+        raise IngestError(f"the {what} holds a NUL character in {text[:40]!r}")
+    try:
+        text.encode("utf-8")
+    except UnicodeEncodeError:
+        raise IngestError(f"the {what} holds a lone surrogate (\\ud800-\\udfff) in "
+                          f"{text[:40]!r}: not a Unicode character") from None
+
+
+def _int_field(record: dict[str, Any], key: str, bounds: tuple[int, int],
+               optional: bool = False) -> Any:
+    value = _field(record, key, int, optional)
+    if value is not None and not bounds[0] <= value <= bounds[1]:
+        raise IngestError(f"record field {key!r} is {value}, beyond what the fleet stores "
+                          f"({bounds[0]} to {bounds[1]})")
+    return value
+
+
 def parse_push(record_bytes: bytes, profile_bytes: bytes | None = None,
                recording: bytes | None = None,
                recording_sha256: str | None = None) -> PushedRun:
     """Validate the parts of a push; IngestError (422) names the first problem."""
-    try:
-        record_text = record_bytes.decode("utf-8")
-        record = json.loads(record_text)
-    except (UnicodeDecodeError, ValueError) as e:
-        raise IngestError(f"the record is not JSON: {e}") from None
+    record_text, record = _json_part(record_bytes, "record", MAX_RECORD_BYTES)
     if not isinstance(record, dict):
         raise IngestError("the record must be a JSON object (the station's run record)")
-    run_id = _field(record, "id", int)
+    run_id = _int_field(record, "id", _INT8)
     if run_id < 1:
         raise IngestError(f"record field 'id' must be a positive run id, got {run_id}")
     serial = _field(record, "serial", str).strip()
@@ -166,9 +259,10 @@ def parse_push(record_bytes: bytes, profile_bytes: bytes | None = None,
                           f"got {outcome!r}")
     profile_ref = _field(record, "profile", dict)
     try:
-        started_at = parse_iso(_field(record, "started_at", str), "record field 'started_at'")
+        started_at = parse_run_time(_field(record, "started_at", str),
+                                    "record field 'started_at'")
         ended = _field(record, "ended_at", str, optional=True)
-        ended_at = None if ended is None else parse_iso(ended, "record field 'ended_at'")
+        ended_at = None if ended is None else parse_run_time(ended, "record field 'ended_at'")
     except ValueError as e:
         raise IngestError(str(e)) from None
     passed, params = _parameters(record)
@@ -176,10 +270,7 @@ def parse_push(record_bytes: bytes, profile_bytes: bytes | None = None,
     model = record.get("model", unit.get("model"))
     profile = None
     if profile_bytes is not None:
-        try:
-            profile = json.loads(profile_bytes.decode("utf-8"))
-        except (UnicodeDecodeError, ValueError) as e:
-            raise IngestError(f"the profile is not JSON: {e}") from None
+        _, profile = _json_part(profile_bytes, "profile", MAX_PROFILE_BYTES)
         if not isinstance(profile, dict):
             raise IngestError("the profile must be a JSON object (the run's profile body)")
     rec_sha = None
@@ -193,9 +284,9 @@ def parse_push(record_bytes: bytes, profile_bytes: bytes | None = None,
         status=status, outcome=outcome, operator=_field(record, "operator", str),
         started_at=started_at, ended_at=ended_at,
         profile_name=_field(profile_ref, "name", str),
-        profile_version=_field(profile_ref, "version", int, optional=True),
+        profile_version=_int_field(profile_ref, "version", _INT4, optional=True),
         software_version=_field(record, "software_version", str),
-        record_version=_field(record, "record_version", int),
+        record_version=_int_field(record, "record_version", _INT4),
         passed=passed, parameters=params,
         claimed_station=_field(record, "station", str, optional=True),
         profile=profile, profile_sha256=None if profile is None else canonical_sha256(profile),
@@ -241,24 +332,25 @@ def _check_same(conn: psycopg.Connection, run_id: int, pushed: PushedRun,
         "database replaced? a new database must have a new station name and push token)")
 
 
-# One statement, one round trip, atomic on its own: the station, the unit (only read when
-# it is known with this model, so two stations pushing one unit's runs at once do not wait
-# for each other), the profile, the run (nothing more when its key is taken), its
-# parameters and trend sums, its recording.
+# The writes, in one statement once every check passed: the station, the unit (only read
+# when it is known with a model, so two stations pushing one unit's runs at once do not
+# wait for each other; a unit without one takes this push's), the profile, the run
+# (nothing more when its key is taken), its parameters and trend sums, its recording. The
+# unit's model comes back, to refuse a push that lost a race to a push of another model.
 _STORE = """
 WITH
 station AS (
     INSERT INTO stations (name, last_push_at) VALUES (%(station)s, now())
     ON CONFLICT (name) DO UPDATE SET last_push_at = now() RETURNING id),
 known AS (
-    SELECT id FROM units WHERE serial = %(serial)s
-    AND (%(model)s::text IS NULL OR model = %(model)s)),
+    SELECT id, model FROM units WHERE serial = %(serial)s
+    AND (model IS NOT NULL OR %(model)s::text IS NULL)),
 made AS (
     INSERT INTO units (serial, model) SELECT %(serial)s, %(model)s
     WHERE NOT EXISTS (SELECT 1 FROM known)
-    ON CONFLICT (serial) DO UPDATE SET model = coalesce(EXCLUDED.model, units.model)
-    RETURNING id),
-unit AS (SELECT id FROM known UNION ALL SELECT id FROM made),
+    ON CONFLICT (serial) DO UPDATE SET model = coalesce(units.model, EXCLUDED.model)
+    RETURNING id, model),
+unit AS (SELECT id, model FROM known UNION ALL SELECT id, model FROM made),
 profile AS (
     INSERT INTO profiles (sha256, name, body)
     SELECT %(profile_sha256)s, %(profile_name)s, %(profile)s
@@ -281,20 +373,77 @@ recording AS (
     INSERT INTO recordings (run_id, sha256, size, data)
     SELECT run.id, %(recording_sha256)s, %(recording_size)s, %(recording)s FROM run
     WHERE %(recording)s::bytea IS NOT NULL)
-SELECT station.id, (SELECT id FROM run) FROM station
+SELECT (SELECT id FROM run), (SELECT model FROM unit)
 """
+
+
+def _model_conflict(serial: str, stored: str, pushed: PushedRun, station: str
+                    ) -> ModelConflict:
+    return ModelConflict(
+        f"unit {serial!r} is model {stored!r} in the fleet; station {station!r}'s run "
+        f"{pushed.station_run_id} says {pushed.model!r}: the fleet keeps the model of the "
+        "first push that named one and stores nothing of this push (check the unit's label "
+        "and the station's product profile; a relabelled unit is an admin's correction)")
+
+
+def _existing_run(conn: psycopg.Connection, station: str, pushed: PushedRun,
+                  idempotency_key: str | None) -> int | None:
+    """The fleet's id of this push's run if it is stored with the same content; None if
+    it is not stored; IngestConflict if its key or its Idempotency-Key is taken by other
+    content. Reads only."""
+    found = conn.execute(
+        "SELECT r.id FROM runs r JOIN stations s ON s.id = r.station_id "
+        "WHERE s.name = %s AND r.station_run_id = %s", (station, pushed.station_run_id)
+    ).fetchone()
+    if found is not None:
+        _check_same(conn, int(found[0]), pushed, station)
+        return int(found[0])
+    if idempotency_key is not None:
+        other = conn.execute(
+            "SELECT r.station_run_id FROM runs r JOIN stations s ON s.id = r.station_id "
+            "WHERE s.name = %s AND r.idempotency_key = %s LIMIT 1",
+            (station, idempotency_key)).fetchone()
+        if other is not None:
+            raise IngestConflict(
+                f"Idempotency-Key {idempotency_key!r} names run {other[0]} of station "
+                f"{station!r}, not run {pushed.station_run_id}: a key names one result; "
+                "the fleet keeps the first and stores nothing of this push")
+    return None
 
 
 def store_run(conn: psycopg.Connection, station: str, pushed: PushedRun,
               idempotency_key: str | None = None) -> IngestResult:
-    """Store `pushed` as a run of `station` (the push token's NAME), once. One statement:
-    on an autocommit connection (the pool's) it commits by itself."""
+    """Store `pushed` as a run of `station` (the push token's NAME), once, in one
+    transaction whose checks come before its writes: a refused push writes nothing."""
     if pushed.claimed_station is not None and pushed.claimed_station != station:
         raise IngestForbidden(
             f"this push token belongs to station {station!r}; run {pushed.station_run_id} "
             f"is from station {pushed.claimed_station!r}: each station pushes with a token "
             "named after it (`srt-station fleet token create NAME --scope push`)")
-    args = {
+    with conn.transaction():
+        stored = _existing_run(conn, station, pushed, idempotency_key)
+        if stored is not None:
+            return IngestResult(stored, station, pushed.station_run_id, False)
+        unit = conn.execute("SELECT model FROM units WHERE serial = %s",
+                            (pushed.serial,)).fetchone()
+        if unit is not None and None not in (unit[0], pushed.model) and unit[0] != pushed.model:
+            raise _model_conflict(pushed.serial, unit[0], pushed, station)
+        args = _store_args(station, pushed, idempotency_key)
+        run_id, model = conn.execute(_STORE, args).fetchone()
+        # A push of the same unit, run or key that committed meanwhile: checked again, and
+        # the transaction (this push's writes) rolled back when it conflicts.
+        if pushed.model is not None and model != pushed.model:
+            raise _model_conflict(pushed.serial, model, pushed, station)
+        if run_id is not None:
+            return IngestResult(int(run_id), station, pushed.station_run_id, True)
+        stored = _existing_run(conn, station, pushed, idempotency_key)
+        assert stored is not None  # the key was taken: by this run
+        return IngestResult(stored, station, pushed.station_run_id, False)
+
+
+def _store_args(station: str, pushed: PushedRun, idempotency_key: str | None
+                ) -> dict[str, Any]:
+    return {
         "station": station, "serial": pushed.serial, "model": pushed.model,
         "profile_sha256": pushed.profile_sha256, "profile_name": pushed.profile_name,
         "profile": None if pushed.profile is None else Jsonb(pushed.profile),
@@ -309,12 +458,3 @@ def store_run(conn: psycopg.Connection, station: str, pushed: PushedRun,
         "recording": pushed.recording, "idempotency_key": idempotency_key,
         **parameter_args(pushed.parameters),
     }
-    station_id, run_id = conn.execute(_STORE, args).fetchone()
-    if run_id is not None:
-        return IngestResult(int(run_id), station, pushed.station_run_id, True)
-    # The key is taken: a repeat (a re-delivery, or the same push twice at once, whose
-    # other statement stored it first) or a conflicting change.
-    found = conn.execute("SELECT id FROM runs WHERE station_id = %s AND station_run_id = %s",
-                         (station_id, pushed.station_run_id)).fetchone()
-    _check_same(conn, int(found[0]), pushed, station)
-    return IngestResult(int(found[0]), station, pushed.station_run_id, False)

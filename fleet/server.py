@@ -3,8 +3,9 @@
     POST /ingest/v1/runs            a station's push (push token): multipart/form-data with
                                     `record` (JSON), `profile` (JSON), `recording` (.npz,
                                     optional) and `recording_sha256`; 201 stored, 200 already
-                                    stored (same content), 409 conflicting content, 403 a
-                                    run of another station
+                                    stored (same content), 409 conflicting content or
+                                    another model of the unit, 403 a run of another
+                                    station, 400/422 a malformed push (nothing stored)
     /api/v1/...                     the station's MES API (app/api/routes.py over
                                     fleet.history): runs with a `station` filter, records
                                     (ETag), coefficients, recordings (the very bytes the
@@ -35,11 +36,13 @@ from fastapi import APIRouter, Depends, FastAPI, Header, Query, Request, Respons
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from starlette.concurrency import run_in_threadpool
 from starlette.datastructures import UploadFile
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from app.api.problems import ProblemRoute, problem_responses, use_problem_schema
 from app.api.routes import build_api_router
 from app.main import install_web
 from app.middleware.errors import (
+    BadRequest,
     Forbidden,
     NotAuthenticated,
     ServiceUnavailable,
@@ -70,6 +73,9 @@ def _aware(value: datetime | None, name: str) -> datetime | None:
         raise Unprocessable(f"{name} must carry a time zone, e.g. 2026-12-13T19:00:00Z")
     return value
 
+
+#: The parts of a push (formats.md section 11); any other is refused.
+_PARTS = ("record", "profile", "recording", "recording_sha256")
 
 #: A push carries a run's recording: tens of MB for a full run.
 PUSH_BODY_LIMIT = 512 * 1024 * 1024
@@ -143,7 +149,7 @@ def create_fleet_app(db: FleetDatabase, web: AppSettings | None = None) -> FastA
             return ingest.store_run(conn, station, pushed, key)
 
     @pushes.post("/runs", status_code=201, summary="Push one ended run (station)",
-                 responses=problem_responses(401, 403, 409, 415, 422, 503))
+                 responses=problem_responses(400, 401, 403, 409, 415, 422, 503))
     async def push_run(
         request: Request, response: Response,
         t: FleetToken = Depends(push_token),  # noqa: B008
@@ -152,13 +158,28 @@ def create_fleet_app(db: FleetDatabase, web: AppSettings | None = None) -> FastA
         if not request.headers.get("content-type", "").startswith("multipart/form-data"):
             raise UnsupportedMediaType("a push is multipart/form-data with parts record, "
                                        "profile and recording (what `srt-station push` sends)")
-        async with request.form(max_files=3, max_fields=3) as form:
+        try:
+            form = await request.form(max_files=len(_PARTS), max_fields=len(_PARTS))
+        except StarletteHTTPException as e:  # the multipart parser's refusal
+            raise BadRequest(f"the push's multipart body cannot be read: {e.detail}; a push "
+                             f"is the parts {', '.join(_PARTS)}, each once") from None
+        try:
+            unknown = sorted({k for k in form if k not in _PARTS})
+            repeated = sorted({k for k in form if len(form.getlist(k)) > 1})
+            if unknown or repeated:
+                raise ingest.IngestError(
+                    f"the push has {'unknown' if unknown else 'repeated'} parts "
+                    f"{', '.join(repr(k[:40]) for k in (unknown or repeated)[:5])}: a push is "
+                    f"the parts {', '.join(_PARTS)}, each once")
             parts: dict[str, bytes | None] = {}
             for name in ("record", "profile", "recording"):
                 v = form.get(name)
                 parts[name] = (await v.read() if isinstance(v, UploadFile)
-                               else v.encode() if isinstance(v, str) else None)
+                               else v.encode("utf-8", "surrogatepass")
+                               if isinstance(v, str) else None)
             sha = form.get("recording_sha256")
+        finally:
+            await form.close()
         # A refused push raises ingest.IngestError, answered as its problem.
         result = await run_in_threadpool(store, t.name, parts,
                                          sha if isinstance(sha, str) else None, idempotency_key)

@@ -16,6 +16,7 @@ trend index), so pages cost the same with a million runs as with ten.
 from __future__ import annotations
 
 import json
+import logging
 import math
 from dataclasses import dataclass
 from datetime import UTC, datetime
@@ -31,6 +32,28 @@ GroupBy = Literal["station", "model", "fleet"]
 Bucket = Literal["day", "week", "month"]
 BUCKETS: tuple[Bucket, ...] = ("day", "week", "month")
 GROUPS: tuple[GroupBy, ...] = ("station", "model", "fleet")
+
+log = logging.getLogger(__name__)
+
+# Runs whose start Python can hold (ingest refuses others, fleet.db.parse_run_time; a row
+# written by hand may still have one): listings skip the others, which keeps their keyset
+# pages whole, and say so in the log (`_log_damaged`). A range on started_at, so the
+# listing indexes still serve it.
+_READABLE = sql.SQL("r.started_at BETWEEN '0001-01-01 00:00:00+00' "
+                    "AND '9999-12-31 23:59:59.999999+00'")
+
+
+def _log_damaged(conn: psycopg.Connection) -> None:
+    """A log line naming runs that listings skip (two probes of the runs_started index)."""
+    damaged = conn.execute(
+        "SELECT id, started_at::text FROM runs WHERE started_at > "
+        "'9999-12-31 23:59:59.999999+00' OR started_at < '0001-01-01 00:00:00+00' "
+        "ORDER BY id LIMIT 10").fetchall()
+    if damaged:
+        log.warning("fleet database: run(s) %s have a started_at no reader can convert "
+                    "(%s); listings skip them: correct or delete the rows",
+                    ", ".join(str(i) for i, _ in damaged),
+                    ", ".join(t for _, t in damaged))
 
 
 @dataclass(frozen=True)
@@ -87,7 +110,7 @@ def list_runs(conn: psycopg.Connection, flt: RunFilter, *, direction: Direction,
               after: tuple[datetime, int] | None, limit: int) -> list[RunSummary]:
     """Up to `limit` runs in keyset order strictly after `after` = (started_at, id):
     `desc` newest first, `asc` oldest first."""
-    where: list[sql.Composable] = []
+    where: list[sql.Composable] = [_READABLE]
     params: list[Any] = []
     if flt.serial is not None:
         # A unit's runs through runs_unit: the serial's id first, not a join filter.
@@ -112,10 +135,11 @@ def list_runs(conn: psycopg.Connection, flt: RunFilter, *, direction: Direction,
     order = sql.SQL("DESC" if direction == "desc" else "ASC")
     query = sql.SQL("SELECT {} {} {} ORDER BY r.started_at {}, r.id {} LIMIT %s").format(
         _SUMMARY, _FROM,
-        sql.SQL("WHERE ") + sql.SQL(" AND ").join(where) if where else sql.SQL(""),
-        order, order)
+        sql.SQL("WHERE ") + sql.SQL(" AND ").join(where), order, order)
     params.append(limit)
-    return [_summary(r) for r in conn.execute(query, params).fetchall()]
+    rows = [_summary(r) for r in conn.execute(query, params).fetchall()]
+    _log_damaged(conn)
+    return rows
 
 
 @dataclass(frozen=True)
@@ -196,11 +220,14 @@ def _unit_history(conn: psycopg.Connection, serial: str) -> UnitHistory | None:
     if unit is None:
         return None
     runs = [_summary(r) for r in conn.execute(
-        sql.SQL("SELECT {} {} WHERE r.unit_id = %s ORDER BY r.started_at DESC, r.id DESC"
-                ).format(_SUMMARY, _FROM), (unit[0],)).fetchall()]
+        sql.SQL("SELECT {} {} WHERE r.unit_id = %s AND {} "
+                "ORDER BY r.started_at DESC, r.id DESC").format(_SUMMARY, _FROM, _READABLE),
+        (unit[0],)).fetchall()]
     current = conn.execute(
-        "SELECT id, record -> 'coefficient_set' FROM runs WHERE unit_id = %s AND passed "
-        "ORDER BY started_at DESC, id DESC LIMIT 1", (unit[0],)).fetchone()
+        sql.SQL("SELECT r.id, r.record -> 'coefficient_set' FROM runs r WHERE r.unit_id = %s "
+                "AND r.passed AND {} ORDER BY r.started_at DESC, r.id DESC LIMIT 1"
+                ).format(_READABLE), (unit[0],)).fetchone()
+    _log_damaged(conn)
     return UnitHistory(unit[1], unit[2], unit[3], runs,
                        None if current is None else current[1],
                        None if current is None else int(current[0]))
@@ -215,12 +242,13 @@ def unit_runs(conn: psycopg.Connection, serial: str
                         (serial,)).fetchone()
     if unit is None:
         return None
-    rows = conn.execute(
+    rows = conn.execute(sql.SQL(
         "SELECT r.id, s.name, r.station_run_id, r.operator, r.profile_name, "
         "r.profile_version, r.status, r.outcome, r.started_at, r.ended_at, "
         "r.software_version, (r.record -> 'reasons')::text FROM runs r "
-        "JOIN stations s ON s.id = r.station_id WHERE r.unit_id = %s "
-        "ORDER BY r.started_at DESC, r.id DESC", (unit[0],)).fetchall()
+        "JOIN stations s ON s.id = r.station_id WHERE r.unit_id = %s AND {} "
+        "ORDER BY r.started_at DESC, r.id DESC").format(_READABLE), (unit[0],)).fetchall()
+    _log_damaged(conn)
     runs = [{"id": r[0], "station": r[1], "station_run_id": r[2], "serial": unit[1],
              "model": unit[2], "operator": r[3], "profile_name": r[4],
              "profile_version": r[5], "status": r[6], "outcome": r[7], "label": r[7],
@@ -320,6 +348,8 @@ def trend(conn: psycopg.Connection, param: str, *, by: GroupBy = "fleet",
         names = {str(i): n for i, n in conn.execute("SELECT id, name FROM stations")}
     series: dict[str, list[TrendPoint]] = {}
     for grp, day, n, total, total_sq, lo, hi, n_sigma, sum_sigma in rows:
+        if day is None:  # a day no date can hold (fleet.db's loader logged it)
+            continue
         n = int(n)
         mean = total / n
         # Sums of squares lose digits when the mean is far larger than the spread; the
@@ -348,10 +378,10 @@ class SeriesPoint:
 def unit_series(conn: psycopg.Connection, serial: str, param: str, set_id: int = 0
                 ) -> list[SeriesPoint]:
     """A unit's value of `param` run by run, oldest first, from every station."""
-    rows = conn.execute(
+    rows = conn.execute(sql.SQL(
         "SELECT r.id, s.name, r.started_at, r.outcome, p.value, p.sigma FROM runs r "
         "JOIN stations s ON s.id = r.station_id JOIN run_parameters p ON p.run_id = r.id "
         "AND p.set_id = %s AND p.param = %s "
-        "WHERE r.unit_id = (SELECT id FROM units WHERE serial = %s) "
-        "ORDER BY r.started_at, r.id", (set_id, param, serial)).fetchall()
+        "WHERE r.unit_id = (SELECT id FROM units WHERE serial = %s) AND {} "
+        "ORDER BY r.started_at, r.id").format(_READABLE), (set_id, param, serial)).fetchall()
     return [SeriesPoint(*r) for r in rows]

@@ -45,10 +45,13 @@ def test_migrations_apply_once_and_refuse_edited_or_newer_schemas(pg_cluster, tm
     url = pg_cluster.create_database("fleet_migrations")
     try:
         with psycopg.connect(url, autocommit=True) as conn:
-            assert migrate.apply(conn) == [1, 2]
+            versions = sorted(int(f.name[:4]) for f in
+                              migrate.fleet_migrations_dir().glob("[0-9]*.sql"))
+            assert versions[:2] == [1, 2]
+            assert migrate.apply(conn) == versions
             assert migrate.apply(conn) == []
             st = migrate.status(conn)
-            assert (st.current, st.pending, st.edited) == (2, [], [])
+            assert (st.current, st.pending, st.edited) == (versions[-1], [], [])
             # Edited after release: refused, naming the file.
             edited = tmp_path / "edited"
             shutil.copytree(migrate.fleet_migrations_dir(), edited)
