@@ -27,8 +27,8 @@ from psycopg_pool import ConnectionPool, PoolTimeout
 
 from fleet import migrate
 
-__all__ = ["FleetDatabase", "FleetDbError", "iso", "open_fleet", "parse_iso", "parse_run_time",
-           "redact"]
+__all__ = ["FleetDatabase", "FleetDbError", "check_offset", "iso", "open_fleet", "parse_iso",
+           "parse_run_time", "redact"]
 
 log = logging.getLogger(__name__)
 
@@ -58,33 +58,42 @@ def iso(t: datetime | None) -> str | None:
     return t.astimezone(UTC).isoformat(timespec="milliseconds").replace("+00:00", "Z")
 
 
+#: The UTC offsets real time zones have (-12:00 to +14:00): a time with another is refused
+#: wherever the fleet takes one (PostgreSQL refuses some, Python cannot convert others).
+UTC_OFFSETS = (timedelta(hours=-12), timedelta(hours=14))
+#: The years a run's time may fall in: a record's times outside them are refused on
+#: ingest (formats.md section 11).
+RUN_YEARS = (2000, 2099)
+
+
+def check_offset(t: datetime, what: str) -> datetime:
+    """`t` (aware) if its UTC offset is one of `UTC_OFFSETS`; ValueError naming `what`."""
+    offset = t.utcoffset()
+    if offset is not None and not UTC_OFFSETS[0] <= offset <= UTC_OFFSETS[1]:
+        minutes = round(offset.total_seconds() / 60)
+        sign = "-" if minutes < 0 else "+"
+        raise ValueError(f"{what} has the UTC offset {sign}{abs(minutes) // 60:02d}:"
+                         f"{abs(minutes) % 60:02d}, which no time zone has (real offsets are "
+                         f"-12:00 to +14:00), got {t.isoformat()!r}")
+    return t
+
+
 def parse_iso(text: str, what: str) -> datetime:
-    """The station's timestamp text as an aware datetime; ValueError naming `what`."""
+    """The station's timestamp text as an aware datetime with a real offset; ValueError
+    naming `what`."""
     try:
         t = datetime.fromisoformat(text.replace("Z", "+00:00"))
     except (TypeError, ValueError, AttributeError):
         raise ValueError(f"{what} must be an ISO-8601 time, got {text!r}") from None
     if t.tzinfo is None:
         raise ValueError(f"{what} must carry a time zone (Z), got {text!r}")
-    return t
-
-
-#: The years a run's time may fall in, and the offsets a real time zone has (UTC-12:00 to
-#: UTC+14:00): a record's times outside them are refused on ingest (formats.md section 11).
-RUN_YEARS = (2000, 2099)
-RUN_OFFSETS = (timedelta(hours=-12), timedelta(hours=14))
+    return check_offset(t, what)
 
 
 def parse_run_time(text: str, what: str) -> datetime:
-    """A run's time as a record states it (`parse_iso`), in the years `RUN_YEARS` with an
-    offset of `RUN_OFFSETS`; ValueError naming `what` and the rule otherwise."""
+    """A run's time as a record states it (`parse_iso`) in the years `RUN_YEARS`;
+    ValueError naming `what` and the rule otherwise."""
     t = parse_iso(text, what)
-    offset = t.utcoffset()
-    assert offset is not None  # parse_iso refuses naive times
-    lo, hi = RUN_OFFSETS
-    if not lo <= offset <= hi:
-        raise ValueError(f"{what} has the UTC offset {str(t)[-6:]}, which no time zone has "
-                         f"(real offsets are -12:00 to +14:00), got {text!r}")
     # The local year first: converting a time near year 1 or 9999 to UTC can overflow.
     if not RUN_YEARS[0] <= t.year <= RUN_YEARS[1] or not (
             RUN_YEARS[0] <= t.astimezone(UTC).year <= RUN_YEARS[1]):

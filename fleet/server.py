@@ -52,7 +52,7 @@ from app.middleware.errors import (
 from app.pages import units
 from app.settings import AppSettings
 from fleet import ingest, pages, storage
-from fleet.db import FleetDatabase, FleetDbError
+from fleet.db import FleetDatabase, FleetDbError, check_offset
 from fleet.history import FleetHistory
 from fleet.tokens import FleetToken, authenticate
 from fleet.users import FleetAccounts
@@ -69,9 +69,14 @@ def _unauthorized(detail: str) -> NotAuthenticated:
 
 
 def _aware(value: datetime | None, name: str) -> datetime | None:
-    if value is not None and (value.tzinfo is None or value.utcoffset() is None):
+    if value is None:
+        return None
+    if value.tzinfo is None or value.utcoffset() is None:
         raise Unprocessable(f"{name} must carry a time zone, e.g. 2026-12-13T19:00:00Z")
-    return value
+    try:
+        return check_offset(value, name).astimezone(UTC)
+    except (OverflowError, ValueError) as e:
+        raise Unprocessable(f"{name} is out of range: {e}") from e
 
 
 #: The parts of a push (formats.md section 11); any other is refused.

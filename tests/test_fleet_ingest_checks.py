@@ -108,6 +108,16 @@ def test_poisoned_times_are_refused_and_a_damaged_row_never_fails_a_read(fleet_u
             assert shown.status_code == 200  # the record as pushed; the row's times unread
             trend = c.get("/api/v1/trends", params={"param": "kxx", "bucket": "day"})
             assert trend.status_code == 200 and trend.json()["n_runs"] == 2
+            # The poisoned times as filters: an answer, or a 422 that says why.
+            for path, params in [
+                ("/api/v1/runs", {"since": "9999-12-31T23:59:59-23:59"}),
+                ("/api/v1/runs", {"until": "0001-01-01T00:00:00+14:00"}),
+                ("/api/v1/trends", {"param": "kxx", "since": "0001-01-01T00:00:00+14:00"}),
+                ("/api/v1/trends", {"param": "kxx", "until": "9999-12-31T23:59:59-23:59"}),
+                ("/api/v1/trends", {"param": "kxx", "since": "2026-01-01T00:00:00+15:00"}),
+            ]:
+                r = c.get(path, params=params)
+                assert r.status_code in (200, 422), (path, params, r.text)
         with httpx.Client(base_url=fleet.url, timeout=30) as c:
             c.get("/login")
             assert c.post("/login", data={"username": "erik", "password": PASSWORDS["erik"],

@@ -168,6 +168,9 @@ def test_reprocessing_with_another_profile_judges_by_its_limits(fleet_with_runs,
 def test_reprocess_says_what_is_wrong(fleet_url):
     r = fleet(fleet_url, "reprocess", "--since", "yesterday", "--model", "X")
     assert r.returncode == 2 and "--since must be a date" in r.stderr
+    # The fleet's rule for a time's offset, as its ingest and its API apply it.
+    r = fleet(fleet_url, "reprocess", "--since", "9999-12-31T23:59:59-23:59", "--model", "X")
+    assert r.returncode == 2 and "--since has the UTC offset -23:59" in r.stderr, r.stderr
     r = fleet(fleet_url, "reprocess", "--watch", "99")
     assert r.returncode == 2 and "no re-processing batch 99" in r.stderr
     r = fleet(fleet_url, "reprocess", "--model", "NOTHING", "--json")

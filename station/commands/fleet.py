@@ -318,6 +318,8 @@ def _token_revoke(args: argparse.Namespace) -> int:
 def _since(text: str | None) -> Any:
     from datetime import UTC, datetime
 
+    from fleet.db import check_offset
+
     if text is None:
         return None
     try:
@@ -325,7 +327,10 @@ def _since(text: str | None) -> Any:
     except ValueError:
         raise CommandError(f"--since must be a date (YYYY-MM-DD) or an ISO-8601 time, got "
                            f"{text!r}") from None
-    return t if t.tzinfo is not None else t.replace(tzinfo=UTC)
+    try:
+        return check_offset(t, "--since") if t.tzinfo is not None else t.replace(tzinfo=UTC)
+    except ValueError as e:
+        raise CommandError(str(e)) from None
 
 
 def _reprocess(args: argparse.Namespace) -> int:
