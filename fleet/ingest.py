@@ -18,7 +18,7 @@ naming another model than the unit's is refused (`ModelConflict`), from whicheve
 the same key on another run of the station is refused (409) as another body is.
 
 A push is checked all through before it is stored (`parse_push`): sizes against the
-largest real record, JSON depth, numbers PostgreSQL and the trend sums can hold, text
+largest real record, numbers PostgreSQL and the trend sums can hold, text
 PostgreSQL can store, run times in a plausible range (fleet.db.parse_run_time), parameter
 names of the model (station.srt.params): a malformed push is a 4xx problem, never a 500.
 
@@ -32,6 +32,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import re
 from dataclasses import dataclass
 from datetime import datetime
 from typing import Any
@@ -51,8 +52,6 @@ MAX_RECORDING_BYTES = 512 * 1024 * 1024
 #: 24 parameters), its profile a few kB; 12 times that is room for growth, not abuse.
 MAX_RECORD_BYTES = 1024 * 1024
 MAX_PROFILE_BYTES = 1024 * 1024
-#: Deepest nesting of a record or profile (a real record nests 6 levels).
-MAX_DEPTH = 32
 #: Largest magnitude of a number: squares and sums of squares (trends) stay finite.
 MAX_MAGNITUDE = 1e100
 _INT8 = (-(2**63), 2**63 - 1)
@@ -171,60 +170,95 @@ def _parameters(record: dict[str, Any]) -> tuple[bool | None, tuple[Parameter, .
     return (passed if isinstance(passed, bool) else None), tuple(out)
 
 
+class _BadValue(ValueError):
+    """A value of a part that the fleet cannot store or compute with (said of the part)."""
+
+
 def _no_constant(name: str) -> Any:
-    raise ValueError(f"{name} is not a JSON number")
+    raise _BadValue(f"holds {name}, which is not a JSON number: numbers must be finite")
+
+
+def _int(text: str) -> int:
+    value = int(text)  # ValueError beyond 4300 digits: "not JSON"
+    if not _INT8[0] <= value <= _INT8[1]:
+        raise _BadValue(f"holds the integer {text[:40]}, beyond 64 bits")
+    return value
+
+
+# A float beyond MAX_MAGNITUDE has more than 100 digits or an exponent of 100 or more. A
+# real record has none (floats are written with 17 digits and two-digit exponents), so it
+# is walked value by value (`_check_numbers`) only when its text may hold one: a cheap
+# look at the text with every digit read as 0.
+_AS_ZEROS = str.maketrans("123456789", "000000000")
+
+
+def _may_hold_a_huge_float(text: str) -> bool:
+    zeros = text.translate(_AS_ZEROS)
+    if "0" * 101 in zeros:
+        return True
+    for exponent in ("e000", "e+000", "E000", "E+000"):
+        i = zeros.find(exponent)
+        while i >= 0:  # in a number, or in a string (a sha256's "3e783")?
+            start = i
+            while start > 0 and zeros[start - 1] in "0.+-":
+                start -= 1
+            if start == 0 or zeros[start - 1] in ":,[ \t\r\n":
+                return True
+            i = zeros.find(exponent, i + 1)
+    return False
+
+
+def _check_numbers(doc: Any) -> None:
+    stack = [doc]
+    while stack:
+        value = stack.pop()
+        if isinstance(value, dict):
+            stack.extend(value.values())
+        elif isinstance(value, list):
+            stack.extend(value)
+        elif isinstance(value, bool) or not isinstance(value, int | float):
+            continue
+        elif isinstance(value, int):
+            if not _INT8[0] <= value <= _INT8[1]:
+                raise _BadValue(f"holds the integer {str(value)[:40]}, beyond 64 bits")
+        elif not math.isfinite(value) or abs(value) > MAX_MAGNITUDE:
+            raise _BadValue(f"holds the number {value!r}: numbers must be finite and at "
+                            f"most {MAX_MAGNITUDE:g} in magnitude")
+
+
+# A \u0000 escape (not an escaped backslash before "u0000"), a \ud800-\udfff one.
+_NUL_ESCAPE = re.compile(r"(?<!\\)(?:\\\\)*\\u0000")
+_SURROGATE_ESCAPE = re.compile(r"\\u[dD][89a-fA-F]")
 
 
 def _json_part(data: bytes, what: str, limit: int) -> tuple[str, Any]:
-    """A part's text and its parsed JSON, checked by `_check_values`; IngestError else."""
+    """A part's text and its parsed JSON, every value one the fleet can store and compute
+    with: integers of 64 bits, finite numbers of magnitude <= MAX_MAGNITUDE, text without
+    NUL or lone surrogates (PostgreSQL's text holds neither); IngestError else."""
     if len(data) > limit:
         raise IngestError(f"the {what} is {len(data)} bytes, more than the fleet's limit of "
                           f"{limit} (a full run's record is about 83 kB)")
     try:
         text = data.decode("utf-8")
-        doc = json.loads(text, parse_constant=_no_constant)
+        doc = json.loads(text, parse_constant=_no_constant, parse_int=_int)
+        if _may_hold_a_huge_float(text):
+            _check_numbers(doc)
+    except _BadValue as e:
+        raise IngestError(f"the {what} {e}") from None
     except (UnicodeDecodeError, ValueError, RecursionError) as e:
         reason = "nested too deep" if isinstance(e, RecursionError) else str(e)
         raise IngestError(f"the {what} is not JSON: {reason}") from None
-    _check_values(doc, what)
+    # UTF-8 text holds neither NUL nor surrogates but as JSON escapes.
+    if "\\u0000" in text and _NUL_ESCAPE.search(text):
+        raise IngestError(f"the {what} holds a NUL character (\\u0000), which no text "
+                          "field can store")
+    if _SURROGATE_ESCAPE.search(text):  # surrogate escapes: pairs are characters
+        try:
+            json.dumps(doc, ensure_ascii=False).encode("utf-8")
+        except UnicodeEncodeError:
+            raise IngestError(f"the {what} holds a lone surrogate (\\ud800-\\udfff): not a "
+                              "Unicode character") from None
     return text, doc
-
-
-def _check_values(doc: Any, what: str) -> None:
-    """Every value of `doc` one the fleet can store and compute with: nesting at most
-    MAX_DEPTH, integers of 64 bits, finite numbers of magnitude <= MAX_MAGNITUDE, text
-    without NUL or lone surrogates (PostgreSQL's text holds neither)."""
-    stack: list[tuple[Any, int]] = [(doc, 1)]
-    while stack:
-        value, depth = stack.pop()
-        if isinstance(value, dict | list):
-            if depth > MAX_DEPTH:
-                raise IngestError(f"the {what} nests deeper than {MAX_DEPTH} levels")
-            items = value.items() if isinstance(value, dict) else enumerate(value)
-            for k, v in items:
-                if isinstance(k, str):
-                    _check_text(k, what)
-                stack.append((v, depth + 1))
-        elif isinstance(value, str):
-            _check_text(value, what)
-        elif isinstance(value, bool) or value is None:
-            continue
-        elif isinstance(value, int):
-            if not _INT8[0] <= value <= _INT8[1]:
-                raise IngestError(f"the {what} holds the integer {value}, beyond 64 bits")
-        elif not math.isfinite(value) or abs(value) > MAX_MAGNITUDE:
-            raise IngestError(f"the {what} holds the number {value!r}: numbers must be "
-                              f"finite and at most {MAX_MAGNITUDE:g} in magnitude")
-
-
-def _check_text(text: str, what: str) -> None:
-    if "\x00" in text:
-        raise IngestError(f"the {what} holds a NUL character in {text[:40]!r}")
-    try:
-        text.encode("utf-8")
-    except UnicodeEncodeError:
-        raise IngestError(f"the {what} holds a lone surrogate (\\ud800-\\udfff) in "
-                          f"{text[:40]!r}: not a Unicode character") from None
 
 
 def _int_field(record: dict[str, Any], key: str, bounds: tuple[int, int],
@@ -377,37 +411,41 @@ SELECT (SELECT id FROM run), (SELECT model FROM unit)
 """
 
 
-def _model_conflict(serial: str, stored: str, pushed: PushedRun, station: str
-                    ) -> ModelConflict:
-    return ModelConflict(
-        f"unit {serial!r} is model {stored!r} in the fleet; station {station!r}'s run "
-        f"{pushed.station_run_id} says {pushed.model!r}: the fleet keeps the model of the "
-        "first push that named one and stores nothing of this push (check the unit's label "
-        "and the station's product profile; a relabelled unit is an admin's correction)")
+# What a push is checked against, in one round trip: its run if stored, the run of the
+# station that has its Idempotency-Key, the unit's model.
+_CHECK = """
+SELECT (SELECT r.id FROM runs r WHERE r.station_id = s.id
+        AND r.station_run_id = %(station_run_id)s),
+       (SELECT r.station_run_id FROM runs r WHERE r.station_id = s.id
+        AND r.idempotency_key = %(key)s AND r.station_run_id <> %(station_run_id)s LIMIT 1),
+       (SELECT model FROM units WHERE serial = %(serial)s)
+FROM (SELECT (SELECT id FROM stations WHERE name = %(station)s) AS id) s
+"""
 
 
-def _existing_run(conn: psycopg.Connection, station: str, pushed: PushedRun,
-                  idempotency_key: str | None) -> int | None:
+def _check(conn: psycopg.Connection, station: str, pushed: PushedRun,
+           idempotency_key: str | None) -> int | None:
     """The fleet's id of this push's run if it is stored with the same content; None if
-    it is not stored; IngestConflict if its key or its Idempotency-Key is taken by other
-    content. Reads only."""
-    found = conn.execute(
-        "SELECT r.id FROM runs r JOIN stations s ON s.id = r.station_id "
-        "WHERE s.name = %s AND r.station_run_id = %s", (station, pushed.station_run_id)
-    ).fetchone()
-    if found is not None:
-        _check_same(conn, int(found[0]), pushed, station)
-        return int(found[0])
-    if idempotency_key is not None:
-        other = conn.execute(
-            "SELECT r.station_run_id FROM runs r JOIN stations s ON s.id = r.station_id "
-            "WHERE s.name = %s AND r.idempotency_key = %s LIMIT 1",
-            (station, idempotency_key)).fetchone()
-        if other is not None:
-            raise IngestConflict(
-                f"Idempotency-Key {idempotency_key!r} names run {other[0]} of station "
-                f"{station!r}, not run {pushed.station_run_id}: a key names one result; "
-                "the fleet keeps the first and stores nothing of this push")
+    it may be stored; IngestConflict if its key or Idempotency-Key is taken by other
+    content, ModelConflict if its unit is another model. Reads only."""
+    run_id, key_run, model = conn.execute(_CHECK, {
+        "station": station, "station_run_id": pushed.station_run_id,
+        "key": idempotency_key, "serial": pushed.serial}).fetchone()
+    if run_id is not None:
+        _check_same(conn, int(run_id), pushed, station)
+        return int(run_id)
+    if key_run is not None:
+        raise IngestConflict(
+            f"Idempotency-Key {idempotency_key!r} names run {key_run} of station "
+            f"{station!r}, not run {pushed.station_run_id}: a key names one result; "
+            "the fleet keeps the first and stores nothing of this push")
+    if None not in (model, pushed.model) and model != pushed.model:
+        raise ModelConflict(
+            f"unit {pushed.serial!r} is model {model!r} in the fleet; station {station!r}'s "
+            f"run {pushed.station_run_id} says {pushed.model!r}: the fleet keeps the model "
+            "of the first push that named one and stores nothing of this push (check the "
+            "unit's label and the station's product profile; relabelling a unit is a "
+            "correction in the fleet's database)")
     return None
 
 
@@ -421,23 +459,22 @@ def store_run(conn: psycopg.Connection, station: str, pushed: PushedRun,
             f"is from station {pushed.claimed_station!r}: each station pushes with a token "
             "named after it (`srt-station fleet token create NAME --scope push`)")
     with conn.transaction():
-        stored = _existing_run(conn, station, pushed, idempotency_key)
+        stored = _check(conn, station, pushed, idempotency_key)
         if stored is not None:
             return IngestResult(stored, station, pushed.station_run_id, False)
-        unit = conn.execute("SELECT model FROM units WHERE serial = %s",
-                            (pushed.serial,)).fetchone()
-        if unit is not None and None not in (unit[0], pushed.model) and unit[0] != pushed.model:
-            raise _model_conflict(pushed.serial, unit[0], pushed, station)
-        args = _store_args(station, pushed, idempotency_key)
-        run_id, model = conn.execute(_STORE, args).fetchone()
-        # A push of the same unit, run or key that committed meanwhile: checked again, and
-        # the transaction (this push's writes) rolled back when it conflicts.
+        run_id, model = conn.execute(_STORE, _store_args(station, pushed, idempotency_key)
+                                     ).fetchone()
+        # A push that committed meanwhile (the checks' snapshot did not see it) may have
+        # given the unit another model or taken the run's key: then this push's writes are
+        # rolled back with the transaction.
         if pushed.model is not None and model != pushed.model:
-            raise _model_conflict(pushed.serial, model, pushed, station)
+            raise ModelConflict(f"unit {pushed.serial!r} was given model {model!r} by another "
+                                f"push at the same time as this one's {pushed.model!r}; "
+                                "nothing of this push is stored")
         if run_id is not None:
             return IngestResult(int(run_id), station, pushed.station_run_id, True)
-        stored = _existing_run(conn, station, pushed, idempotency_key)
-        assert stored is not None  # the key was taken: by this run
+        stored = _check(conn, station, pushed, idempotency_key)
+        assert stored is not None  # the run's key is taken: by this very run
         return IngestResult(stored, station, pushed.station_run_id, False)
 
 

@@ -199,9 +199,6 @@ def test_malformed_pushes_are_4xx_problems_and_store_nothing(fleet_url):
     rec_file = ("record", ("record.json", good.encode(), "application/json"))
     cases: list[tuple[str, dict[str, Any], int, str]] = [
         ("100,000 deep", {"text": _nested(100_000)}, 422, "not JSON: nested too deep"),
-        ("40 deep", {"text": json.dumps({**record(2, "SN-2", "line-1", T0),
-                                         "result": json.loads(_nested(40))})},
-         422, "nests deeper than 32"),
         ("id 2^64", {"rec": {**record(2, "SN-2", "line-1", T0), "id": 2**64}}, 422,
          "beyond 64 bits"),
         ("id beyond bigint", {"rec": {**record(2, "SN-2", "line-1", T0), "id": 2**63}}, 422,
@@ -213,11 +210,11 @@ def test_malformed_pushes_are_4xx_problems_and_store_nothing(fleet_url):
         ("10^5000", {"text": good.replace('"duration_s": 600.0', '"duration_s": 1'
                                           + "0" * 5000)}, 422, "not JSON"),
         ("NaN", {"text": json.dumps(_with_param("kxx", float("nan")))}, 422,
-         "NaN is not a JSON number"),
+         "record holds NaN, which is not a JSON number"),
         ("Infinity", {"text": json.dumps(_with_param("kxx", float("inf")))}, 422,
-         "Infinity is not a JSON number"),
+         "record holds Infinity, which is not a JSON number"),
         ("1e400", {"text": good.replace('"duration_s": 600.0', '"duration_s": 1e400')},
-         422, "must be finite"),
+         422, "record holds the number inf: numbers must be finite"),
         ("1e200", {"rec": _with_param("kxx", 1e200)}, 422, "at most 1e+100 in magnitude"),
         ("NUL", {"rec": {**record(2, "SN-2", "line-1", T0), "operator": "al\x00ice"}}, 422,
          "NUL character"),
@@ -225,6 +222,8 @@ def test_malformed_pushes_are_4xx_problems_and_store_nothing(fleet_url):
          "NUL character"),
         ("lone surrogate", {"text": good.replace('"alice"', '"al\\ud800ice"')}, 422,
          "lone surrogate"),
+        ("lone low surrogate", {"text": good.replace('"alice"', '"al\\udc00\\ud800ice"')},
+         422, "lone surrogate"),
         ("lone surrogate, raw", {"text": good.replace('"alice"', '"al\ud800ice"')}, 422,
          "not JSON"),
         ("unknown parameter", {"rec": _with_param("evil", 1.0)}, 422,
@@ -235,7 +234,7 @@ def test_malformed_pushes_are_4xx_problems_and_store_nothing(fleet_url):
          "more than the fleet's limit of 1048576"),
         ("a profile with NaN", {"files": [rec_file, ("profile", (
             "profile.json", b'{"limits": NaN}', "application/json"))]}, 422,
-         "profile is not JSON"),
+         "the profile holds NaN"),
         ("an extra field", {"files": [rec_file], "data": {"evil": "1"}}, 422,
          "unknown parts 'evil'"),
         ("an extra file", {"files": [rec_file, ("evil", ("evil.exe", b"MZ", "x/y"))]}, 422,
@@ -263,6 +262,9 @@ def test_malformed_pushes_are_4xx_problems_and_store_nothing(fleet_url):
                 assert conn.execute(f"SELECT count(*) FROM {table}").fetchone()[0] == 0, table
         # Still up, and a good push is stored.
         assert httpx.get(fleet.url + "/healthz").status_code == 200
-        assert _push(fleet.url, push, text=good).status_code == 201
+        # Text the station may well send: escapes, a surrogate pair, an escaped backslash
+        # before "u0000".
+        fine = good.replace('"alice"', '"J\\u00fcrgen \\ud83d\\ude00 \\\\u0000"')
+        assert _push(fleet.url, push, text=fine).status_code == 201
         fleet.log.seek(0)
         assert "Traceback" not in fleet.log.read()

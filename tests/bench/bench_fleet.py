@@ -98,11 +98,14 @@ def sample_run() -> dict[str, Any]:
 
 
 def _variant(base: dict[str, Any], station: str, run_id: int, serial: str,
-             started: datetime) -> dict[str, Any]:
+             started: datetime, model: str | None = None) -> dict[str, Any]:
+    """`base` as run `run_id` of `station` on unit `serial`, of its `model` (a push naming
+    another model than the unit's is refused)."""
     rec = dict(base)
+    model = model or base.get("model")
     rec.update(id=run_id, station=station, serial=serial, started_at=iso(started),
-               ended_at=iso(started + timedelta(minutes=9)),
-               unit={**(base.get("unit") or {}), "serial": serial})
+               ended_at=iso(started + timedelta(minutes=9)), model=model,
+               unit={**(base.get("unit") or {}), "serial": serial, "model": model})
     return rec
 
 
@@ -344,8 +347,8 @@ def bench_ingest(url: str, fleet: FleetProcess, sample: dict[str, Any]) -> None:
     profile = json.dumps(sample["profile"]).encode()
     size = len(json.dumps(base))
     with psycopg.connect(url) as conn:
-        serials = [r[0] for r in conn.execute(
-            "SELECT serial FROM units ORDER BY id LIMIT 5000").fetchall()]
+        units = conn.execute("SELECT serial, model FROM units ORDER BY id LIMIT 5000"
+                             ).fetchall()
     stations = [f"ingest-{i}" for i in range(1, INGEST_STATIONS + 1)]
     tokens = {s: create_token(url, s, "push") for s in stations}
     print(f"ingest of full run records ({size / 1024:.0f} kB of JSON each, "
@@ -354,8 +357,8 @@ def bench_ingest(url: str, fleet: FleetProcess, sample: dict[str, Any]) -> None:
     # encoded beforehand, as for the pushes below).
     db = open_fleet(url, max_size=1)
     t0 = datetime.now(UTC)
-    records = [json.dumps(_variant(base, "ingest-base", i + 1, serials[i],
-                                   t0 + timedelta(seconds=i))).encode()
+    records = [json.dumps(_variant(base, "ingest-base", i + 1, units[i][0],
+                                   t0 + timedelta(seconds=i), units[i][1])).encode()
                for i in range(BASELINE_RECORDS)]
     t = time.perf_counter()
     with db.connection() as conn:
@@ -368,8 +371,9 @@ def bench_ingest(url: str, fleet: FleetProcess, sample: dict[str, Any]) -> None:
     async def run(server: FleetProcess, first_id: int) -> tuple[float, list[float]]:
         # Each station its own units, as on a line (a unit is on one station at a time).
         bodies = {s: [json.dumps(_variant(base, s, first_id + i,
-                                          serials[k * INGEST_PER_STATION + i],
-                                          t0 + timedelta(seconds=first_id + i))).encode()
+                                          units[k * INGEST_PER_STATION + i][0],
+                                          t0 + timedelta(seconds=first_id + i),
+                                          units[k * INGEST_PER_STATION + i][1])).encode()
                       for i in range(INGEST_PER_STATION)] for k, s in enumerate(stations)}
         lat: list[float] = []
         limits = httpx.Limits(max_connections=INGEST_STATIONS * 2)
