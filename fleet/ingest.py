@@ -209,6 +209,7 @@ def _may_hold_a_huge_float(text: str) -> bool:
 
 
 def _check_numbers(doc: Any) -> None:
+    """Every float of `doc` finite and at most MAX_MAGNITUDE (integers: `_int`)."""
     stack = [doc]
     while stack:
         value = stack.pop()
@@ -216,12 +217,8 @@ def _check_numbers(doc: Any) -> None:
             stack.extend(value.values())
         elif isinstance(value, list):
             stack.extend(value)
-        elif isinstance(value, bool) or not isinstance(value, int | float):
-            continue
-        elif isinstance(value, int):
-            if not _INT8[0] <= value <= _INT8[1]:
-                raise _BadValue(f"holds the integer {str(value)[:40]}, beyond 64 bits")
-        elif not math.isfinite(value) or abs(value) > MAX_MAGNITUDE:
+        elif isinstance(value, float) and (not math.isfinite(value)
+                                           or abs(value) > MAX_MAGNITUDE):
             raise _BadValue(f"holds the number {value!r}: numbers must be finite and at "
                             f"most {MAX_MAGNITUDE:g} in magnitude")
 
