@@ -14,18 +14,24 @@ connection, so one transaction can span several of them.
 
 from __future__ import annotations
 
+import logging
 import re
 from collections.abc import Iterator
 from contextlib import contextmanager
-from datetime import datetime
+from datetime import UTC, datetime, timedelta
+from typing import Any
 
 import psycopg
+from psycopg.types.datetime import DateLoader, TimestamptzLoader
 from psycopg_pool import ConnectionPool, PoolTimeout
 
 from fleet import migrate
 from station.store.timestamps import parse_utc, utc_text
 
-__all__ = ["FleetDatabase", "FleetDbError", "iso", "open_fleet", "parse_iso", "redact"]
+__all__ = ["FleetDatabase", "FleetDbError", "check_offset", "iso", "open_fleet", "parse_iso",
+           "parse_run_time", "redact"]
+
+log = logging.getLogger(__name__)
 
 
 class FleetDbError(Exception):
@@ -53,20 +59,80 @@ def iso(t: datetime | None) -> str | None:
     return utc_text(t)
 
 
+#: The UTC offsets real time zones have (-12:00 to +14:00): a time with another is refused
+#: wherever the fleet takes one (PostgreSQL refuses some, Python cannot convert others).
+UTC_OFFSETS = (timedelta(hours=-12), timedelta(hours=14))
+#: The years a run's time may fall in: a record's times outside them are refused on
+#: ingest (formats.md section 11).
+RUN_YEARS = (2000, 2099)
+
+
+def check_offset(t: datetime, what: str) -> datetime:
+    """`t` (aware) if its UTC offset is one of `UTC_OFFSETS`; ValueError naming `what`."""
+    offset = t.utcoffset()
+    if offset is not None and not UTC_OFFSETS[0] <= offset <= UTC_OFFSETS[1]:
+        minutes = round(offset.total_seconds() / 60)
+        sign = "-" if minutes < 0 else "+"
+        raise ValueError(f"{what} has the UTC offset {sign}{abs(minutes) // 60:02d}:"
+                         f"{abs(minutes) % 60:02d}, which no time zone has (real offsets are "
+                         f"-12:00 to +14:00), got {t.isoformat()!r}")
+    return t
+
+
 def parse_iso(text: str, what: str) -> datetime:
-    """The station's timestamp text as an aware datetime; ValueError naming `what`."""
+    """The station's timestamp text as an aware datetime with a real offset; ValueError
+    naming `what`."""
     try:
         t = parse_utc(text)
     except (TypeError, ValueError, AttributeError):
         raise ValueError(f"{what} must be an ISO-8601 time, got {text!r}") from None
     if t.tzinfo is None:
         raise ValueError(f"{what} must carry a time zone (Z), got {text!r}")
+    return check_offset(t, what)
+
+
+def parse_run_time(text: str, what: str) -> datetime:
+    """A run's time as a record states it (`parse_iso`) in the years `RUN_YEARS`;
+    ValueError naming `what` and the rule otherwise."""
+    t = parse_iso(text, what)
+    # The local year first: converting a time near year 1 or 9999 to UTC can overflow.
+    if not RUN_YEARS[0] <= t.year <= RUN_YEARS[1] or not (
+            RUN_YEARS[0] <= t.astimezone(UTC).year <= RUN_YEARS[1]):
+        raise ValueError(f"{what} must be a time in the years {RUN_YEARS[0]} to "
+                         f"{RUN_YEARS[1]}, got {text!r}")
     return t
+
+
+class _ReadableTimestamptz(TimestamptzLoader):
+    """timestamptz as Python reads it, or None (with a log line) for a stored value that no
+    datetime can hold (after year 9999, 'infinity'): one damaged row never fails a read."""
+
+    def load(self, data: Any) -> datetime | None:  # type: ignore[override]
+        try:
+            return super().load(data)
+        except psycopg.DataError as e:
+            log.warning("fleet database: a stored time %r cannot be read (%s); shown as "
+                        "missing", bytes(data).decode(errors="replace"), e)
+            return None
+
+
+class _ReadableDate(DateLoader):
+    """date as Python reads it, or None with a log line (as `_ReadableTimestamptz`)."""
+
+    def load(self, data: Any) -> Any:
+        try:
+            return super().load(data)
+        except psycopg.DataError as e:
+            log.warning("fleet database: a stored date %r cannot be read (%s); skipped",
+                        bytes(data).decode(errors="replace"), e)
+            return None
 
 
 def _configure(conn: psycopg.Connection) -> None:
     conn.execute("SET TIME ZONE 'UTC'")
     conn.execute("SET application_name = 'srt-fleet'")
+    conn.adapters.register_loader("timestamptz", _ReadableTimestamptz)
+    conn.adapters.register_loader("date", _ReadableDate)
 
 
 class FleetDatabase:

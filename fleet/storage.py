@@ -16,6 +16,7 @@ trend index), so pages cost the same with a million runs as with ten.
 from __future__ import annotations
 
 import json
+import logging
 import math
 from dataclasses import dataclass
 from datetime import UTC, datetime
@@ -32,6 +33,29 @@ GroupBy = Literal["station", "model", "fleet"]
 Bucket = Literal["day", "week", "month"]
 BUCKETS: tuple[Bucket, ...] = get_args(Bucket)
 GROUPS: tuple[GroupBy, ...] = get_args(GroupBy)
+
+log = logging.getLogger(__name__)
+
+# Runs whose start Python can hold (ingest refuses others, fleet.db.parse_run_time; a row
+# written by hand may still have one): listings skip the others, which keeps their keyset
+# pages whole, and say so in the log (`_log_damaged`). A range on started_at, so the
+# listing indexes still serve it.
+_READABLE_TEXT = ("r.started_at BETWEEN '0001-01-01 00:00:00+00' "
+                  "AND '9999-12-31 23:59:59.999999+00'")
+_READABLE = sql.SQL(_READABLE_TEXT)
+
+
+def _log_damaged(conn: psycopg.Connection) -> None:
+    """A log line naming runs that listings skip (two probes of the runs_started index)."""
+    damaged = conn.execute(
+        "SELECT id, started_at::text FROM runs WHERE started_at > "
+        "'9999-12-31 23:59:59.999999+00' OR started_at < '0001-01-01 00:00:00+00' "
+        "ORDER BY id LIMIT 10").fetchall()
+    if damaged:
+        log.warning("fleet database: run(s) %s have a started_at no reader can convert "
+                    "(%s); listings skip them: correct or delete the rows",
+                    ", ".join(str(i) for i, _ in damaged),
+                    ", ".join(t for _, t in damaged))
 
 
 @dataclass(frozen=True)
@@ -78,11 +102,15 @@ def _summary(row: tuple) -> RunSummary:
 def list_runs(conn: psycopg.Connection, flt: RunFilter, *, direction: Direction,
               after: tuple[datetime, int] | None, limit: int) -> list[RunSummary]:
     """Up to `limit` runs in keyset order strictly after `after` = (started_at, id):
-    `desc` newest first, `asc` oldest first (station.store.listing)."""
+    `desc` newest first, `asc` oldest first (station.store.listing); runs whose start no
+    reader can convert are skipped, and named in the log."""
     page, params = page_sql(flt, direction=direction, after=after, limit=limit,
-                            placeholder="%s", time=lambda t: t)
+                            placeholder="%s", time=lambda t: t,
+                            always=_READABLE_TEXT)
     query = sql.SQL("SELECT {} {} {}").format(_SUMMARY, _FROM, sql.SQL(page))  # type: ignore[arg-type]
-    return [_summary(r) for r in conn.execute(query, params).fetchall()]
+    rows = [_summary(r) for r in conn.execute(query, params).fetchall()]
+    _log_damaged(conn)
+    return rows
 
 
 @dataclass(frozen=True)
@@ -203,11 +231,14 @@ def _unit_history(conn: psycopg.Connection, serial: str) -> UnitHistory | None:
     if unit is None:
         return None
     runs = [_summary(r) for r in conn.execute(
-        sql.SQL("SELECT {} {} WHERE r.unit_id = %s ORDER BY r.started_at DESC, r.id DESC"
-                ).format(_SUMMARY, _FROM), (unit[0],)).fetchall()]
+        sql.SQL("SELECT {} {} WHERE r.unit_id = %s AND {} "
+                "ORDER BY r.started_at DESC, r.id DESC").format(_SUMMARY, _FROM, _READABLE),
+        (unit[0],)).fetchall()]
     current = conn.execute(
-        "SELECT id, record -> 'coefficient_set' FROM runs WHERE unit_id = %s AND passed "
-        "ORDER BY started_at DESC, id DESC LIMIT 1", (unit[0],)).fetchone()
+        sql.SQL("SELECT r.id, r.record -> 'coefficient_set' FROM runs r WHERE r.unit_id = %s "
+                "AND r.passed AND {} ORDER BY r.started_at DESC, r.id DESC LIMIT 1"
+                ).format(_READABLE), (unit[0],)).fetchone()
+    _log_damaged(conn)
     return UnitHistory(unit[1], unit[2], unit[3], runs,
                        None if current is None else current[1],
                        None if current is None else int(current[0]))
@@ -222,12 +253,13 @@ def unit_runs(conn: psycopg.Connection, serial: str
                         (serial,)).fetchone()
     if unit is None:
         return None
-    rows = conn.execute(
+    rows = conn.execute(sql.SQL(
         "SELECT r.id, s.name, r.station_run_id, r.operator, r.profile_name, "
         "r.profile_version, r.status, r.outcome, r.started_at, r.ended_at, "
         "r.software_version, (r.record -> 'reasons')::text FROM runs r "
-        "JOIN stations s ON s.id = r.station_id WHERE r.unit_id = %s "
-        "ORDER BY r.started_at DESC, r.id DESC", (unit[0],)).fetchall()
+        "JOIN stations s ON s.id = r.station_id WHERE r.unit_id = %s AND {} "
+        "ORDER BY r.started_at DESC, r.id DESC").format(_READABLE), (unit[0],)).fetchall()
+    _log_damaged(conn)
     runs = [{"id": r[0], "station": r[1], "station_run_id": r[2], "serial": unit[1],
              "model": unit[2], "operator": r[3], "profile_name": r[4],
              "profile_version": r[5], "status": r[6], "outcome": r[7], "label": r[7],
@@ -327,6 +359,8 @@ def trend(conn: psycopg.Connection, param: str, *, by: GroupBy = "fleet",
         names = {str(i): n for i, n in conn.execute("SELECT id, name FROM stations")}
     series: dict[str, list[TrendPoint]] = {}
     for grp, day, n, total, total_sq, lo, hi, n_sigma, sum_sigma in rows:
+        if day is None:  # a day no date can hold (fleet.db's loader logged it)
+            continue
         n = int(n)
         mean = total / n
         # Sums of squares lose digits when the mean is far larger than the spread; the
@@ -355,10 +389,10 @@ class SeriesPoint:
 def unit_series(conn: psycopg.Connection, serial: str, param: str, set_id: int = 0
                 ) -> list[SeriesPoint]:
     """A unit's value of `param` run by run, oldest first, from every station."""
-    rows = conn.execute(
+    rows = conn.execute(sql.SQL(
         "SELECT r.id, s.name, r.started_at, r.outcome, p.value, p.sigma FROM runs r "
         "JOIN stations s ON s.id = r.station_id JOIN run_parameters p ON p.run_id = r.id "
         "AND p.set_id = %s AND p.param = %s "
-        "WHERE r.unit_id = (SELECT id FROM units WHERE serial = %s) "
-        "ORDER BY r.started_at, r.id", (set_id, param, serial)).fetchall()
+        "WHERE r.unit_id = (SELECT id FROM units WHERE serial = %s) AND {} "
+        "ORDER BY r.started_at, r.id").format(_READABLE), (set_id, param, serial)).fetchall()
     return [SeriesPoint(*r) for r in rows]

@@ -35,12 +35,13 @@ class RunFilter:
 
 
 def page_sql(flt: RunFilter, *, direction: Direction, after: tuple[Any, int] | None,
-             limit: int, placeholder: str, time: Callable[[datetime], Any]
-             ) -> tuple[str, list[Any]]:
+             limit: int, placeholder: str, time: Callable[[datetime], Any],
+             always: str | None = None) -> tuple[str, list[Any]]:
     """The WHERE (if any), ORDER BY and LIMIT of up to `limit` runs `r` strictly after
     `after` = (started_at, id) in the database's own form: `desc` newest first, `asc`
     oldest first. `placeholder` is the driver's (`?` or `%s`); `time` turns the filter's
-    times into the database's form of started_at."""
+    times into the database's form of started_at; `always` a condition of the database's
+    own that every listing adds (the fleet's: a start its readers can convert)."""
     p = placeholder
     conditions: tuple[tuple[Any, str], ...] = (
         # A unit's runs through its index: the serial's id first, not a join filter.
@@ -51,7 +52,8 @@ def page_sql(flt: RunFilter, *, direction: Direction, after: tuple[Any, int] | N
         (flt.outcome, f"r.outcome = {p}"),
         (flt.status, f"r.status = {p}"),
     )
-    where = [cond for value, cond in conditions if value is not None]
+    where = ([always] if always else []) + [cond for value, cond in conditions
+                                            if value is not None]
     params = [value for value, _ in conditions if value is not None]
     if after is not None:
         op = "<" if direction == "desc" else ">"
