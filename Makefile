@@ -1,10 +1,11 @@
-# The two commands of the README: `make run` (station on the simulator) and `make test`.
+# The commands of the README: `make run` (station on the simulator), `make test` and
+# `make test-fast`.
 PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 STATION := $(VENV)/bin/srt-station
 
-.PHONY: setup run demo test lint chromium postgresql pdf-libs bench clean
+.PHONY: setup run demo test test-fast lint chromium postgresql pdf-libs bench clean
 
 setup: $(VENV)/.installed pdf-libs
 
@@ -52,8 +53,18 @@ pdf-libs:
 lint: setup
 	$(VENV)/bin/ruff check .
 
+# Two pytest-xdist workers: the tests that run a simulated station against the wall clock
+# share one group (tests/conftest.py), so they run one at a time on one worker while the
+# other takes the rest. The slowest tests are listed at the end.
+TEST_WORKERS ?= 2
+PYTEST := $(PY) -m pytest -q -p no:cacheprovider -n $(TEST_WORKERS) --dist loadgroup
+
 test: setup chromium postgresql lint
-	$(PY) -m pytest -q -p no:cacheprovider
+	$(PYTEST) --durations=15
+
+# The inner loop: no browser, no PostgreSQL, no full calibration, nothing marked slow.
+test-fast: setup
+	$(PYTEST) -m "not browser and not pg and not calibration and not slow" --durations=10
 
 bench: setup postgresql
 	$(PY) -m tests.bench

@@ -1,8 +1,21 @@
-"""Fixtures several test files share: a fresh database, and one with the three users.
+"""Fixtures several test files share: a fresh database, one with the three users, and one
+with a real calibration by the runner.
 
 PostgreSQL (the fleet tests): one throwaway cluster per test session, started only when a
 test asks for it (initdb + pg_ctl in a temporary folder, loopback, a free port; see
 tests/pgcluster.py), a migrated template database, and a fresh copy of it per test.
+
+Markers (pyproject.toml), set here from what a test uses so that they stay consistent:
+`browser` (the `browser` fixture: headless Chromium), `pg` (the suite's PostgreSQL
+cluster), `calibration` (a real calibration by the runner on the simulators, in the test
+or in a fixture it uses). `make test-fast` leaves those and `slow` out.
+
+Under pytest-xdist (`make test`: two workers, `--dist loadgroup`) every test that runs a
+simulated station against the wall clock (the runner, the simulated fixture or IMU paced
+in real time, a live station in Chromium) is in one group, `simulation`: those run one
+after another on one worker, never two at once on the two cores, while the other worker
+takes the computations that no clock hurries. The session fixtures built by simulation
+(`calibrated_station`, `twin_stations`) are only used by that group, so they are made once.
 """
 
 from __future__ import annotations
@@ -11,6 +24,7 @@ import itertools
 import shutil
 import tempfile
 from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
@@ -19,6 +33,42 @@ from station.store import open_database
 from station.store import users as store_users
 from station.store.db import Database
 from tests.users import PASSWORDS, ROLES
+
+#: Modules that run a full calibration by the runner on the simulators (in a test, a
+#: subprocess `calibrate --sim`, or a module fixture): marked `calibration`.
+CALIBRATION_MODULES = frozenset({
+    "test_calibrate_sim", "test_fit_consistency", "test_fixture_acceptance",
+    "test_repeatability", "test_runner_db_stall", "test_runner_schedule",
+    "test_runner_verification", "test_verdict_views",
+})
+#: Further modules whose tests run a simulated station or stream a simulated IMU at
+#: thousands of samples per wall second (the runner with short profiles, the serial
+#: reader, the CLI against them): in the `simulation` xdist group with the calibrations
+#: and the browser tests. (The simulated fixture's protocol tests move a few registers at
+#: modest speeds and need little CPU: they run beside the group.)
+SIMULATION_MODULES = CALIBRATION_MODULES | {
+    "test_runner_faults", "test_runner_fixture_link", "test_runner_multislot",
+    "test_imu_link", "test_imu_stream", "test_imu_cli", "test_stim300_datasheet",
+    "test_web_cli",
+}
+#: Session fixtures that are real calibrations: a test using one is a `calibration` test.
+CALIBRATION_FIXTURES = frozenset({"calibrated_station", "twin_stations"})
+
+
+@pytest.hookimpl(tryfirst=True)  # before xdist reads the groups
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    for item in items:
+        names = set(getattr(item, "fixturenames", ()))
+        module = item.module.__name__.rsplit(".", 1)[-1] if item.module else ""
+        if "browser" in names:
+            item.add_marker(pytest.mark.browser)
+        if "pg_cluster" in names:
+            item.add_marker(pytest.mark.pg)
+        if names & CALIBRATION_FIXTURES or module in CALIBRATION_MODULES:
+            item.add_marker(pytest.mark.calibration)
+        if (item.get_closest_marker("calibration") or item.get_closest_marker("browser")
+                or module in SIMULATION_MODULES):
+            item.add_marker(pytest.mark.xdist_group("simulation"))
 
 
 @pytest.fixture
@@ -103,3 +153,28 @@ def twin_stations(tmp_path_factory) -> dict[str, Path]:
     from tests.fleet_support import make_twin_stations
 
     return make_twin_stations(tmp_path_factory.mktemp("twin-stations"))
+
+
+@pytest.fixture(scope="session")
+def calibrated_station(tmp_path_factory, users_template: Path) -> CalibratedStation:
+    """A station database with the three users and one real calibration by the runner on
+    the simulated fixture and IMU (tests/test_api_support.py `calibrate_sim_run`), made
+    once per session; `copy()` it into a test's or module's own folder before using it."""
+    from tests.test_api_support import CALIBRATED_SERIAL, calibrate_sim_run
+
+    path = tmp_path_factory.mktemp("calibrated") / "station.db"
+    shutil.copyfile(users_template, path)
+    with open_database(path) as database:
+        run_id = calibrate_sim_run(database, CALIBRATED_SERIAL)
+    return CalibratedStation(path, run_id)
+
+
+@dataclass(frozen=True)
+class CalibratedStation:
+    path: Path
+    run_id: int
+
+    def copy(self, folder: Path) -> Path:
+        target = folder / "station.db"
+        shutil.copyfile(self.path, target)
+        return target

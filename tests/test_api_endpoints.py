@@ -17,16 +17,17 @@ from station.recording import recording_from_bytes
 from station.srt.params import PARAM_NAMES
 from station.store import open_database
 from station.store.tokens import create_token, get_token, revoke_token
-from tests.test_api_support import api_server, calibrate_sim_run, store_light_run
+from tests.test_api_support import CALIBRATED_SERIAL, api_server, store_light_run
 
-SERIAL = "SIM-REAL-1"
+SERIAL = CALIBRATED_SERIAL
 
 
 @pytest.fixture(scope="module")
-def station(tmp_path_factory):
-    path = tmp_path_factory.mktemp("api") / "station.db"
+def station(tmp_path_factory, calibrated_station):
+    # A real run by the runner on the simulators (made once per session: tests/conftest.py).
+    path = calibrated_station.copy(tmp_path_factory.mktemp("api"))
     db = open_database(path)
-    run_id = calibrate_sim_run(db, SERIAL)  # a real run by the runner on the simulators
+    run_id = calibrated_station.run_id
     for i in range(5):
         store_light_run(db, f"LIGHT-{i}", "FAIL" if i % 2 else "PASS")
     token, secret = create_token(db, "mes-test")

@@ -22,8 +22,12 @@ from station.sim.physics.scenario import ScenarioConfig
 from station.store import Database
 from tests.stored_runs import SITE, store_light_run, store_simulated_run
 
-__all__ = ["SITE", "ServerThread", "api_server", "calibrate_sim_run", "free_port",
-           "store_calibrated_run", "store_light_run"]
+__all__ = ["CALIBRATED_SERIAL", "SITE", "ServerThread", "api_server", "calibrate_sim_run",
+           "free_port", "store_calibrated_run", "store_light_run"]
+
+#: The unit of the session's one real calibration (tests/conftest.py `calibrated_station`).
+CALIBRATED_SERIAL = "SIM-REAL-1"
+
 
 def store_calibrated_run(db: Database, serial: str = "SIM-0001", seed: int = 1) -> int:
     """Simulate, store and process one navigation-grade unit's run as the runner does."""

@@ -11,7 +11,6 @@ import hashlib
 import io
 import json
 import re
-import shutil
 import sys
 
 import pypdf
@@ -34,18 +33,19 @@ from station.verdict import (
     verification_checks,
 )
 from tests.stored_runs import new_run, store_light_run
-from tests.test_api_support import calibrate_sim_run
+from tests.test_api_support import CALIBRATED_SERIAL
 from tests.users import csrf_of, page_client
 
-SERIAL = "SN-CERT-1"
+SERIAL = CALIBRATED_SERIAL
 
 
 @pytest.fixture(scope="module")
-def station(tmp_path_factory, users_template):
-    path = tmp_path_factory.mktemp("cert") / "station.db"
-    shutil.copyfile(users_template, path)
+def station(tmp_path_factory, calibrated_station):
+    # The three users and a run by the runner, Modbus fixture, KVH IMU on a pty (made once
+    # per session: tests/conftest.py).
+    path = calibrated_station.copy(tmp_path_factory.mktemp("cert"))
     db = open_database(path)
-    run_id = calibrate_sim_run(db, SERIAL)  # the runner, Modbus fixture, KVH IMU on a pty
+    run_id = calibrated_station.run_id
     _, secret = create_token(db, "mes")
     yield {"db": db, "path": path, "run_id": run_id, "secret": secret}
     db.close()

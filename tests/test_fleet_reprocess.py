@@ -4,10 +4,12 @@ stations pushed into a real PostgreSQL cluster."""
 
 from __future__ import annotations
 
+import itertools
 import json
 import signal
 import subprocess
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import psycopg
@@ -23,6 +25,7 @@ from tests.fleet_support import CLI, clone_run, copy_db
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(240)]
 
 MODEL = "simulated navigation"
+_copies = itertools.count(1)
 
 
 def _push_all(url: str, db_path: Path, station: str) -> int:
@@ -47,15 +50,32 @@ def _push_all(url: str, db_path: Path, station: str) -> int:
     return n
 
 
-@pytest.fixture
-def fleet_with_runs(twin_stations, fleet_url, tmp_path) -> tuple[str, int]:
-    """The fleet with line-1's run and two copies of it, and line-2's run: four runs."""
-    one = copy_db(twin_stations["line-1"], tmp_path)
+@pytest.fixture(scope="module")
+def fleet_runs_template(twin_stations, pg_cluster, fleet_template, tmp_path_factory):
+    """A fleet database with line-1's run and two copies of it, and line-2's run (four
+    runs), pushed once for the module: (its name, the number of runs)."""
+    name = "fleet_reprocess_runs"
+    url = pg_cluster.create_database(name, template=fleet_template)
+    one = copy_db(twin_stations["line-1"], tmp_path_factory.mktemp("reprocess"))
     for i in (1, 2):
         clone_run(one, 1, f"SN-COPY-{i}")
-    n = _push_all(fleet_url, one, "line-1") + _push_all(fleet_url, twin_stations["line-2"],
-                                                         "line-2")
-    return fleet_url, n
+    n = _push_all(url, one, "line-1") + _push_all(url, twin_stations["line-2"], "line-2")
+    try:
+        yield name, n
+    finally:
+        pg_cluster.drop_database(name)
+
+
+@pytest.fixture
+def fleet_with_runs(pg_cluster, fleet_runs_template) -> Iterator[tuple[str, int]]:
+    """A fresh copy of `fleet_runs_template` for the test: (its URL, the number of runs)."""
+    template, n = fleet_runs_template
+    name = f"fleet_reprocess_{next(_copies)}"
+    url = pg_cluster.create_database(name, template=template)
+    try:
+        yield url, n
+    finally:
+        pg_cluster.drop_database(name)
 
 
 def fleet(url: str, *args: str, timeout: float = 180) -> subprocess.CompletedProcess:

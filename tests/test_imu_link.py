@@ -72,27 +72,38 @@ def _check_blocks(blocks: list[ImuBlock], rate: float, packet_size: int) -> None
         expected_index = b.end_index
 
 
+async def _until_imu_time(sim: SimulatedImu, t: float) -> None:
+    """Wait until the simulated IMU's own clock reads `t` seconds."""
+    assert sim.clock is not None
+    while sim.clock.now() < t:
+        await asyncio.sleep(0.02)
+
+
 @pytest.mark.slow
 async def test_pty_2000_hz_30_s_exact_counts_under_faults(tmp_path: Path) -> None:
-    rate = 2000.0
+    # 30 s of the device's clock at 2000 Hz, sent at 4x: 8000 packets per wall second
+    # through the pty and the reader, 7.5 s of wall time.
+    rate, speed = 2000.0, 4.0
     device = ImuSettings(port="sim", sample_rate_hz=rate)
-    sim = SimulatedImu(StationarySource(rate, OMEGA, F), PtyLink(str(tmp_path / "imu")), device)
+    sim = SimulatedImu(StationarySource(rate, OMEGA, F), PtyLink(str(tmp_path / "imu")), device,
+                       speed=speed)
     path = sim.open()
     reader, collector = await _start(sim, ImuSettings(port=path, sample_rate_hz=rate))
     try:
         # 30 s of data: clean for 10 s, then faults spread over the next 20 s.
-        await asyncio.sleep(10.0)
+        await _until_imu_time(sim, 10.0)
         s = reader.stats
         assert s.missing == 0 and s.crc_errors == 0 and s.garbage_bytes == 0
-        assert 1900 < s.rate_hz < 2100
+        # The reader keeps up: the device's packets per wall second, within 5 %.
+        assert 0.95 * rate * speed < s.rate_hz < 1.05 * rate * speed
         faults = [
             lambda: sim.corrupt(3), lambda: sim.drop(7), lambda: sim.garbage(100),
             lambda: sim.corrupt(1), lambda: sim.pause(0.3), lambda: sim.drop(120),
             lambda: sim.garbage(5), lambda: sim.corrupt(2),
         ]
-        for fault in faults:
+        for i, fault in enumerate(faults):
             fault()
-            await asyncio.sleep(2.5)
+            await _until_imu_time(sim, 10.0 + 2.5 * (i + 1))
         sim.halt()
         c = sim.counts
         await _until(lambda: reader.stats.packets == c.sent, 5.0, "the last packets")

@@ -14,15 +14,22 @@ from pathlib import Path
 import pytest
 
 from station.cli import main
-from station.config import REPO_ROOT
+from station.config import REPO_ROOT, load_profile
 from station.repeatability import ratio_tolerance, repeatability
+from station.runner.context import processing_options
+from station.sim.physics.scenario import ScenarioConfig, simulate_run
+from station.srt.pipeline import SequenceData, process
 from station.store import open_database
 from station.store import runs as runs_store
 from station.store.tokens import create_token
-from station.verdict import VerdictTable, judge_parameter
+from station.verdict import VerdictTable, judge, judge_parameter
 from tests.users import page_client
 
+#: Runs of the offline honesty check (simulated and processed, no runner).
 K = 5
+#: Runs by the runner through `calibrate --sim --repeat`: the command, store, API and page
+#: are the point there; two runs make a spread of every parameter.
+K_RUNNER = 2
 #: The default profile made quick: 1 s windows and fast moves (about 10 s a run at x50).
 SHORT = {"length_s = 10.0 ": "length_s = 1.0 ", "settle_s = 1.0 ": "settle_s = 0.2 ",
          "rate_dps = 30.0 ": "rate_dps = 90.0 ", "acc_dps2 = 60.0": "acc_dps2 = 360.0",
@@ -54,34 +61,73 @@ def test_spread_mean_sigma_and_ratio_of_a_few_runs():
     assert ratio_tolerance(9) == pytest.approx(0.5)
 
 
-@pytest.mark.slow
-@pytest.mark.timeout(400)
-def test_repeated_unit_has_honest_sigmas_on_the_page_and_in_the_api(
-        tmp_path: Path, users_template: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def _short_profile_text() -> str:
     profile = (REPO_ROOT / "profiles" / "default.toml").read_text()
     for a, b in SHORT.items():
         assert a in profile
         profile = profile.replace(a, b)
-    (tmp_path / "short.toml").write_text(profile)
-    path = tmp_path / "station.db"
-    shutil.copyfile(users_template, path)
-    main(["calibrate", "--sim", "--serial", "SN-REP", "--grade", "tactical", "--seed", "4",
-          "--repeat", str(K), "--rate", "200", "--profile", str(tmp_path / "short.toml"),
-          "--db", str(path), "--json"])
-    out = json.loads(capsys.readouterr().out)
-    assert len(out["runs"]) == K and len({r["run_id"] for r in out["runs"]}) == K
-    # Same truth, new noise: the values differ from run to run.
-    assert len({r["errors"]["kxx"] for r in out["runs"]}) == K
-    rep = out["repeatability"]
+    return profile
+
+
+def _assert_pooled_ratio_honest(rep: dict, k: int) -> None:
     ratios = [p["ratio"] for p in rep["parameters"] if p["ratio"] is not None]
-    assert len(ratios) == 24 and all(p["n"] == K for p in rep["parameters"])
+    assert len(ratios) == 24 and all(p["n"] == k for p in rep["parameters"])
     # Honest sigmas: (K - 1) ratio^2 of each parameter is chi-square with K - 1 degrees of
     # freedom, so the mean of P of them is 1 within sqrt(2 / (P (K - 1))) and its square
     # root, the pooled ratio, within 1 / sqrt(2 P (K - 1)). The parameters are not all
     # independent (the design couples some in pairs), so P counts half of them; 3 sigma.
     pooled = math.sqrt(sum(r * r for r in ratios) / len(ratios))
-    tolerance = 3.0 / math.sqrt(2.0 * (len(ratios) / 2) * (K - 1))
+    tolerance = 3.0 / math.sqrt(2.0 * (len(ratios) / 2) * (k - 1))
     assert abs(pooled - 1.0) < tolerance, (pooled, tolerance, ratios)
+
+
+@pytest.mark.slow
+def test_repeated_unit_has_honest_sigmas(tmp_path: Path) -> None:
+    """What `--repeat K` measures, offline: one simulated unit (the truth of the CLI test's
+    grade and seed) recorded K times with new noise on the short profile's timing and
+    rate, each recording processed with the profile's settings and judged, the
+    repeatability of the K verdict tables: the pooled ratio is 1 within its tolerance."""
+    (tmp_path / "short.toml").write_text(_short_profile_text())
+    profile = load_profile(tmp_path / "short.toml")
+    timing = {"sample_rate_hz": 200.0, "window_s": profile.window_s,
+              "settle_s": profile.settle_s, "rate_dps": profile.rate_dps,
+              "accel_dps2": profile.acc_dps2}
+    first = ScenarioConfig(grade="tactical", seed=4, **timing)
+    unit = first.unit()
+    tables = []
+    for k in range(K):
+        cfg = ScenarioConfig(grade="tactical", seed=100 + k, errors=unit.errors,
+                             gyro_bias_radps=tuple(unit.gyro_bias_radps),
+                             imperfections=first.fixture_imperfections(), **timing)
+        rec, truth = simulate_run(cfg)
+        assert truth["errors"] == pytest.approx(unit.errors)  # same truth, new noise
+        data = [SequenceData(s.key, s.spec, s.t, s.dtheta, s.dv, s.start_window_s,
+                             s.end_window_s, s.rate_dps) for s in rec.sequences]
+        tables.append((k + 1, judge(profile, process(data, rec.site,
+                                                     processing_options(profile)))))
+    rep = repeatability(tables).as_dict()
+    assert len({p["mean"] for p in rep["parameters"]}) > 1
+    _assert_pooled_ratio_honest(rep, K)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(400)
+def test_repeated_unit_on_the_page_and_in_the_api(
+        tmp_path: Path, users_template: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    (tmp_path / "short.toml").write_text(_short_profile_text())
+    path = tmp_path / "station.db"
+    shutil.copyfile(users_template, path)
+    main(["calibrate", "--sim", "--serial", "SN-REP", "--grade", "tactical", "--seed", "4",
+          "--repeat", str(K_RUNNER), "--rate", "200", "--profile",
+          str(tmp_path / "short.toml"), "--db", str(path), "--json"])
+    out = json.loads(capsys.readouterr().out)
+    k = K_RUNNER
+    assert len(out["runs"]) == k and len({r["run_id"] for r in out["runs"]}) == k
+    # Same truth, new noise: the values differ from run to run.
+    assert len({r["errors"]["kxx"] for r in out["runs"]}) == k
+    rep = out["repeatability"]
+    ratios = [p["ratio"] for p in rep["parameters"] if p["ratio"] is not None]
+    assert len(ratios) == 24 and all(p["n"] == k for p in rep["parameters"])
 
     db = open_database(path)
     try:

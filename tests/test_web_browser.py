@@ -18,7 +18,7 @@ from station.runner.sim import DEFAULT_SITE
 from station.store import open_database
 from station.store import runs as store_runs
 from tests.browser import CHROMIUM, chromium_browser, login, shot  # noqa: F401 (fixture)
-from tests.web_live import short_profile, start_live_station
+from tests.web_live import SAMPLE_RATE_HZ, short_profile, start_live_station
 
 pytestmark = [pytest.mark.browser, pytest.mark.slow]
 
@@ -42,9 +42,10 @@ def live(tmp_path_factory, users_template):
             serial=INTERRUPTED_SERIAL, model=None, station_name="sim-station",
             site=DEFAULT_SITE, operator="olga", profile_name=profile.name,
             profile_version=profile.version, profile=profile.as_dict(),
-            profile_sha256=profile.sha256(), sample_rate_hz=1000.0, software_version="test",
+            profile_sha256=profile.sha256(), sample_rate_hz=SAMPLE_RATE_HZ, software_version="test",
             config_hash="0" * 64))
-    station = start_live_station(db, path)
+    # Speed 10: the operator's test records the tile states it sees, polled every 0.1 s.
+    station = start_live_station(db, path, speed=10.0)
     yield station
     station.close()
     db.close()

@@ -35,7 +35,8 @@ def live(tmp_path_factory, users_template):
     path = tmp_path_factory.mktemp("pages") / "station.db"
     shutil.copyfile(users_template, path)
     db = open_database(path)
-    station = start_live_station(db, path)
+    # No tile timing is asserted here: the run only has to be seen running and ending.
+    station = start_live_station(db, path, speed=25.0)
     yield station
     station.close()
     db.close()

@@ -26,8 +26,9 @@ def live(tmp_path_factory, users_template):
     path = tmp_path_factory.mktemp("browser-slots") / "station.db"
     shutil.copyfile(users_template, path)  # the three users (tests/users.py)
     db = open_database(path)
-    # 200 Hz: three units at speed 10 are a fifth of the 1 kHz CPU on a shared machine.
-    station = start_live_station(db, path, slots=3, sample_rate_hz=200.0)
+    # Three units at 200 Hz and speed 20: 12,000 samples per wall second, about what one
+    # unit at 1 kHz and speed 10 was; no tile timing is asserted, only rows and results.
+    station = start_live_station(db, path, slots=3, speed=20.0)
     yield station
     station.close()
     db.close()

@@ -56,8 +56,13 @@ class LiveStation:
         self._thread.join(30)
 
 
+#: The live stations' IMU rate: the pages show a run's tiles, results, plots and
+#: certificate, none of which needs more samples; a fifth of the CPU of 1 kHz.
+SAMPLE_RATE_HZ = 200.0
+
+
 def start_live_station(db: Database, db_path: Path, *, speed: float = 10.0,
-                       sample_rate_hz: float = 1000.0, slots: int = 1) -> LiveStation:
+                       sample_rate_hz: float = SAMPLE_RATE_HZ, slots: int = 1) -> LiveStation:
     ready = threading.Event()
     box: dict[str, Any] = {}
     errors: list[BaseException] = []
