@@ -26,9 +26,11 @@ def live(tmp_path_factory, users_template):
     path = tmp_path_factory.mktemp("browser-slots") / "station.db"
     shutil.copyfile(users_template, path)  # the three users (tests/users.py)
     db = open_database(path)
-    # Three units at 200 Hz and speed 20: 12,000 samples per wall second, about what one
-    # unit at 1 kHz and speed 10 was; no tile timing is asserted, only rows and results.
-    station = start_live_station(db, path, slots=3, speed=20.0)
+    # 200 Hz: three units at speed 10 are a fifth of the 1 kHz CPU on a shared machine.
+    # Not faster: at speed 20 on a machine loaded several times over the run took longer
+    # (85 s against 49 s), each wall second of the loaded station's reactions being 20 s
+    # of rest on the IMU clock.
+    station = start_live_station(db, path, slots=3, speed=10.0)
     yield station
     station.close()
     db.close()
