@@ -34,12 +34,12 @@ from station.store import users as store_users
 from station.store.db import Database
 from tests.users import PASSWORDS, ROLES
 
-#: Modules that run a full calibration by the runner on the simulators (in a test, a
-#: subprocess `calibrate --sim`, or a module fixture): marked `calibration`.
+#: Modules each of whose tests runs a full calibration by the runner on the simulators (in
+#: the test or a subprocess `calibrate --sim`): marked `calibration`. A module with only
+#: some such tests marks those itself (`@pytest.mark.calibration`).
 CALIBRATION_MODULES = frozenset({
     "test_calibrate_sim", "test_fit_consistency", "test_fixture_acceptance",
-    "test_repeatability", "test_runner_db_stall", "test_runner_schedule",
-    "test_runner_verification", "test_verdict_views",
+    "test_runner_db_stall", "test_runner_verification",
 })
 #: Further modules whose tests run a simulated station or stream a simulated IMU at
 #: thousands of samples per wall second (the runner with short profiles, the serial

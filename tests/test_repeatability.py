@@ -111,6 +111,7 @@ def test_repeated_unit_has_honest_sigmas(tmp_path: Path) -> None:
 
 
 @pytest.mark.slow
+@pytest.mark.calibration
 @pytest.mark.timeout(400)
 def test_repeated_unit_on_the_page_and_in_the_api(
         tmp_path: Path, users_template: Path, capsys: pytest.CaptureFixture[str]) -> None:

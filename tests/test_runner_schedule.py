@@ -59,6 +59,7 @@ def test_single_sequence_plans() -> None:
 
 
 @pytest.mark.slow
+@pytest.mark.calibration
 @pytest.mark.timeout(300)
 def test_optimised_and_naive_runs_reach_the_same_accuracy(tmp_path: Path) -> None:
     naive_profile = tmp_path / "naive.toml"

@@ -55,6 +55,7 @@ def page_verdicts(html: str) -> dict[str, str]:
     return out
 
 
+@pytest.mark.calibration
 def test_three_sequence_profile_fails_and_every_view_agrees(tmp_path: Path, users_template):
     db_path = tmp_path / "station.db"
     db_path.write_bytes(users_template.read_bytes())  # the users, without hashing again
