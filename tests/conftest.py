@@ -11,8 +11,8 @@ cluster), `calibration` (a real calibration by the runner on the simulators, in 
 or in a fixture it uses). `make test-fast` leaves those and `slow` out.
 
 Under pytest-xdist (`make test`: two workers, `--dist loadgroup`) every test that runs a
-simulated station against the wall clock (the runner, the simulated fixture or IMU paced
-in real time, a live station in Chromium) is in one group, `simulation`: those run one
+simulated station against the wall clock (the runner, a simulated IMU streaming at kHz
+rates, a live station in Chromium) is in one group, `simulation`: those run one
 after another on one worker, never two at once on the two cores, while the other worker
 takes the computations that no clock hurries. The session fixtures built by simulation
 (`calibrated_station`, `twin_stations`) are only used by that group, so they are made once.
@@ -55,7 +55,7 @@ SIMULATION_MODULES = CALIBRATION_MODULES | {
 CALIBRATION_FIXTURES = frozenset({"calibrated_station", "twin_stations"})
 
 
-@pytest.hookimpl(tryfirst=True)  # before xdist reads the groups
+@pytest.hookimpl(tryfirst=True)  # before `-m` deselects by these markers
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     for item in items:
         names = set(getattr(item, "fixturenames", ()))
