@@ -12,10 +12,11 @@ or in a fixture it uses). `make test-fast` leaves those and `slow` out.
 
 Under pytest-xdist (`make test`: two workers, `--dist loadgroup`) every test that runs a
 simulated station against the wall clock (the runner, a simulated IMU streaming at kHz
-rates, a live station in Chromium) is in one group, `simulation`: those run one
-after another on one worker, never two at once on the two cores, while the other worker
-takes the computations that no clock hurries. The session fixtures built by simulation
-(`calibrated_station`, `twin_stations`) are only used by that group, so they are made once.
+rates, the simulated fixture's timing, a live station in Chromium) is in one group,
+`simulation`: those run one after another on one worker, never two at once on the two
+cores, while the other worker takes the computations that no clock hurries. The session
+fixtures built by simulation (`calibrated_station`, `twin_stations`) are only used by that
+group, so they are made once.
 """
 
 from __future__ import annotations
@@ -41,15 +42,16 @@ CALIBRATION_MODULES = frozenset({
     "test_calibrate_sim", "test_fit_consistency", "test_fixture_acceptance",
     "test_runner_db_stall", "test_runner_verification",
 })
-#: Further modules whose tests run a simulated station or stream a simulated IMU at
-#: thousands of samples per wall second (the runner with short profiles, the serial
-#: reader, the CLI against them): in the `simulation` xdist group with the calibrations
-#: and the browser tests. (The simulated fixture's protocol tests move a few registers at
-#: modest speeds and need little CPU: they run beside the group.)
+#: Further modules whose tests pace a simulator on the wall clock (the runner with short
+#: profiles, a simulated IMU streaming at kHz rates, the simulated fixture's servo and
+#: timeouts, the CLI against them): in the `simulation` xdist group with the calibrations
+#: and the browser tests. (Beside the group, on a machine loaded many times over, the
+#: fixture's ringing-servo test missed the ring it waits for.)
 SIMULATION_MODULES = CALIBRATION_MODULES | {
     "test_runner_faults", "test_runner_fixture_link", "test_runner_multislot",
     "test_imu_link", "test_imu_stream", "test_imu_cli", "test_stim300_datasheet",
-    "test_web_cli",
+    "test_fixture_check", "test_fixture_cli", "test_fixture_link", "test_fixture_resilience",
+    "test_fixture_rtu_physics", "test_web_cli",
 }
 #: Session fixtures that are real calibrations: a test using one is a `calibration` test.
 CALIBRATION_FIXTURES = frozenset({"calibrated_station", "twin_stations"})
