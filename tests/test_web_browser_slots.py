@@ -27,7 +27,10 @@ def live(tmp_path_factory, users_template):
     shutil.copyfile(users_template, path)  # the three users (tests/users.py)
     db = open_database(path)
     # 200 Hz: three units at speed 10 are a fifth of the 1 kHz CPU on a shared machine.
-    station = start_live_station(db, path, slots=3, sample_rate_hz=200.0)
+    # Not faster: at speed 20 on a machine loaded several times over the run took longer
+    # (85 s against 49 s), each wall second of the loaded station's reactions being 20 s
+    # of rest on the IMU clock.
+    station = start_live_station(db, path, slots=3, speed=10.0)
     yield station
     station.close()
     db.close()
