@@ -134,6 +134,12 @@ async def build_sim_station(
     g = grade_of(grade)
     imperfections = FixtureImperfections.random(fixture_error_rad, seed)
     truth_fixture = FixtureTruth.for_site(true_site, imperfections)
+    if noise:
+        # The noise model imports its filter (scipy.signal) at first use: a second or more
+        # of the IMU thread's time on a loaded machine, which would be the first samples
+        # arriving that late (the runner gives up on a silent IMU after 3 s). Now, before
+        # the simulated world's clock starts.
+        import scipy.signal  # noqa: F401
     clock = SimClock(speed)
     models, units, mountings = [], [], []
     for slot in range(1, slots + 1):

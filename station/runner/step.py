@@ -376,27 +376,55 @@ class SequencePass:
         """Wait until the unit's IMU data from sample `i_from` show the fixture's turn by
         (about) `angle_deg`: the fixture's "in position" and the IMU samples travel on
         different links with different delays, and windows must come after the motion
-        *in the data*, on the IMU clock."""
+        *in the data*, on the IMU clock.
+
+        The budget is counted in samples, in two parts: from `i_from` (the data when the
+        move was commanded) for the turn to begin in the data, and from the first turning
+        sample for it to end. A stream that lags the fixture (a reader behind, a buffering
+        link) only delays the turn in the data; it fails nothing while the data show the
+        turn in progress, and a give-up says which part ran out."""
         if angle_deg < 1.0:
             return
-        ctx, rec = _ctx(u), _rec(u)
+        ctx, rec, p = _ctx(u), _rec(u), self.profile
         need = angle_deg * 0.95 - 0.5
-        seen = 0.0
-        i = i_from
-        limit = i_from + ctx.samples(3.0 * move_s + self.profile.still_timeout_s + 120.0)
+        # Turning: a tenth of the move's mean rate (rest, noise and earth rate are far less).
+        turning_dps = 0.1 * angle_deg / max(move_s, 0.1)
+        turn_s = 3.0 * move_s + p.still_timeout_s  # data allowed once the turn began
+        limit = i_from + ctx.samples(turn_s + 120.0)
         step = ctx.samples(0.05)
+        seen, i, began, rate_dps = 0.0, i_from, None, 0.0
         while seen < need:
             if i >= limit:
-                raise SequenceFailed(
-                    f"the fixture reported the move done, but the IMU saw only {seen:.1f} of "
-                    f"{angle_deg:.1f} deg of turn in samples {i_from}..{i}: check the unit "
-                    "is fixed to the table"
-                )
+                raise SequenceFailed(_motion_not_seen(ctx.sample_rate_hz, i_from, i, began,
+                                                      seen, angle_deg, rate_dps >= turning_dps))
             await self.guard(rec.wait_for_index(min(i + step, limit)))
             j = min(rec.end_index, limit)
             _, g, _, _ = rec.recent(i, j)
-            seen += float(np.degrees(np.linalg.norm(g, axis=1).sum()))
+            deg = float(np.degrees(np.linalg.norm(g, axis=1).sum()))
+            seen += deg
+            if j > i:
+                rate_dps = deg * ctx.sample_rate_hz / (j - i)
+                if began is None and rate_dps >= turning_dps:
+                    began = i
+                    limit = max(limit, began + ctx.samples(turn_s))
             i = j
+
+
+def _motion_not_seen(rate_hz: float, i_from: int, i: int, began: int | None, seen: float,
+                     angle_deg: float, turning: bool) -> str:
+    """Why the turn was not seen in the data, from what the data show."""
+    head = (f"the fixture reported the move done, but the IMU saw only {seen:.1f} of "
+            f"{angle_deg:.1f} deg of turn in samples {i_from}..{i}")
+    if began is None:
+        return (f"{head}: no turn in the {(i - i_from) / rate_hz:.0f} s of data after the "
+                "move was commanded, so the IMU stream is behind the fixture by more than "
+                "that (a reader or link too slow), or this IMU is not on this slot's table "
+                "(check which port it is on)")
+    lag = f"the turn began in the data {(began - i_from) / rate_hz:.1f} s after the command"
+    if turning:
+        return (f"{head} ({lag}), still turning {(i - began) / rate_hz:.0f} s later: the "
+                "table turns slower than commanded, or the IMU's gyro reads a rate at rest")
+    return f"{head} ({lag}, then it stopped): check the unit is fixed to the table"
 
 
 _DROPPED = object()

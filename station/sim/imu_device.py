@@ -12,6 +12,16 @@ times faster than the wall clock): at simulated time T the device has produced
 floor(T * rate) samples, each encoded with the next sequence counter. The data come from
 any object with `generate(n) -> (t (n,), dtheta (n, 3) rad, dv (n, 3) m/s)`.
 
+Pacing: the clock is shared with the rest of the simulated world (the fixture), and a
+reader that falls behind must make the simulation slower, not different. When the link
+will not take the backlog (more than `lead_s` of samples plus one production batch wait
+in the simulator) the device holds the clock (`SimClock.hold`): no further samples are
+due and the fixture's motion and watchdog stand still until the reader has caught up;
+then the clock continues from where it stopped. A link that has taken nothing for
+`stale_s` wall seconds has no reader (it was closed, or the station lost it): it does
+not hold the clock, so other devices on the same clock go on, and the device behaves as
+a real one whose line is full. A `pause()` is the device's own stall and holds nothing.
+
 Like a real device, the simulator keeps transmitting when nobody listens: on a pty the
 kernel buffers bytes and the rest wait in the simulator (up to `max_pending_bytes`); on
 TCP with no client connected, packets are not sent. Every packet is accounted for in
@@ -224,10 +234,18 @@ class SimulatedImu:
         is not used). speed : simulated seconds per wall second (ignored with `clock`).
     clock : a shared SimClock (e.g. the fixture simulator's), else a new one at `start()`.
         Sample k is produced once clock.now() >= k / rate, so the source's first sample
-        must start at clock time 0 (a PhysicsModel with t0 = 0 and clock start 0).
+        must start at clock time 0 (a PhysicsModel with t0 = 0 and clock start 0). The
+        device holds it while its reader is behind (module docstring).
     """
 
     tick_s = 0.002
+    #: Simulated seconds of samples that may wait for the link, beyond one production
+    #: batch, before the device holds the clock.
+    lead_s = 0.25
+    #: Wall seconds without the link taking a byte after which the device stops holding
+    #: the clock (nobody reads): well below the runner's 3 s IMU silence limit, which the
+    #: other devices on the clock would otherwise reach while this one held it.
+    stale_s = 1.0
 
     def __init__(
         self,
@@ -271,6 +289,8 @@ class SimulatedImu:
         self._pending = bytearray()
         # (end offset in _pending, valid packets, corrupted packets) of each queued piece
         self._pending_packets: list[tuple[int, int, int]] = []
+        self._took_at = -math.inf  # wall time the link last took bytes
+        self._lead_bytes = 0  # backlog beyond which the clock is held (set at start)
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         self._sending = threading.Event()
@@ -290,6 +310,9 @@ class SimulatedImu:
         if self._thread is None:
             if self.clock is None:
                 self.clock = SimClock(self.speed)
+            batch_s = self.clock.speed * max(self.tick_s, self.produce_every_s)
+            self._lead_bytes = self.codec.packet_size * math.ceil(
+                self.rate * (self.lead_s + batch_s))
             self._thread = threading.Thread(target=self._run, name="sim-imu", daemon=True)
             self._thread.start()
         return address
@@ -360,10 +383,22 @@ class SimulatedImu:
                     produced = due
                     last = now
                 self._flush(now)
+                self._pace(now)
                 time.sleep(self.tick_s)
         except BaseException as e:  # the test or command shows it; the thread must not vanish
             self.error = e
             raise
+        finally:
+            if self.clock is not None:
+                self.clock.hold(self, False)
+
+    def _pace(self, now: float) -> None:
+        """Hold the clock while a reader is behind: a backlog beyond the lead that the
+        link will not take, though it took bytes within `stale_s` (module docstring)."""
+        assert self.clock is not None
+        behind = (len(self._pending) > self._lead_bytes and self._down_until is None
+                  and now >= self._pause_until and now - self._took_at < self.stale_s)
+        self.clock.hold(self, behind)
 
     def _link_faults(self, now: float) -> None:
         with self._lock:
@@ -446,6 +481,7 @@ class SimulatedImu:
                 return
             if taken == 0:
                 return
+            self._took_at = now
             self._account_sent(taken)
             del self._pending[:taken]
 
