@@ -8,7 +8,7 @@
     sim.stop()
 
 Samples are produced on the device's own clock (a `SimClock`, so `speed` 50 runs 50
-times faster than the wall clock): at simulated time T the device has produced
+times faster than the wall clock while nobody holds it): at simulated time T the device has produced
 floor(T * rate) samples, each encoded with the next sequence counter. The data come from
 any object with `generate(n) -> (t (n,), dtheta (n, 3) rad, dv (n, 3) m/s)`.
 
@@ -17,10 +17,11 @@ reader that falls behind must make the simulation slower, not different. When th
 will not take the backlog (more than `lead_s` of samples plus one production batch wait
 in the simulator) the device holds the clock (`SimClock.hold`): no further samples are
 due and the fixture's motion and watchdog stand still until the reader has caught up;
-then the clock continues from where it stopped. A link that has taken nothing for
-`stale_s` wall seconds has no reader (it was closed, or the station lost it): it does
-not hold the clock, so other devices on the same clock go on, and the device behaves as
-a real one whose line is full. A `pause()` is the device's own stall and holds nothing.
+then the clock continues from where it stopped. A link from which nobody has read for
+`stale_s` wall seconds (a full buffer that took nothing more: no reader yet, the port
+closed, the station lost it) does not hold the clock, so other devices on the same clock
+go on, and the device behaves as a real one whose line is full. A `pause()` is the
+device's own stall and holds nothing.
 
 Like a real device, the simulator keeps transmitting when nobody listens: on a pty the
 kernel buffers bytes and the rest wait in the simulator (up to `max_pending_bytes`); on
@@ -242,9 +243,9 @@ class SimulatedImu:
     #: Simulated seconds of samples that may wait for the link, beyond one production
     #: batch, before the device holds the clock.
     lead_s = 0.25
-    #: Wall seconds without the link taking a byte after which the device stops holding
-    #: the clock (nobody reads): well below the runner's 3 s IMU silence limit, which the
-    #: other devices on the clock would otherwise reach while this one held it.
+    #: Wall seconds without a reader taking bytes from the full link after which the
+    #: device stops holding the clock (nobody reads): well below the runner's 3 s IMU
+    #: silence limit, which the other devices on the clock would reach while it held.
     stale_s = 1.0
 
     def __init__(
@@ -289,7 +290,10 @@ class SimulatedImu:
         self._pending = bytearray()
         # (end offset in _pending, valid packets, corrupted packets) of each queued piece
         self._pending_packets: list[tuple[int, int, int]] = []
-        self._took_at = -math.inf  # wall time the link last took bytes
+        # Wall time the link last took bytes after it had been full: someone reads the
+        # other end (a buffer filling with nobody reading is not a reader).
+        self._read_at = -math.inf
+        self._link_full = False
         self._lead_bytes = 0  # backlog beyond which the clock is held (set at start)
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
@@ -394,10 +398,11 @@ class SimulatedImu:
 
     def _pace(self, now: float) -> None:
         """Hold the clock while a reader is behind: a backlog beyond the lead that the
-        link will not take, though it took bytes within `stale_s` (module docstring)."""
+        link will not take, though a reader took bytes from it within `stale_s` (module
+        docstring)."""
         assert self.clock is not None
         behind = (len(self._pending) > self._lead_bytes and self._down_until is None
-                  and now >= self._pause_until and now - self._took_at < self.stale_s)
+                  and now >= self._pause_until and now - self._read_at < self.stale_s)
         self.clock.hold(self, behind)
 
     def _link_faults(self, now: float) -> None:
@@ -480,8 +485,11 @@ class SimulatedImu:
                 self._lose_pending()
                 return
             if taken == 0:
+                self._link_full = True
                 return
-            self._took_at = now
+            if self._link_full:
+                self._read_at = now
+                self._link_full = False
             self._account_sent(taken)
             del self._pending[:taken]
 
