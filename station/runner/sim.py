@@ -8,7 +8,11 @@ with its own seed, its own small mounting misalignment) and its own pseudo-termi
 turned by the same fixture axes. The station talks to them with
 its production drivers (ModbusFixture, SerialImuReader), as it would to hardware.
 `speed` runs simulated time faster than the wall clock; every time the runner counts is
-on the IMU sample clock, so the data are those of a real-time run.
+on the IMU sample clock, so the data are those of a real-time run. The fixture and the
+IMUs share one SimClock paced by the station: an IMU whose reader falls behind holds it
+(station.sim.clock, station.sim.imu_device), so the fixture's moves, its heartbeat
+watchdog and every unit's samples wait for the slowest reader, and a loaded machine
+makes the simulation slower, not different.
 """
 
 from __future__ import annotations
@@ -158,7 +162,9 @@ async def build_sim_station(
         units.append(unit)
         mountings.append(mounted)
     model = models[0]
-    # The watchdog counts fixture (simulated) time: give it about one wall second.
+    # The watchdog counts fixture (simulated) time: give it about one wall second. (A
+    # stalled event loop stalls the readers too, whose IMUs then hold the clock: the
+    # watchdog stands still with it, for up to the IMUs' stale_s.)
     hb_timeout_ms = heartbeat_timeout_ms or int(min(65535, max(1000, math.ceil(speed * 1000.0))))
     serial = _Serialised(models)
     cfg = dataclasses.replace(fixture_config or SimFixtureConfig(),
