@@ -138,13 +138,6 @@ async def build_sim_station(
     g = grade_of(grade)
     imperfections = FixtureImperfections.random(fixture_error_rad, seed)
     truth_fixture = FixtureTruth.for_site(true_site, imperfections)
-    if noise:
-        # The noise model imports its filter (scipy.signal) at first use: a second or more
-        # of the IMU thread's time on a loaded machine, which would be the first samples
-        # arriving that late (the runner gives up on a silent IMU after 3 s). Now, before
-        # the simulated world's clock starts.
-        import scipy.signal  # noqa: F401
-    clock = SimClock(speed)
     models, units, mountings = [], [], []
     for slot in range(1, slots + 1):
         s = slot_seed(seed, slot)
@@ -155,12 +148,14 @@ async def build_sim_station(
         fixture_of_slot = truth_fixture if slot == 1 else FixtureTruth(
             mounted, truth_fixture.heading_deg, truth_fixture.inner, truth_fixture.outer)
         unit = random_unit(grade, s)
-        m = PhysicsModel(true_site, unit, g.noise if noise else None, fixture_of_slot,
-                         sample_rate_hz, s)
-        m.clock = clock
-        models.append(m)
+        models.append(PhysicsModel(true_site, unit, g.noise if noise else None,
+                                   fixture_of_slot, sample_rate_hz, s))
         units.append(unit)
         mountings.append(mounted)
+    # Started once the models are built (the noise streams' imports take a while).
+    clock = SimClock(speed)
+    for m in models:
+        m.clock = clock
     model = models[0]
     # The watchdog counts fixture (simulated) time: give it about one wall second. (A
     # stalled event loop stalls the readers too, whose IMUs then hold the clock: the

@@ -229,6 +229,11 @@ class NoiseStream:
     """
 
     def __init__(self, noise: NoiseModel, sample_rate_hz: float, seed: int) -> None:
+        # The Gauss-Markov filter's module (_gauss_markov), imported with the stream and
+        # not at its first draw: the import, a second or more on a loaded machine, would
+        # hold back a simulated IMU's first samples (the runner gives up after 3 s).
+        import scipy.signal  # noqa: F401
+
         self.noise = noise
         self.dt = 1.0 / float(sample_rate_hz)
         self.seed = int(seed)
