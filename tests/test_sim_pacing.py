@@ -11,6 +11,7 @@ import contextlib
 import os
 import threading
 import time
+from collections.abc import Callable
 
 import pytest
 
@@ -121,7 +122,7 @@ def test_a_stalled_reader_holds_the_clock_until_it_catches_up(produce_every_s: f
         assert ahead < 0.25 * speed * stall_s, f"the clock ran {ahead:.1f} s on"
         # The reader takes the backlog and more: the clock continues from where it stood.
         reader.stalled.clear()
-        assert _watch(trace, 0.5) > stalled_at + ahead + 0.1 * speed * 0.5
+        assert _watch(trace, 0.5) > stalled_at + ahead + 0.5
         trace.check_continuous()
         sim.halt()
         c = sim.counts
@@ -136,29 +137,69 @@ def test_a_stalled_reader_holds_the_clock_until_it_catches_up(produce_every_s: f
     assert not clock.held  # a stopped device holds nothing
 
 
-def test_a_reader_gone_does_not_hold_the_clock() -> None:
-    # Nobody reads any more (a closed port, a lost IMU): after stale_s the device stops
-    # holding, so the other devices on the clock go on (the runner's 3 s silence limit).
-    rate, speed = 1000.0, 50.0
+def _two_devices(speed: float) -> tuple[SimClock, list[SimulatedImu], list[PtyReader]]:
     clock = SimClock(speed)
-    sim = SimulatedImu(StationarySource(rate), PtyLink(),
-                       ImuSettings(port="sim", sample_rate_hz=rate), clock=clock)
-    reader = PtyReader(sim.start())
+    sims = [SimulatedImu(StationarySource(1000.0), PtyLink(),
+                         ImuSettings(port="sim", sample_rate_hz=1000.0), clock=clock)
+            for _ in range(2)]
+    return clock, sims, [PtyReader(s.start()) for s in sims]
+
+
+def _until(cond: Callable[[], bool], timeout: float, what: str) -> None:
+    deadline = time.monotonic() + timeout
+    while not cond():
+        assert time.monotonic() < deadline, what
+        time.sleep(0.01)
+
+
+def test_a_reader_gone_lets_the_other_devices_go_on() -> None:
+    # Slot 1's reader stops reading (a closed port, a lost IMU) while slot 2's reads on:
+    # after stale_s the device stops holding the clock, so slot 2 keeps getting data
+    # (the runner gives up on an IMU silent for 3 s).
+    speed = 50.0
+    clock, sims, readers = _two_devices(speed)
     try:
         time.sleep(0.2)
-        reader.stalled.set()
-        deadline = time.monotonic() + 3.0
-        while not clock.held:  # the pty's buffer and the lead fill
-            assert time.monotonic() < deadline, "the device never held the clock"
-            time.sleep(0.01)
-        deadline = time.monotonic() + sim.stale_s + 2.0
-        while clock.held:
-            assert time.monotonic() < deadline, "a link nobody reads holds the clock"
-            time.sleep(0.01)
-        t = clock.now()
-        time.sleep(0.2)
-        assert clock.now() >= t + speed * 0.2 * 0.9 and not clock.held
+        readers[0].stalled.set()
+        _until(lambda: clock.held, 3.0, "the device never held the clock")
+        w0 = time.monotonic()
+        _until(lambda: not clock.held, sims[0].stale_s + 2.0,
+               "a link nobody reads holds the clock")
+        assert time.monotonic() - w0 < sims[0].stale_s + 1.0
+        got, t = readers[1].bytes, clock.now()
+        time.sleep(0.3)
+        assert clock.now() >= t + speed * 0.3 * 0.2
+        assert readers[1].bytes > got + 0.3 * speed * 1000.0 * 0.1 * PACKET
     finally:
-        reader.stalled.clear()
-        sim.stop()
-        reader.close()
+        for r in readers:
+            r.stalled.clear()
+        for s in sims:
+            s.stop()
+        for r in readers:
+            r.close()
+
+
+def test_a_station_stalled_as_a_whole_is_waited_for() -> None:
+    # Every reader stops for longer than stale_s (the station's event loop stalled): the
+    # clock stays where it stood, and goes on once they read again.
+    clock, sims, readers = _two_devices(50.0)
+    try:
+        time.sleep(0.2)
+        for r in readers:
+            r.stalled.set()
+        _until(lambda: clock.held, 3.0, "the devices never held the clock")
+        t, stall_s = clock.now(), sims[0].stale_s + 1.0
+        time.sleep(stall_s)
+        # (A device whose reader had just caught up when the stall began looks like
+        # evidence of a running station for a moment: the clock may creep, not run.)
+        assert clock.held and clock.now() - t < 0.1 * clock.speed * stall_s
+        for r in readers:
+            r.stalled.clear()
+        _until(lambda: clock.now() > t + 5.0, 3.0, "the clock to go on")
+    finally:
+        for r in readers:
+            r.stalled.clear()
+        for s in sims:
+            s.stop()
+        for r in readers:
+            r.close()

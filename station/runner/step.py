@@ -400,13 +400,16 @@ class SequencePass:
             await self.guard(rec.wait_for_index(min(i + step, limit)))
             j = min(rec.end_index, limit)
             _, g, _, _ = rec.recent(i, j)
-            deg = float(np.degrees(np.linalg.norm(g, axis=1).sum()))
-            seen += deg
-            if j > i:
-                rate_dps = deg * ctx.sample_rate_hz / (j - i)
+            deg = np.degrees(np.linalg.norm(g, axis=1))
+            # In steps of 50 ms however much arrived at once (a late stream comes in
+            # bursts), so where the turn begins is found to a step.
+            for a in range(0, len(deg), step):
+                chunk = deg[a:a + step]
+                rate_dps = float(chunk.sum()) * ctx.sample_rate_hz / len(chunk)
                 if began is None and rate_dps >= turning_dps:
-                    began = i
+                    began = i + a
                     limit = max(limit, began + ctx.samples(turn_s))
+            seen += float(deg.sum())
             i = j
 
 

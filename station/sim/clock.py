@@ -5,7 +5,10 @@ one `SimClock`. A simulated device whose consumer falls behind (the station's re
 does not take the samples as fast as they are made) holds the clock: `now()` stops where
 it is and, once the last holder lets go, continues from that value at `speed` (monotonic
 and continuous, no jump). Falling behind therefore makes a simulation slower, never
-different: what the station measures does not depend on the machine's load.
+different: what the station measures does not depend on the machine's load. The devices
+also say here whether their readers have caught up (`caught_up`), so that one whose
+reader has gone quiet can tell a lost reader from a station stalled as a whole
+(station.sim.imu_device).
 """
 
 from __future__ import annotations
@@ -33,6 +36,7 @@ class SimClock:
         self._start = float(start)
         self._wall0 = time.monotonic()
         self._holders: set[object] = set()
+        self._caught_up: set[object] = set()  # devices whose readers have taken everything
         self._held_wall = 0.0  # wall seconds held so far, finished holds only
         self._held_since: float | None = None
 
@@ -60,6 +64,21 @@ class SimClock:
                     assert self._held_since is not None
                     self._held_wall += wall - self._held_since
                     self._held_since = None
+
+    def caught_up(self, device: object, caught_up: bool) -> None:
+        """`device`'s reader has taken everything sent (True) or not: with a device whose
+        reader nobody has seen read for a while, another device caught up tells a reader
+        gone (the station reads the others) from a station stalled as a whole."""
+        with self._lock:
+            if caught_up:
+                self._caught_up.add(device)
+            else:
+                self._caught_up.discard(device)
+
+    def others_caught_up(self, device: object) -> bool:
+        """Whether some device other than `device` has its reader caught up."""
+        with self._lock:
+            return bool(self._caught_up - {device})
 
     @property
     def held(self) -> bool:

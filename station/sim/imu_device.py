@@ -17,11 +17,13 @@ reader that falls behind must make the simulation slower, not different. When th
 will not take the backlog (more than `lead_s` of samples plus one production batch wait
 in the simulator) the device holds the clock (`SimClock.hold`): no further samples are
 due and the fixture's motion and watchdog stand still until the reader has caught up;
-then the clock continues from where it stopped. A link from which nobody has read for
-`stale_s` wall seconds (a full buffer that took nothing more: no reader yet, the port
-closed, the station lost it) does not hold the clock, so other devices on the same clock
-go on, and the device behaves as a real one whose line is full. A `pause()` is the
-device's own stall and holds nothing.
+then the clock continues from where it stopped. A link nobody has read from yet (a
+buffer filling before the port is opened) holds nothing. One from which nobody has read
+for `stale_s` wall seconds lets go if the reader of another device on the clock has
+caught up (this reader is gone: a closed port, a lost IMU; the other slots go on) and
+otherwise holds on (the station is stalled as a whole) for up to `max_stale_s`; then
+the device behaves as a real one whose line is full. A `pause()` is the device's own
+stall and holds nothing.
 
 Like a real device, the simulator keeps transmitting when nobody listens: on a pty the
 kernel buffers bytes and the rest wait in the simulator (up to `max_pending_bytes`); on
@@ -33,10 +35,13 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import fcntl
 import math
 import os
 import random
 import socket
+import struct
+import termios
 import threading
 import time
 import tty
@@ -93,6 +98,10 @@ class Link(Protocol):
         (the data are gone, as on a real line)."""
         ...
 
+    def unread(self) -> int | None:
+        """Bytes taken by `write` that the reader has not read yet (None: cannot tell)."""
+        ...
+
 
 class PtyLink:
     """A pseudo-terminal; the reader opens the slave (or the stable `symlink` to it).
@@ -142,6 +151,14 @@ class PtyLink:
         except BlockingIOError:
             return 0
 
+    def unread(self) -> int | None:
+        if self.slave is None:
+            return None
+        try:
+            return struct.unpack("i", fcntl.ioctl(self.slave, termios.FIONREAD, b"\0" * 4))[0]
+        except OSError:
+            return None
+
 
 class TcpLink:
     """A TCP server on loopback for pyserial `socket://127.0.0.1:PORT` readers; one client
@@ -187,6 +204,9 @@ class TcpLink:
             with contextlib.suppress(OSError):
                 self.client.close()
         self.client = client
+
+    def unread(self) -> int | None:
+        return None  # what the peer's kernel holds is not known here
 
     def write(self, data: bytes | memoryview) -> int | None:
         self._accept()
@@ -244,9 +264,13 @@ class SimulatedImu:
     #: batch, before the device holds the clock.
     lead_s = 0.25
     #: Wall seconds without a reader taking bytes from the full link after which the
-    #: device stops holding the clock (nobody reads): well below the runner's 3 s IMU
-    #: silence limit, which the other devices on the clock would reach while it held.
+    #: device stops holding the clock if another device's reader on the clock has caught
+    #: up (this reader is gone; well below the runner's 3 s IMU silence limit, which the
+    #: others would reach while it held), and
     stale_s = 1.0
+    #: after which it stops holding in any case (a station stalled as a whole is waited
+    #: for this long; then the device behaves as one whose line is full).
+    max_stale_s = 5.0
 
     def __init__(
         self,
@@ -294,6 +318,7 @@ class SimulatedImu:
         # other end (a buffer filling with nobody reading is not a reader).
         self._read_at = -math.inf
         self._link_full = False
+        self._reader_gone = False
         self._lead_bytes = 0  # backlog beyond which the clock is held (set at start)
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
@@ -395,15 +420,22 @@ class SimulatedImu:
         finally:
             if self.clock is not None:
                 self.clock.hold(self, False)
+                self.clock.caught_up(self, False)
 
     def _pace(self, now: float) -> None:
-        """Hold the clock while a reader is behind: a backlog beyond the lead that the
-        link will not take, though a reader took bytes from it within `stale_s` (module
-        docstring)."""
+        """Hold the clock while the reader is behind: a backlog beyond the lead that the
+        link will not take, from a link a reader has taken bytes from (module docstring)."""
         assert self.clock is not None
-        behind = (len(self._pending) > self._lead_bytes and self._down_until is None
-                  and now >= self._pause_until and now - self._read_at < self.stale_s)
+        up = self._down_until is None and now >= self._pause_until
+        behind = up and len(self._pending) > self._lead_bytes
+        quiet = now - self._read_at
+        if behind and quiet >= self.stale_s:
+            # Gone or stalled? Another reader caught up means the station is reading
+            # (and this reader is gone until it reads again).
+            self._reader_gone = self._reader_gone or self.clock.others_caught_up(self)
+            behind = quiet < self.max_stale_s and not self._reader_gone
         self.clock.hold(self, behind)
+        self.clock.caught_up(self, up and not self._pending and self.link.unread() == 0)
 
     def _link_faults(self, now: float) -> None:
         with self._lock:
@@ -489,7 +521,7 @@ class SimulatedImu:
                 return
             if self._link_full:
                 self._read_at = now
-                self._link_full = False
+                self._link_full = self._reader_gone = False
             self._account_sent(taken)
             del self._pending[:taken]
 
