@@ -18,12 +18,14 @@ will not take the backlog (more than `lead_s` of samples plus one production bat
 in the simulator) the device holds the clock (`SimClock.hold`): no further samples are
 due and the fixture's motion and watchdog stand still until the reader has caught up;
 then the clock continues from where it stopped. A link nobody has read from yet (a
-buffer filling before the port is opened) holds nothing. One from which nobody has read
-for `stale_s` wall seconds lets go if the reader of another device on the clock has
-caught up (this reader is gone: a closed port, a lost IMU; the other slots go on) and
-otherwise holds on (the station is stalled as a whole) for up to `max_stale_s`; then
-the device behaves as a real one whose line is full. A `pause()` is the device's own
-stall and holds nothing.
+buffer filling before the port is opened) holds nothing, and what it queued meanwhile
+is not counted against the reader that appears (the lead is counted on top of it while
+it drains: one slot catching up on minutes of samples must not starve the others).
+One from which nobody has read for `stale_s` wall seconds lets go if the reader of
+another device on the clock has caught up (this reader is gone: a closed port, a lost
+IMU; the other slots go on) and otherwise holds on (the station is stalled as a whole)
+for up to `max_stale_s`; then the device behaves as a real one whose line is full. A
+`pause()` is the device's own stall and holds nothing.
 
 Like a real device, the simulator keeps transmitting when nobody listens: on a pty the
 kernel buffers bytes and the rest wait in the simulator (up to `max_pending_bytes`); on
@@ -319,6 +321,9 @@ class SimulatedImu:
         self._read_at = -math.inf
         self._link_full = False
         self._reader_gone = False
+        # The backlog found when a reader appears (queued while nobody read) is not the
+        # reader falling behind: the lead is counted on top of it, as it drains.
+        self._carried = 0
         self._lead_bytes = 0  # backlog beyond which the clock is held (set at start)
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
@@ -427,7 +432,8 @@ class SimulatedImu:
         link will not take, from a link a reader has taken bytes from (module docstring)."""
         assert self.clock is not None
         up = self._down_until is None and now >= self._pause_until
-        behind = up and len(self._pending) > self._lead_bytes
+        self._carried = min(self._carried, len(self._pending))
+        behind = up and len(self._pending) > self._lead_bytes + self._carried
         quiet = now - self._read_at
         if behind and quiet >= self.stale_s:
             # Gone or stalled? Another reader caught up means the station is reading
@@ -520,6 +526,8 @@ class SimulatedImu:
                 self._link_full = True
                 return
             if self._link_full:
+                if self._reader_gone or self._read_at == -math.inf:
+                    self._carried = len(self._pending)
                 self._read_at = now
                 self._link_full = self._reader_gone = False
             self._account_sent(taken)
