@@ -13,7 +13,10 @@ floor(T * rate) samples, each encoded with the next sequence counter. The data c
 any object with `generate(n) -> (t (n,), dtheta (n, 3) rad, dv (n, 3) m/s)`.
 
 Pacing: the clock is shared with the rest of the simulated world (the fixture), and a
-reader that falls behind must make the simulation slower, not different. When the link
+device or a reader that falls behind must make the simulation slower, not different.
+Samples are made at most a lead's worth at a time, and a device whose samples due are
+more than that behind the clock (a machine too slow for the physics) holds the clock
+until it has made them. When the link
 will not take the backlog (more than `lead_s` of samples plus one production batch wait
 in the simulator) the device holds the clock (`SimClock.hold`): no further samples are
 due and the fixture's motion and watchdog stand still until the reader has caught up;
@@ -324,7 +327,7 @@ class SimulatedImu:
         # The backlog found when a reader appears (queued while nobody read) is not the
         # reader falling behind: the lead is counted on top of it, as it drains.
         self._carried = 0
-        self._lead_bytes = 0  # backlog beyond which the clock is held (set at start)
+        self._lead = 0  # samples of backlog beyond which the clock is held (set at start)
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         self._sending = threading.Event()
@@ -345,8 +348,7 @@ class SimulatedImu:
             if self.clock is None:
                 self.clock = SimClock(self.speed)
             batch_s = self.clock.speed * max(self.tick_s, self.produce_every_s)
-            self._lead_bytes = self.codec.packet_size * math.ceil(
-                self.rate * (self.lead_s + batch_s))
+            self._lead = math.ceil(self.rate * (self.lead_s + batch_s))
             self._thread = threading.Thread(target=self._run, name="sim-imu", daemon=True)
             self._thread.start()
         return address
@@ -413,11 +415,13 @@ class SimulatedImu:
                 self._link_faults(now)
                 due = int(self.clock.now() * self.rate)
                 if due > produced and now - last >= self.produce_every_s:
-                    self._produce(due - produced, produced)
-                    produced = due
+                    # At most a lead's worth at once, sent before the next.
+                    n = min(due - produced, self._lead)
+                    self._produce(n, produced)
+                    produced += n
                     last = now
                 self._flush(now)
-                self._pace(now)
+                self._pace(now, due - produced)
                 time.sleep(self.tick_s)
         except BaseException as e:  # the test or command shows it; the thread must not vanish
             self.error = e
@@ -427,13 +431,19 @@ class SimulatedImu:
                 self.clock.hold(self, False)
                 self.clock.caught_up(self, False)
 
-    def _pace(self, now: float) -> None:
-        """Hold the clock while the reader is behind: a backlog beyond the lead that the
-        link will not take, from a link a reader has taken bytes from (module docstring)."""
+    def _pace(self, now: float, late: int) -> None:
+        """Hold the clock while this device is behind: `late` samples due but not yet
+        made beyond the lead (the machine too slow for the physics), or a backlog beyond
+        the lead that the link will not take, from a link a reader has taken bytes from
+        (module docstring)."""
         assert self.clock is not None
+        if late > self._lead:
+            self.clock.hold(self, True)
+            return
         up = self._down_until is None and now >= self._pause_until
         self._carried = min(self._carried, len(self._pending))
-        behind = up and len(self._pending) > self._lead_bytes + self._carried
+        lead_bytes = self._lead * self.codec.packet_size
+        behind = up and len(self._pending) > lead_bytes + self._carried
         quiet = now - self._read_at
         if behind and quiet >= self.stale_s:
             # Gone or stalled? Another reader caught up means the station is reading
