@@ -9,10 +9,11 @@ turned by the same fixture axes. The station talks to them with
 its production drivers (ModbusFixture, SerialImuReader), as it would to hardware.
 `speed` runs simulated time faster than the wall clock; every time the runner counts is
 on the IMU sample clock, so the data are those of a real-time run. The fixture and the
-IMUs share one SimClock paced by the station: an IMU whose reader falls behind holds it
-(station.sim.clock, station.sim.imu_device), so the fixture's moves, its heartbeat
-watchdog and every unit's samples wait for the slowest reader, and a loaded machine
-makes the simulation slower, not different.
+IMUs share one SimClock paced by the station and the machine: an IMU whose reader falls
+behind, or that cannot compute its samples in time, holds it (station.sim.clock,
+station.sim.imu_device), so the fixture's moves, its heartbeat watchdog and every unit's
+samples wait for the slowest, and a loaded machine makes the simulation slower, not
+different.
 """
 
 from __future__ import annotations
