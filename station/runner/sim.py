@@ -160,7 +160,7 @@ async def build_sim_station(
     model = models[0]
     # The watchdog counts fixture (simulated) time: give it about one wall second. (A
     # stalled event loop stalls the readers too, whose IMUs then hold the clock: the
-    # watchdog stands still with it, for up to the IMUs' stale_s.)
+    # watchdog stands still with it, for up to the IMUs' max_stale_s.)
     hb_timeout_ms = heartbeat_timeout_ms or int(min(65535, max(1000, math.ceil(speed * 1000.0))))
     serial = _Serialised(models)
     cfg = dataclasses.replace(fixture_config or SimFixtureConfig(),
