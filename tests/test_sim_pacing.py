@@ -7,7 +7,6 @@ simulation slower, never different (station/sim/clock.py, station/sim/imu_device
 
 from __future__ import annotations
 
-import contextlib
 import os
 import threading
 import time
@@ -81,9 +80,13 @@ class PtyReader:
     def _run(self) -> None:
         while not self._stop.is_set():
             if not self.stalled.is_set():
-                with contextlib.suppress(BlockingIOError):
+                try:
                     self.bytes += len(os.read(self.fd, 1 << 16))
                     continue
+                except BlockingIOError:
+                    pass
+                except OSError:  # the device closed the pty
+                    return
             time.sleep(0.002)
 
     def close(self) -> None:
