@@ -8,7 +8,12 @@ with its own seed, its own small mounting misalignment) and its own pseudo-termi
 turned by the same fixture axes. The station talks to them with
 its production drivers (ModbusFixture, SerialImuReader), as it would to hardware.
 `speed` runs simulated time faster than the wall clock; every time the runner counts is
-on the IMU sample clock, so the data are those of a real-time run.
+on the IMU sample clock, so the data are those of a real-time run. The fixture and the
+IMUs share one SimClock paced by the station and the machine: an IMU whose reader falls
+behind, or that cannot compute its samples in time, holds it (station.sim.clock,
+station.sim.imu_device), so the fixture's moves, its heartbeat watchdog and every unit's
+samples wait for the slowest, and a loaded machine makes the simulation slower, not
+different.
 """
 
 from __future__ import annotations
@@ -134,7 +139,6 @@ async def build_sim_station(
     g = grade_of(grade)
     imperfections = FixtureImperfections.random(fixture_error_rad, seed)
     truth_fixture = FixtureTruth.for_site(true_site, imperfections)
-    clock = SimClock(speed)
     models, units, mountings = [], [], []
     for slot in range(1, slots + 1):
         s = slot_seed(seed, slot)
@@ -145,14 +149,18 @@ async def build_sim_station(
         fixture_of_slot = truth_fixture if slot == 1 else FixtureTruth(
             mounted, truth_fixture.heading_deg, truth_fixture.inner, truth_fixture.outer)
         unit = random_unit(grade, s)
-        m = PhysicsModel(true_site, unit, g.noise if noise else None, fixture_of_slot,
-                         sample_rate_hz, s)
-        m.clock = clock
-        models.append(m)
+        models.append(PhysicsModel(true_site, unit, g.noise if noise else None,
+                                   fixture_of_slot, sample_rate_hz, s))
         units.append(unit)
         mountings.append(mounted)
+    # Started once the models are built (the noise streams' imports take a while).
+    clock = SimClock(speed)
+    for m in models:
+        m.clock = clock
     model = models[0]
-    # The watchdog counts fixture (simulated) time: give it about one wall second.
+    # The watchdog counts fixture (simulated) time: give it about one wall second. (A
+    # stalled event loop stalls the readers too, whose IMUs then hold the clock: the
+    # watchdog stands still with it, for up to the IMUs' max_stale_s.)
     hb_timeout_ms = heartbeat_timeout_ms or int(min(65535, max(1000, math.ceil(speed * 1000.0))))
     serial = _Serialised(models)
     cfg = dataclasses.replace(fixture_config or SimFixtureConfig(),

@@ -8,9 +8,27 @@
     sim.stop()
 
 Samples are produced on the device's own clock (a `SimClock`, so `speed` 50 runs 50
-times faster than the wall clock): at simulated time T the device has produced
+times faster than the wall clock while nobody holds it): at simulated time T the device has produced
 floor(T * rate) samples, each encoded with the next sequence counter. The data come from
 any object with `generate(n) -> (t (n,), dtheta (n, 3) rad, dv (n, 3) m/s)`.
+
+Pacing: the clock is shared with the rest of the simulated world (the fixture), and a
+device or a reader that falls behind must make the simulation slower, not different.
+Samples are made at most a lead's worth at a time, and a device whose samples due are
+more than that behind the clock (a machine too slow for the physics) holds the clock
+until it has made them. When the link
+will not take the backlog (more than `lead_s` of samples plus one production batch wait
+in the simulator) the device holds the clock (`SimClock.hold`): no further samples are
+due and the fixture's motion and watchdog stand still until the reader has caught up;
+then the clock continues from where it stopped. A link nobody has read from yet (a
+buffer filling before the port is opened) holds nothing, and what it queued meanwhile
+is not counted against the reader that appears (the lead is counted on top of it while
+it drains: one slot catching up on minutes of samples must not starve the others).
+One from which nobody has read for `stale_s` wall seconds lets go if the reader of
+another device on the clock has caught up (this reader is gone: a closed port, a lost
+IMU; the other slots go on) and otherwise holds on (the station is stalled as a whole)
+for up to `max_stale_s`; then the device behaves as a real one whose line is full. A
+`pause()` is the device's own stall and holds nothing.
 
 Like a real device, the simulator keeps transmitting when nobody listens: on a pty the
 kernel buffers bytes and the rest wait in the simulator (up to `max_pending_bytes`); on
@@ -22,10 +40,13 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import fcntl
 import math
 import os
 import random
 import socket
+import struct
+import termios
 import threading
 import time
 import tty
@@ -82,6 +103,10 @@ class Link(Protocol):
         (the data are gone, as on a real line)."""
         ...
 
+    def unread(self) -> int | None:
+        """Bytes taken by `write` that the reader has not read yet (None: cannot tell)."""
+        ...
+
 
 class PtyLink:
     """A pseudo-terminal; the reader opens the slave (or the stable `symlink` to it).
@@ -131,6 +156,14 @@ class PtyLink:
         except BlockingIOError:
             return 0
 
+    def unread(self) -> int | None:
+        if self.slave is None:
+            return None
+        try:
+            return struct.unpack("i", fcntl.ioctl(self.slave, termios.FIONREAD, b"\0" * 4))[0]
+        except OSError:
+            return None
+
 
 class TcpLink:
     """A TCP server on loopback for pyserial `socket://127.0.0.1:PORT` readers; one client
@@ -176,6 +209,9 @@ class TcpLink:
             with contextlib.suppress(OSError):
                 self.client.close()
         self.client = client
+
+    def unread(self) -> int | None:
+        return None  # what the peer's kernel holds is not known here
 
     def write(self, data: bytes | memoryview) -> int | None:
         self._accept()
@@ -224,10 +260,22 @@ class SimulatedImu:
         is not used). speed : simulated seconds per wall second (ignored with `clock`).
     clock : a shared SimClock (e.g. the fixture simulator's), else a new one at `start()`.
         Sample k is produced once clock.now() >= k / rate, so the source's first sample
-        must start at clock time 0 (a PhysicsModel with t0 = 0 and clock start 0).
+        must start at clock time 0 (a PhysicsModel with t0 = 0 and clock start 0). The
+        device holds it while its reader is behind (module docstring).
     """
 
     tick_s = 0.002
+    #: Simulated seconds of samples that may wait for the link, beyond one production
+    #: batch, before the device holds the clock.
+    lead_s = 0.25
+    #: Wall seconds without a reader taking bytes from the full link after which the
+    #: device stops holding the clock if another device's reader on the clock has caught
+    #: up (this reader is gone; well below the runner's 3 s IMU silence limit, which the
+    #: others would reach while it held), and
+    stale_s = 1.0
+    #: after which it stops holding in any case (a station stalled as a whole is waited
+    #: for this long; then the device behaves as one whose line is full).
+    max_stale_s = 5.0
 
     def __init__(
         self,
@@ -271,6 +319,15 @@ class SimulatedImu:
         self._pending = bytearray()
         # (end offset in _pending, valid packets, corrupted packets) of each queued piece
         self._pending_packets: list[tuple[int, int, int]] = []
+        # Wall time the link last took bytes after it had been full: someone reads the
+        # other end (a buffer filling with nobody reading is not a reader).
+        self._read_at = -math.inf
+        self._link_full = False
+        self._reader_gone = False
+        # The backlog found when a reader appears (queued while nobody read) is not the
+        # reader falling behind: the lead is counted on top of it, as it drains.
+        self._carried = 0
+        self._lead = 0  # samples of backlog beyond which the clock is held (set at start)
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         self._sending = threading.Event()
@@ -290,6 +347,8 @@ class SimulatedImu:
         if self._thread is None:
             if self.clock is None:
                 self.clock = SimClock(self.speed)
+            batch_s = self.clock.speed * max(self.tick_s, self.produce_every_s)
+            self._lead = math.ceil(self.rate * (self.lead_s + batch_s))
             self._thread = threading.Thread(target=self._run, name="sim-imu", daemon=True)
             self._thread.start()
         return address
@@ -356,14 +415,43 @@ class SimulatedImu:
                 self._link_faults(now)
                 due = int(self.clock.now() * self.rate)
                 if due > produced and now - last >= self.produce_every_s:
-                    self._produce(due - produced, produced)
-                    produced = due
+                    # At most a lead's worth at once, sent before the next.
+                    n = min(due - produced, self._lead)
+                    self._produce(n, produced)
+                    produced += n
                     last = now
                 self._flush(now)
+                self._pace(now, due - produced)
                 time.sleep(self.tick_s)
         except BaseException as e:  # the test or command shows it; the thread must not vanish
             self.error = e
             raise
+        finally:
+            if self.clock is not None:
+                self.clock.hold(self, False)
+                self.clock.caught_up(self, False)
+
+    def _pace(self, now: float, late: int) -> None:
+        """Hold the clock while this device is behind: `late` samples due but not yet
+        made beyond the lead (the machine too slow for the physics), or a backlog beyond
+        the lead that the link will not take, from a link a reader has taken bytes from
+        (module docstring)."""
+        assert self.clock is not None
+        if late > self._lead:
+            self.clock.hold(self, True)
+            return
+        up = self._down_until is None and now >= self._pause_until
+        self._carried = min(self._carried, len(self._pending))
+        lead_bytes = self._lead * self.codec.packet_size
+        behind = up and len(self._pending) > lead_bytes + self._carried
+        quiet = now - self._read_at
+        if behind and quiet >= self.stale_s:
+            # Gone or stalled? Another reader caught up means the station is reading
+            # (and this reader is gone until it reads again).
+            self._reader_gone = self._reader_gone or self.clock.others_caught_up(self)
+            behind = quiet < self.max_stale_s and not self._reader_gone
+        self.clock.hold(self, behind)
+        self.clock.caught_up(self, up and not self._pending and self.link.unread() == 0)
 
     def _link_faults(self, now: float) -> None:
         with self._lock:
@@ -445,7 +533,13 @@ class SimulatedImu:
                 self._lose_pending()
                 return
             if taken == 0:
+                self._link_full = True
                 return
+            if self._link_full:
+                if self._reader_gone or self._read_at == -math.inf:
+                    self._carried = len(self._pending)
+                self._read_at = now
+                self._link_full = self._reader_gone = False
             self._account_sent(taken)
             del self._pending[:taken]
 
