@@ -55,6 +55,7 @@ from app.middleware.errors import (
     Unprocessable,
     UnsupportedMediaType,
 )
+from app.middleware.ids import PathId
 from app.middleware.read_timeout import timed_http
 from app.pages import units
 from app.settings import AppSettings
@@ -200,8 +201,9 @@ def create_fleet_app(db: FleetDatabase, web: AppSettings | None = None) -> FastA
         return result.as_dict()
 
     @pushes.get("/runs/{station_run_id}/recording",
-                summary="The digest of a run's recording the fleet holds (station)")
-    def held_recording(station_run_id: int,
+                summary="The digest of a run's recording the fleet holds (station)",
+                responses=problem_responses(401, 403, 404, 422, 503))
+    def held_recording(station_run_id: PathId,
                        t: FleetToken = Depends(push_token),  # noqa: B008
                        ) -> dict[str, Any]:
         with connection() as conn:

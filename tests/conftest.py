@@ -12,11 +12,13 @@ or in a fixture it uses). `make test-fast` leaves those and `slow` out.
 
 Under pytest-xdist (`make test`: two workers, `--dist loadgroup`) every test that runs a
 simulated station against the wall clock (the runner, a simulated IMU streaming at kHz
-rates, the simulated fixture's timing, a live station in Chromium) is in one group,
-`simulation`: those run one after another on one worker, never two at once on the two
-cores, while the other worker takes the computations that no clock hurries. The session
-fixtures built by simulation (`calibrated_station`, `twin_stations`) are only used by that
-group, so they are made once.
+rates, the simulated fixture's timing) is in the group `simulation`, and every browser
+test (a live station in Chromium) in `simulation-browser`: within a group they run one
+after another, and the two groups take a worker each, beside the computations that no
+clock hurries. Two simulations side by side are slower, not different: the simulated
+clock waits for the station that reads it (docs/architecture.md section 4). The session
+fixtures built by simulation (`calibrated_station`, `twin_stations`) are used by the
+`simulation` group only, so they are made once.
 """
 
 from __future__ import annotations
@@ -51,7 +53,8 @@ SIMULATION_MODULES = CALIBRATION_MODULES | {
     "test_runner_faults", "test_runner_fixture_link", "test_runner_multislot",
     "test_imu_link", "test_imu_stream", "test_imu_cli", "test_stim300_datasheet",
     "test_fixture_check", "test_fixture_cli", "test_fixture_link", "test_fixture_resilience",
-    "test_fixture_rtu_physics", "test_web_cli",
+    "test_fixture_rtu_physics", "test_web_cli", "test_sim_pacing", "test_runner_motion_seen",
+    "test_disk_full", "test_store_backup",
 }
 #: Session fixtures that are real calibrations: a test using one is a `calibration` test.
 CALIBRATION_FIXTURES = frozenset({"calibrated_station", "twin_stations"})
@@ -68,8 +71,12 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
             item.add_marker(pytest.mark.pg)
         if names & CALIBRATION_FIXTURES or module in CALIBRATION_MODULES:
             item.add_marker(pytest.mark.calibration)
-        if (item.get_closest_marker("calibration") or item.get_closest_marker("browser")
-                or module in SIMULATION_MODULES):
+        # Two groups, one per worker: the browser's and the rest. Since the simulated clock
+        # waits for the station (issue 19), two simulations side by side are slower, not
+        # different; within a group they still run one after another.
+        if item.get_closest_marker("browser"):
+            item.add_marker(pytest.mark.xdist_group("simulation-browser"))
+        elif item.get_closest_marker("calibration") or module in SIMULATION_MODULES:
             item.add_marker(pytest.mark.xdist_group("simulation"))
 
 

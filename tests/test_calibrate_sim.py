@@ -52,7 +52,6 @@ def test_navigation_unit_all_sequences_passes_within_tolerance(tmp_path: Path) -
                       "--rate", "500", "--db", str(db))
     wall = time.monotonic() - t0
     assert rc == 0 and out["outcome"] == "PASS", out["reasons"]
-    assert wall < 120
     worst, name = worst_error(out)
     assert worst < TOLERANCE, f"{name} is {worst:.2f} display units off the truth"
     assert set(out["errors"]) == set(PARAM_NAMES) and set(out["sigma"]) == set(PARAM_NAMES)
@@ -64,12 +63,11 @@ def test_navigation_unit_all_sequences_passes_within_tolerance(tmp_path: Path) -
     statuses = dict(con.execute(
         "SELECT status, COUNT(*) FROM sequence_results GROUP BY status").fetchall())
     assert statuses.get("ok") == 17
-    # On a loaded machine the reader can still fall behind the simulator (README, What it
-    # does not do): a move then shows in the data too late, and the station rightly
-    # repeats the sequence. Anything else repeated is a failure of this test.
+    # The simulated clock waits for the station's reader (docs/architecture.md section 4):
+    # a loaded machine makes the run slower, never different, so nothing is repeated.
     failed = con.execute("SELECT failure_reason FROM sequence_results WHERE status != 'ok'"
                          ).fetchall()
-    assert len(failed) <= 1 and all("the IMU saw only" in r for (r,) in failed), failed
+    assert failed == [], failed
     # The run finished in the same transaction as its outbox row and coefficient set.
     assert con.execute("SELECT status, outcome FROM runs").fetchone() == ("finished", "PASS")
     assert con.execute("SELECT COUNT(*) FROM outbox WHERE run_id = ?",

@@ -58,6 +58,7 @@ def test_process_json_has_the_documented_fields(recording: tuple[Path, Path]) ->
 
 
 @pytest.mark.slow
+@pytest.mark.calibration
 def test_calibrate_json_has_the_documented_fields_and_the_configs_station_name(
         tmp_path: Path) -> None:
     """`calibrate --sim --config` is the config's station (issue 19): its runs carry its
@@ -74,12 +75,14 @@ def test_calibrate_json_has_the_documented_fields_and_the_configs_station_name(
                         "SN-DOC-1", "--rate", "200", "--json"], capture_output=True, text=True,
                        timeout=240, cwd=tmp_path)
     out = json.loads(p.stdout)
-    assert p.returncode == {"PASS": 0, "FAIL": 1, "ABORTED": 3}[out["outcome"]]
+    # The simulator is paced by the station (issue 19): a loaded machine makes the run
+    # slower, never ABORTED; three sequences cannot observe every parameter, so FAIL.
+    assert out["outcome"] in ("PASS", "FAIL"), (out["outcome"], out.get("reasons"), p.stderr)
+    assert p.returncode == {"PASS": 0, "FAIL": 1}[out["outcome"]]
     rows = [r for heading, r in rows_of("5", ["field", "meaning"]) if heading == "calibrate"]
     documented = set().union(*(spans(r["field"]) for r in rows))
-    # Only with --resume; the schedule once the run has planned it.
-    optional = {"resumed", "sequences_reused"} | (
-        {"schedule"} if out["outcome"] == "ABORTED" else set())
+    # Only with --resume.
+    optional = {"resumed", "sequences_reused"}
     assert set(out) <= documented and documented - set(out) <= optional, (
         f"documented only: {sorted(documented - set(out))}; "
         f"printed only: {sorted(set(out) - documented)}")

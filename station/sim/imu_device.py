@@ -327,6 +327,9 @@ class SimulatedImu:
         # The backlog found when a reader appears (queued while nobody read) is not the
         # reader falling behind: the lead is counted on top of it, as it drains.
         self._carried = 0
+        # What the link held unread at the last look, and the bytes written since.
+        self._unread_before = 0
+        self._sent_since = 0
         self._lead = 0  # samples of backlog beyond which the clock is held (set at start)
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
@@ -437,6 +440,7 @@ class SimulatedImu:
         the lead that the link will not take, from a link a reader has taken bytes from
         (module docstring)."""
         assert self.clock is not None
+        self._seen_reading(now)
         if late > self._lead:
             self.clock.hold(self, True)
             return
@@ -464,6 +468,7 @@ class SimulatedImu:
         if self._down_until is not None and now >= self._down_until:
             self._down_until = None
             self.address = self.link.open()
+            self._unread_before = self._sent_since = 0
 
     def _produce(self, n: int, first: int) -> None:
         _, dtheta, dv = self.source.generate(n)
@@ -536,12 +541,30 @@ class SimulatedImu:
                 self._link_full = True
                 return
             if self._link_full:
-                if self._reader_gone or self._read_at == -math.inf:
-                    self._carried = len(self._pending)
-                self._read_at = now
-                self._link_full = self._reader_gone = False
+                self._mark_read(now)
+                self._link_full = False
+            self._sent_since += taken
             self._account_sent(taken)
             del self._pending[:taken]
+
+    def _mark_read(self, now: float) -> None:
+        """A reader took bytes now: the first time (or after it was gone) what waits here
+        is the backlog it found, not it falling behind."""
+        if self._reader_gone or self._read_at == -math.inf:
+            self._carried = len(self._pending)
+        self._read_at = now
+        self._reader_gone = False
+
+    def _seen_reading(self, now: float) -> None:
+        """Where the link tells what its reader has not read yet (a pty), a reader that
+        keeps up is seen reading too, not only one that drains a full link: less unread
+        than was there plus what was written since means it read."""
+        unread = self.link.unread()
+        if unread is None:
+            return
+        if unread < self._unread_before + self._sent_since:
+            self._mark_read(now)
+        self._unread_before, self._sent_since = unread, 0
 
     def _account_sent(self, taken: int) -> None:
         # Chunks whose last byte went out count as sent.
