@@ -289,5 +289,8 @@ async def test_input_buffered_before_the_open_is_discarded_and_measured(tmp_path
     # The first sample kept was produced after the port was opened, within the
     # discard window (0.1 s at 4x) and some slack for a loaded machine.
     assert produced_at_open <= k_first <= produced_at_open + 0.6 * rate * speed
-    assert s.stale_bytes_last >= 36 * 1000 and s.stale_bytes == s.stale_bytes_last
+    # The backlog is measured: the pty's buffer at least and what the device had queued
+    # behind it until the line fell quiet for the reader (20 ms of wall time, so on a
+    # loaded machine the device thread may end it early: 200 packets, not all 4,000).
+    assert s.stale_bytes_last >= 36 * 200 and s.stale_bytes == s.stale_bytes_last
     assert first.first_index == 0 and s.missing == 0
