@@ -144,7 +144,9 @@ def test_command_time_never_precedes_generated_samples():
     m = _model()
     m.generate(1500)
     assert m.command_time() == m.time == pytest.approx(1.5)
-    m.clock = SimClock(speed=1000.0)  # now() is tiny right after creation: model.time wins
+    # A pacing clock far behind the samples (it starts at -1000 s: at speed 1000 it needs a
+    # wall second to reach them, however slow the machine), so model.time wins.
+    m.clock = SimClock(speed=1000.0, start=-1000.0)
     assert m.command_time() == m.time
     t_prev = m.generate(10)[0]
     m.fixture.inner.move_absolute(m.command_time(), 90.0, 30.0, 60.0)
