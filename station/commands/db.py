@@ -277,29 +277,20 @@ def _reprocess(args: argparse.Namespace) -> int:
 
 def _prune(args: argparse.Namespace) -> int:
     import datetime as dt
-    import os
 
-    from station.config import ConfigError, load_station_config
+    from station.commands.push import fleet_target
     from station.mes.fleet import FleetUnavailable
     from station.mes.retention import confirmed
     from station.store import disk
     from station.store import prune as prune_store
 
-    config = None
-    if args.config:
-        try:
-            config = load_station_config(args.config)
-        except (ConfigError, OSError) as e:
-            raise CommandError(str(e)) from e
+    config, url, token = fleet_target(args)
     try:
         before = dt.date.fromisoformat(args.raw_before).isoformat()
     except ValueError:
         raise CommandError(f"--raw-before {args.raw_before!r} is not a date: give YYYY-MM-DD "
                            "(UTC); runs that ended before it are pruned") from None
     path = args.db or (str(config.database) if config else DEFAULT_DB)
-    url = args.fleet_url or (config.fleet_url if config else None)
-    token = args.fleet_token or (config.fleet_token if config else None) or \
-        os.environ.get("SRT_FLEET_TOKEN")
     if url and not token:
         raise CommandError("a fleet url but no push token: give --fleet-token or set [fleet] "
                            "token")

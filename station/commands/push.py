@@ -17,6 +17,7 @@ import asyncio
 import json
 import os
 from pathlib import Path
+from typing import Any
 
 from station.cli import CommandError
 
@@ -33,9 +34,11 @@ def register(p: argparse.ArgumentParser) -> None:
     p.set_defaults(func=_push)
 
 
-def _push(args: argparse.Namespace) -> int:
+def fleet_target(args: argparse.Namespace) -> tuple[Any, str | None, str | None]:
+    """(the station config of --config or None, the fleet url, the push token): each from
+    its option, else the config's [fleet], the token else $SRT_FLEET_TOKEN (`push` and
+    `db prune`)."""
     from station.config import ConfigError, load_station_config
-    from station.store import SchemaError, open_database
 
     config = None
     if args.config:
@@ -46,6 +49,13 @@ def _push(args: argparse.Namespace) -> int:
     url = args.fleet_url or (config.fleet_url if config else None)
     token = args.fleet_token or (config.fleet_token if config else None) or os.environ.get(
         TOKEN_ENV)
+    return config, url, token
+
+
+def _push(args: argparse.Namespace) -> int:
+    from station.store import SchemaError, open_database
+
+    config, url, token = fleet_target(args)
     db_path = Path(args.db) if args.db else (config.database if config else None)
     if db_path is None:
         raise CommandError("give --config station.toml, or --db DB with --fleet-url URL and "
